@@ -1,0 +1,243 @@
+"""The pose-graph model: keyframes in order and relative-pose constraints between them.
+
+A constraint `T_ik` is the pose of keyframe `k` in keyframe `i`'s frame, with a 3x3
+information matrix over `(x, y, θ)` (g2o's convention) and a kind. Keyframes are kept in
+keyframe order (ascending id); constraints refer to keyframes by index into that order.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from enum import IntEnum
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from linslam.errors import InputError, format_node_list
+
+
+class EdgeKind(IntEnum):
+    """What produced a constraint. Odometry joins consecutive keyframes."""
+
+    ODOMETRY = 0
+    LOOP = 1
+    OTHER = 2
+
+
+@dataclass(frozen=True, eq=False)
+class PoseGraph:
+    """Keyframes and constraints. Build with `PoseGraph.from_edges`, which validates.
+
+    Attributes:
+        node_ids: `(N,)` keyframe ids, ascending (keyframe order).
+        edge_i, edge_k: `(M,)` indices into `node_ids` of each constraint's two ends.
+        T_ik: `(M, 3)` relative poses `[x, y, θ]`, pose of `k` in `i`'s frame.
+        information: `(M, 3, 3)` symmetric positive-definite information matrices.
+        kind: `(M,)` `EdgeKind` values.
+        initial_poses: `(N, 3)` poses stored with the graph (g2o vertices), if any.
+        edge_lines: `(M,)` line numbers in the source file (for messages), or None.
+        source: the file the graph was read from, if any.
+    """
+
+    node_ids: NDArray[np.int64]
+    edge_i: NDArray[np.intp]
+    edge_k: NDArray[np.intp]
+    T_ik: NDArray[np.float64]
+    information: NDArray[np.float64]
+    kind: NDArray[np.int8]
+    initial_poses: NDArray[np.float64] | None = None
+    edge_lines: NDArray[np.int64] | None = None
+    source: str | None = None
+    _index: dict[int, int] = field(default_factory=dict, repr=False)
+
+    # --- construction --------------------------------------------------------------------
+
+    @staticmethod
+    def from_edges(
+        node_ids: ArrayLike | None,
+        i_ids: ArrayLike,
+        k_ids: ArrayLike,
+        T_ik: ArrayLike,
+        *,
+        information: ArrayLike | None = None,
+        variance: ArrayLike | float | None = None,
+        kind: ArrayLike | None = None,
+        initial_poses: ArrayLike | None = None,
+        edge_lines: ArrayLike | None = None,
+        source: str | None = None,
+    ) -> PoseGraph:
+        """Build and validate a graph from constraints given by keyframe id.
+
+        Args:
+            node_ids: keyframe ids; None takes every id the constraints mention.
+            i_ids, k_ids: `(M,)` ids of each constraint's ends.
+            T_ik: `(M, 3)` relative poses, pose of `k` in `i`'s frame.
+            information: `(M, 3, 3)` information matrices; or instead
+            variance: scalar or `(M,)` variances σ² (m² and rad², one per constraint):
+                information `I / σ²`, the seed's single-variance model (§4.3).
+            kind: `(M,)` `EdgeKind`; default: odometry between consecutive keyframes, else loop.
+            initial_poses: `(N, 3)` poses aligned with `node_ids` (sorted with them).
+            edge_lines: `(M,)` source line numbers, used only in error messages.
+        """
+        i_ids = np.asarray(i_ids, dtype=np.int64).reshape(-1)
+        k_ids = np.asarray(k_ids, dtype=np.int64).reshape(-1)
+        T_ik = np.asarray(T_ik, dtype=np.float64).reshape(-1, 3)
+        m = len(i_ids)
+        if len(k_ids) != m or len(T_ik) != m:
+            raise InputError(f"constraint arrays disagree in length: {m}, {len(k_ids)}, {len(T_ik)}")
+        if information is None:
+            if variance is None:
+                raise InputError("give each constraint an information matrix or a variance")
+            var = np.broadcast_to(np.asarray(variance, dtype=np.float64), (m,))
+            information = np.eye(3)[None] / var[:, None, None]
+        information = np.asarray(information, dtype=np.float64).reshape(-1, 3, 3)
+        lines = None if edge_lines is None else np.asarray(edge_lines, dtype=np.int64)
+
+        if node_ids is None:
+            ids = np.unique(np.concatenate([i_ids, k_ids]))
+            order = None
+        else:
+            raw = np.asarray(node_ids, dtype=np.int64).reshape(-1)
+            order = np.argsort(raw, kind="stable")
+            ids = raw[order]
+            if len(ids) > 1 and np.any(ids[1:] == ids[:-1]):
+                dup = ids[1:][ids[1:] == ids[:-1]]
+                raise InputError(f"keyframe ids appear twice: {format_node_list(np.unique(dup))}", source)
+        poses = None
+        if initial_poses is not None:
+            poses = np.asarray(initial_poses, dtype=np.float64).reshape(-1, 3)
+            poses = poses if order is None else poses[order]
+
+        index = {int(n): a for a, n in enumerate(ids)}
+        i_idx = np.searchsorted(ids, i_ids)
+        k_idx = np.searchsorted(ids, k_ids)
+        if kind is None:
+            kind = np.where(k_idx - i_idx == 1, EdgeKind.ODOMETRY, EdgeKind.LOOP)
+        graph = PoseGraph(
+            node_ids=ids,
+            edge_i=i_idx.astype(np.intp),
+            edge_k=k_idx.astype(np.intp),
+            T_ik=T_ik,
+            information=information,
+            kind=np.asarray(kind, dtype=np.int8).reshape(-1),
+            initial_poses=poses,
+            edge_lines=lines,
+            source=source,
+            _index=index,
+        )
+        graph._validate(i_ids, k_ids)
+        return graph
+
+    def _where(self, e: int) -> str:
+        i, k = self.node_ids[self.edge_i[e]], self.node_ids[self.edge_k[e]]
+        return f"constraint {i} -> {k}"
+
+    def _line(self, e: int) -> int | None:
+        return None if self.edge_lines is None else int(self.edge_lines[e])
+
+    def _validate(self, i_ids: NDArray[np.int64], k_ids: NDArray[np.int64]) -> None:
+        ids = self.node_ids
+        if len(ids) == 0:
+            raise InputError("the graph has no keyframes", self.source)
+        for ends in (i_ids, k_ids):
+            pos = np.minimum(np.searchsorted(ids, ends), len(ids) - 1)
+            bad = np.flatnonzero(ids[pos] != ends)
+            if len(bad):
+                e = int(bad[0])
+                raise InputError(
+                    f"constraint {i_ids[e]} -> {k_ids[e]} refers to keyframe {ends[e]}, "
+                    "which the graph does not have; add the vertex or drop the constraint",
+                    self.source,
+                    self._line(e),
+                )
+        same = np.flatnonzero(self.edge_i == self.edge_k)
+        if len(same):
+            e = int(same[0])
+            raise InputError(
+                f"{self._where(e)} joins a keyframe to itself; remove it",
+                self.source,
+                self._line(e),
+            )
+        bad = np.flatnonzero(~np.all(np.isfinite(self.T_ik), axis=1))
+        if len(bad):
+            e = int(bad[0])
+            raise InputError(f"{self._where(e)} has a non-finite pose", self.source, self._line(e))
+        info = self.information
+        finite = np.all(np.isfinite(info.reshape(len(info), -1)), axis=1)
+        bad = np.flatnonzero(~finite)
+        if len(bad):
+            e = int(bad[0])
+            raise InputError(
+                f"{self._where(e)} has a non-finite information matrix", self.source, self._line(e)
+            )
+        asym = np.abs(info - info.transpose(0, 2, 1)).max(axis=(1, 2)) if len(info) else np.zeros(0)
+        scale = np.abs(info).max(axis=(1, 2)) if len(info) else np.zeros(0)
+        bad = np.flatnonzero(asym > 1e-9 * np.maximum(scale, 1.0))
+        if len(bad):
+            e = int(bad[0])
+            raise InputError(
+                f"{self._where(e)} has an asymmetric information matrix", self.source, self._line(e)
+            )
+        if len(info):
+            smallest = np.linalg.eigvalsh(info)[:, 0]
+            bad = np.flatnonzero(smallest <= 1e-12 * np.maximum(scale, 1e-300))
+            if len(bad):
+                e = int(bad[0])
+                raise InputError(
+                    f"{self._where(e)} has an information matrix that is not positive definite "
+                    f"(smallest eigenvalue {smallest[e]:.3g}); every constraint needs full rank",
+                    self.source,
+                    self._line(e),
+                )
+        if self.initial_poses is not None:
+            if self.initial_poses.shape != (len(ids), 3):
+                raise InputError(
+                    f"{len(self.initial_poses)} initial poses for {len(ids)} keyframes", self.source
+                )
+            bad = np.flatnonzero(~np.all(np.isfinite(self.initial_poses), axis=1))
+            if len(bad):
+                raise InputError(f"keyframe {ids[bad[0]]} has a non-finite pose", self.source)
+
+    # --- queries -------------------------------------------------------------------------
+
+    @property
+    def num_nodes(self) -> int:
+        return len(self.node_ids)
+
+    @property
+    def num_edges(self) -> int:
+        return len(self.edge_i)
+
+    def index_of(self, node_id: int) -> int:
+        """Position of a keyframe id in keyframe order."""
+        try:
+            return self._index[int(node_id)]
+        except KeyError:
+            raise InputError(f"keyframe {node_id} is not in the graph") from None
+
+    def covariance(self) -> NDArray[np.float64]:
+        """`(M, 3, 3)` covariances, the inverses of the information matrices."""
+        return np.linalg.inv(self.information)
+
+    def translation_variance(self) -> NDArray[np.float64]:
+        """`(M,)` one variance per constraint, in m²: the mean of its x and y variances.
+
+        The seed's weights (§4.3) use a single variance per transform.
+        """
+        cov = self.covariance()
+        return 0.5 * (cov[:, 0, 0] + cov[:, 1, 1])
+
+    def with_edges(self, keep: NDArray[np.bool_]) -> PoseGraph:
+        """The same keyframes with only the constraints where `keep` is true."""
+        return replace(
+            self,
+            edge_i=self.edge_i[keep],
+            edge_k=self.edge_k[keep],
+            T_ik=self.T_ik[keep],
+            information=self.information[keep],
+            kind=self.kind[keep],
+            edge_lines=None if self.edge_lines is None else self.edge_lines[keep],
+        )
+
+    def with_initial_poses(self, poses: NDArray[np.float64]) -> PoseGraph:
+        return replace(self, initial_poses=np.asarray(poses, dtype=np.float64).reshape(-1, 3))

@@ -1,0 +1,54 @@
+"""The `linslam` console script: thin commands that call one library function each.
+
+Every sub-command lives in its own module of this package and registers itself on `app`.
+Heavy imports happen inside the commands so that `linslam --help` stays instant.
+Known errors (`LinslamError`, `SimError`) become one line on stderr and exit code 2;
+anything else is a bug and keeps its traceback.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+
+import typer
+
+from linslam.errors import LinslamError
+from sim.errors import SimError
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    help="linslam: a linear 2D pose-graph back-end, evaluated in the loop.",
+)
+
+# Sub-commands register themselves on import (one module per command).
+from sim.cli import solve as _solve  # noqa: E402, F401
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: run the CLI, turning known errors into one line."""
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        app(args=argv, standalone_mode=False)
+    except (LinslamError, SimError) as error:
+        print(f"linslam: error: {error}", file=sys.stderr)
+        return 2
+    except typer.Exit as exit_:
+        return int(exit_.exit_code or 0)
+    except KeyboardInterrupt:
+        print("linslam: interrupted", file=sys.stderr)
+        return 130
+    except Exception as error:  # click usage errors carry their own exit code
+        import click
+
+        if isinstance(error, click.ClickException):
+            error.show()
+            return error.exit_code
+        raise
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
