@@ -31,7 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point: run the CLI, turning known errors into one line."""
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
-        app(args=argv, standalone_mode=False)
+        app(args=argv, prog_name="linslam", standalone_mode=False)
     except (LinslamError, SimError) as error:
         print(f"linslam: error: {error}", file=sys.stderr)
         return 2
