@@ -1,0 +1,515 @@
+"""Baselines run on the same pose graph as linslam: chained odometry and GTSAM (LM, LAGO, iSAM2).
+
+Every baseline takes a `linslam.graph.PoseGraph` and returns `(N, 3)` poses in keyframe order,
+expressed in the frame of the first keyframe (identity there), with its timing.
+
+GTSAM conventions used here (checked against GTSAM's source and by `tests/test_baselines.py`):
+
+- Keys are keyframe *indices* `0 … N-1`, so LAGO's "odometric path" (consecutive keys) is the
+  odometry chain.
+- A constraint becomes `BetweenFactorPose2(i, k, T_ik)`, whose error is
+  `Log(T_ik⁻¹ · T_i⁻¹ · T_k)`. Pose2's tangent is ordered `(x, y, θ)` (`Pose2::Logmap` returns
+  `(v_x, v_y, ω)`), the same order as g2o's information matrix, so the FULL information
+  matrix goes into `noiseModel.Gaussian.Information` unchanged.
+- GTSAM's own error (`NonlinearFactorGraph.error`) is `½ Σ ‖Log(…)‖²_Ω`: half a sum, and over
+  the Pose2 logarithm rather than g2o's `(x, y, θ)` coordinates. It is therefore NOT g2o's χ²,
+  not even doubled, away from zero residuals (DESIGN.md, "Cost definition"). We report both.
+- The gauge is fixed by a tight prior on keyframe 0 at identity (σ = 1e-6 m, rad); the prior is
+  left out of the reported GTSAM error (it is ~0 at any optimum anyway).
+"""
+
+from __future__ import annotations
+
+import heapq
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from linslam.cost import chi2
+from linslam.errors import GraphError, format_node_list
+from linslam.graph import PoseGraph
+from linslam.se2 import SE2, align_batch, compose_batch, inverse_batch, rotate_batch, wrap_angle
+
+logger = logging.getLogger(__name__)
+
+Factorization = Literal["cholesky", "qr", "auto"]
+
+#: σ of the prior that fixes keyframe 0 at identity (m and rad). Tight enough to act as a hard
+#: gauge constraint, loose enough (information 1e12) to keep the normal equations well scaled.
+PRIOR_SIGMA = 1e-6
+
+#: Levenberg-Marquardt stopping rule. The defaults of GTSAM (relative 1e-5, absolute 1e-5) stop
+#: one iteration earlier on city10000 with the same χ² to 9 digits (511.98516); we use tight
+#: tolerances so that "LM's optimum" really is converged, at the cost of that one iteration
+#: (measured: 6 → 7 iterations, 1.15 s → 1.35 s on city10000). See `benchmarks/solve_speed.py`.
+LM_RELATIVE_ERROR_TOL = 1e-10
+LM_ABSOLUTE_ERROR_TOL = 1e-9
+LM_MAX_ITERATIONS = 200
+
+
+# --- results ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BaselineResult:
+    """Poses from one baseline and what it cost.
+
+    Attributes:
+        name: the method, e.g. "gtsam-lm".
+        poses: `(N, 3)` poses in keyframe order, first keyframe at identity.
+        seconds: the method's own work (for GTSAM: optimisation only, not graph building).
+        build_seconds: building GTSAM's factor graph and initial values (0 for numpy methods).
+        iterations: optimiser iterations, where the method iterates.
+        gtsam_error: GTSAM's own error `½ Σ ‖Log‖²_Ω` at `poses` (between factors only), where
+            GTSAM produced the result; see `costs_of` for any poses.
+    """
+
+    name: str
+    poses: NDArray[np.float64]
+    seconds: float
+    build_seconds: float = 0.0
+    iterations: int | None = None
+    gtsam_error: float | None = None
+
+
+@dataclass(frozen=True)
+class StreamResult:
+    """iSAM2 fed keyframe by keyframe.
+
+    Attributes:
+        poses: `(N, 3)` final estimate, keyframe order, first keyframe at identity.
+        newest_poses: `(N, 3)` the newest keyframe's estimate read back right after its update
+            (what an online system would have used at that moment).
+        update_ms: `(N,)` wall time of each keyframe's `update` plus the read-back, in ms.
+        seconds: wall time of the whole stream (factor building, updates, final estimate).
+        factorization: the one that produced the result ("cholesky" or "qr").
+        restarted: True when Cholesky failed and the stream was rerun with QR.
+    """
+
+    poses: NDArray[np.float64]
+    newest_poses: NDArray[np.float64]
+    update_ms: NDArray[np.float64]
+    seconds: float
+    factorization: str
+    restarted: bool = False
+    gtsam_error: float | None = None
+    name: str = "gtsam-isam2"
+
+    @property
+    def median_ms(self) -> float:
+        return float(np.median(self.update_ms))
+
+    @property
+    def p99_ms(self) -> float:
+        return float(np.percentile(self.update_ms, 99))
+
+    @property
+    def max_ms(self) -> float:
+        return float(np.max(self.update_ms))
+
+
+@dataclass(frozen=True)
+class Costs:
+    """Both costs of one set of poses: g2o's χ² (what everyone is scored on) and GTSAM's error."""
+
+    chi2: float
+    gtsam_error: float
+
+
+# --- helpers ------------------------------------------------------------------------------
+
+
+def _in_first_frame(poses: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Re-express poses so that the first one is exactly the identity."""
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
+    return align_batch(poses, SE2.from_array(poses[0]).inverse())
+
+
+def _between_factors(graph: PoseGraph):  # -> gtsam.NonlinearFactorGraph
+    import gtsam
+
+    factors = gtsam.NonlinearFactorGraph()
+    edges = zip(graph.edge_i, graph.edge_k, graph.T_ik, graph.information, strict=True)
+    for i, k, T, info in edges:
+        noise = gtsam.noiseModel.Gaussian.Information(info)
+        factors.add(gtsam.BetweenFactorPose2(int(i), int(k), gtsam.Pose2(*T), noise))
+    return factors
+
+
+def _prior_on_first():  # -> gtsam.PriorFactorPose2
+    import gtsam
+
+    noise = gtsam.noiseModel.Isotropic.Sigma(3, PRIOR_SIGMA)
+    return gtsam.PriorFactorPose2(0, gtsam.Pose2(0.0, 0.0, 0.0), noise)
+
+
+def _values_of(poses: NDArray[np.float64]):  # -> gtsam.Values
+    import gtsam
+
+    values = gtsam.Values()
+    for n, (x, y, theta) in enumerate(np.asarray(poses, dtype=np.float64)):
+        values.insert(n, gtsam.Pose2(x, y, theta))
+    return values
+
+
+def _poses_of(values, num_nodes: int) -> NDArray[np.float64]:
+    import gtsam
+
+    keys = np.asarray(list(values.keys()))
+    if len(keys) != num_nodes or np.any(keys != np.arange(num_nodes)):
+        raise GraphError(f"GTSAM returned {len(keys)} poses for {num_nodes} keyframes")
+    return np.asarray(gtsam.utilities.extractPose2(values), dtype=np.float64).reshape(-1, 3)
+
+
+def gtsam_error(graph: PoseGraph, poses: NDArray[np.float64]) -> float:
+    """GTSAM's own error `½ Σ ‖Log(T_ik⁻¹ T_i⁻¹ T_k)‖²_Ω` of `(N, 3)` poses (no prior)."""
+    return float(_between_factors(graph).error(_values_of(poses)))
+
+
+def costs_of(graph: PoseGraph, poses: NDArray[np.float64]) -> Costs:
+    """g2o's χ² and GTSAM's own error of the same poses (they differ; DESIGN.md)."""
+    return Costs(chi2=chi2(graph, poses), gtsam_error=gtsam_error(graph, poses))
+
+
+# --- odometry -----------------------------------------------------------------------------
+
+
+def _spanning_tree(graph: PoseGraph) -> tuple[NDArray[np.intp], NDArray[np.float64]]:
+    """Parent of every keyframe and the pose of each keyframe in its parent's frame.
+
+    The tree is grown in keyframe order: the next keyframe attached is always the smallest
+    index reachable from the tree, through its closest-in-order placed neighbour. When the
+    odometry chain is complete this is exactly the chain `0-1-2-…`.
+    """
+    n = graph.num_nodes
+    # Both directions of every constraint: (from, to, T_from_to).
+    T_rev = inverse_batch(graph.T_ik)
+    src = np.concatenate([graph.edge_i, graph.edge_k])
+    dst = np.concatenate([graph.edge_k, graph.edge_i])
+    T = np.concatenate([graph.T_ik, T_rev])
+    order = np.argsort(src, kind="stable")
+    src, dst, T = src[order], dst[order], T[order]
+    starts = np.searchsorted(src, np.arange(n + 1))
+
+    parent = np.full(n, -1, dtype=np.intp)
+    T_parent_child = np.zeros((n, 3))
+    placed = np.zeros(n, dtype=bool)
+    heap: list[tuple[int, int, int]] = [(0, 0, -1)]  # (child, |child - parent|, directed edge)
+    while heap:
+        child, _, edge = heapq.heappop(heap)
+        if placed[child]:
+            continue
+        placed[child] = True
+        if edge >= 0:
+            parent[child] = src[edge]
+            T_parent_child[child] = T[edge]
+        for e in range(starts[child], starts[child + 1]):
+            nb = int(dst[e])
+            if not placed[nb]:
+                heapq.heappush(heap, (nb, abs(nb - child), e))
+    if not placed.all():
+        missing = graph.node_ids[~placed]
+        raise GraphError(
+            f"the graph is not connected: keyframes {format_node_list(missing)} cannot be "
+            f"reached from keyframe {graph.node_ids[0]}; add constraints or solve the parts apart",
+            missing,
+        )
+    return parent, T_parent_child
+
+
+def odometry_poses(graph: PoseGraph) -> NDArray[np.float64]:
+    """Chain the odometry constraints from identity at the first keyframe.
+
+    Uses the constraints between consecutive keyframes (either direction); where that chain is
+    broken, a spanning tree grown in keyframe order (`_spanning_tree`).
+
+    Returns:
+        `(N, 3)` poses in keyframe order, first keyframe at identity.
+
+    Raises:
+        GraphError: the graph is not connected.
+    """
+    parent, T_parent_child = _spanning_tree(graph)
+    n = graph.num_nodes
+    poses = np.zeros((n, 3))
+    if n == 1:
+        return poses
+    if np.all(parent[1:] == np.arange(n - 1)):
+        # A chain: headings are a cumulative sum (unwrapped, then wrapped), positions a
+        # cumulative sum of the steps rotated by the heading of their start.
+        step = T_parent_child[1:]
+        heading = np.concatenate([[0.0], np.cumsum(step[:, 2])])
+        offsets = rotate_batch(heading[:-1], step[:, :2])
+        poses[1:, :2] = np.cumsum(offsets, axis=0)
+        poses[:, 2] = wrap_angle(heading)
+        return poses
+    # A general tree: one batch per depth, parents always one level up.
+    depth = np.zeros(n, dtype=np.intp)
+    for child in _placement_order(parent):
+        depth[child] = depth[parent[child]] + 1
+    for level in range(1, int(depth.max()) + 1):
+        nodes = np.flatnonzero(depth == level)
+        poses[nodes] = compose_batch(poses[parent[nodes]], T_parent_child[nodes])
+    return poses
+
+
+def _placement_order(parent: NDArray[np.intp]) -> list[int]:
+    """Non-root nodes ordered so that every parent comes before its children."""
+    children: list[list[int]] = [[] for _ in range(len(parent))]
+    for child in range(1, len(parent)):
+        children[parent[child]].append(child)
+    order, stack = [], [0]
+    while stack:
+        node = stack.pop()
+        if node:
+            order.append(node)
+        stack.extend(children[node])
+    return order
+
+
+def odometry_baseline(graph: PoseGraph) -> BaselineResult:
+    """`odometry_poses` as a timed result."""
+    start = time.perf_counter()
+    poses = odometry_poses(graph)
+    return BaselineResult("odometry", poses, time.perf_counter() - start)
+
+
+# --- GTSAM Levenberg-Marquardt ------------------------------------------------------------
+
+
+def gtsam_levenberg_marquardt(
+    graph: PoseGraph,
+    initial_poses: NDArray[np.float64],
+    *,
+    name: str = "gtsam-lm",
+    relative_error_tol: float = LM_RELATIVE_ERROR_TOL,
+    absolute_error_tol: float = LM_ABSOLUTE_ERROR_TOL,
+    max_iterations: int = LM_MAX_ITERATIONS,
+) -> BaselineResult:
+    """GTSAM Levenberg-Marquardt on the graph, started from `initial_poses`.
+
+    Args:
+        graph: the pose graph (full information matrices are used).
+        initial_poses: `(N, 3)` start, keyframe order, any frame (re-expressed in the first
+            keyframe's frame before the start, so the gauge prior holds from iteration 0).
+
+    Returns:
+        poses in the first keyframe's frame; `seconds` is `optimize()` alone, `build_seconds`
+        the factor graph and initial values; `gtsam_error` GTSAM's error at the result.
+    """
+    import gtsam
+
+    initial = np.asarray(initial_poses, dtype=np.float64).reshape(-1, 3)
+    if initial.shape != (graph.num_nodes, 3):
+        raise GraphError(f"{len(initial)} initial poses for {graph.num_nodes} keyframes")
+    start = time.perf_counter()
+    between = _between_factors(graph)
+    factors = gtsam.NonlinearFactorGraph(between)
+    factors.add(_prior_on_first())
+    values = _values_of(_in_first_frame(initial))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(relative_error_tol)
+    params.setAbsoluteErrorTol(absolute_error_tol)
+    params.setMaxIterations(max_iterations)
+    optimizer = gtsam.LevenbergMarquardtOptimizer(factors, values, params)
+    built = time.perf_counter()
+    result = optimizer.optimize()
+    done = time.perf_counter()
+    poses = _poses_of(result, graph.num_nodes)
+    logger.info("%s: %d iterations, %.3f s", name, optimizer.iterations(), done - built)
+    return BaselineResult(
+        name=name,
+        poses=_in_first_frame(poses),
+        seconds=done - built,
+        build_seconds=built - start,
+        iterations=int(optimizer.iterations()),
+        gtsam_error=float(between.error(result)),
+    )
+
+
+def gtsam_lm_from_odometry(graph: PoseGraph, **lm_options) -> BaselineResult:
+    """GTSAM LM started from chained odometry (`odometry_poses`)."""
+    return gtsam_levenberg_marquardt(
+        graph, odometry_poses(graph), name="gtsam-lm-odometry", **lm_options
+    )
+
+
+# --- GTSAM LAGO ---------------------------------------------------------------------------
+
+
+def _diagonal_between_factors(graph: PoseGraph):  # -> gtsam.NonlinearFactorGraph
+    """Between factors with the diagonal noise LAGO requires.
+
+    σ = square root of the covariance's diagonal (the marginal standard deviations of x, y, θ,
+    i.e. the information matrix inverted first, then its off-diagonal terms dropped). On files
+    with diagonal information (city10000) this is the exact model.
+    """
+    import gtsam
+
+    sigmas = np.sqrt(np.einsum("mii->mi", graph.covariance()))
+    factors = gtsam.NonlinearFactorGraph()
+    for i, k, T, sigma in zip(graph.edge_i, graph.edge_k, graph.T_ik, sigmas, strict=True):
+        noise = gtsam.noiseModel.Diagonal.Sigmas(sigma)
+        factors.add(gtsam.BetweenFactorPose2(int(i), int(k), gtsam.Pose2(*T), noise))
+    return factors
+
+
+def gtsam_lago(graph: PoseGraph) -> BaselineResult:
+    """GTSAM's LAGO (linear approximation for graph optimisation, Carlone et al. 2014).
+
+    Diagonal noise models from the covariance diagonal (`_diagonal_between_factors`); the
+    odometric path (consecutive keys) as LAGO's spanning tree when the odometry chain is
+    complete, else GTSAM's minimum spanning tree. `gtsam_error` is evaluated with the FULL
+    noise models, like every other GTSAM result.
+    """
+    import gtsam
+
+    start = time.perf_counter()
+    factors = _diagonal_between_factors(graph)
+    # LAGO anchors the smallest key to its internal root through a prior on that key.
+    factors.add(_prior_on_first())  # isotropic, hence diagonal as LAGO requires
+    chain = np.zeros(graph.num_nodes, dtype=bool)
+    consecutive = np.abs(graph.edge_k - graph.edge_i) == 1
+    chain[np.maximum(graph.edge_i, graph.edge_k)[consecutive]] = True
+    use_odometric_path = bool(chain[1:].all())
+    built = time.perf_counter()
+    result = gtsam.lago.initialize(factors, use_odometric_path)
+    done = time.perf_counter()
+    poses = _in_first_frame(_poses_of(result, graph.num_nodes))
+    return BaselineResult(
+        name="gtsam-lago",
+        poses=poses,
+        seconds=done - built,
+        build_seconds=built - start,
+        gtsam_error=gtsam_error(graph, poses),
+    )
+
+
+# --- GTSAM iSAM2 stream -------------------------------------------------------------------
+
+
+class _IndeterminateSystemError(Exception):
+    pass
+
+
+def gtsam_isam2_stream(graph: PoseGraph, *, factorization: Factorization = "auto") -> StreamResult:
+    """Feed keyframes to GTSAM iSAM2 one by one, one `update` per keyframe.
+
+    Each constraint enters with the later of its two keyframes. The new keyframe's initial
+    guess is its earlier neighbour's current estimate composed with their constraint
+    (the odometry one when it exists). After each update the newest pose is read back.
+
+    Args:
+        factorization: "cholesky", "qr", or "auto": Cholesky, and when GTSAM reports an
+            indeterminate linear system (manhattan does) the whole stream is rerun with QR
+            (`restarted=True`; the failed attempt's time is not counted).
+
+    Raises:
+        GraphError: a keyframe has no constraint to any earlier keyframe (it could not be
+            initialised when it arrives).
+    """
+    if factorization not in ("cholesky", "qr", "auto"):
+        raise ValueError(f"factorization must be cholesky, qr or auto, not {factorization!r}")
+    if factorization != "auto":
+        return _stream(graph, factorization)
+    try:
+        return _stream(graph, "cholesky")
+    except _IndeterminateSystemError as error:
+        logger.warning("iSAM2 with Cholesky failed (%s); rerunning the stream with QR", error)
+        result = _stream(graph, "qr")
+        return StreamResult(**{**result.__dict__, "restarted": True})
+
+
+@dataclass
+class _Arrivals:
+    """Constraints grouped by the keyframe at which they become available."""
+
+    edges_at: list[list[int]] = field(default_factory=list)
+    anchor_edge: NDArray[np.intp] = field(default_factory=lambda: np.zeros(0, dtype=np.intp))
+
+
+def _arrivals(graph: PoseGraph) -> _Arrivals:
+    n = graph.num_nodes
+    later = np.maximum(graph.edge_i, graph.edge_k)
+    earlier = np.minimum(graph.edge_i, graph.edge_k)
+    edges_at: list[list[int]] = [[] for _ in range(n)]
+    for e in np.argsort(later, kind="stable"):
+        edges_at[later[e]].append(int(e))
+    # The edge used to initialise each keyframe: to its predecessor if any, else the one to the
+    # latest earlier keyframe.
+    anchor = np.full(n, -1, dtype=np.intp)
+    best = np.full(n, -1, dtype=np.intp)
+    for e in range(graph.num_edges):
+        k = later[e]
+        if earlier[e] > best[k]:
+            best[k], anchor[k] = earlier[e], e
+    orphans = np.flatnonzero(anchor[1:] < 0) + 1
+    if len(orphans):
+        raise GraphError(
+            f"keyframes {format_node_list(graph.node_ids[orphans])} have no constraint to an "
+            "earlier keyframe, so a keyframe-by-keyframe stream cannot initialise them",
+            graph.node_ids[orphans],
+        )
+    return _Arrivals(edges_at, anchor)
+
+
+def _stream(graph: PoseGraph, factorization: str) -> StreamResult:
+    import gtsam
+
+    n = graph.num_nodes
+    arrivals = _arrivals(graph)
+    T_rev = inverse_batch(graph.T_ik)
+    noises = [gtsam.noiseModel.Gaussian.Information(info) for info in graph.information]
+    params = gtsam.ISAM2Params()
+    params.setFactorization(factorization.upper())
+    isam = gtsam.ISAM2(params)
+    update_ms = np.zeros(n)
+    newest = np.zeros((n, 3))
+    estimate = np.zeros((n, 3))  # read-backs, for initial guesses
+    start = time.perf_counter()
+    for k in range(n):
+        factors = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        if k == 0:
+            factors.add(_prior_on_first())
+            guess = np.zeros(3)
+        else:
+            e = arrivals.anchor_edge[k]
+            earlier = int(min(graph.edge_i[e], graph.edge_k[e]))
+            if earlier != k - 1:  # k-1 was just read back; an older keyframe may have moved
+                pose = isam.calculateEstimatePose2(earlier)
+                estimate[earlier] = (pose.x(), pose.y(), pose.theta())
+            T = graph.T_ik[e] if graph.edge_k[e] == k else T_rev[e]
+            guess = compose_batch(estimate[earlier], T)
+        values.insert(k, gtsam.Pose2(*guess))
+        for e in arrivals.edges_at[k]:
+            i, j = int(graph.edge_i[e]), int(graph.edge_k[e])
+            factors.add(gtsam.BetweenFactorPose2(i, j, gtsam.Pose2(*graph.T_ik[e]), noises[e]))
+        tic = time.perf_counter()
+        try:
+            isam.update(factors, values)
+            pose = isam.calculateEstimatePose2(k)
+        except RuntimeError as error:
+            if "indetermin" in str(error).lower():  # 4.3: "Indeterminate", older: "Indeterminant"
+                summary = str(error).strip().split("\n\n")[0].replace("\n", " ")
+                raise _IndeterminateSystemError(
+                    f"at keyframe {graph.node_ids[k]}: {summary}"
+                ) from error
+            raise
+        update_ms[k] = 1e3 * (time.perf_counter() - tic)
+        newest[k] = estimate[k] = (pose.x(), pose.y(), pose.theta())
+    final = _poses_of(isam.calculateEstimate(), n)
+    seconds = time.perf_counter() - start
+    poses = _in_first_frame(final)
+    return StreamResult(
+        poses=poses,
+        newest_poses=newest,
+        update_ms=update_ms,
+        seconds=seconds,
+        factorization=factorization,
+        gtsam_error=gtsam_error(graph, poses),
+    )
