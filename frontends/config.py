@@ -1,0 +1,146 @@
+"""Configuration of the front-end: frozen pydantic models, one per stage, unknown keys refused.
+
+Defaults are chosen for the simulated 2D lidar (720 beams, 360°, 10 Hz, ≤ 30 m) in indoor and
+outdoor worlds. `load_frontend_config` reads a YAML file; the resolved config is written next
+to every result (`FrontEndConfig.model_dump`).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from linslam.errors import InputError
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class OdometryConfig(_Frozen):
+    """KISS-ICP settings for a planar lidar.
+
+    `voxel_size_m`: 0.25 m resolves office walls and still spans campus façades; it also
+    widens KISS-ICP's correspondence search (the 27 neighbouring voxels), which is what lets
+    it follow a turn. `initial_guess`: "wheel" seeds every registration with the wheel-odometry
+    increment when one is given (the fix for in-place rotations, see `frontends.odometry`),
+    "constant_velocity" is KISS-ICP's own motion model.
+    """
+
+    max_range_m: float = Field(30.0, gt=0)
+    min_range_m: float = Field(0.1, ge=0)
+    voxel_size_m: float = Field(0.25, gt=0)
+    max_points_per_voxel: int = Field(20, ge=1)
+    deskew: bool = False  # simulated scans are instantaneous
+    threads: int = Field(1, ge=0)  # 0: as many as TBB wants
+    max_iterations: int = Field(500, ge=1)
+    convergence: float = Field(1e-4, gt=0)
+    initial_threshold_m: float = Field(2.0, gt=0)
+    min_motion_m: float = Field(0.1, ge=0)
+    initial_guess: Literal["wheel", "constant_velocity"] = "wheel"
+
+    @model_validator(mode="after")
+    def _ranges_ordered(self) -> OdometryConfig:
+        if self.min_range_m >= self.max_range_m:
+            raise ValueError(
+                f"min_range_m ({self.min_range_m}) must be below max_range_m ({self.max_range_m})"
+            )
+        return self
+
+
+class KeyframeConfig(_Frozen):
+    """A new keyframe when the robot moved more than `distance_m` or turned more than
+    `turn_deg` since the last one (so in-place turns give coincident keyframes, §2.3)."""
+
+    distance_m: float = Field(0.5, gt=0)
+    turn_deg: float = Field(15.0, gt=0)
+
+    @property
+    def turn_rad(self) -> float:
+        return math.radians(self.turn_deg)
+
+
+class UncertaintyConfig(_Frozen):
+    """The odometry noise model of `frontends.uncertainty` (variances grow linearly with
+    distance and turn, like a random walk). Defaults: calibrated on the simulator's office
+    route, see `OdometryNoiseModel.calibrate` and `benchmarks/frontend_speed.py`.
+
+    `degenerate_confidence`: below this scan-geometry confidence (`frontends.odometry.
+    scan_confidence`), the translation variance along the weak direction is divided by the
+    confidence (capped at `max_inflation`).
+    """
+
+    var_xy_per_m: float = Field(4e-5, ge=0)  # m²/m
+    var_xy_floor_m2: float = Field(1e-4, gt=0)  # m²
+    var_theta_per_m: float = Field(1e-6, ge=0)  # rad²/m
+    var_theta_per_rad: float = Field(1e-5, ge=0)  # rad²/rad
+    var_theta_floor_rad2: float = Field(1e-6, gt=0)  # rad²
+    degenerate_confidence: float = Field(0.05, ge=0, le=1)
+    max_inflation: float = Field(1e4, ge=1)
+
+
+class LoopClosureConfig(_Frozen):
+    """Candidate search and the acceptance test of a scan-matched loop closure."""
+
+    enabled: bool = True
+    radius_m: float = Field(3.0, gt=0)  # around the back-end's estimate of the current keyframe
+    min_keyframe_gap: int = Field(30, ge=1)
+    max_candidates: int = Field(3, ge=1)
+    local_map_keyframes: int = Field(3, ge=0)  # neighbours on each side of the candidate
+    coarse_voxel_m: float = Field(1.0, gt=0)  # first pass: a wide basin for the prior's error
+    fine_voxel_m: float = Field(0.25, gt=0)
+    inlier_distance_m: float = Field(0.2, gt=0)
+    min_inlier_ratio: float = Field(0.6, ge=0, le=1)
+    max_rmse_m: float = Field(0.1, gt=0)
+    max_prior_translation_m: float = Field(1.5, gt=0)  # disagreement with the back-end's estimate
+    max_prior_rotation_deg: float = Field(10.0, gt=0)
+    min_confidence: float = Field(0.05, ge=0, le=1)  # scan geometry; aisles alias along their axis
+    sigma_xy_m: float = Field(0.03, gt=0)
+    sigma_theta_deg: float = Field(0.3, gt=0)
+
+
+class FalseLoopConfig(_Frozen):
+    """False closures injected on purpose for the outlier ablation (§5)."""
+
+    fraction: float = Field(0.0, ge=0, le=1)
+    mode: Literal["corrupt", "add", "mixed"] = "mixed"
+    min_error_m: float = Field(2.0, gt=0)  # how wrong a corrupted transform is, at least
+    max_error_m: float = Field(6.0, gt=0)
+    seed: int = 0
+
+
+class FrontEndConfig(_Frozen):
+    odometry: OdometryConfig = OdometryConfig()
+    keyframes: KeyframeConfig = KeyframeConfig()
+    uncertainty: UncertaintyConfig = UncertaintyConfig()
+    loop_closure: LoopClosureConfig = LoopClosureConfig()
+    false_loops: FalseLoopConfig = FalseLoopConfig()
+
+
+def load_frontend_config(path: str | Path | None) -> FrontEndConfig:
+    """Read a front-end YAML file (None: the defaults).
+
+    Raises:
+        InputError: unreadable file, bad YAML, unknown key or value out of range.
+    """
+    if path is None:
+        return FrontEndConfig()
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except OSError as error:
+        raise InputError(f"cannot read the front-end config: {error.strerror}", path) from None
+    except yaml.YAMLError as error:
+        raise InputError(f"not valid YAML: {error}", path) from None
+    if not isinstance(data, dict):
+        raise InputError("the front-end config must be a mapping of sections", path)
+    try:
+        return FrontEndConfig.model_validate(data)
+    except ValidationError as error:
+        first = error.errors()[0]
+        where = ".".join(str(p) for p in first["loc"])
+        raise InputError(f"{where}: {first['msg']} ({error.error_count()} errors)", path) from None

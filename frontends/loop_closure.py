@@ -1,0 +1,178 @@
+"""Scan-matched loop closures: candidate search and verification with KISS-ICP.
+
+Candidates are earlier keyframes near the back-end's current estimate of the new keyframe
+(never ground truth), older than a minimum keyframe gap, nearest first. Each is verified by
+`kiss_icp.registration.Registration.align_points_to_map` of the new keyframe's scan against a
+`VoxelHashMap` of the candidate's neighbourhood (its scan and a few neighbours', placed by the
+back-end's estimate), started from the back-end's relative estimate: first with coarse voxels
+(a wide basin for the estimate's drift), then fine ones. KISS-ICP returns only a pose, so the
+acceptance test is ours: inlier ratio and residual at a distance threshold, agreement with the
+prior, and a scan geometry that constrains every direction (aisles alias along their axis).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from kiss_icp.mapping import VoxelHashMap
+from kiss_icp.registration import Registration
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from frontends.config import LoopClosureConfig
+from frontends.keyframes import Keyframe
+from frontends.odometry import se2_to_matrix4
+from linslam.se2 import SE2, compose_batch, inverse_batch
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class LoopVerdict:
+    """One verified candidate `i` (earlier) for keyframe `k`, with its scores.
+
+    `T_ik_prior`: the back-end's relative estimate; `T_ik`: the registered one.
+    `reason`: "accepted", or the first test that failed ("inliers", "rmse", "prior",
+    "degenerate").
+    """
+
+    i: int
+    k: int
+    distance_m: float
+    T_ik_prior: SE2
+    T_ik: SE2
+    inlier_ratio: float
+    rmse_m: float
+    prior_translation_m: float
+    prior_rotation_deg: float
+    confidence: float
+    reason: str
+
+    @property
+    def accepted(self) -> bool:
+        return self.reason == "accepted"
+
+
+def find_loop_candidates(
+    estimate: NDArray[np.float64], k: int, config: LoopClosureConfig
+) -> list[tuple[int, float]]:
+    """Earlier keyframes `i ≤ k - min_keyframe_gap` within `radius_m` of keyframe `k` in the
+    `(N, 3)` estimate, nearest first, at most `max_candidates`: `(i, distance_m)` pairs."""
+    last = k - config.min_keyframe_gap
+    if last < 0:
+        return []
+    offsets = estimate[: last + 1, :2] - estimate[k, :2]
+    distance = np.hypot(offsets[:, 0], offsets[:, 1])
+    near = np.flatnonzero(distance < config.radius_m)
+    order = near[np.argsort(distance[near], kind="stable")][: config.max_candidates]
+    return [(int(i), float(distance[i])) for i in order]
+
+
+class LoopClosureVerifier:
+    """Registers a keyframe's scan against a candidate's local map and scores the result."""
+
+    def __init__(self, config: LoopClosureConfig, max_range_m: float, threads: int = 1):
+        self.config = config
+        self._max_range_m = max_range_m
+        self._registration = Registration(
+            max_num_iterations=100, convergence_criterion=1e-4, max_num_threads=threads
+        )
+
+    def _local_map_points(
+        self, keyframes: list[Keyframe], estimate: NDArray[np.float64], i: int, last: int
+    ) -> NDArray[np.float64]:
+        """Map points of keyframes around `i` (not past `last`), in `i`'s frame."""
+        m = self.config.local_map_keyframes
+        js = range(max(0, i - m), min(last, i + m) + 1)
+        T_i_w = inverse_batch(estimate[i])
+        parts = []
+        for j in js:
+            T_i_j = compose_batch(T_i_w, estimate[j])
+            xy = keyframes[j].points_map[:, :2]
+            c, s = math.cos(T_i_j[2]), math.sin(T_i_j[2])
+            moved = xy @ np.array([[c, s], [-s, c]]) + T_i_j[:2]
+            parts.append(moved)
+        xy = np.concatenate(parts)
+        return np.column_stack([xy, np.zeros(len(xy))])
+
+    def _align(
+        self, points: NDArray[np.float64], map_points: NDArray[np.float64], T: NDArray, voxel: float
+    ) -> NDArray[np.float64]:
+        voxel_map = VoxelHashMap(
+            voxel_size=voxel, max_distance=4.0 * self._max_range_m, max_points_per_voxel=20
+        )
+        voxel_map.add_points(map_points)
+        return self._registration.align_points_to_map(
+            points=points,
+            voxel_map=voxel_map,
+            initial_guess=T,
+            max_correspondance_distance=1.5 * voxel,
+            kernel=0.5 * voxel,
+        )
+
+    def verify(
+        self, keyframes: list[Keyframe], estimate: NDArray[np.float64], i: int, k: int
+    ) -> LoopVerdict:
+        """Verify candidate `i` for keyframe `k` given the back-end's `(N, 3)` estimate."""
+        c = self.config
+        prior = SE2.from_array(compose_batch(inverse_batch(estimate[i]), estimate[k]))
+        map_points = self._local_map_points(keyframes, estimate, i, k - c.min_keyframe_gap)
+        query = keyframes[k].points_query
+        T = se2_to_matrix4(prior)
+        T = self._align(query, map_points, T, c.coarse_voxel_m)
+        T = self._align(query, map_points, T, c.fine_voxel_m)
+        T_ik = SE2.from_matrix(T)
+
+        moved = T_ik @ query[:, :2]
+        distance, _ = cKDTree(map_points[:, :2]).query(
+            moved, distance_upper_bound=c.inlier_distance_m
+        )
+        inliers = np.isfinite(distance)
+        inlier_ratio = float(inliers.mean()) if len(inliers) else 0.0
+        rmse = float(np.sqrt(np.mean(distance[inliers] ** 2))) if inliers.any() else math.inf
+        dev = prior.inverse() @ T_ik
+        dt, dtheta = math.hypot(dev.x, dev.y), math.degrees(abs(dev.theta))
+        confidence = keyframes[k].confidence
+        if inlier_ratio < c.min_inlier_ratio:
+            reason = "inliers"
+        elif rmse > c.max_rmse_m:
+            reason = "rmse"
+        elif dt > c.max_prior_translation_m or dtheta > c.max_prior_rotation_deg:
+            reason = "prior"
+        elif confidence < c.min_confidence:
+            reason = "degenerate"
+        else:
+            reason = "accepted"
+        verdict = LoopVerdict(
+            i=i,
+            k=k,
+            distance_m=float(np.hypot(*(estimate[k, :2] - estimate[i, :2]))),
+            T_ik_prior=prior,
+            T_ik=T_ik,
+            inlier_ratio=inlier_ratio,
+            rmse_m=rmse,
+            prior_translation_m=dt,
+            prior_rotation_deg=dtheta,
+            confidence=confidence,
+            reason=reason,
+        )
+        logger.debug(
+            "loop candidate %d -> %d: inliers %.2f rmse %.3f m prior %.2f m %.1f° conf %.2f: %s",
+            i,
+            k,
+            inlier_ratio,
+            rmse,
+            dt,
+            dtheta,
+            confidence,
+            reason,
+        )
+        return verdict
+
+    def covariance(self) -> NDArray[np.float64]:
+        """3x3 covariance of an accepted `T_ik` (calibrated against ground truth)."""
+        s_xy, s_t = self.config.sigma_xy_m, math.radians(self.config.sigma_theta_deg)
+        return np.diag([s_xy**2, s_xy**2, s_t**2])

@@ -1,0 +1,160 @@
+"""Lidar odometry: each 2D scan goes to KISS-ICP as 3D points with z = 0.
+
+KISS-ICP seeds every registration with a constant-velocity prediction and searches
+correspondences only in the 27 voxels around each point, so a turn larger than the basin
+between two scans loses track (measured: fine at 4.5°/scan, lost at 9°/scan with 0.1 m
+voxels). In-place rotations start from rest, where constant velocity predicts no turn at
+all. The fix measured in `benchmarks/frontend_speed.py` and kept as a regression test
+(`tests/test_frontend_odometry.py`): seed each registration with the wheel-odometry increment
+when the sensor stream has one (`initial_guess: wheel`); wheel heading is good to a few
+degrees per turn, well inside the basin. Poses come back as 4x4 and are projected to SE(2)
+at once; the projected pose is written back so KISS-ICP's state stays planar.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from kiss_icp.config import KISSConfig
+from kiss_icp.kiss_icp import KissICP
+from kiss_icp.voxelization import voxel_down_sample
+from numpy.typing import NDArray
+
+from frontends.config import OdometryConfig
+from linslam.errors import InputError
+from linslam.se2 import SE2
+
+logger = logging.getLogger(__name__)
+
+
+def scan_to_points(
+    ranges_m: NDArray[np.floating],
+    angles_rad: NDArray[np.floating],
+    min_range_m: float,
+    max_range_m: float,
+) -> NDArray[np.float64]:
+    """`(P, 3)` points in the sensor (= base) frame, z = 0, of the valid beams.
+
+    A beam is valid when its range is finite and within `[min_range_m, max_range_m)`.
+
+    Raises:
+        InputError: ranges and angles of different lengths.
+    """
+    ranges_m = np.asarray(ranges_m, dtype=np.float64).reshape(-1)
+    angles_rad = np.asarray(angles_rad, dtype=np.float64).reshape(-1)
+    if ranges_m.shape != angles_rad.shape:
+        raise InputError(f"a scan has {len(ranges_m)} ranges but {len(angles_rad)} beam angles")
+    valid = np.isfinite(ranges_m) & (ranges_m >= min_range_m) & (ranges_m < max_range_m)
+    r, a = ranges_m[valid], angles_rad[valid]
+    return np.column_stack([r * np.cos(a), r * np.sin(a), np.zeros(len(r))])
+
+
+def scan_confidence(points: NDArray[np.float64], max_gap_m: float = 0.5) -> tuple[float, NDArray]:
+    """How well a scan's geometry constrains translation, in [0, 1], and the weak direction.
+
+    Surface normals from consecutive beams (points in beam order) give `H = Σ n nᵀ`, the
+    translation block of a point-to-line registration; the ratio `λ_min / λ_max` is ~1 in a
+    room and ~0 in a featureless corridor (or an aisle), where only the across-axis
+    translation is observed. Returns the ratio and the unit eigenvector of `λ_min`.
+    """
+    xy = points[:, :2]
+    if len(xy) < 3:
+        return 0.0, np.array([1.0, 0.0])
+    d = np.diff(xy, axis=0)
+    length = np.hypot(d[:, 0], d[:, 1])
+    near = (length > 1e-9) & (length < max_gap_m)
+    if near.sum() < 2:
+        return 0.0, np.array([1.0, 0.0])
+    t = d[near] / length[near, None]
+    normals = np.column_stack([-t[:, 1], t[:, 0]])
+    H = normals.T @ normals
+    eigenvalues, eigenvectors = np.linalg.eigh(H)
+    if eigenvalues[1] <= 0:
+        return 0.0, eigenvectors[:, 0]
+    return float(max(eigenvalues[0], 0.0) / eigenvalues[1]), eigenvectors[:, 0]
+
+
+def _planar(T: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The 4x4 of the SE(2) projection of a 4x4 pose (z, roll, pitch dropped)."""
+    theta = math.atan2(T[1, 0], T[0, 0])
+    c, s = math.cos(theta), math.sin(theta)
+    out = np.eye(4)
+    out[:2, :2] = [[c, -s], [s, c]]
+    out[:2, 3] = T[:2, 3]
+    return out
+
+
+def se2_to_matrix4(T: SE2) -> NDArray[np.float64]:
+    out = np.eye(4)
+    out[:2, :2] = T.as_matrix()[:2, :2]
+    out[:2, 3] = [T.x, T.y]
+    return out
+
+
+def kiss_config(config: OdometryConfig) -> KISSConfig:
+    """KISS-ICP's own config from ours (its factories read it)."""
+    kiss = KISSConfig()
+    kiss.data.max_range = config.max_range_m
+    kiss.data.min_range = config.min_range_m
+    kiss.data.deskew = config.deskew
+    kiss.mapping.voxel_size = config.voxel_size_m
+    kiss.mapping.max_points_per_voxel = config.max_points_per_voxel
+    kiss.registration.max_num_iterations = config.max_iterations
+    kiss.registration.convergence_criterion = config.convergence
+    kiss.registration.max_num_threads = config.threads
+    kiss.adaptive_threshold.initial_threshold = config.initial_threshold_m
+    kiss.adaptive_threshold.min_motion_th = config.min_motion_m
+    return kiss
+
+
+@dataclass(frozen=True)
+class OdometryStep:
+    """The result of registering one scan.
+
+    `T_odom_base`: pose of the robot in the odometry frame (the first scan's pose).
+    `points_query`: `(Q, 3)` the scan downsampled as KISS-ICP registers it (1.5 voxel).
+    `points_map`: `(P, 3)` the scan downsampled for maps (0.5 voxel).
+    `confidence`, `weak_direction`: see `scan_confidence`, in the base frame.
+    """
+
+    T_odom_base: SE2
+    points_query: NDArray[np.float64]
+    points_map: NDArray[np.float64]
+    confidence: float
+    weak_direction: NDArray[np.float64]
+
+
+class KissOdometry:
+    """Scan-to-local-map odometry with `kiss_icp.KissICP.register_frame`."""
+
+    def __init__(self, config: OdometryConfig):
+        self.config = config
+        self._kiss = KissICP(kiss_config(config))
+        self.scans = 0
+
+    def register_scan(
+        self, points: NDArray[np.float64], T_prev_curr_guess: SE2 | None = None
+    ) -> OdometryStep:
+        """Register `(P, 3)` points; `T_prev_curr_guess` (e.g. wheel odometry) seeds ICP."""
+        kiss = self._kiss
+        if T_prev_curr_guess is not None and self.scans > 0:
+            # register_frame predicts last_pose @ last_delta: replace KISS-ICP's
+            # constant-velocity delta by the better guess.
+            kiss.last_delta = se2_to_matrix4(T_prev_curr_guess)
+        timestamps = np.zeros(len(points))
+        _, points_query = kiss.register_frame(points, timestamps)
+        kiss.last_pose = _planar(kiss.last_pose)
+        kiss.last_delta = _planar(kiss.last_delta)
+        self.scans += 1
+        points_map = voxel_down_sample(points, 0.5 * self.config.voxel_size_m)
+        confidence, weak = scan_confidence(points)
+        return OdometryStep(
+            T_odom_base=SE2.from_matrix(kiss.last_pose),
+            points_query=points_query,
+            points_map=points_map,
+            confidence=confidence,
+            weak_direction=weak,
+        )

@@ -1,0 +1,274 @@
+"""The front-end: scans in, keyframes and constraints out, into any back-end.
+
+`FrontEnd.process_scan` registers each scan with KISS-ICP (seeded by wheel odometry when
+given), makes a keyframe when the robot moved or turned enough, sends the keyframe with its
+odometry covariance to the back-end, then looks for loop closures near the back-end's current
+estimate and sends the verified ones (and, for ablations, labelled false ones). The back-end is
+anything with the `BackEnd` protocol; `OdometryOnlyBackEnd` chains the odometry, the baseline
+and what the offline command uses when no solver is wanted.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from frontends.config import FrontEndConfig
+from frontends.false_loops import FalseLoopInjector, LoopClosure
+from frontends.keyframes import Keyframe, Keyframer
+from frontends.loop_closure import LoopClosureVerifier, LoopVerdict, find_loop_candidates
+from frontends.odometry import KissOdometry, scan_to_points
+from frontends.uncertainty import OdometryNoiseModel
+from linslam.errors import InputError, LinslamError
+from linslam.graph import EdgeKind, PoseGraph
+from linslam.se2 import SE2, compose_batch
+
+logger = logging.getLogger(__name__)
+
+
+class BackEnd(Protocol):
+    """What the front-end drives. Covariances are 3x3 over `(x, y, θ)` of the transform."""
+
+    def add_keyframe(self, T_prev_new: SE2, covariance: np.ndarray) -> int: ...
+
+    def add_constraint(
+        self, i: int, k: int, T_ik: SE2, covariance: np.ndarray, kind: EdgeKind
+    ) -> None: ...
+
+    def estimate(self) -> np.ndarray: ...
+
+
+class OdometryOnlyBackEnd:
+    """Chains the odometry; loop closures are stored and ignored. The first keyframe is the
+    origin (its `T_prev_new` is ignored, as the protocol says)."""
+
+    def __init__(self) -> None:
+        self._poses: list[NDArray[np.float64]] = []
+        self.constraints: list[tuple[int, int, SE2, np.ndarray, EdgeKind]] = []
+
+    def add_keyframe(self, T_prev_new: SE2, covariance: np.ndarray) -> int:
+        if not self._poses:
+            self._poses.append(np.zeros(3))
+        else:
+            self._poses.append(compose_batch(self._poses[-1], T_prev_new.as_array()))
+        return len(self._poses) - 1
+
+    def add_constraint(
+        self, i: int, k: int, T_ik: SE2, covariance: np.ndarray, kind: EdgeKind
+    ) -> None:
+        self.constraints.append((i, k, T_ik, covariance, kind))
+
+    def estimate(self) -> np.ndarray:
+        return np.array(self._poses).reshape(-1, 3)
+
+
+@dataclass(frozen=True)
+class OdometryConstraint:
+    """The relative pose of keyframe `k` in keyframe `i = k - 1`'s frame."""
+
+    i: int
+    k: int
+    T_ik: SE2
+    covariance: NDArray[np.float64]
+
+
+@dataclass
+class FrontEndTimings:
+    """Wall-clock seconds spent, for the speed report."""
+
+    odometry_s: float = 0.0
+    loop_closure_s: float = 0.0
+    backend_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class ScanResult:
+    """What one scan produced: its odometry pose, the keyframe made (if any) and the closures
+    sent to the back-end."""
+
+    t_s: float
+    T_odom_base: SE2
+    confidence: float
+    keyframe: int | None
+    closures: tuple[LoopClosure, ...] = ()
+
+
+@dataclass
+class FrontEnd:
+    """Consumes scans one at a time and drives a `BackEnd`."""
+
+    config: FrontEndConfig
+    backend: BackEnd
+    keyframes: list[Keyframe] = field(default_factory=list)
+    odometry_constraints: list[OdometryConstraint] = field(default_factory=list)
+    candidates: list[LoopVerdict] = field(default_factory=list)
+    closures: list[LoopClosure] = field(default_factory=list)
+    scan_times_s: list[float] = field(default_factory=list)
+    scan_poses: list[NDArray[np.float64]] = field(default_factory=list)
+    scan_confidence: list[float] = field(default_factory=list)
+    timings: FrontEndTimings = field(default_factory=FrontEndTimings)
+
+    def __post_init__(self) -> None:
+        c = self.config
+        self._odometry = KissOdometry(c.odometry)
+        self._keyframer = Keyframer(c.keyframes)
+        self._noise = OdometryNoiseModel(c.uncertainty)
+        self._verifier = LoopClosureVerifier(
+            c.loop_closure, c.odometry.max_range_m, threads=c.odometry.threads
+        )
+        self._injector = FalseLoopInjector(c.false_loops)
+        self._last_wheel: SE2 | None = None
+        self._last_t_s: float | None = None
+
+    # --- the stream ----------------------------------------------------------------------
+
+    def process_scan(
+        self,
+        t_s: float,
+        ranges_m: NDArray[np.floating],
+        angles_rad: NDArray[np.floating],
+        wheel_pose: NDArray[np.floating] | None = None,
+    ) -> ScanResult:
+        """Register one scan and update keyframes, back-end and loop closures.
+
+        Args:
+            t_s: scan time, strictly increasing.
+            ranges_m: `(B,)` ranges, `inf` (or out of range) for invalid beams.
+            angles_rad: `(B,)` beam angles in the robot's base frame.
+            wheel_pose: `(3,)` wheel-odometry pose `[x, y, θ]` at `t_s` in its own frame, or
+                None; its increments seed the registration (`odometry.initial_guess`).
+        Raises:
+            InputError: time not increasing, mismatched arrays, a scan with no valid beam.
+        """
+        if self._last_t_s is not None and not t_s > self._last_t_s:
+            raise InputError(
+                f"scan at t = {t_s} s is not after the previous one ({self._last_t_s} s)"
+            )
+        c = self.config
+        points = scan_to_points(
+            ranges_m, angles_rad, c.odometry.min_range_m, c.odometry.max_range_m
+        )
+        if len(points) < 3:
+            raise InputError(
+                f"scan at t = {t_s} s has {len(points)} valid beams; KISS-ICP needs a few: check "
+                "the lidar's range limits"
+            )
+        guess = None
+        if wheel_pose is not None:
+            wheel = SE2.from_array(wheel_pose)
+            if self._last_wheel is not None and c.odometry.initial_guess == "wheel":
+                guess = self._last_wheel.inverse() @ wheel
+            self._last_wheel = wheel
+        start = time.perf_counter()
+        step = self._odometry.register_scan(points, guess)
+        self.timings.odometry_s += time.perf_counter() - start
+        self._last_t_s = t_s
+        self.scan_times_s.append(float(t_s))
+        self.scan_poses.append(step.T_odom_base.as_array())
+        self.scan_confidence.append(step.confidence)
+
+        if not self._keyframer.is_keyframe(step.T_odom_base):
+            return ScanResult(t_s, step.T_odom_base, step.confidence, None)
+        k = len(self.keyframes)
+        keyframe = Keyframe(
+            index=k,
+            scan_index=len(self.scan_times_s) - 1,
+            t_s=float(t_s),
+            T_odom_base=step.T_odom_base,
+            points_query=step.points_query,
+            points_map=step.points_map,
+            confidence=step.confidence,
+        )
+        if k == 0:
+            T_prev_new = SE2.identity()
+            covariance = self._noise.covariance(T_prev_new.as_array())
+        else:
+            T_prev_new = self.keyframes[-1].T_odom_base.inverse() @ step.T_odom_base
+            covariance = self._noise.covariance(
+                T_prev_new.as_array(), step.confidence, step.weak_direction
+            )
+        self.keyframes.append(keyframe)
+        start = time.perf_counter()
+        index = self.backend.add_keyframe(T_prev_new, covariance)
+        self.timings.backend_s += time.perf_counter() - start
+        if index != k:
+            raise LinslamError(
+                f"the back-end numbered keyframe {k} as {index}; the front-end needs keyframe "
+                "order (0, 1, 2, …)"
+            )
+        if k > 0:
+            self.odometry_constraints.append(OdometryConstraint(k - 1, k, T_prev_new, covariance))
+        closures = self._close_loops(k) if c.loop_closure.enabled else []
+        return ScanResult(t_s, step.T_odom_base, step.confidence, k, tuple(closures))
+
+    def _close_loops(self, k: int) -> list[LoopClosure]:
+        c = self.config.loop_closure
+        if k < c.min_keyframe_gap:
+            return []
+        start = time.perf_counter()
+        estimate = np.asarray(self.backend.estimate(), dtype=np.float64)
+        self.timings.backend_s += time.perf_counter() - start
+        if estimate.shape != (k + 1, 3):
+            raise LinslamError(
+                f"the back-end's estimate has shape {estimate.shape}, expected ({k + 1}, 3)"
+            )
+        start = time.perf_counter()
+        sent: list[LoopClosure] = []
+        for i, _ in find_loop_candidates(estimate, k, c):
+            verdict = self._verifier.verify(self.keyframes, estimate, i, k)
+            self.candidates.append(verdict)
+            if not verdict.accepted:
+                continue
+            closure = LoopClosure(
+                i, k, verdict.T_ik, self._verifier.covariance(), candidate=len(self.candidates) - 1
+            )
+            sent.extend(self._injector.inject(closure, estimate))
+        self.timings.loop_closure_s += time.perf_counter() - start
+        start = time.perf_counter()
+        for closure in sent:
+            self.backend.add_constraint(
+                closure.i, closure.k, closure.T_ik, closure.covariance, EdgeKind.LOOP
+            )
+        self.timings.backend_s += time.perf_counter() - start
+        self.closures.extend(sent)
+        return sent
+
+    # --- results -------------------------------------------------------------------------
+
+    @property
+    def keyframe_times_s(self) -> NDArray[np.float64]:
+        return np.array([kf.t_s for kf in self.keyframes])
+
+    @property
+    def keyframe_odometry_poses(self) -> NDArray[np.float64]:
+        """`(N, 3)` keyframe poses in the odometry frame."""
+        return np.array([kf.T_odom_base.as_array() for kf in self.keyframes]).reshape(-1, 3)
+
+    def pose_graph(self, poses: NDArray[np.float64] | None = None) -> PoseGraph:
+        """Keyframes and every constraint sent (odometry, then loops), as a `PoseGraph`.
+
+        `poses`: `(N, 3)` vertex poses to store; default: the keyframes' odometry poses.
+        """
+        n = len(self.keyframes)
+        if n < 2:
+            raise LinslamError(f"only {n} keyframe(s): the route is too short for a pose graph")
+        edges = [
+            (o.i, o.k, o.T_ik, o.covariance, EdgeKind.ODOMETRY) for o in self.odometry_constraints
+        ]
+        edges += [(lc.i, lc.k, lc.T_ik, lc.covariance, EdgeKind.LOOP) for lc in self.closures]
+        information = np.linalg.inv(np.array([e[3] for e in edges]))
+        information = 0.5 * (information + information.transpose(0, 2, 1))
+        return PoseGraph.from_edges(
+            np.arange(n),
+            [e[0] for e in edges],
+            [e[1] for e in edges],
+            np.array([e[2].as_array() for e in edges]),
+            information=information,
+            kind=np.array([int(e[4]) for e in edges]),
+            initial_poses=self.keyframe_odometry_poses if poses is None else poses,
+        )
