@@ -1,0 +1,426 @@
+"""Offline use: run the front-end on a recorded log and write what any back-end can solve.
+
+A log folder (written by `linslam simulate`) holds `scans.npz` (`t_s (S,)`, `ranges_m (S, B)`
+with inf for invalid beams, `angles_rad (B,)`), and optionally `wheel_odometry.tum` and
+`ground_truth.tum`. The files are the contract, so this module reads them itself and imports
+nothing of the simulator. Outputs (written whole or not at all):
+
+    graph.g2o        keyframes (odometry poses) and every constraint sent, odometry and loops
+    odometry.tum     the per-scan odometry trajectory, in the odometry frame (first scan = origin)
+    keyframes.tum    the keyframes' odometry poses
+    loops.csv        every loop candidate with its scores, verdict and ground-truth label
+    metrics.json     drift, keyframe and loop counts, speed
+    frontend.yaml    the resolved front-end config
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import logging
+import math
+import shutil
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+from numpy.typing import NDArray
+
+from frontends.config import FrontEndConfig
+from frontends.pipeline import BackEnd, FrontEnd, OdometryOnlyBackEnd
+from linslam.errors import InputError
+from linslam.formats import read_tum, write_g2o, write_tum
+from linslam.se2 import between_batch, compose_batch, wrap_angle
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SensorLog:
+    """The streams of a recorded run the front-end needs."""
+
+    scan_times_s: NDArray[np.float64]  # (S,)
+    ranges_m: NDArray[np.float64]  # (S, B), inf = invalid
+    angles_rad: NDArray[np.float64]  # (B,) in the base frame
+    wheel_times_s: NDArray[np.float64] | None = None
+    wheel_poses: NDArray[np.float64] | None = None  # (W, 3)
+    truth_times_s: NDArray[np.float64] | None = None
+    truth_poses: NDArray[np.float64] | None = None  # (G, 3) world frame
+
+
+def read_sensor_log(log_dir: str | Path) -> SensorLog:
+    """Read the scans, wheel odometry and ground truth of a log folder.
+
+    Raises:
+        InputError: no such folder, no or malformed `scans.npz`.
+    """
+    log_dir = Path(log_dir)
+    scans_path = log_dir / "scans.npz"
+    if not log_dir.is_dir():
+        raise InputError("no such log folder; give a folder written by `linslam simulate`", log_dir)
+    if not scans_path.is_file():
+        raise InputError("no scans.npz: is this a folder written by `linslam simulate`?", log_dir)
+    try:
+        with np.load(scans_path) as npz:
+            t_s = np.asarray(npz["t_s"], dtype=np.float64)
+            ranges = np.asarray(npz["ranges_m"], dtype=np.float64)
+            angles = np.asarray(npz["angles_rad"], dtype=np.float64)
+    except KeyError as error:
+        raise InputError(f"scans.npz lacks the array {error}", scans_path) from None
+    except (OSError, ValueError) as error:
+        raise InputError(f"cannot read scans.npz: {error}", scans_path) from None
+    if ranges.ndim != 2 or ranges.shape != (len(t_s), len(angles)):
+        raise InputError(
+            f"ranges_m has shape {ranges.shape}, expected ({len(t_s)}, {len(angles)})", scans_path
+        )
+    if len(t_s) == 0:
+        raise InputError("the log holds no scans", scans_path)
+    wheel_t = wheel = truth_t = truth = None
+    if (log_dir / "wheel_odometry.tum").is_file():
+        wheel_t, wheel = read_tum(log_dir / "wheel_odometry.tum")
+    if (log_dir / "ground_truth.tum").is_file():
+        truth_t, truth = read_tum(log_dir / "ground_truth.tum")
+    return SensorLog(t_s, ranges, angles, wheel_t, wheel, truth_t, truth)
+
+
+def interpolate_poses(
+    times_s: NDArray[np.float64], poses: NDArray[np.float64], query_s: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """`(Q, 3)` poses at `query_s`: linear in position and (unwrapped) heading, held at the ends."""
+    heading = np.unwrap(poses[:, 2])
+    out = np.column_stack(
+        [
+            np.interp(query_s, times_s, poses[:, 0]),
+            np.interp(query_s, times_s, poses[:, 1]),
+            np.interp(query_s, times_s, heading),
+        ]
+    )
+    out[:, 2] = wrap_angle(out[:, 2])
+    return out
+
+
+def run_frontend(
+    log: SensorLog,
+    config: FrontEndConfig,
+    backend: BackEnd | None = None,
+    on_scan: Callable[[int], None] | None = None,
+) -> tuple[FrontEnd, float]:
+    """Feed every scan (with wheel odometry when present) through a `FrontEnd`.
+
+    Returns the front-end and the wall-clock seconds it took.
+    """
+    frontend = FrontEnd(config, backend if backend is not None else OdometryOnlyBackEnd())
+    wheel = None
+    if log.wheel_poses is not None:
+        wheel = interpolate_poses(log.wheel_times_s, log.wheel_poses, log.scan_times_s)
+    start = time.perf_counter()
+    for s, t_s in enumerate(log.scan_times_s):
+        frontend.process_scan(
+            float(t_s), log.ranges_m[s], log.angles_rad, None if wheel is None else wheel[s]
+        )
+        if on_scan is not None:
+            on_scan(s)
+    return frontend, time.perf_counter() - start
+
+
+# --- evaluation against ground truth -------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class LabelThresholds:
+    """A loop closure is true when its transform is this close to the ground truth's."""
+
+    max_translation_m: float = 0.3
+    max_rotation_deg: float = 2.0
+
+
+def odometry_drift(
+    odometry: NDArray[np.float64], truth: NDArray[np.float64]
+) -> dict[str, float | None]:
+    """Drift of an `(S, 3)` odometry-frame trajectory against `(S, 3)` world ground truth.
+
+    The odometry is anchored at the first true pose. `odometry_drift_pct` is the final
+    translation error over the distance travelled; per-100 m heading drift likewise. Both are
+    None when the robot travelled less than 1 m (an in-place spin), where a ratio means nothing.
+    """
+    anchored = compose_batch(truth[0], odometry)
+    error = between_batch(truth, anchored)
+    error_xy = np.hypot(error[:, 0], error[:, 1])
+    error_theta_deg = np.degrees(np.abs(error[:, 2]))
+    steps = np.diff(truth[:, :2], axis=0)
+    travelled = float(np.hypot(steps[:, 0], steps[:, 1]).sum())
+    final_xy = float(np.hypot(*(anchored[-1, :2] - truth[-1, :2])))
+    ratio = travelled >= 1.0
+    return {
+        "distance_travelled_m": travelled,
+        "odometry_final_translation_error_m": final_xy,
+        "odometry_final_heading_error_deg": float(error_theta_deg[-1]),
+        "odometry_max_translation_error_m": float(error_xy.max()),
+        "odometry_max_heading_error_deg": float(error_theta_deg.max()),
+        "odometry_drift_pct": 100.0 * final_xy / travelled if ratio else None,
+        "odometry_heading_drift_deg_per_100m": (
+            100.0 * float(error_theta_deg[-1]) / travelled if ratio else None
+        ),
+    }
+
+
+def true_revisits(truth_kf: NDArray[np.float64], radius_m: float, min_gap: int) -> NDArray[np.intp]:
+    """Keyframes whose true position lies within `radius_m` of an earlier keyframe at least
+    `min_gap` keyframes older: the places a perfect loop closer would close."""
+    xy = truth_kf[:, :2]
+    out = []
+    for k in range(min_gap, len(xy)):
+        d = np.hypot(*(xy[: k - min_gap + 1] - xy[k]).T)
+        if np.any(d < radius_m):
+            out.append(k)
+    return np.array(out, dtype=np.intp)
+
+
+def loop_rows(
+    frontend: FrontEnd, truth_kf: NDArray[np.float64] | None, thresholds: LabelThresholds
+) -> list[dict[str, Any]]:
+    """One row per loop candidate (with scores and verdict) and per injected false closure,
+    labelled against ground truth when it is given."""
+    times = frontend.keyframe_times_s
+    rows: list[dict[str, Any]] = []
+
+    def label(i: int, k: int, T_ik: NDArray[np.float64]) -> dict[str, Any]:
+        if truth_kf is None:
+            return {
+                "gt_x": "",
+                "gt_y": "",
+                "gt_theta": "",
+                "error_m": "",
+                "error_deg": "",
+                "true": "",
+            }
+        gt = between_batch(truth_kf[i], truth_kf[k])
+        err = between_batch(gt, T_ik)
+        error_m, error_deg = float(np.hypot(err[0], err[1])), math.degrees(abs(float(err[2])))
+        is_true = (
+            error_m <= thresholds.max_translation_m and error_deg <= thresholds.max_rotation_deg
+        )
+        return {
+            "gt_x": gt[0],
+            "gt_y": gt[1],
+            "gt_theta": gt[2],
+            "error_m": error_m,
+            "error_deg": error_deg,
+            "true": int(is_true),
+        }
+
+    sent_verified = {lc.candidate for lc in frontend.closures if lc.injected is None}
+    for n, v in enumerate(frontend.candidates):
+        T = v.T_ik.as_array()
+        rows.append(
+            {
+                "i": v.i,
+                "k": v.k,
+                "t_i_s": times[v.i],
+                "t_k_s": times[v.k],
+                "source": "verified",
+                "verdict": v.reason,
+                "sent": int(n in sent_verified),
+                "x": T[0],
+                "y": T[1],
+                "theta": T[2],
+                "prior_x": v.T_ik_prior.x,
+                "prior_y": v.T_ik_prior.y,
+                "prior_theta": v.T_ik_prior.theta,
+                "distance_m": v.distance_m,
+                "inlier_ratio": v.inlier_ratio,
+                "rmse_m": v.rmse_m,
+                "prior_translation_m": v.prior_translation_m,
+                "prior_rotation_deg": v.prior_rotation_deg,
+                "confidence": v.confidence,
+                **label(v.i, v.k, T),
+            }
+        )
+    for lc in frontend.closures:
+        if lc.injected is None:
+            continue
+        T = lc.T_ik.as_array()
+        rows.append(
+            {
+                "i": lc.i,
+                "k": lc.k,
+                "t_i_s": times[lc.i],
+                "t_k_s": times[lc.k],
+                "source": f"injected_{lc.injected}",
+                "verdict": "injected",
+                "sent": 1,
+                "x": T[0],
+                "y": T[1],
+                "theta": T[2],
+                **label(lc.i, lc.k, T),
+            }
+        )
+    return rows
+
+
+def frontend_metrics(
+    frontend: FrontEnd,
+    log: SensorLog,
+    seconds: float,
+    rows: list[dict[str, Any]],
+    truth_kf: NDArray[np.float64] | None,
+) -> dict[str, Any]:
+    """`metrics.json`: odometry drift, keyframes, loop counts against ground truth, speed."""
+    config = frontend.config.loop_closure
+    scans = len(frontend.scan_times_s)
+    confidence = np.array(frontend.scan_confidence)
+    metrics: dict[str, Any] = {
+        "scans": scans,
+        "keyframes": len(frontend.keyframes),
+        "scans_per_second": scans / seconds if seconds > 0 else None,
+        "seconds": seconds,
+        "seconds_odometry": frontend.timings.odometry_s,
+        "seconds_loop_closure": frontend.timings.loop_closure_s,
+        "min_scan_confidence": float(confidence.min()),
+        "low_confidence_scans": int(
+            (confidence < frontend.config.uncertainty.degenerate_confidence).sum()
+        ),
+    }
+    verified = [r for r in rows if r["source"] == "verified"]
+    accepted = [r for r in verified if r["verdict"] == "accepted"]
+    loops: dict[str, Any] = {
+        "candidates": len(verified),
+        "accepted": len(accepted),
+        "injected": sum(1 for r in rows if r["source"] != "verified"),
+        "rejected_by": {
+            reason: sum(1 for r in verified if r["verdict"] == reason)
+            for reason in ("inliers", "rmse", "prior", "degenerate")
+        },
+    }
+    if log.truth_poses is not None and truth_kf is not None:
+        truth_scans = interpolate_poses(log.truth_times_s, log.truth_poses, log.scan_times_s)
+        metrics.update(odometry_drift(np.array(frontend.scan_poses), truth_scans))
+        revisits = true_revisits(truth_kf, config.radius_m, config.min_keyframe_gap)
+        closed = {r["k"] for r in accepted if r["true"] == 1}
+        loops.update(
+            {
+                "true_accepted": sum(1 for r in accepted if r["true"] == 1),
+                "false_accepted": sum(1 for r in accepted if r["true"] == 0),
+                "true_revisits": len(revisits),
+                "closed_revisits": len(set(revisits.tolist()) & closed),
+            }
+        )
+        errors = np.array([[r["error_m"], r["error_deg"]] for r in accepted if r["true"] == 1])
+        if len(errors):
+            loops["true_accepted_rms_error_m"] = float(np.sqrt(np.mean(errors[:, 0] ** 2)))
+            loops["true_accepted_rms_error_deg"] = float(np.sqrt(np.mean(errors[:, 1] ** 2)))
+    metrics["loops"] = loops
+    return metrics
+
+
+# --- the whole offline command -------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class OfflineResult:
+    frontend: FrontEnd
+    metrics: dict[str, Any]
+    loop_rows: list[dict[str, Any]]
+
+
+def process_log(
+    log_dir: str | Path,
+    config: FrontEndConfig,
+    thresholds: LabelThresholds = LabelThresholds(),
+    on_scan: Callable[[int], None] | None = None,
+) -> tuple[SensorLog, OfflineResult]:
+    """Run the front-end on a log folder (odometry-only back-end) and evaluate it."""
+    log = read_sensor_log(log_dir)
+    frontend, seconds = run_frontend(log, config, on_scan=on_scan)
+    truth_kf = None
+    if log.truth_poses is not None:
+        truth_kf = interpolate_poses(log.truth_times_s, log.truth_poses, frontend.keyframe_times_s)
+    rows = loop_rows(frontend, truth_kf, thresholds)
+    metrics = frontend_metrics(frontend, log, seconds, rows, truth_kf)
+    return log, OfflineResult(frontend, metrics, rows)
+
+
+def write_outputs(result: OfflineResult, out_dir: str | Path, overwrite: bool = False) -> Path:
+    """Write the outputs listed in the module docstring into `out_dir`, whole or not at all.
+
+    Raises:
+        InputError: `out_dir` exists and is not empty (unless `overwrite`).
+    """
+    out_dir = Path(out_dir)
+    if out_dir.exists() and any(out_dir.iterdir()) and not overwrite:
+        raise InputError(
+            "the output folder is not empty; choose another --out or --overwrite", out_dir
+        )
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    frontend = result.frontend
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    try:
+        write_g2o(tmp / "graph.g2o", frontend.pose_graph())
+        write_tum(
+            tmp / "odometry.tum", np.array(frontend.scan_times_s), np.array(frontend.scan_poses)
+        )
+        write_tum(
+            tmp / "keyframes.tum", frontend.keyframe_times_s, frontend.keyframe_odometry_poses
+        )
+        (tmp / "loops.csv").write_text(_csv_text(result.loop_rows))
+        (tmp / "metrics.json").write_text(json.dumps(result.metrics, indent=2) + "\n")
+        (tmp / "frontend.yaml").write_text(
+            yaml.safe_dump(frontend.config.model_dump(), sort_keys=False)
+        )
+        if out_dir.exists():
+            shutil.rmtree(out_dir)
+        tmp.rename(out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out_dir
+
+
+_LOOP_COLUMNS = (
+    "i",
+    "k",
+    "t_i_s",
+    "t_k_s",
+    "source",
+    "verdict",
+    "sent",
+    "x",
+    "y",
+    "theta",
+    "prior_x",
+    "prior_y",
+    "prior_theta",
+    "distance_m",
+    "inlier_ratio",
+    "rmse_m",
+    "prior_translation_m",
+    "prior_rotation_deg",
+    "confidence",
+    "gt_x",
+    "gt_y",
+    "gt_theta",
+    "error_m",
+    "error_deg",
+    "true",
+)
+
+
+def _csv_text(rows: list[dict[str, Any]]) -> str:
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=_LOOP_COLUMNS, lineterminator="\n")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({key: _cell(row.get(key, "")) for key in _LOOP_COLUMNS})
+    return buffer.getvalue()
+
+
+def _cell(value: Any) -> Any:
+    if isinstance(value, float | np.floating):
+        return f"{float(value):.6g}"
+    return value
