@@ -50,6 +50,16 @@ LM_RELATIVE_ERROR_TOL = 1e-10
 LM_ABSOLUTE_ERROR_TOL = 1e-9
 LM_MAX_ITERATIONS = 200
 
+#: g2o χ² at g2o's own optimum for the shared data sets (DESIGN.md: polished to convergence from
+#: several starts), keyed by file stem. GTSAM's optimum scores a little above these (its cost is
+#: the Pose2 logarithm, not g2o's coordinates).
+REFERENCE_CHI2_OPTIMA: dict[str, float] = {
+    "intel": 45.0047,
+    "manhattan": 3549.04,
+    "city10000": 511.985,
+    "kitti_00": 98.322,
+}
+
 
 # --- results ------------------------------------------------------------------------------
 
@@ -221,6 +231,15 @@ def _spanning_tree(graph: PoseGraph) -> tuple[NDArray[np.intp], NDArray[np.float
     return parent, T_parent_child
 
 
+def require_connected(graph: PoseGraph) -> None:
+    """Raise `GraphError` naming the unreachable keyframes when the graph is not connected.
+
+    GTSAM would otherwise fail deep inside (LAGO: `IndexError: map::at`; LM: an indeterminate
+    linear system).
+    """
+    _spanning_tree(graph)
+
+
 def odometry_poses(graph: PoseGraph) -> NDArray[np.float64]:
     """Chain the odometry constraints from identity at the first keyframe.
 
@@ -306,6 +325,7 @@ def gtsam_levenberg_marquardt(
     initial = np.asarray(initial_poses, dtype=np.float64).reshape(-1, 3)
     if initial.shape != (graph.num_nodes, 3):
         raise GraphError(f"{len(initial)} initial poses for {graph.num_nodes} keyframes")
+    require_connected(graph)
     start = time.perf_counter()
     between = _between_factors(graph)
     factors = gtsam.NonlinearFactorGraph(between)
@@ -368,6 +388,7 @@ def gtsam_lago(graph: PoseGraph) -> BaselineResult:
     """
     import gtsam
 
+    require_connected(graph)
     start = time.perf_counter()
     factors = _diagonal_between_factors(graph)
     # LAGO anchors the smallest key to its internal root through a prior on that key.
@@ -410,7 +431,7 @@ def gtsam_isam2_stream(graph: PoseGraph, *, factorization: Factorization = "auto
 
     Raises:
         GraphError: a keyframe has no constraint to any earlier keyframe (it could not be
-            initialised when it arrives).
+            initialised when it arrives; this includes every disconnected graph).
     """
     if factorization not in ("cholesky", "qr", "auto"):
         raise ValueError(f"factorization must be cholesky, qr or auto, not {factorization!r}")

@@ -269,3 +269,13 @@ def test_isam2_stream_tracks_the_optimum_on_intel(intel):
     assert stream.factorization == "cholesky" and not stream.restarted
     # Measured χ² 45.040: iSAM2 relinearises lazily (threshold 0.1), so slightly above LM.
     assert INTEL_G2O_OPTIMUM < chi2(intel, stream.poses) < 1.002 * INTEL_G2O_OPTIMUM
+
+
+def test_gtsam_baselines_refuse_a_disconnected_graph_before_calling_gtsam():
+    graph = PoseGraph.from_edges(None, [0, 1, 3], [1, 2, 4], np.ones((3, 3)), variance=0.01)
+    with pytest.raises(GraphError, match="keyframes 3, 4 cannot be reached"):
+        baselines.gtsam_lago(graph)  # GTSAM alone would raise IndexError: map::at
+    with pytest.raises(GraphError, match="not connected"):
+        baselines.gtsam_levenberg_marquardt(graph, np.zeros((5, 3)))
+    with pytest.raises(GraphError, match="no constraint to an earlier"):
+        baselines.gtsam_isam2_stream(graph)
