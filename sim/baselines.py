@@ -23,7 +23,7 @@ from __future__ import annotations
 import heapq
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -442,7 +442,7 @@ def gtsam_isam2_stream(graph: PoseGraph, *, factorization: Factorization = "auto
     except _IndeterminateSystemError as error:
         logger.warning("iSAM2 with Cholesky failed (%s); rerunning the stream with QR", error)
         result = _stream(graph, "qr")
-        return StreamResult(**{**result.__dict__, "restarted": True})
+        return replace(result, restarted=True)
 
 
 @dataclass

@@ -279,3 +279,28 @@ def test_gtsam_baselines_refuse_a_disconnected_graph_before_calling_gtsam():
         baselines.gtsam_levenberg_marquardt(graph, np.zeros((5, 3)))
     with pytest.raises(GraphError, match="no constraint to an earlier"):
         baselines.gtsam_isam2_stream(graph)
+
+
+def test_isam2_stream_falls_back_to_qr_where_cholesky_finds_manhattan_indeterminate():
+    path = DATA / "manhattan.g2o"
+    if not path.exists():
+        pytest.skip(f"{path} is absent (the shared data sets live in ../shared/data)")
+    from linslam.formats import read_g2o
+
+    full = read_g2o(path)
+    # Cholesky fails at keyframe 727 (measured); the first 800 keyframes keep the test short.
+    keep = (full.edge_i < 800) & (full.edge_k < 800)
+    graph = PoseGraph.from_edges(
+        full.node_ids[:800],
+        full.node_ids[full.edge_i[keep]],
+        full.node_ids[full.edge_k[keep]],
+        full.T_ik[keep],
+        information=full.information[keep],
+    )
+    stream = baselines.gtsam_isam2_stream(graph)
+    assert stream.factorization == "qr" and stream.restarted
+    assert len(stream.update_ms) == 800
+    batch = baselines.gtsam_lm_from_odometry(graph)
+    # Measured GTSAM error 380.0 against batch LM's 346.6: on manhattan iSAM2's lazy
+    # relinearisation (threshold 0.1) stops ~10% above the batch optimum.
+    assert batch.gtsam_error < stream.gtsam_error < 1.2 * batch.gtsam_error
