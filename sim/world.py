@@ -1,0 +1,118 @@
+"""The static world in pybullet: every obstacle's sides as one static triangle mesh.
+
+Why a triangle mesh rather than pybullet's box and cylinder primitives: the lidar only
+casts horizontal rays, and Bullet answers those against a static mesh through one bounding
+volume hierarchy, about 3x faster than against hundreds of primitives (measured in this
+repo, campus-like world), with exact (double precision) hit distances. Only the side faces
+are built (no caps): a horizontal ray can only hit a side, and without caps a concave
+polygon needs no triangulation. Both faces of a triangle report hits.
+
+The robot is a body without a collision shape, placed at the ground-truth pose: the lidar
+rays start on its axis and can never hit it (nor start inside it); collisions with the
+world are decided in the plane by `sim.geometry2d`.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sim.errors import SimError
+from sim.geometry2d import Obstacle
+
+
+@contextmanager
+def _silenced(*fds: int) -> Iterator[None]:
+    """Send file descriptors to /dev/null for a moment: pybullet's C code prints banners."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = [os.dup(fd) for fd in fds]
+    try:
+        with open(os.devnull, "wb") as devnull:
+            for fd in fds:
+                os.dup2(devnull.fileno(), fd)
+        yield
+    finally:
+        for fd, copy in zip(fds, saved, strict=True):
+            os.dup2(copy, fd)
+            os.close(copy)
+
+
+with _silenced(1, 2):  # "pybullet build time: ..." on import
+    import pybullet
+    from pybullet_utils.bullet_client import BulletClient
+
+# pybullet copies a mesh through shared memory with a cap on vertices per shape; stay far below.
+_MAX_VERTICES_PER_BODY = 16_000
+
+
+def side_quads(obstacles: Sequence[Obstacle]) -> tuple[NDArray[np.float64], NDArray[np.int32]]:
+    """Vertices (4Q, 3) and triangle indices (6Q,) of every obstacle's side faces."""
+    vertices, indices = [], []
+    count = 0
+    for obstacle in obstacles:
+        a = np.asarray(obstacle.outline_xy, dtype=np.float64)
+        b = np.roll(a, -1, axis=0)
+        n = len(a)
+        zeros, tops = np.zeros(n), np.full(n, obstacle.height_m)
+        quad = np.stack(
+            [np.c_[a, zeros], np.c_[b, zeros], np.c_[b, tops], np.c_[a, tops]], axis=1
+        ).reshape(-1, 3)
+        base = count + 4 * np.arange(n)[:, None]
+        vertices.append(quad)
+        indices.append((base + np.array([0, 1, 2, 0, 2, 3])).ravel())
+        count += 4 * n
+    if not vertices:
+        return np.zeros((0, 3)), np.zeros(0, dtype=np.int32)
+    return np.concatenate(vertices), np.concatenate(indices).astype(np.int32)
+
+
+def connect_headless() -> BulletClient:
+    """A new pybullet client of its own (DIRECT: no window, no server), without its banner."""
+    with _silenced(1):  # "argv[0]=" on connect
+        return BulletClient(connection_mode=pybullet.DIRECT)
+
+
+def build_world(client: BulletClient, obstacles: Sequence[Obstacle]) -> list[int]:
+    """Create the static bodies of `obstacles` in `client`; returns their body ids."""
+    bodies = []
+    chunk: list[Obstacle] = []
+    chunk_vertices = 0
+    for obstacle in [*obstacles, None]:
+        size = 0 if obstacle is None else 4 * len(obstacle.outline_xy)
+        if chunk and (obstacle is None or chunk_vertices + size > _MAX_VERTICES_PER_BODY):
+            vertices, indices = side_quads(chunk)
+            shape = client.createCollisionShape(
+                pybullet.GEOM_MESH, vertices=vertices.tolist(), indices=indices.tolist()
+            )
+            if shape < 0:
+                raise SimError(f"pybullet refused a mesh of {len(vertices)} vertices")
+            bodies.append(client.createMultiBody(baseMass=0, baseCollisionShapeIndex=shape))
+            chunk, chunk_vertices = [], 0
+        if obstacle is not None:
+            chunk.append(obstacle)
+            chunk_vertices += size
+    return bodies
+
+
+def build_robot(client: BulletClient, radius_m: float, height_m: float) -> int:
+    """A visual-only robot body (no collision shape, so rays pass through it)."""
+    visual = client.createVisualShape(pybullet.GEOM_CYLINDER, radius=radius_m, length=height_m)
+    return client.createMultiBody(
+        baseMass=0, baseCollisionShapeIndex=-1, baseVisualShapeIndex=visual
+    )
+
+
+def place_robot(
+    client: BulletClient, robot_id: int, pose: NDArray[np.float64], height_m: float
+) -> None:
+    """Put the robot body at the planar pose (x, y, θ) of the ground truth."""
+    half = 0.5 * pose[2]
+    client.resetBasePositionAndOrientation(
+        robot_id, [pose[0], pose[1], 0.5 * height_m], [0.0, 0.0, np.sin(half), np.cos(half)]
+    )
