@@ -27,3 +27,7 @@ __all__ = [
     "write_g2o",
     "write_tum",
 ]
+
+from linslam.solver import REFINE_CHOICES, Solution, Stage, solve  # noqa: E402
+
+__all__ += ["REFINE_CHOICES", "Solution", "Stage", "solve"]

@@ -1,0 +1,825 @@
+"""Outlier rejection before constraints enter the linear system (§5).
+
+The linear system `L p = 0` cannot wear a robust cost (§5: a robust kernel would make it
+non-linear), so constraints are screened before they enter it. A constraint `T_ik` is
+compared with the same relative pose obtained along other paths of the constraint graph
+`G_T`: parallel constraints, 2-hop and 3-hop paths (§5's `T_12^1 … T_12^9`), paths through
+constraints of low prior outlier probability first (§5: 0.1 / 0.2 / 0.3 by variance band).
+It is flagged when its `(x, y, θ)` falls outside the IQR fences of the alternatives.
+
+Readings (DESIGN.md "Outliers (§5)" and issue 3), each a deliberate choice:
+
+- **A hop is one constraint or one run of odometry.** Taken literally (a hop = one
+  constraint), a loop closure between two parts of a trajectory visited twice has no
+  alternative path at all. A run of up to `max_run_keyframes` consecutive odometry
+  constraints therefore counts as one hop; runs of up to `2·max_run` count as two hops.
+  Runs are composed in O(1) from prefix products of the odometry chain
+  (`T_a_b = T_0_a⁻¹ T_0_b`), and so are their covariances (prefix sums of the step
+  covariances carried to the chain's frame).
+- **Odometry is trusted.** The odometry chain (one odometry constraint between each pair of
+  consecutive keyframes) is the backbone the runs are made of; it is not tested and its
+  verdict is ADMITTED with the reason "odometry chain (trusted)". Every other constraint —
+  loop closures, and odometry constraints parallel to the chain — is tested.
+- **Priors.** The variance of a constraint is `PoseGraph.translation_variance` (the seed's one
+  σ² per transform). Band thresholds default to the terciles of the graph's own variances
+  (`variance_thresholds_m2` fixes them). A run hop counts as one hop of the lowest band (the
+  chain is trusted); among equal-prior paths, fewer hops and shorter runs come first.
+- **The test.** With at least `min_alternatives_for_iqr` alternatives: for each of `x`, `y`
+  (the translation in `i`'s frame) and `θ` (relative to the alternatives' median, wrapped),
+  the fences are `Q1 - k·IQR` and `Q3 + k·IQR` of the alternatives, each widened by
+  `fence_noise_sigma` standard deviations of the tested constraint's own noise plus the
+  median alternative's (alternatives that share their constraints can agree more tightly than
+  one noisy measurement can match; without the widening, good constraints fall outside).
+  With fewer alternatives the quartiles mean nothing: each alternative is compared with the
+  constraint by a χ² gate on their difference, with the two covariances summed, and the
+  constraint is admitted when at least half of them agree.
+- **Unverifiable.** A constraint with no alternative path within the hop budget cannot be
+  checked. Batch mode reports it as UNVERIFIABLE; `unverifiable="exclude"` (the default)
+  keeps it out of the system — §5 admits only what other paths confirm, and a true closure
+  left out costs little, while a false one let in can wreck the map — and `"admit"` lets it
+  in. Online, such a constraint is PENDING and is re-examined as support arrives.
+- **Passes.** Pass 1 lets every constraint serve in the paths of the others; pass 2 (and on,
+  up to `passes`) repeats the test with the constraints rejected by the previous pass taken
+  out of the paths, so a false closure cannot spoil the alternatives of a true one twice.
+- **Online revision rule.** A verdict reached by the IQR test on at least
+  `min_alternatives_for_iqr` alternatives is final. A PENDING verdict, or one reached by the
+  χ² fallback on fewer alternatives, is provisional: it is re-examined each time a new
+  constraint arrives whose ends lie within two hops of both of its ends. Rejected
+  constraints never serve in paths. Every change of verdict is queued for the solver
+  (`take_changes`): PENDING→ADMITTED means add it, ADMITTED→REJECTED means remove it.
+"""
+
+from __future__ import annotations
+
+import bisect
+import logging
+import math
+from dataclasses import dataclass
+from enum import IntEnum
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from linslam.errors import InputError
+from linslam.graph import EdgeKind, PoseGraph
+from linslam.se2 import between_batch, compose_batch, inverse_batch, rotate_batch, wrap_angle
+
+logger = logging.getLogger(__name__)
+
+
+class Verdict(IntEnum):
+    """What the outlier test decided about one constraint."""
+
+    ADMITTED = 0
+    REJECTED = 1
+    PENDING = 2  # online: no alternative path yet, re-examined as constraints arrive
+    UNVERIFIABLE = 3  # batch: no alternative path in the whole graph
+
+
+class OutlierOptions(BaseModel):
+    """Settings of the §5 outlier test. Defaults were measured on intel and manhattan."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    max_run_keyframes: int = Field(30, ge=1, description="longest odometry run that is one hop")
+    max_hops: int = Field(3, ge=1, le=3, description="longest alternative path, in hops")
+    max_alternatives: int = Field(32, ge=1, description="alternative paths kept per constraint")
+    iqr_k: float = Field(1.5, gt=0, description="fences at Q1 - k·IQR and Q3 + k·IQR")
+    min_alternatives_for_iqr: int = Field(4, ge=2, description="fewer: the χ² fallback")
+    fence_noise_sigma: float = Field(5.0, ge=0, description="fence widening, in noise σ")
+    fence_noise_quantile: float = Field(
+        0.5, ge=0, le=1, description="which alternative's variance widens the fences"
+    )
+    chi2_gate: float = Field(25.0, gt=0, description="fallback gate (3 dof, p = 1.5e-5)")
+    prior_probabilities: tuple[float, float, float] = (0.1, 0.2, 0.3)
+    variance_thresholds_m2: tuple[float, float] | None = Field(
+        None, description="σ² band limits (m²); None: terciles of the graph's variances"
+    )
+    unverifiable: Literal["exclude", "admit"] = "exclude"
+    passes: int = Field(2, ge=1, description="repeat without the rejected constraints")
+    calibrate_noise: bool = Field(True, description="rescale covariances to the data")
+
+    @model_validator(mode="after")
+    def _check(self) -> OutlierOptions:
+        p = self.prior_probabilities
+        if not all(0.0 <= q < 1.0 for q in p):
+            raise ValueError(f"prior_probabilities must lie in [0, 1), got {p}")
+        t = self.variance_thresholds_m2
+        if t is not None and not (0.0 <= t[0] <= t[1]):
+            raise ValueError(f"variance_thresholds_m2 must be ordered and >= 0, got {t}")
+        return self
+
+
+@dataclass(frozen=True, eq=False)
+class OutlierReport:
+    """The verdict on every constraint of a graph (§5). Nothing is dropped: the solver
+    builds on `admitted_mask`, and the rest stays here with its reason.
+
+    Attributes:
+        verdicts: `(M,)` `Verdict` values, aligned with the graph's constraints.
+        reasons: `(M,)` why: the component, the fences and the value for a rejection.
+        num_alternatives: `(M,)` alternative paths each constraint was compared with.
+        tested_mask: `(M,)` false on the trusted odometry chain.
+        prior_probability: `(M,)` the prior outlier probability by variance band.
+        noise_scale: the factor the file's covariances were multiplied by in the test.
+        unverifiable: the policy that decided what UNVERIFIABLE means for `admitted_mask`.
+    """
+
+    verdicts: NDArray[np.int8]
+    reasons: tuple[str, ...]
+    num_alternatives: NDArray[np.int64]
+    tested_mask: NDArray[np.bool_]
+    prior_probability: NDArray[np.float64]
+    noise_scale: float = 1.0
+    unverifiable: Literal["exclude", "admit"] = "exclude"
+
+    @property
+    def admitted_mask(self) -> NDArray[np.bool_]:
+        """`(M,)` the constraints that enter the linear system."""
+        admitted = self.verdicts == Verdict.ADMITTED
+        if self.unverifiable == "admit":
+            admitted |= self.verdicts == Verdict.UNVERIFIABLE
+        return admitted
+
+    @property
+    def flagged_mask(self) -> NDArray[np.bool_]:
+        """`(M,)` the constraints kept out of the system (rejected, or unverifiable when
+        the policy excludes them)."""
+        return ~self.admitted_mask
+
+    def counts(self) -> dict[str, int]:
+        v = self.verdicts
+        return {
+            "tested": int(self.tested_mask.sum()),
+            "admitted": int(np.sum(self.tested_mask & (v == Verdict.ADMITTED))),
+            "rejected": int(np.sum(v == Verdict.REJECTED)),
+            "unverifiable": int(np.sum(v == Verdict.UNVERIFIABLE)),
+            "pending": int(np.sum(v == Verdict.PENDING)),
+            "flagged": int(self.flagged_mask.sum()),
+        }
+
+
+@dataclass(frozen=True)
+class VerdictChange:
+    """One revision of an online verdict: `edge` is the constraint's arrival number."""
+
+    edge: int
+    i_id: int
+    k_id: int
+    old: Verdict
+    new: Verdict
+    reason: str
+
+
+# --- priors ---------------------------------------------------------------------------------
+
+
+def variance_thresholds(variance_m2: ArrayLike) -> tuple[float, float]:
+    """The default band limits: the terciles of the given variances (m²)."""
+    v = np.asarray(variance_m2, dtype=np.float64)
+    if len(v) == 0:
+        return (math.inf, math.inf)
+    t1, t2 = np.percentile(v, [100.0 / 3.0, 200.0 / 3.0])
+    return (float(t1), float(t2))
+
+
+def prior_outlier_probability(
+    variance_m2: ArrayLike,
+    thresholds_m2: tuple[float, float],
+    probabilities: tuple[float, float, float] = (0.1, 0.2, 0.3),
+) -> NDArray[np.float64]:
+    """§5's prior outlier probability by variance band.
+
+    `p[0]` when `σ² <= t1`, `p[1]` when `t1 < σ² <= t2`, else `p[2]` (the seed writes strict
+    `<`; `<=` keeps a graph of equal variances, e.g. city10000, in the lowest band).
+    """
+    v = np.asarray(variance_m2, dtype=np.float64)
+    band = (v > thresholds_m2[0]).astype(np.intp) + (v > thresholds_m2[1])
+    return np.asarray(probabilities, dtype=np.float64)[band]
+
+
+# --- SE(2) helpers for covariances -----------------------------------------------------------
+
+
+def _adjoint(T: NDArray[np.float64]) -> NDArray[np.float64]:
+    """`(n, 3, 3)` adjoints of `(n, 3)` poses, for `[x, y, θ]` perturbations:
+    `T Exp(ξ) T⁻¹ = Exp(Ad(T) ξ)`."""
+    c, s = np.cos(T[:, 2]), np.sin(T[:, 2])
+    Ad = np.zeros((len(T), 3, 3))
+    Ad[:, 0, 0], Ad[:, 0, 1], Ad[:, 0, 2] = c, -s, T[:, 1]
+    Ad[:, 1, 0], Ad[:, 1, 1], Ad[:, 1, 2] = s, c, -T[:, 0]
+    Ad[:, 2, 2] = 1.0
+    return Ad
+
+
+def _carry(Ad: NDArray[np.float64], C: NDArray[np.float64]) -> NDArray[np.float64]:
+    """`Ad C Adᵀ` row-wise."""
+    return Ad @ C @ Ad.transpose(0, 2, 1)
+
+
+_NONE, _RUN, _CON = 0, 1, 2
+_FAR = 1 << 20  # hop count of nodes a run cannot join
+
+
+class _Buffer:
+    """A growable numpy array (amortised O(1) append)."""
+
+    def __init__(self, tail: tuple[int, ...], dtype: type, fill: float = 0) -> None:
+        self._a = np.full((64, *tail), fill, dtype=dtype)
+        self._fill = fill
+        self.n = 0
+
+    def append(self, row: ArrayLike) -> None:
+        if self.n == len(self._a):
+            grown = np.full((2 * len(self._a), *self._a.shape[1:]), self._fill, self._a.dtype)
+            grown[: self.n] = self._a
+            self._a = grown
+        self._a[self.n] = row
+        self.n += 1
+
+    @property
+    def data(self) -> NDArray:
+        return self._a[: self.n]
+
+    def set_all(self, values: NDArray) -> None:
+        self._a = np.array(values, dtype=self._a.dtype, copy=True)
+        if len(self._a) == 0:
+            self._a = np.full((64, *self._a.shape[1:]), self._fill, self._a.dtype)
+        self.n = len(values)
+
+
+@dataclass
+class _Decision:
+    verdict: Verdict
+    reason: str
+    num_alternatives: int
+    by_iqr: bool
+
+
+@dataclass
+class _Alternatives:
+    edges: NDArray[np.int64]  # (E,) the constraints tested
+    owner: NDArray[np.int64]  # (n,) position in `edges` of each path, grouped
+    counts: NDArray[np.int64]  # (E,) paths per constraint
+    T: NDArray[np.float64]  # (n, 3) composed transforms
+    cov: NDArray[np.float64]  # (n, 3, 3) their covariances
+    chi2: NDArray[np.float64]  # (n,) raw χ² of the constraint against each path
+
+
+_CHI2_3DOF_MEDIAN = 2.365974  # scipy.stats.chi2(3).median()
+
+
+def calibrate_noise_scale(chi2_values: ArrayLike) -> float:
+    """The factor that makes the file's covariances match the data: the median χ² of
+    constraints against their alternative paths over the χ²(3) median.
+
+    Real data sets are often far off (intel: the optimum's χ² is 45 over 2352 degrees of
+    freedom; constraints agree with their alternatives at a median χ² of 0.008). The median
+    is robust to outliers as long as most pairs are inliers. Clipped to [1e-6, 1e6]; 1 when
+    there is nothing to calibrate on.
+    """
+    values = np.asarray(chi2_values, dtype=np.float64)
+    if len(values) == 0:
+        return 1.0
+    return float(np.clip(np.median(values) / _CHI2_3DOF_MEDIAN, 1e-6, 1e6))
+
+
+class _SupportGraph:
+    """The constraint graph as the test sees it: the odometry chain as prefix products,
+    and the other constraints as adjacency lists. Nodes are indices in keyframe order."""
+
+    def __init__(self, options: OutlierOptions) -> None:
+        self.options = options
+        self.R = options.max_run_keyframes
+        self.run_cost = -math.log1p(-min(options.prior_probabilities))
+        # chain, per node: segment id, pose in the segment's first frame, prefix covariance
+        self.seg = _Buffer((), np.int64)
+        self.P = _Buffer((3,), np.float64)
+        self.S = _Buffer((3, 3), np.float64)
+        # constraints, per edge
+        self.ei = _Buffer((), np.int64)
+        self.ek = _Buffer((), np.int64)
+        self.T = _Buffer((3,), np.float64)
+        self.cov = _Buffer((3, 3), np.float64)
+        self.cost = _Buffer((), np.float64)  # -log(1 - p): path costs add
+        self.usable = _Buffer((), np.bool_, fill=False)
+        self.adj: list[list[tuple[int, int, int]]] = []
+        self._csr: tuple[NDArray, ...] | None = None
+
+    # -- building --
+
+    def append_node(self, T_prev_new: NDArray[np.float64] | None, cov: NDArray | None) -> int:
+        """A keyframe; `T_prev_new` is the odometry from the previous one, None: a new segment."""
+        n = self.seg.n
+        if T_prev_new is None or n == 0:
+            self.seg.append(0 if n == 0 else self.seg.data[-1] + 1)
+            self.P.append(np.zeros(3))
+            self.S.append(self.S.data[-1] if n else np.zeros((3, 3)))
+        else:
+            self.seg.append(self.seg.data[-1])
+            P_new = compose_batch(self.P.data[-1], T_prev_new)
+            Ad = _adjoint(P_new[None])
+            self.S.append(self.S.data[-1] + _carry(Ad, cov[None])[0])
+            self.P.append(P_new)
+        self.adj.append([])
+        return n
+
+    def append_edge(self, i: int, k: int, T: NDArray, cov: NDArray, cost: float, constraint: bool):
+        e = self.ei.n
+        self.ei.append(i)
+        self.ek.append(k)
+        self.T.append(T)
+        self.cov.append(cov)
+        self.cost.append(cost)
+        self.usable.append(constraint)
+        if constraint:
+            self.adj[i].append((k, e, 0))
+            self.adj[k].append((i, e, 1))
+        return e
+
+    def build_csr(self) -> None:
+        """Index the oriented constraints by the cells `(start // R, end // R)` of a grid over
+        node pairs, so a batch query for "leaving near i, arriving near k" reads only the
+        cells it needs (batch mode; online queries walk the adjacency lists)."""
+        ei, ek = self.ei.data, self.ek.data
+        con = np.flatnonzero(self.usable.data)
+        start = np.concatenate([ei[con], ek[con]])
+        other = np.concatenate([ek[con], ei[con]])
+        eid = np.concatenate([con, con])
+        direction = np.concatenate([np.zeros(len(con), np.int64), np.ones(len(con), np.int64)])
+        n_cells = self.seg.n // self.R + 1
+        cell = (start // self.R) * n_cells + other // self.R
+        order = np.argsort(cell, kind="stable")
+        ptr = np.searchsorted(cell[order], np.arange(n_cells * n_cells + 1))
+        self._csr = (n_cells, ptr, start[order], other[order], eid[order], direction[order])
+
+    # -- queries --
+
+    def _gather_windows(
+        self, lo: NDArray[np.int64], hi: NDArray[np.int64], K: NDArray[np.int64], reach: int
+    ) -> tuple[NDArray[np.int64], ...]:
+        """Oriented constraints leaving nodes `lo[w]..hi[w]`, for every window `w` (batch mode:
+        only those arriving within `reach` cells' worth of `K[w]`):
+        `(owner, start, other, eid, dir)`."""
+        if self._csr is not None:
+            n_cells, ptr, start, other, eid, direction = self._csr
+            R = self.R
+            span = reach // R + 1
+            s_cells = (lo // R)[:, None] + np.arange(2 * span + 1)[None, :]
+            o_cells = (K // R - span)[:, None] + np.arange(2 * span + 1)[None, :]
+            ok_s = s_cells <= (hi // R)[:, None]
+            ok_o = (o_cells >= 0) & (o_cells < n_cells)
+            cells = s_cells[:, :, None] * n_cells + o_cells[:, None, :]
+            valid = ok_s[:, :, None] & ok_o[:, None, :]
+            owner = np.broadcast_to(np.arange(len(lo))[:, None, None], cells.shape)[valid]
+            cells = cells[valid]
+            first, last = ptr[cells], ptr[cells + 1]
+            lengths = last - first
+            owner = np.repeat(owner, lengths)
+            offsets = np.cumsum(lengths) - lengths
+            pos = np.arange(int(lengths.sum())) - np.repeat(offsets - first, lengths)
+            return owner, start[pos], other[pos], eid[pos], direction[pos]
+        rows = [
+            (w, a, o, e, d)
+            for w in range(len(lo))
+            for a in range(int(lo[w]), int(hi[w]) + 1)
+            for (o, e, d) in self.adj[a]
+        ]
+        if not rows:
+            empty = np.zeros(0, np.int64)
+            return empty, empty, empty, empty, empty
+        arr = np.asarray(rows, dtype=np.int64)
+        return arr[:, 0], arr[:, 1], arr[:, 2], arr[:, 3], arr[:, 4]
+
+    def candidate_paths(self, edges: NDArray[np.int64]) -> tuple[NDArray, NDArray]:
+        """Alternative paths from `i` to `k` of each constraint in `edges`, best first.
+
+        Returns `(n, 3, 3)` paths and `(n,)` the position in `edges` each belongs to (grouped,
+        at most `max_alternatives` per constraint). A path is three hop slots `(kind, a, b)`:
+        a run of odometry from node `a` to node `b`, a constraint `a` traversed forwards
+        (`b = 0`) or backwards (`b = 1`), or nothing.
+        """
+        opt = self.options
+        H, R = opt.max_hops, self.R
+        seg, usable, cost = self.seg.data, self.usable.data, self.cost.data
+        edges = np.asarray(edges, dtype=np.int64)
+        I, K = self.ei.data[edges], self.ek.data[edges]
+
+        def hops(x: NDArray, y: NDArray) -> NDArray:
+            h = -(-np.abs(x - y) // R)
+            return np.where(seg[x] == seg[y], h, _FAR)
+
+        # the odometry chain itself
+        h0 = hops(I, K)
+        w0 = np.flatnonzero((h0 >= 1) & (h0 <= H))
+        chain = np.zeros((len(w0), 9), np.int64)
+        chain[:, 0], chain[:, 1], chain[:, 2] = _RUN, I[w0], K[w0]
+        chain_cost, chain_hops, chain_len = self.run_cost * h0[w0], h0[w0], np.abs(K - I)[w0]
+
+        # one constraint a -> b, runs i -> a and b -> k (parallel constraints when a=i, b=k)
+        reach = (H - 1) * R
+        lo = np.maximum(I - reach, 0)
+        hi = np.minimum(I + reach, len(seg) - 1)
+        # windows stop at the segment's ends (segments are contiguous in node order)
+        lo = np.where(seg[lo] == seg[I], lo, np.searchsorted(seg, seg[I], side="left"))
+        hi = np.where(seg[hi] == seg[I], hi, np.searchsorted(seg, seg[I], side="right") - 1)
+        w, a, b, eid, d = self._gather_windows(lo, hi, K, reach)
+        i, k = I[w], K[w]
+        keep = (eid != edges[w]) & usable[eid] & (a != k) & (b != i)
+        w, a, b, eid, d, i, k = w[keep], a[keep], b[keep], eid[keep], d[keep], i[keep], k[keep]
+        h1, h2 = np.where(a == i, 0, hops(i, a)), np.where(b == k, 0, hops(b, k))
+        keep = h1 + h2 + 1 <= H
+        w, a, b, eid, d, i, k, h1, h2 = (x[keep] for x in (w, a, b, eid, d, i, k, h1, h2))
+        one = np.zeros((len(w), 9), np.int64)
+        one[:, 0] = np.where(h1 > 0, _RUN, _NONE)
+        one[:, 1], one[:, 2] = i, a
+        one[:, 3], one[:, 4], one[:, 5] = _CON, eid, d
+        one[:, 6] = np.where(h2 > 0, _RUN, _NONE)
+        one[:, 7], one[:, 8] = b, k
+        one_cost = cost[eid] + self.run_cost * ((h1 > 0).astype(float) + (h2 > 0))
+        one_hops, one_len = 1 + h1 + h2, np.abs(a - i) + np.abs(k - b)
+
+        # two and three constraints: small loops over the neighbours of i and k
+        rows: list[tuple[int, ...]] = []
+        owners: list[int] = []
+        costs: list[float] = []
+        hop_counts: list[int] = []
+        run_lengths: list[int] = []
+        if H >= 2:
+            adj = self.adj
+            R_ = self.R
+
+            def hop(x: int, y: int) -> int:
+                if x == y:
+                    return 0
+                return -(-abs(x - y) // R_) if seg[x] == seg[y] else _FAR
+
+            for pos, (e, i_, k_) in enumerate(zip(edges.tolist(), I.tolist(), K.tolist())):
+                at_i = [(o, e1, d1) for (o, e1, d1) in adj[i_] if e1 != e and usable[e1] and o != k_]
+                at_k = [(o, e3, d3) for (o, e3, d3) in adj[k_] if e3 != e and usable[e3] and o != i_]
+                if not at_i and not at_k:
+                    continue
+                # i -> b -> c (-> k by a run, or c = k)
+                for b_, e1, d1 in at_i:
+                    for c, e2, d2 in adj[b_]:
+                        if e2 == e or e2 == e1 or c == i_ or not usable[e2]:
+                            continue
+                        hr = hop(c, k_)
+                        if hr <= H - 2:
+                            rows.append((_CON, e1, d1, _CON, e2, d2, _RUN if hr else _NONE, c, k_))
+                            owners.append(pos)
+                            costs.append(cost[e1] + cost[e2] + (self.run_cost if hr else 0.0))
+                            hop_counts.append(2 + hr)
+                            run_lengths.append(abs(k_ - c))
+                # i -> a by a run, a -> c -> k
+                for c, e3, d3 in at_k:
+                    for a_, e2, d2 in adj[c]:
+                        if e2 == e or e2 == e3 or a_ == k_ or a_ == i_ or not usable[e2]:
+                            continue
+                        hr = hop(i_, a_)
+                        if hr <= H - 2:
+                            rows.append((_RUN, i_, a_, _CON, e2, 1 - d2, _CON, e3, 1 - d3))
+                            owners.append(pos)
+                            costs.append(cost[e2] + cost[e3] + self.run_cost)
+                            hop_counts.append(2 + hr)
+                            run_lengths.append(abs(a_ - i_))
+                if H < 3:
+                    continue
+                # i -> b, a run b -> c, c -> k
+                for b_, e1, d1 in at_i:
+                    for c, e3, d3 in at_k:
+                        if e3 != e1 and b_ != c and hop(b_, c) == 1:
+                            rows.append((_CON, e1, d1, _RUN, b_, c, _CON, e3, 1 - d3))
+                            owners.append(pos)
+                            costs.append(cost[e1] + cost[e3] + self.run_cost)
+                            hop_counts.append(3)
+                            run_lengths.append(abs(c - b_))
+                # i -> b -> c -> k, three constraints
+                into_k: dict[int, list[tuple[int, int]]] = {}
+                for c, e3, d3 in at_k:
+                    into_k.setdefault(c, []).append((e3, 1 - d3))
+                for b_, e1, d1 in at_i:
+                    for c, e2, d2 in adj[b_]:
+                        if c == i_ or c == k_ or e2 == e or e2 == e1 or not usable[e2]:
+                            continue
+                        for e3, d3 in into_k.get(c, ()):
+                            if e3 != e1 and e3 != e2:
+                                rows.append((_CON, e1, d1, _CON, e2, d2, _CON, e3, d3))
+                                owners.append(pos)
+                                costs.append(cost[e1] + cost[e2] + cost[e3])
+                                hop_counts.append(3)
+                                run_lengths.append(0)
+
+        paths = np.concatenate([chain, one, np.asarray(rows, np.int64).reshape(-1, 9)])
+        owner = np.concatenate([w0, w, np.asarray(owners, np.int64)])
+        all_cost = np.concatenate([chain_cost, one_cost, np.asarray(costs, float)])
+        all_hops = np.concatenate([chain_hops, one_hops, np.asarray(hop_counts, np.int64)])
+        all_len = np.concatenate([chain_len, one_len, np.asarray(run_lengths, np.int64)])
+        # low prior outlier probability first (§5), then fewer hops, then shorter runs
+        order = np.lexsort((all_len, all_hops, np.round(all_cost, 9), owner))
+        owner = owner[order]
+        group_start = np.searchsorted(owner, owner, side="left")
+        rank = np.arange(len(owner)) - group_start
+        order = order[rank < opt.max_alternatives]
+        return paths[order].reshape(-1, 3, 3), owner[rank < opt.max_alternatives]
+
+    def compose_paths(self, paths: NDArray[np.int64]) -> tuple[NDArray, NDArray]:
+        """`(n, 3)` composed transforms and `(n, 3, 3)` covariances of `(n, 3, 3)` paths.
+
+        Covariances are of right perturbations (`T Exp(ξ)`, g2o's error convention), to first
+        order: `Σ = Ad(T₂T₃)⁻¹ Σ₁ Ad(T₂T₃)⁻ᵀ + Ad(T₃)⁻¹ Σ₂ Ad(T₃)⁻ᵀ + Σ₃`.
+        """
+        flat = paths.reshape(-1, 3)
+        T, C = self._hop_transforms(flat[:, 0], flat[:, 1], flat[:, 2])
+        T, C = T.reshape(-1, 3, 3), C.reshape(-1, 3, 3, 3)
+        T23 = compose_batch(T[:, 1], T[:, 2])
+        T_all = compose_batch(T[:, 0], T23)
+        C_all = (
+            _carry(_adjoint(inverse_batch(T23)), C[:, 0])
+            + _carry(_adjoint(inverse_batch(T[:, 2])), C[:, 1])
+            + C[:, 2]
+        )
+        return T_all, C_all
+
+    def _hop_transforms(self, kind: NDArray, a: NDArray, b: NDArray) -> tuple[NDArray, NDArray]:
+        n = len(kind)
+        T = np.zeros((n, 3))
+        C = np.zeros((n, 3, 3))
+        run = np.flatnonzero(kind == _RUN)
+        if len(run):
+            ra, rb = a[run], b[run]
+            lo, hi = np.minimum(ra, rb), np.maximum(ra, rb)
+            P, S = self.P.data, self.S.data
+            T_lo_hi = between_batch(P[lo], P[hi])
+            C_lo_hi = _carry(_adjoint(inverse_batch(P[hi])), S[hi] - S[lo])
+            back = ra > rb
+            T_run, C_run = T_lo_hi.copy(), C_lo_hi.copy()
+            if np.any(back):
+                T_run[back] = inverse_batch(T_lo_hi[back])
+                C_run[back] = _carry(_adjoint(T_lo_hi[back]), C_lo_hi[back])
+            T[run], C[run] = T_run, C_run
+        con = np.flatnonzero(kind == _CON)
+        if len(con):
+            eid, rev = a[con], b[con] == 1
+            T_con, C_con = self.T.data[eid].copy(), self.cov.data[eid].copy()
+            if np.any(rev):
+                C_con[rev] = _carry(_adjoint(T_con[rev]), C_con[rev])
+                T_con[rev] = inverse_batch(T_con[rev])
+            T[con], C[con] = T_con, C_con
+        return T, C
+
+    def alternatives(self, edges: ArrayLike) -> _Alternatives:
+        """The alternative paths of each constraint in `edges`, composed, with the raw χ² of
+        each constraint against each of its alternatives (file covariances, unscaled)."""
+        edges = np.asarray(edges, dtype=np.int64).reshape(-1)
+        paths, owner = self.candidate_paths(edges)
+        A, CA = self.compose_paths(paths)
+        z, Cz = self.T.data[edges], self.cov.data[edges]
+        err = between_batch(A, z[owner])
+        d2 = np.einsum("ni,nij,nj->n", err, np.linalg.inv(CA + Cz[owner]), err)
+        return _Alternatives(edges, owner, np.bincount(owner, minlength=len(edges)), A, CA, d2)
+
+    def decide(self, alt: _Alternatives, noise_scale: float = 1.0) -> list[_Decision]:
+        """The §5 test of each constraint against its alternatives; every covariance is
+        multiplied by `noise_scale` (see `calibrate_noise_scale`)."""
+        opt = self.options
+        edges, owner, counts = alt.edges, alt.owner, alt.counts
+        E = len(edges)
+        A, CA = alt.T, alt.cov * noise_scale
+        z, Cz = self.T.data[edges], self.cov.data[edges] * noise_scale
+        decisions: list[_Decision | None] = [None] * E
+        none_reason = (
+            f"no alternative path within {opt.max_hops} hops "
+            f"(runs of up to {self.R} keyframes)"
+        )
+        for w in np.flatnonzero(counts == 0):
+            decisions[w] = _Decision(Verdict.UNVERIFIABLE, none_reason, 0, False)
+
+        # the IQR test, vectorised over constraints with enough alternatives (padded by NaN)
+        by_iqr = counts >= opt.min_alternatives_for_iqr
+        sel = by_iqr[owner]
+        if np.any(sel):
+            o, a_, ca = owner[sel], A[sel], CA[sel]
+            rank = np.arange(len(o)) - np.searchsorted(o, o, side="left")
+            rows = np.flatnonzero(by_iqr)
+            slot = np.searchsorted(rows, o)
+            pad = np.full((len(rows), opt.max_alternatives, 6), np.nan)
+            ref = np.arctan2(
+                np.bincount(slot, np.sin(a_[:, 2]), len(rows)),
+                np.bincount(slot, np.cos(a_[:, 2]), len(rows)),
+            )
+            pad[slot, rank, 0:2] = a_[:, :2]
+            pad[slot, rank, 2] = wrap_angle(a_[:, 2] - ref[slot])
+            pad[slot, rank, 3:6] = _frame_i_variances(a_[:, 2], ca)
+            n_rows = counts[rows]
+            ref = ref + _padded_quantile(np.sort(pad[:, :, 2:3], axis=1), n_rows, 0.5)[:, 0]
+            pad[slot, rank, 2] = wrap_angle(a_[:, 2] - ref[slot])
+            pad = np.sort(pad, axis=1)  # per column; NaN padding sorts last
+            zz, czz = z[rows], Cz[rows]
+            tested = np.column_stack([zz[:, 0], zz[:, 1], wrap_angle(zz[:, 2] - ref)])
+            var_z = _frame_i_variances(zz[:, 2], czz)
+            var_alt = _padded_quantile(pad[:, :, 3:6], n_rows, opt.fence_noise_quantile)
+            noise = opt.fence_noise_sigma * np.sqrt(var_z + var_alt)
+            q1 = _padded_quantile(pad[:, :, 0:3], n_rows, 0.25)
+            q3 = _padded_quantile(pad[:, :, 0:3], n_rows, 0.75)
+            spread = opt.iqr_k * (q3 - q1) + noise
+            low, high = q1 - spread, q3 + spread
+            excess = np.maximum(low - tested, tested - high) / np.maximum(spread, 1e-12)
+            worst = np.argmax(excess, axis=1)
+            for r, w in enumerate(rows):
+                n, c = int(counts[w]), int(worst[r])
+                if excess[r, c] > 0:
+                    name, unit = ("x", "y", "θ")[c], ("m", "m", "rad")[c]
+                    what = "relative to their median" if c == 2 else "in i's frame"
+                    reason = (
+                        f"{name} = {tested[r, c]:.4g} {unit} ({what}) outside the IQR fences "
+                        f"[{low[r, c]:.4g}, {high[r, c]:.4g}] of {n} alternative paths"
+                    )
+                    decisions[w] = _Decision(Verdict.REJECTED, reason, n, True)
+                else:
+                    reason = f"x, y, θ inside the IQR fences of {n} alternative paths"
+                    decisions[w] = _Decision(Verdict.ADMITTED, reason, n, True)
+
+        # the χ² fallback for constraints with few alternatives
+        sel = ~by_iqr[owner]
+        if np.any(sel):
+            o, d2 = owner[sel], alt.chi2[sel] / noise_scale
+            agree = np.bincount(o, d2 <= opt.chi2_gate, E)
+            for w in np.flatnonzero((counts > 0) & ~by_iqr):
+                n, ok = int(counts[w]), int(agree[w])
+                shown = ", ".join(f"{x:.3g}" for x in d2[o == w][:4])
+                detail = f"χ² {shown} against the gate {opt.chi2_gate:.4g}"
+                if 2 * ok >= n:
+                    reason = f"agrees with {ok} of {n} alternative paths ({detail})"
+                    decisions[w] = _Decision(Verdict.ADMITTED, reason, n, False)
+                else:
+                    reason = f"disagrees with {n - ok} of {n} alternative paths ({detail})"
+                    decisions[w] = _Decision(Verdict.REJECTED, reason, n, False)
+        return decisions  # type: ignore[return-value]
+
+
+def _padded_quantile(sorted_rows: NDArray, counts: NDArray, q: float) -> NDArray:
+    """Quantile `q` (linear interpolation, numpy's default) of each row of `(E, K, c)`
+    values sorted along axis 1, of which the first `counts[e]` are valid."""
+    position = q * (counts - 1.0)
+    below = np.floor(position).astype(np.int64)
+    above = np.minimum(below + 1, counts - 1)
+    frac = (position - below)[:, None]
+    rows = np.arange(len(counts))
+    return sorted_rows[rows, below] * (1.0 - frac) + sorted_rows[rows, above] * frac
+
+
+def _frame_i_variances(theta: NDArray, C: NDArray) -> NDArray:
+    """`(n, 3)` variances of `(x, y, θ)` in the start frame, from right-perturbation
+    covariances `(n, 3, 3)` of poses with headings `theta`."""
+    c, s = np.cos(theta), np.sin(theta)
+    cxx, cxy, cyy = C[:, 0, 0], C[:, 0, 1], C[:, 1, 1]
+    var_x = c * c * cxx - 2 * c * s * cxy + s * s * cyy
+    var_y = s * s * cxx + 2 * c * s * cxy + c * c * cyy
+    return np.column_stack([var_x, var_y, C[:, 2, 2]])
+
+
+# --- batch -----------------------------------------------------------------------------------
+
+
+def _chain_edges(graph: PoseGraph) -> NDArray[np.int64]:
+    """`(N,)` per node `n > 0` the odometry constraint joining `n - 1` and `n` (the first one
+    if there are several), -1 where the chain breaks (and at node 0)."""
+    chain = np.full(graph.num_nodes, -1, np.int64)
+    odo = np.flatnonzero(
+        (graph.kind == EdgeKind.ODOMETRY) & (np.abs(graph.edge_k - graph.edge_i) == 1)
+    )
+    later = np.maximum(graph.edge_i[odo], graph.edge_k[odo])
+    nodes, first = np.unique(later, return_index=True)
+    chain[nodes] = odo[first]
+    return chain
+
+
+def _support_graph_of(
+    graph: PoseGraph, options: OutlierOptions
+) -> tuple[_SupportGraph, NDArray[np.float64], NDArray[np.bool_]]:
+    sg = _SupportGraph(options)
+    n, m = graph.num_nodes, graph.num_edges
+    chain = _chain_edges(graph)
+    cov = graph.covariance()
+    # steps T_{n-1,n} and their covariances, inverted where the edge points backwards
+    step_T = np.zeros((n, 3))
+    step_C = np.zeros((n, 3, 3))
+    has = chain >= 0
+    ce = chain[has]
+    backwards = graph.edge_i[ce] > graph.edge_k[ce]
+    T_step, C_step = graph.T_ik[ce].copy(), cov[ce].copy()
+    if np.any(backwards):
+        C_step[backwards] = _carry(_adjoint(T_step[backwards]), C_step[backwards])
+        T_step[backwards] = inverse_batch(T_step[backwards])
+    step_T[has], step_C[has] = T_step, C_step
+    seg = np.cumsum(~has) - 1
+    # global prefix products (breaks as identity steps), re-anchored at each segment start
+    theta = np.cumsum(step_T[:, 2])
+    heading_before = np.concatenate([[0.0], theta[:-1]])
+    xy = np.cumsum(rotate_batch(heading_before, step_T[:, :2]), axis=0)
+    G = np.column_stack([xy, wrap_angle(theta)])
+    starts = np.flatnonzero(~has)
+    P = between_batch(G[starts[seg]], G)
+    Q = _carry(_adjoint(P), step_C)
+    Q[~has] = 0.0
+    sg.seg.set_all(seg)
+    sg.P.set_all(P)
+    sg.S.set_all(np.cumsum(Q, axis=0))
+    sg.adj = [[] for _ in range(n)]
+
+    variance = graph.translation_variance()
+    thresholds = options.variance_thresholds_m2 or variance_thresholds(variance)
+    prior = prior_outlier_probability(variance, thresholds, options.prior_probabilities)
+    is_chain = np.zeros(m, bool)
+    is_chain[ce] = True
+    sg.ei.set_all(graph.edge_i)
+    sg.ek.set_all(graph.edge_k)
+    sg.T.set_all(graph.T_ik)
+    sg.cov.set_all(cov)
+    sg.cost.set_all(-np.log1p(-prior))
+    sg.usable.set_all(~is_chain)
+    for e in np.flatnonzero(~is_chain):
+        i, k = int(graph.edge_i[e]), int(graph.edge_k[e])
+        sg.adj[i].append((k, int(e), 0))
+        sg.adj[k].append((i, int(e), 1))
+    sg.build_csr()
+    return sg, prior, is_chain
+
+
+def detect_outliers(graph: PoseGraph, options: OutlierOptions | None = None) -> OutlierReport:
+    """Test every constraint of `graph` against its alternative paths (§5), in batch.
+
+    Args:
+        graph: the pose graph; the odometry chain is trusted, every other constraint tested.
+        options: the test's settings (defaults: `OutlierOptions()`).
+
+    Returns:
+        The verdict, reason and number of alternatives of every constraint.
+    """
+    options = options or OutlierOptions()
+    sg, prior, is_chain = _support_graph_of(graph, options)
+    m = graph.num_edges
+    verdicts = np.full(m, Verdict.ADMITTED, np.int8)
+    reasons = ["odometry chain (trusted)"] * m
+    counts = np.zeros(m, np.int64)
+    tested = np.flatnonzero(~is_chain)
+    noise_scale = 1.0
+    for p in range(options.passes):
+        before = verdicts.copy()
+        if p > 0:
+            usable = sg.usable.data
+            usable[tested] = verdicts[tested] != Verdict.REJECTED
+        alt = sg.alternatives(tested)
+        if p == 0 and options.calibrate_noise:
+            noise_scale = calibrate_noise_scale(alt.chi2)
+        for e, d in zip(tested, sg.decide(alt, noise_scale)):
+            verdicts[e], reasons[e], counts[e] = d.verdict, d.reason, d.num_alternatives
+        changed = int(np.sum(before != verdicts))
+        logger.debug("outlier pass %d: %d verdicts changed", p + 1, changed)
+        if p > 0 and changed == 0:
+            break
+    return OutlierReport(
+        verdicts=verdicts,
+        reasons=tuple(reasons),
+        num_alternatives=counts,
+        tested_mask=~is_chain,
+        prior_probability=prior,
+        noise_scale=noise_scale,
+        unverifiable=options.unverifiable,
+    )
+
+
+def admitted_graph(graph: PoseGraph, report: OutlierReport) -> PoseGraph:
+    """The graph with only the admitted constraints: what the solver builds on."""
+    return graph.with_edges(report.admitted_mask)
+
+
+def evaluate_rejection(report: OutlierReport, injected_mask: ArrayLike) -> dict[str, float | int]:
+    """Score a report against the truth of which constraints were injected as outliers.
+
+    Returns `injected`, `flagged`, `true_positives`, `false_positives`, `recall`,
+    `precision` (1.0 when nothing was flagged), and the verdict counts.
+    """
+    injected = np.asarray(injected_mask, dtype=bool)
+    if injected.shape != report.verdicts.shape:
+        raise InputError(
+            f"injected_mask has {injected.size} entries for {report.verdicts.size} constraints"
+        )
+    flagged = report.flagged_mask
+    tp = int(np.sum(flagged & injected))
+    fp = int(np.sum(flagged & ~injected))
+    n_injected, n_flagged = int(injected.sum()), int(flagged.sum())
+    counts = report.counts()
+    return {
+        "injected": n_injected,
+        "flagged": n_flagged,
+        "true_positives": tp,
+        "false_positives": fp,
+        "recall": tp / n_injected if n_injected else 1.0,
+        "precision": tp / n_flagged if n_flagged else 1.0,
+        "rejected": counts["rejected"],
+        "unverifiable": counts["unverifiable"],
+    }

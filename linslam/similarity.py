@@ -1,0 +1,152 @@
+"""The seed's linear system: similar-triangle constraints as complex equations (§2.1-§2.4, §4.3).
+
+Unknowns are, for every coincident set `g` of the reduced graph, its position `p_g` and its
+virtual node `v_g` (complex numbers `x + iy`), stacked `[p_0, v_0, p_1, v_1, ...]`. A set's
+virtual node lies at unit distance from it towards its predecessor (set 0: towards set 1);
+in the set's own frame it is the unit vector `u_g = t_g,prev / |t_g,prev|` (§2.2).
+
+Every constraint `T_ab` between two sets gives one equation at each end (DESIGN.md, the
+Process 1 reading):
+
+    p_b - p_a = ω_a (v_a - p_a),   ω_a = t_ab / u_a
+
+weighted by `1 / (σ²_ab + σ²_av)` (§4.3). GPS adds triangle rows `p_k - p_i = ω (p_j - p_i)`
+among positions only (§4.2). Anchoring `p_0 = 0` and `p_1 = x` (§2.4, §3), the weighted
+least-squares solution is linear in `x`: `p = x φ`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+from linslam.errors import GraphError, format_node_list
+from linslam.sparse import solve_normal
+from linslam.structure import ReducedGraph
+
+
+def _complex(xy: NDArray[np.float64]) -> NDArray[np.complex128]:
+    return xy[..., 0] + 1j * xy[..., 1]
+
+
+@dataclass(frozen=True)
+class Triangles:
+    """Extra similar-triangle rows among set positions: `p_k - p_i = ω (p_j - p_i)`.
+
+    All arrays are `(T,)`: set indices `i, j, k`, complex `omega`, and `weight` (1/σ²).
+    """
+
+    i: NDArray[np.intp]
+    j: NDArray[np.intp]
+    k: NDArray[np.intp]
+    omega: NDArray[np.complex128]
+    weight: NDArray[np.float64]
+
+    @staticmethod
+    def empty() -> Triangles:
+        z = np.zeros(0, dtype=np.intp)
+        return Triangles(z, z, z, np.zeros(0, complex), np.zeros(0))
+
+    def __len__(self) -> int:
+        return len(self.i)
+
+
+@dataclass(frozen=True)
+class SimilaritySystem:
+    """`L p = 0` with one weight per row. `L` is `(R, 2G)` complex, columns `[p_g, v_g]`."""
+
+    L: sp.csr_matrix
+    weight: NDArray[np.float64]
+    num_groups: int
+
+
+def virtual_directions(reduced: ReducedGraph, node_ids: NDArray[np.int64]) -> tuple[NDArray, NDArray]:
+    """Unit direction `u_g` of every set's virtual node in its own frame, and its variance.
+
+    Raises:
+        GraphError: a set's predecessor coincides with it (zero-length defining constraint):
+            the virtual node, hence the graph, is not localizable (§2.4).
+    """
+    G = reduced.num_groups
+    u = np.ones(G, dtype=complex)
+    var_v = np.zeros(G)
+    if G == 1:
+        return u, var_v
+    e = reduced.parent_edge
+    t_ab = _complex(reduced.T_ab[e, :2])
+    # Read the defining constraint from set g's end: t_ba = -R_ab⁻¹ t_ab when g is its `b` end.
+    at_b = reduced.edge_b[e] == np.arange(G)
+    t = np.where(at_b, -t_ab * np.exp(-1j * reduced.T_ab[e, 2]), t_ab)
+    length = np.abs(t)
+    flat = np.flatnonzero(length == 0.0)
+    if len(flat):
+        nodes = node_ids[reduced.first_member[flat]]
+        raise GraphError(
+            f"keyframes {format_node_list(nodes)} coincide exactly with their predecessors, so "
+            "their virtual nodes are not localizable (seed §2.4); merge coincident keyframes "
+            "with a positive eps",
+            nodes,
+        )
+    u = t / length
+    var_v = reduced.variance[e]
+    return u, var_v
+
+
+def build_similarity_system(
+    reduced: ReducedGraph, node_ids: NDArray[np.int64], triangles: Triangles | None = None
+) -> SimilaritySystem:
+    """Assemble `L` vectorised: two rows per constraint between sets, one per triangle."""
+    G = reduced.num_groups
+    u, var_v = virtual_directions(reduced, node_ids)
+    inter = np.flatnonzero(reduced.inter)
+    a, b = reduced.edge_a[inter], reduced.edge_b[inter]
+    T = reduced.T_ab[inter]
+    t_ab = _complex(T[:, :2])
+    t_ba = -t_ab * np.exp(-1j * T[:, 2])
+    var_e = reduced.variance[inter]
+
+    # Row at end `s` (self) towards `o` (other): p_o - p_s - ω (v_s - p_s) = 0.
+    self_ = np.concatenate([a, b])
+    other = np.concatenate([b, a])
+    omega = np.concatenate([t_ab, t_ba]) / u[self_]
+    weight = 1.0 / (np.concatenate([var_e, var_e]) + var_v[self_])
+    rows_p = [2 * other, 2 * self_, 2 * self_ + 1]
+    vals_p = [np.ones_like(omega), omega - 1.0, -omega]
+
+    if triangles is not None and len(triangles):
+        # p_k - p_i - ω (p_j - p_i) = 0
+        rows_p = [np.concatenate([c, d]) for c, d in zip(rows_p, [2 * triangles.k, 2 * triangles.i, 2 * triangles.j], strict=True)]
+        om = triangles.omega
+        vals_p = [np.concatenate([c, d]) for c, d in zip(vals_p, [np.ones_like(om), om - 1.0, -om], strict=True)]
+        weight = np.concatenate([weight, triangles.weight])
+
+    R = len(weight)
+    row = np.tile(np.arange(R), 3)
+    L = sp.csr_matrix((np.concatenate(vals_p), (row, np.concatenate(rows_p))), shape=(R, 2 * G))
+    return SimilaritySystem(L=L, weight=weight, num_groups=G)
+
+
+def solve_shape(system: SimilaritySystem) -> NDArray[np.complex128]:
+    """Set positions `φ` for the anchors `p_0 = 0`, `p_1 = 1` (so `p = x φ`, §3).
+
+    The free unknowns minimise `Σ w |L p|²`: normal equations `Aᴴ W A p_s = -Aᴴ W b`,
+    where `b` is the column of the anchor `p_1` (§4.3's weighted solution).
+    """
+    G = system.num_groups
+    if G == 1:
+        return np.zeros(1, dtype=complex)
+    L = system.L.tocsc()
+    free = np.ones(2 * G, dtype=bool)
+    free[[0, 2]] = False
+    A = L[:, free]
+    b = L[:, 2].toarray().ravel()
+    AhW = A.conj().T.multiply(system.weight[None, :]).tocsr()
+    normal = (AhW @ A).tocsc()
+    unknowns = solve_normal(normal, -(AhW @ b), "similarity (seed §2)")
+    p = np.zeros(2 * G, dtype=complex)
+    p[free] = unknowns
+    p[2] = 1.0
+    return p[0::2]

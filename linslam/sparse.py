@@ -1,0 +1,96 @@
+"""Sparse Cholesky factorisation for every linear stage, in one place.
+
+All normal matrices here are symmetric (or Hermitian) positive definite. CHOLMOD (through
+cvxopt, whose wheels ship SuiteSparse) factors them with a supernodal Cholesky and a
+fill-reducing ordering; on city10000's similarity system it is ~30x faster than SuperLU's
+LU. The symbolic analysis can be kept and reused when only the values change (Gauss-Newton).
+Nothing here ever densifies.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+from linslam.errors import SolverError
+
+
+def _cvxopt():
+    import cvxopt
+    import cvxopt.cholmod
+
+    cvxopt.cholmod.options["supernodal"] = 2
+    cvxopt.cholmod.options["print"] = 0
+    return cvxopt
+
+
+class SparseCholesky:
+    """`A = L Lᴴ` of a sparse symmetric/Hermitian positive-definite matrix.
+
+    Built from triplets of the lower triangle (duplicates are summed). The sparsity pattern is
+    that of the triplets, explicit zeros included, so `refactor` with new values for the same
+    triplets reuses the symbolic analysis even when some values happen to be zero.
+
+    Args:
+        rows, cols: `(T,)` indices with `rows >= cols`.
+        values: `(T,)` real or complex values.
+        size: the matrix is `size x size`.
+        what: names the system in error messages ("heading", "similarity (seed §2)").
+    """
+
+    def __init__(self, rows: NDArray, cols: NDArray, values: NDArray, size: int, what: str):
+        cvxopt = _cvxopt()
+        self.what = what
+        self.size = size
+        self.is_complex = np.iscomplexobj(values)
+        self._rows = cvxopt.matrix(np.asarray(rows, dtype=np.int64))
+        self._cols = cvxopt.matrix(np.asarray(cols, dtype=np.int64))
+        matrix = self._matrix(values)
+        try:
+            self._symbolic = cvxopt.cholmod.symbolic(matrix)
+        except (ArithmeticError, ValueError) as error:
+            raise SolverError(f"cannot analyse the {what} system: {error}") from None
+        self._numeric(matrix)
+
+    @staticmethod
+    def from_matrix(normal: sp.spmatrix, what: str) -> SparseCholesky:
+        """From a scipy sparse matrix (only its lower triangle is read)."""
+        lower = sp.tril(sp.coo_matrix(normal)).tocoo()
+        return SparseCholesky(lower.row, lower.col, lower.data, normal.shape[0], what)
+
+    def _matrix(self, values: NDArray):
+        cvxopt = _cvxopt()
+        tc = "z" if self.is_complex else "d"
+        data = cvxopt.matrix(np.asarray(values, dtype=complex if self.is_complex else float))
+        return cvxopt.spmatrix(data, self._rows, self._cols, size=(self.size, self.size), tc=tc)
+
+    def _numeric(self, matrix) -> None:
+        try:
+            _cvxopt().cholmod.numeric(matrix, self._symbolic)
+        except ArithmeticError:
+            raise SolverError(
+                f"the {self.what} system is not positive definite (singular or indefinite); "
+                "is the graph localizable?"
+            ) from None
+
+    def refactor(self, values: NDArray) -> None:
+        """New values for the same triplets: reuse the symbolic analysis."""
+        self._numeric(self._matrix(values))
+
+    def solve(self, rhs: NDArray) -> NDArray:
+        """`A⁻¹ rhs` for a vector or an `(n, k)` array; checks the answer is finite."""
+        cvxopt = _cvxopt()
+        rhs = np.asarray(rhs)
+        dtype = complex if (self.is_complex or np.iscomplexobj(rhs)) else float
+        b = cvxopt.matrix(np.ascontiguousarray(rhs.reshape(self.size, -1), dtype=dtype))
+        cvxopt.cholmod.solve(self._symbolic, b)
+        x = np.array(b).reshape(rhs.shape)
+        if not np.all(np.isfinite(x)):
+            raise SolverError(f"the {self.what} system gave a non-finite solution; the graph is degenerate")
+        return x
+
+
+def solve_normal(normal: sp.spmatrix, rhs: NDArray, what: str) -> NDArray:
+    """Solve `normal @ x = rhs` for a symmetric/Hermitian positive-definite `normal`."""
+    return SparseCholesky.from_matrix(normal, what).solve(rhs)
