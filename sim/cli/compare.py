@@ -97,6 +97,7 @@ def compare_file(path: Path) -> FileComparison:
             elapsed += stage.seconds
             result.scores[stage.name] = MethodScore(chi2=stage.chi2, seconds=elapsed)
         # LM's start is the linear stage's answer, which this solve overwrote: solve again.
+        _progress(f"{path}: linslam solve (refine=linear), LM's start")
         linear_poses = solve(graph, refine="linear").poses
     except LinslamError as error:
         _progress(f"{path}: linslam failed: {error}")
