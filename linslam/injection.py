@@ -116,7 +116,9 @@ def inject_false_loops(
         donors = np.arange(graph.num_edges)
     if count > 0 and len(donors) == 0:
         raise InputError("the graph has no constraint to copy an information matrix from")
-    information = graph.information[rng.choice(donors, size=count)] if count else np.zeros((0, 3, 3))
+    information = (
+        graph.information[rng.choice(donors, size=count)] if count else np.zeros((0, 3, 3))
+    )
 
     injected = np.concatenate([np.zeros(graph.num_edges, bool), np.ones(count, bool)])
     lines = graph.edge_lines

@@ -51,7 +51,6 @@ Readings (DESIGN.md "Outliers (§5)" and issue 3), each a deliberate choice:
 
 from __future__ import annotations
 
-import bisect
 import logging
 import math
 from dataclasses import dataclass
@@ -83,7 +82,7 @@ class OutlierOptions(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    max_run_keyframes: int = Field(30, ge=1, description="longest odometry run that is one hop")
+    max_run_keyframes: int = Field(40, ge=1, description="longest odometry run that is one hop")
     max_hops: int = Field(3, ge=1, le=3, description="longest alternative path, in hops")
     max_alternatives: int = Field(32, ge=1, description="alternative paths kept per constraint")
     iqr_k: float = Field(1.5, gt=0, description="fences at Q1 - k·IQR and Q3 + k·IQR")
@@ -238,6 +237,17 @@ class _Buffer:
             self._a = grown
         self._a[self.n] = row
         self.n += 1
+
+    def append_many(self, rows: NDArray) -> None:
+        rows = np.asarray(rows, dtype=self._a.dtype)
+        need = self.n + len(rows)
+        if need > len(self._a):
+            grown = np.full((max(2 * len(self._a), need), *self._a.shape[1:]), self._fill)
+            grown = grown.astype(self._a.dtype)
+            grown[: self.n] = self._a[: self.n]
+            self._a = grown
+        self._a[self.n : need] = rows
+        self.n = need
 
     @property
     def data(self) -> NDArray:
@@ -405,28 +415,28 @@ class _SupportGraph:
         H, R = opt.max_hops, self.R
         seg, usable, cost = self.seg.data, self.usable.data, self.cost.data
         edges = np.asarray(edges, dtype=np.int64)
-        I, K = self.ei.data[edges], self.ek.data[edges]
+        Ie, Ke = self.ei.data[edges], self.ek.data[edges]
 
         def hops(x: NDArray, y: NDArray) -> NDArray:
             h = -(-np.abs(x - y) // R)
             return np.where(seg[x] == seg[y], h, _FAR)
 
         # the odometry chain itself
-        h0 = hops(I, K)
+        h0 = hops(Ie, Ke)
         w0 = np.flatnonzero((h0 >= 1) & (h0 <= H))
         chain = np.zeros((len(w0), 9), np.int64)
-        chain[:, 0], chain[:, 1], chain[:, 2] = _RUN, I[w0], K[w0]
-        chain_cost, chain_hops, chain_len = self.run_cost * h0[w0], h0[w0], np.abs(K - I)[w0]
+        chain[:, 0], chain[:, 1], chain[:, 2] = _RUN, Ie[w0], Ke[w0]
+        chain_cost, chain_hops, chain_len = self.run_cost * h0[w0], h0[w0], np.abs(Ke - Ie)[w0]
 
         # one constraint a -> b, runs i -> a and b -> k (parallel constraints when a=i, b=k)
         reach = (H - 1) * R
-        lo = np.maximum(I - reach, 0)
-        hi = np.minimum(I + reach, len(seg) - 1)
+        lo = np.maximum(Ie - reach, 0)
+        hi = np.minimum(Ie + reach, len(seg) - 1)
         # windows stop at the segment's ends (segments are contiguous in node order)
-        lo = np.where(seg[lo] == seg[I], lo, np.searchsorted(seg, seg[I], side="left"))
-        hi = np.where(seg[hi] == seg[I], hi, np.searchsorted(seg, seg[I], side="right") - 1)
-        w, a, b, eid, d = self._gather_windows(lo, hi, K, reach)
-        i, k = I[w], K[w]
+        lo = np.where(seg[lo] == seg[Ie], lo, np.searchsorted(seg, seg[Ie], side="left"))
+        hi = np.where(seg[hi] == seg[Ie], hi, np.searchsorted(seg, seg[Ie], side="right") - 1)
+        w, a, b, eid, d = self._gather_windows(lo, hi, Ke, reach)
+        i, k = Ie[w], Ke[w]
         keep = (eid != edges[w]) & usable[eid] & (a != k) & (b != i)
         w, a, b, eid, d, i, k = w[keep], a[keep], b[keep], eid[keep], d[keep], i[keep], k[keep]
         h1, h2 = np.where(a == i, 0, hops(i, a)), np.where(b == k, 0, hops(b, k))
@@ -456,15 +466,21 @@ class _SupportGraph:
                     return 0
                 return -(-abs(x - y) // R_) if seg[x] == seg[y] else _FAR
 
-            for pos, (e, i_, k_) in enumerate(zip(edges.tolist(), I.tolist(), K.tolist())):
-                at_i = [(o, e1, d1) for (o, e1, d1) in adj[i_] if e1 != e and usable[e1] and o != k_]
-                at_k = [(o, e3, d3) for (o, e3, d3) in adj[k_] if e3 != e and usable[e3] and o != i_]
+            for pos, (e, i_, k_) in enumerate(
+                zip(edges.tolist(), Ie.tolist(), Ke.tolist(), strict=True)
+            ):
+                at_i = [
+                    (o, e1, d1) for (o, e1, d1) in adj[i_] if e1 != e and usable[e1] and o != k_
+                ]
+                at_k = [
+                    (o, e3, d3) for (o, e3, d3) in adj[k_] if e3 != e and usable[e3] and o != i_
+                ]
                 if not at_i and not at_k:
                     continue
                 # i -> b -> c (-> k by a run, or c = k)
                 for b_, e1, d1 in at_i:
                     for c, e2, d2 in adj[b_]:
-                        if e2 == e or e2 == e1 or c == i_ or not usable[e2]:
+                        if e2 in (e, e1) or c == i_ or not usable[e2]:
                             continue
                         hr = hop(c, k_)
                         if hr <= H - 2:
@@ -476,7 +492,7 @@ class _SupportGraph:
                 # i -> a by a run, a -> c -> k
                 for c, e3, d3 in at_k:
                     for a_, e2, d2 in adj[c]:
-                        if e2 == e or e2 == e3 or a_ == k_ or a_ == i_ or not usable[e2]:
+                        if e2 in (e, e3) or a_ in (i_, k_) or not usable[e2]:
                             continue
                         hr = hop(i_, a_)
                         if hr <= H - 2:
@@ -502,7 +518,7 @@ class _SupportGraph:
                     into_k.setdefault(c, []).append((e3, 1 - d3))
                 for b_, e1, d1 in at_i:
                     for c, e2, d2 in adj[b_]:
-                        if c == i_ or c == k_ or e2 == e or e2 == e1 or not usable[e2]:
+                        if c in (i_, k_) or e2 in (e, e1) or not usable[e2]:
                             continue
                         for e3, d3 in into_k.get(c, ()):
                             if e3 != e1 and e3 != e2:
@@ -591,8 +607,7 @@ class _SupportGraph:
         z, Cz = self.T.data[edges], self.cov.data[edges] * noise_scale
         decisions: list[_Decision | None] = [None] * E
         none_reason = (
-            f"no alternative path within {opt.max_hops} hops "
-            f"(runs of up to {self.R} keyframes)"
+            f"no alternative path within {opt.max_hops} hops (runs of up to {self.R} keyframes)"
         )
         for w in np.flatnonzero(counts == 0):
             decisions[w] = _Decision(Verdict.UNVERIFIABLE, none_reason, 0, False)
@@ -775,7 +790,7 @@ def detect_outliers(graph: PoseGraph, options: OutlierOptions | None = None) -> 
         alt = sg.alternatives(tested)
         if p == 0 and options.calibrate_noise:
             noise_scale = calibrate_noise_scale(alt.chi2)
-        for e, d in zip(tested, sg.decide(alt, noise_scale)):
+        for e, d in zip(tested, sg.decide(alt, noise_scale), strict=True):
             verdicts[e], reasons[e], counts[e] = d.verdict, d.reason, d.num_alternatives
         changed = int(np.sum(before != verdicts))
         logger.debug("outlier pass %d: %d verdicts changed", p + 1, changed)
@@ -823,3 +838,294 @@ def evaluate_rejection(report: OutlierReport, injected_mask: ArrayLike) -> dict[
         "rejected": counts["rejected"],
         "unverifiable": counts["unverifiable"],
     }
+
+
+# --- online ----------------------------------------------------------------------------------
+
+
+def _covariance_of(information: ArrayLike, where: str) -> NDArray[np.float64]:
+    info = np.asarray(information, dtype=np.float64)
+    if info.shape != (3, 3) or not np.all(np.isfinite(info)):
+        raise InputError(f"{where}: the information matrix must be a finite 3x3 matrix")
+    if np.abs(info - info.T).max() > 1e-9 * max(np.abs(info).max(), 1.0):
+        raise InputError(f"{where}: the information matrix is not symmetric")
+    try:
+        np.linalg.cholesky(info)
+    except np.linalg.LinAlgError:
+        raise InputError(f"{where}: the information matrix is not positive definite") from None
+    return np.linalg.inv(info)
+
+
+def _pose_of(T_ik: ArrayLike, where: str) -> NDArray[np.float64]:
+    T = np.asarray(T_ik, dtype=np.float64).reshape(-1)
+    if T.shape != (3,) or not np.all(np.isfinite(T)):
+        raise InputError(f"{where}: the relative pose must be 3 finite numbers [x, y, θ]")
+    return T
+
+
+class OnlineOutlierFilter:
+    """The §5 test as keyframes and constraints arrive (DESIGN.md "Online").
+
+    Feed keyframes in order with `add_odometry` (or `add_keyframe` to start a new chain
+    segment) and every other constraint with `add_constraint`. Each constraint is examined
+    on arrival with what has arrived so far: without an alternative path it is PENDING.
+    Verdicts are revised by the rule in the module docstring: PENDING and χ²-fallback
+    verdicts are provisional and are re-examined when a constraint arrives within two hops
+    of both their ends; IQR verdicts are final. Provisional verdicts (even rejections) still
+    serve in paths, so that one early false closure cannot veto every true one that follows;
+    a final rejection does not.
+
+    Edges are numbered in arrival order, odometry included (the numbering a `PoseGraph`
+    replayed in that order would have). `take_changes` returns the revisions since its last
+    call; a new constraint counts as PENDING before its first verdict, so the solver's rule
+    is: a constraint is in the system exactly when its latest verdict is ADMITTED.
+    """
+
+    def __init__(self, options: OutlierOptions | None = None) -> None:
+        self.options = options or OutlierOptions()
+        self._sg = _SupportGraph(self.options)
+        self._index: dict[int, int] = {}
+        self._node_ids: list[int] = []
+        self._edge_ids: list[tuple[int, int]] = []
+        self._verdict: list[Verdict] = []
+        self._reason: list[str] = []
+        self._num_alternatives: list[int] = []
+        self._final: list[bool] = []
+        self._provisional: dict[int, set[int]] = {}  # node -> provisional edges at it
+        self._changes: list[VerdictChange] = []
+        self._variances = _Buffer((), np.float64)
+        self._thresholds = self.options.variance_thresholds_m2
+        self._thresholds_at = 0
+        self._chi2 = _Buffer((), np.float64)
+        self._noise_scale = 1.0
+        self._calibrated_at = 0
+        self.arrival_order: NDArray[np.int64] | None = None  # set by `replay_online`
+
+    # -- input --
+
+    def add_keyframe(self, node_id: int) -> None:
+        """A keyframe with no odometry from the previous one: a new chain segment."""
+        node_id = int(node_id)
+        if node_id in self._index:
+            raise InputError(f"keyframe {node_id} was already added")
+        self._index[node_id] = self._sg.append_node(None, None)
+        self._node_ids.append(node_id)
+
+    def add_odometry(self, i_id: int, k_id: int, T_ik: ArrayLike, information: ArrayLike) -> int:
+        """Odometry from the last keyframe `i_id` to the new keyframe `k_id` (or from the new
+        one to the last). Trusted: always ADMITTED. Returns the edge number."""
+        i_id, k_id = int(i_id), int(k_id)
+        where = f"odometry {i_id} -> {k_id}"
+        T = _pose_of(T_ik, where)
+        cov = _covariance_of(information, where)
+        if not self._node_ids:
+            self.add_keyframe(i_id)
+        last = self._node_ids[-1]
+        if i_id == last and k_id not in self._index:
+            T_step, C_step, new = T, cov, k_id
+        elif k_id == last and i_id not in self._index:
+            C_step = _carry(_adjoint(T[None]), cov[None])[0]
+            T_step, new = inverse_batch(T), i_id
+        else:
+            raise InputError(
+                f"{where}: odometry must join the last keyframe ({last}) to a new one; "
+                "give constraints between known keyframes to add_constraint"
+            )
+        self._index[new] = self._sg.append_node(T_step, C_step)
+        self._node_ids.append(new)
+        e = self._sg.append_edge(self._index[i_id], self._index[k_id], T, cov, 0.0, False)
+        self._record_new(i_id, k_id, Verdict.ADMITTED, "odometry chain (trusted)", True)
+        return e
+
+    def add_constraint(
+        self,
+        i_id: int,
+        k_id: int,
+        T_ik: ArrayLike,
+        information: ArrayLike,
+        kind: EdgeKind = EdgeKind.LOOP,
+    ) -> int:
+        """A constraint between two known keyframes: tested now, and revised later as the
+        rule says. Returns the edge number (its verdict: `verdict(edge)`)."""
+        i_id, k_id = int(i_id), int(k_id)
+        where = f"constraint {i_id} -> {k_id}"
+        for node in (i_id, k_id):
+            if node not in self._index:
+                raise InputError(f"{where}: keyframe {node} has not been added yet")
+        if i_id == k_id:
+            raise InputError(f"{where} joins a keyframe to itself")
+        T = _pose_of(T_ik, where)
+        cov = _covariance_of(information, where)
+        variance = 0.5 * (cov[0, 0] + cov[1, 1])
+        self._variances.append(variance)
+        prior = prior_outlier_probability([variance], self._current_thresholds())[0]
+        i, k = self._index[i_id], self._index[k_id]
+        e = self._sg.append_edge(i, k, T, cov, -math.log1p(-prior), True)
+        self._record_new(i_id, k_id, Verdict.PENDING, "not examined yet", False)
+
+        alt = self._sg.alternatives([e])
+        if len(alt.chi2):
+            self._chi2.append_many(alt.chi2)
+        self._apply(alt)
+        # the constraints it may support: provisional ones with both ends within two hops
+        affected = sorted(self._within_two_hops(i, k) - {e})
+        if affected:
+            self._apply(self._sg.alternatives(affected))
+        return e
+
+    # -- output --
+
+    def verdict(self, edge: int) -> Verdict:
+        return self._verdict[edge]
+
+    def reason(self, edge: int) -> str:
+        return self._reason[edge]
+
+    @property
+    def num_edges(self) -> int:
+        return len(self._verdict)
+
+    @property
+    def verdicts(self) -> NDArray[np.int8]:
+        """`(M,)` current verdicts in arrival order."""
+        return np.asarray(self._verdict, dtype=np.int8)
+
+    @property
+    def admitted_mask(self) -> NDArray[np.bool_]:
+        return self.verdicts == Verdict.ADMITTED
+
+    def take_changes(self) -> list[VerdictChange]:
+        """The verdict changes since the last call, oldest first."""
+        changes, self._changes = self._changes, []
+        return changes
+
+    # -- internals --
+
+    def _current_thresholds(self) -> tuple[float, float]:
+        if self.options.variance_thresholds_m2 is not None:
+            return self.options.variance_thresholds_m2
+        n = self._variances.n
+        # terciles of the variances seen so far, refreshed as their number grows by 10%
+        if self._thresholds is None or n >= 1.1 * self._thresholds_at + 1:
+            self._thresholds = variance_thresholds(self._variances.data)
+            self._thresholds_at = n
+        return self._thresholds
+
+    def _scale(self) -> float:
+        if not self.options.calibrate_noise:
+            return 1.0
+        n = self._chi2.n
+        if n >= 1.1 * self._calibrated_at + 1:
+            self._noise_scale = calibrate_noise_scale(self._chi2.data)
+            self._calibrated_at = n
+        return self._noise_scale
+
+    def _record_new(self, i_id: int, k_id: int, verdict: Verdict, reason: str, final: bool):
+        self._edge_ids.append((i_id, k_id))
+        self._verdict.append(verdict)
+        self._reason.append(reason)
+        self._num_alternatives.append(0)
+        self._final.append(final)
+
+    def _apply(self, alt: _Alternatives) -> None:
+        sg = self._sg
+        for e, d in zip(alt.edges.tolist(), sg.decide(alt, self._scale()), strict=True):
+            verdict = Verdict.PENDING if d.verdict == Verdict.UNVERIFIABLE else d.verdict
+            reason = d.reason if d.verdict != Verdict.UNVERIFIABLE else "pending: " + d.reason
+            old = self._verdict[e]
+            self._verdict[e], self._reason[e] = verdict, reason
+            self._num_alternatives[e] = d.num_alternatives
+            self._final[e] = d.by_iqr
+            i, k = int(sg.ei.data[e]), int(sg.ek.data[e])
+            for node in (i, k):
+                members = self._provisional.setdefault(node, set())
+                if d.by_iqr:
+                    members.discard(e)
+                else:
+                    members.add(e)
+            # a final rejection takes it out of every path; provisional ones still serve
+            sg.usable.data[e] = not (d.by_iqr and verdict == Verdict.REJECTED)
+            if verdict != old:
+                i_id, k_id = self._edge_ids[e]
+                self._changes.append(VerdictChange(e, i_id, k_id, old, verdict, reason))
+
+    def _within_two_hops(self, i: int, k: int) -> set[int]:
+        """Provisional edges whose two ends both lie within two hops of node i or node k."""
+        sg, R = self._sg, self._sg.R
+        adj = sg.adj
+        seg = sg.seg.data
+        n = sg.seg.n
+
+        def window(x: int, lo_x: int | None = None, hi_x: int | None = None) -> tuple[int, int]:
+            lo_x = x if lo_x is None else lo_x
+            hi_x = x if hi_x is None else hi_x
+            lo, hi = max(0, lo_x - R), min(n - 1, hi_x + R)
+            while seg[lo] != seg[x]:
+                lo += 1
+            while seg[hi] != seg[x]:
+                hi -= 1
+            return lo, hi
+
+        level1 = [window(i), window(k)]
+        points1 = {o for s in (i, k) for (o, _, _) in adj[s]}
+        intervals = [window(lo, lo, hi) for lo, hi in level1]
+        points: set[int] = set(points1)
+        for lo, hi in level1:
+            for x in range(lo, hi + 1):
+                points.update(o for (o, _, _) in adj[x])
+        for q in points1:
+            intervals.append(window(q))
+            points.update(o for (o, _, _) in adj[q])
+
+        def inside(x: int) -> bool:
+            return x in points or any(lo <= x <= hi for lo, hi in intervals)
+
+        found: set[int] = set()
+        for lo, hi in intervals:
+            for x in range(lo, hi + 1):
+                found.update(self._provisional.get(x, ()))
+        for x in points:
+            found.update(self._provisional.get(x, ()))
+        ei, ek = sg.ei.data, sg.ek.data
+        return {e for e in found if inside(int(ei[e])) and inside(int(ek[e]))}
+
+
+def replay_online(graph: PoseGraph, options: OutlierOptions | None = None) -> OnlineOutlierFilter:
+    """Feed `graph` to an `OnlineOutlierFilter` in keyframe order: keyframe `n` with its
+    odometry, then every other constraint whose later end is `n`. Edge numbers in the filter
+    follow that arrival order; `arrival_order` of the result maps them to graph edges."""
+    flt = OnlineOutlierFilter(options)
+    chain = _chain_edges(graph)
+    is_chain = np.zeros(graph.num_edges, bool)
+    is_chain[chain[chain >= 0]] = True
+    later = np.maximum(graph.edge_i, graph.edge_k)
+    others = np.flatnonzero(~is_chain)
+    others = others[np.argsort(later[others], kind="stable")]
+    arrival: list[int] = []
+    ids = graph.node_ids
+    cursor = 0
+    for n in range(graph.num_nodes):
+        e = int(chain[n])
+        if e < 0:
+            flt.add_keyframe(int(ids[n]))
+        else:
+            flt.add_odometry(
+                int(ids[graph.edge_i[e]]),
+                int(ids[graph.edge_k[e]]),
+                graph.T_ik[e],
+                graph.information[e],
+            )
+            arrival.append(e)
+        while cursor < len(others) and later[others[cursor]] == n:
+            e = int(others[cursor])
+            flt.add_constraint(
+                int(ids[graph.edge_i[e]]),
+                int(ids[graph.edge_k[e]]),
+                graph.T_ik[e],
+                graph.information[e],
+                EdgeKind(int(graph.kind[e])),
+            )
+            arrival.append(e)
+            cursor += 1
+    flt.arrival_order = np.asarray(arrival, dtype=np.int64)
+    return flt
