@@ -96,6 +96,8 @@ def test_odometry_poses_equal_the_chained_truth(noise_free):
     poses = baselines.odometry_poses(graph)
     assert np.allclose(poses[0], 0.0)
     assert _pose_error(poses, truth) < 1e-9
+    timed = baselines.odometry_baseline(graph)
+    assert timed.name == "odometry" and np.array_equal(timed.poses, poses)
 
 
 def test_odometry_bridges_a_broken_chain_through_loop_closures():
