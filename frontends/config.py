@@ -42,6 +42,10 @@ class OdometryConfig(_Frozen):
     initial_threshold_m: float = Field(2.0, gt=0)
     min_motion_m: float = Field(0.1, ge=0)
     initial_guess: Literal["wheel", "constant_velocity"] = "wheel"
+    # below this scan-geometry confidence (`frontends.odometry.scan_confidence`) the motion
+    # along the weak direction is taken from the prediction, not from ICP
+    degenerate_confidence: float = Field(0.05, ge=0, le=1)
+    normal_baseline_m: float = Field(0.2, gt=0)  # chord over which surface normals are taken
 
     @model_validator(mode="after")
     def _ranges_ordered(self) -> OdometryConfig:
@@ -66,20 +70,19 @@ class KeyframeConfig(_Frozen):
 
 class UncertaintyConfig(_Frozen):
     """The odometry noise model of `frontends.uncertainty` (variances grow linearly with
-    distance and turn, like a random walk). Defaults: calibrated on the simulator's office
-    route, see `OdometryNoiseModel.calibrate` and `benchmarks/frontend_speed.py`.
+    distance and turn, like a random walk). Defaults: calibrated against ground truth on the
+    simulator's office loop (`frontends.uncertainty.calibrate_odometry_noise`, printed by
+    `python -m benchmarks.frontend_speed`, checked in tests/test_frontend_office.py).
 
-    `degenerate_confidence`: below this scan-geometry confidence (`frontends.odometry.
-    scan_confidence`), the translation variance along the weak direction is divided by the
-    confidence (capped at `max_inflation`).
+    Where the scan is degenerate (`odometry.degenerate_confidence`), the translation variance
+    along the weak direction is divided by the confidence (capped at `max_inflation`).
     """
 
-    var_xy_per_m: float = Field(4e-5, ge=0)  # m²/m
-    var_xy_floor_m2: float = Field(1e-4, gt=0)  # m²
-    var_theta_per_m: float = Field(1e-6, ge=0)  # rad²/m
-    var_theta_per_rad: float = Field(1e-5, ge=0)  # rad²/rad
-    var_theta_floor_rad2: float = Field(1e-6, gt=0)  # rad²
-    degenerate_confidence: float = Field(0.05, ge=0, le=1)
+    var_xy_per_m: float = Field(6.5e-5, ge=0)  # m²/m
+    var_xy_floor_m2: float = Field(1.8e-5, gt=0)  # m² (σ ≈ 4 mm: coincident keyframes)
+    var_theta_per_m: float = Field(1.0e-6, ge=0)  # rad²/m
+    var_theta_per_rad: float = Field(4.5e-6, ge=0)  # rad²/rad
+    var_theta_floor_rad2: float = Field(1e-8, gt=0)  # rad²
     max_inflation: float = Field(1e4, ge=1)
 
 
@@ -99,8 +102,9 @@ class LoopClosureConfig(_Frozen):
     max_prior_translation_m: float = Field(1.5, gt=0)  # disagreement with the back-end's estimate
     max_prior_rotation_deg: float = Field(10.0, gt=0)
     min_confidence: float = Field(0.05, ge=0, le=1)  # scan geometry; aisles alias along their axis
-    sigma_xy_m: float = Field(0.03, gt=0)
-    sigma_theta_deg: float = Field(0.3, gt=0)
+    # σ of an accepted closure, per axis: calibrated on the office and warehouse routes
+    sigma_xy_m: float = Field(0.015, gt=0)
+    sigma_theta_deg: float = Field(0.08, gt=0)
 
 
 class FalseLoopConfig(_Frozen):

@@ -52,25 +52,43 @@ def scan_to_points(
     return np.column_stack([r * np.cos(a), r * np.sin(a), np.zeros(len(r))])
 
 
-def scan_confidence(points: NDArray[np.float64], max_gap_m: float = 0.5) -> tuple[float, NDArray]:
+def scan_confidence(
+    points: NDArray[np.float64], baseline_m: float = 0.2, max_gap_m: float = 0.5
+) -> tuple[float, NDArray[np.float64]]:
     """How well a scan's geometry constrains translation, in [0, 1], and the weak direction.
 
-    Surface normals from consecutive beams (points in beam order) give `H = Σ n nᵀ`, the
-    translation block of a point-to-line registration; the ratio `λ_min / λ_max` is ~1 in a
-    room and ~0 in a featureless corridor (or an aisle), where only the across-axis
-    translation is observed. Returns the ratio and the unit eigenvector of `λ_min`.
+    Surface normals are taken along the scan (points in beam order) over chords of at least
+    `baseline_m` (shorter chords are dominated by range noise where beams are dense), within
+    runs of points no more than `max_gap_m` apart. `H = Σ ℓ n nᵀ`, weighted by the arc
+    length `ℓ` each normal stands for, is the translation block of a point-to-line
+    registration; `λ_min / λ_max` is ~1 in a room and ~0 in a featureless corridor, where only
+    the across-axis translation is observed. Returns the ratio and the unit eigenvector of
+    `λ_min` (base frame).
     """
-    xy = points[:, :2]
+    xy = np.asarray(points, dtype=np.float64)[:, :2]
+    weak_default = np.array([1.0, 0.0])
     if len(xy) < 3:
-        return 0.0, np.array([1.0, 0.0])
-    d = np.diff(xy, axis=0)
-    length = np.hypot(d[:, 0], d[:, 1])
-    near = (length > 1e-9) & (length < max_gap_m)
-    if near.sum() < 2:
-        return 0.0, np.array([1.0, 0.0])
-    t = d[near] / length[near, None]
-    normals = np.column_stack([-t[:, 1], t[:, 0]])
-    H = normals.T @ normals
+        return 0.0, weak_default
+    step = np.hypot(*np.diff(xy, axis=0).T)
+    run = np.concatenate([[0], np.cumsum(step > max_gap_m)])  # run id of each point
+    arc = np.concatenate([[0.0], np.cumsum(np.where(step > max_gap_m, 0.0, step))])
+    j = np.searchsorted(arc, arc + baseline_m)
+    ok = j < len(xy)
+    i = np.flatnonzero(ok)
+    j = j[ok]
+    same = run[i] == run[j]
+    i, j = i[same], j[same]
+    if len(i) < 2:
+        return 0.0, weak_default
+    chord = xy[j] - xy[i]
+    length = np.hypot(chord[:, 0], chord[:, 1])
+    keep = length > 0.5 * baseline_m
+    i, chord, length = i[keep], chord[keep], length[keep]
+    if len(i) < 2:
+        return 0.0, weak_default
+    normals = np.column_stack([-chord[:, 1], chord[:, 0]]) / length[:, None]
+    weight = np.concatenate([step, [0.0]])[i]  # arc length from point i to the next
+    H = (normals * weight[:, None]).T @ normals
     eigenvalues, eigenvectors = np.linalg.eigh(H)
     if eigenvalues[1] <= 0:
         return 0.0, eigenvectors[:, 0]
@@ -138,21 +156,39 @@ class KissOdometry:
     def register_scan(
         self, points: NDArray[np.float64], T_prev_curr_guess: SE2 | None = None
     ) -> OdometryStep:
-        """Register `(P, 3)` points; `T_prev_curr_guess` (e.g. wheel odometry) seeds ICP."""
+        """Register `(P, 3)` points; `T_prev_curr_guess` (e.g. wheel odometry) seeds ICP.
+
+        In a degenerate scan (a featureless corridor) point-to-point ICP settles wherever the
+        scan pattern repeats, typically at "not moved"; there the motion along the weak
+        direction is taken from the prediction (wheel odometry, or constant velocity) and
+        only the observed directions from ICP.
+        """
+        c = self.config
         kiss = self._kiss
         if T_prev_curr_guess is not None and self.scans > 0:
             # register_frame predicts last_pose @ last_delta: replace KISS-ICP's
             # constant-velocity delta by the better guess.
             kiss.last_delta = se2_to_matrix4(T_prev_curr_guess)
+        previous = SE2.from_matrix(kiss.last_pose)
+        predicted = SE2.from_matrix(kiss.last_pose @ kiss.last_delta)
+        confidence, weak = scan_confidence(points, c.normal_baseline_m)
         timestamps = np.zeros(len(points))
         _, points_query = kiss.register_frame(points, timestamps)
-        kiss.last_pose = _planar(kiss.last_pose)
+        T_odom_base = SE2.from_matrix(kiss.last_pose)
+        if self.scans > 0 and confidence < c.degenerate_confidence:
+            correction = predicted.inverse() @ T_odom_base
+            along = correction.x * weak[0] + correction.y * weak[1]
+            fixed = SE2(
+                correction.x - along * weak[0], correction.y - along * weak[1], correction.theta
+            )
+            T_odom_base = predicted @ fixed
+            kiss.last_delta = se2_to_matrix4(previous.inverse() @ T_odom_base)
+        kiss.last_pose = se2_to_matrix4(T_odom_base)
         kiss.last_delta = _planar(kiss.last_delta)
         self.scans += 1
-        points_map = voxel_down_sample(points, 0.5 * self.config.voxel_size_m)
-        confidence, weak = scan_confidence(points)
+        points_map = voxel_down_sample(points, 0.5 * c.voxel_size_m)
         return OdometryStep(
-            T_odom_base=SE2.from_matrix(kiss.last_pose),
+            T_odom_base=T_odom_base,
             points_query=points_query,
             points_map=points_map,
             confidence=confidence,

@@ -23,7 +23,7 @@ import math
 import shutil
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -87,6 +87,43 @@ def read_sensor_log(log_dir: str | Path) -> SensorLog:
     if (log_dir / "ground_truth.tum").is_file():
         truth_t, truth = read_tum(log_dir / "ground_truth.tum")
     return SensorLog(t_s, ranges, angles, wheel_t, wheel, truth_t, truth)
+
+
+def sensor_log_from_events(events: Iterable[Any]) -> SensorLog:
+    """Collect a simulation's event stream (`sim.simulation.Simulation.run()`) into a log.
+
+    Events are told apart by their class name (`LidarScan`, `WheelOdometry`, `GroundTruth`;
+    others are skipped), so this module needs no import of the simulator (DESIGN.md layering).
+
+    Raises:
+        InputError: the stream has no lidar scan.
+    """
+    scan_t: list[float] = []
+    ranges: list[NDArray[np.float64]] = []
+    angles: NDArray[np.float64] | None = None
+    streams: dict[str, tuple[list[float], list[NDArray[np.float64]]]] = {
+        "WheelOdometry": ([], []),
+        "GroundTruth": ([], []),
+    }
+    for event in events:
+        kind = type(event).__name__
+        if kind == "LidarScan":
+            scan_t.append(float(event.t_s))
+            ranges.append(np.asarray(event.ranges_m, dtype=np.float64))
+            angles = np.asarray(event.angles_rad, dtype=np.float64)
+        elif kind in streams:
+            streams[kind][0].append(float(event.t_s))
+            streams[kind][1].append(np.asarray(event.pose, dtype=np.float64))
+    if angles is None:
+        raise InputError("the event stream has no lidar scan: is the lidar enabled?")
+
+    def stream(kind: str) -> tuple[NDArray[np.float64] | None, NDArray[np.float64] | None]:
+        t, poses = streams[kind]
+        return (np.array(t), np.array(poses).reshape(-1, 3)) if t else (None, None)
+
+    wheel_t, wheel = stream("WheelOdometry")
+    truth_t, truth = stream("GroundTruth")
+    return SensorLog(np.array(scan_t), np.array(ranges), angles, wheel_t, wheel, truth_t, truth)
 
 
 def interpolate_poses(
@@ -284,7 +321,7 @@ def frontend_metrics(
         "seconds_loop_closure": frontend.timings.loop_closure_s,
         "min_scan_confidence": float(confidence.min()),
         "low_confidence_scans": int(
-            (confidence < frontend.config.uncertainty.degenerate_confidence).sum()
+            (confidence < frontend.config.odometry.degenerate_confidence).sum()
         ),
     }
     verified = [r for r in rows if r["source"] == "verified"]
@@ -329,21 +366,33 @@ class OfflineResult:
     loop_rows: list[dict[str, Any]]
 
 
+def evaluate_log(
+    log: SensorLog,
+    config: FrontEndConfig,
+    thresholds: LabelThresholds = LabelThresholds(),
+    on_scan: Callable[[int], None] | None = None,
+    backend: BackEnd | None = None,
+) -> OfflineResult:
+    """Run the front-end on a log (default: odometry-only back-end) and score it against
+    the log's ground truth, when it has one."""
+    frontend, seconds = run_frontend(log, config, backend=backend, on_scan=on_scan)
+    truth_kf = None
+    if log.truth_poses is not None:
+        truth_kf = interpolate_poses(log.truth_times_s, log.truth_poses, frontend.keyframe_times_s)
+    rows = loop_rows(frontend, truth_kf, thresholds)
+    metrics = frontend_metrics(frontend, log, seconds, rows, truth_kf)
+    return OfflineResult(frontend, metrics, rows)
+
+
 def process_log(
     log_dir: str | Path,
     config: FrontEndConfig,
     thresholds: LabelThresholds = LabelThresholds(),
     on_scan: Callable[[int], None] | None = None,
 ) -> tuple[SensorLog, OfflineResult]:
-    """Run the front-end on a log folder (odometry-only back-end) and evaluate it."""
+    """Read a log folder, run the front-end on it and evaluate it."""
     log = read_sensor_log(log_dir)
-    frontend, seconds = run_frontend(log, config, on_scan=on_scan)
-    truth_kf = None
-    if log.truth_poses is not None:
-        truth_kf = interpolate_poses(log.truth_times_s, log.truth_poses, frontend.keyframe_times_s)
-    rows = loop_rows(frontend, truth_kf, thresholds)
-    metrics = frontend_metrics(frontend, log, seconds, rows, truth_kf)
-    return log, OfflineResult(frontend, metrics, rows)
+    return log, evaluate_log(log, config, thresholds, on_scan)
 
 
 def write_outputs(result: OfflineResult, out_dir: str | Path, overwrite: bool = False) -> Path:

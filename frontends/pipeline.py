@@ -117,7 +117,7 @@ class FrontEnd:
         c = self.config
         self._odometry = KissOdometry(c.odometry)
         self._keyframer = Keyframer(c.keyframes)
-        self._noise = OdometryNoiseModel(c.uncertainty)
+        self._noise = OdometryNoiseModel(c.uncertainty, c.odometry.degenerate_confidence)
         self._verifier = LoopClosureVerifier(
             c.loop_closure, c.odometry.max_range_m, threads=c.odometry.threads
         )

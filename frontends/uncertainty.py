@@ -30,8 +30,9 @@ from linslam.se2 import between_batch, rotate_batch
 class OdometryNoiseModel:
     """Covariances of keyframe-to-keyframe odometry from `UncertaintyConfig`."""
 
-    def __init__(self, config: UncertaintyConfig):
+    def __init__(self, config: UncertaintyConfig, degenerate_confidence: float = 0.05):
         self.config = config
+        self.degenerate_confidence = degenerate_confidence
 
     def covariance(
         self,
@@ -52,7 +53,7 @@ class OdometryNoiseModel:
             c.var_theta_per_m * d + c.var_theta_per_rad * abs(theta) + c.var_theta_floor_rad2
         )
         cov = np.diag([var_xy, var_xy, var_theta])
-        if weak_direction_new is not None and confidence < c.degenerate_confidence:
+        if weak_direction_new is not None and confidence < self.degenerate_confidence:
             inflation = min(1.0 / max(confidence, 1e-12), c.max_inflation)
             # the weak direction expressed in the previous keyframe's frame
             u = rotate_batch(np.array(theta), np.asarray(weak_direction_new, dtype=np.float64))
