@@ -125,12 +125,6 @@ class Polygon(_Model):
     def _is_simple(self) -> Polygon:
         points = self.points
         n = len(points)
-        area = 0.5 * sum(
-            points[i][0] * points[(i + 1) % n][1] - points[(i + 1) % n][0] * points[i][1]
-            for i in range(n)
-        )
-        if abs(area) < 1e-9:
-            raise ValueError("the polygon has no area")
         for i in range(n):
             for j in range(i + 2, n):
                 if i == 0 and j == n - 1:
@@ -139,6 +133,12 @@ class Polygon(_Model):
                     points[i], points[(i + 1) % n], points[j], points[(j + 1) % n]
                 ):
                     raise ValueError(f"the polygon's edges {i} and {j} cross (it must be simple)")
+        area = 0.5 * sum(
+            points[i][0] * points[(i + 1) % n][1] - points[(i + 1) % n][0] * points[i][1]
+            for i in range(n)
+        )
+        if abs(area) < 1e-9:
+            raise ValueError("the polygon has no area")
         return self
 
 
@@ -412,8 +412,12 @@ def _key_path(loc: tuple[int | str, ...]) -> str:
 def _describe(error: ValidationError) -> str:
     problems = []
     for item in error.errors():
-        message = item["msg"].removeprefix("Value error, ")
-        problems.append(f"{_key_path(item['loc'])}: {message}")
+        loc, message = item["loc"], item["msg"].removeprefix("Value error, ")
+        if item["type"] == "missing" and loc and isinstance(loc[-1], int):
+            loc, message = loc[:-1], f"expected a pair [x, y]; value {loc[-1] + 1} is missing"
+        elif item["type"] == "missing":
+            message = "a required key is missing"
+        problems.append(f"{_key_path(loc)}: {message}")
     more = f" (and {len(problems) - 1} more problem(s))" if len(problems) > 1 else ""
     return problems[0] + more
 
@@ -449,8 +453,9 @@ def load_world(path: str | Path) -> WorldConfig:
         data = yaml.safe_load(text)
     except yaml.YAMLError as error:
         mark = getattr(error, "problem_mark", None)
-        where = f" (line {mark.line + 1})" if mark else ""
-        raise ConfigError(f"{path}: not valid YAML{where}: {error}") from None
+        where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark else ""
+        reason = getattr(error, "problem", None) or str(error).splitlines()[0]
+        raise ConfigError(f"{path}: not valid YAML{where}: {reason}") from None
     return world_from_dict(data, str(path), path.stem)
 
 

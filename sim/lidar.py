@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 from sim.config import LidarConfig
 
 if TYPE_CHECKING:
-    from pybullet_utils.bullet_client import BulletClient
+    from sim.world import PhysicsClient
 
 # pybullet refuses batches above MAX_RAY_INTERSECTION_BATCH_SIZE (16384 - 1).
 MAX_RAYS_PER_BATCH = 16_383
@@ -27,7 +27,7 @@ MAX_RAYS_PER_BATCH = 16_383
 class Lidar:
     """Casts one scan per call in a given pybullet client."""
 
-    def __init__(self, client: BulletClient, config: LidarConfig, num_threads: int = 1) -> None:
+    def __init__(self, client: PhysicsClient, config: LidarConfig, num_threads: int = 1) -> None:
         self.config = config
         self.angles_rad = config.angles_rad()
         self._client = client

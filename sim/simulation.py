@@ -28,7 +28,7 @@ from sim.gps import simulate_fixes
 from sim.lidar import Lidar
 from sim.routes import Trajectory, plan_route
 from sim.wheel_odometry import integrate_wheel_odometry
-from sim.world import build_robot, build_world, connect_headless, place_robot
+from sim.world import PhysicsClient, build_robot, build_world, place_robot
 
 _ROBOT_HEIGHT_M = 0.4
 
@@ -55,7 +55,7 @@ class Simulation:
             world.wheel_odometry.rate_hz, "wheel_odometry.rate_hz"
         )
         self._gps_every = world.steps_per(world.gps.rate_hz, "gps.rate_hz")
-        self._client = connect_headless()
+        self._client = PhysicsClient()
         build_world(self._client, obstacles)
         self._robot_id = build_robot(self._client, world.robot.radius_m, _ROBOT_HEIGHT_M)
         self.lidar = Lidar(self._client, world.lidar, world.ray_threads)
@@ -79,6 +79,8 @@ class Simulation:
 
     def run(self) -> Iterator[Event]:
         """All events of the run in time order (each call replays the same run)."""
+        if self._client is None:
+            raise SimError("this simulation is closed; create a new one to run again")
         world, trajectory = self.world, self.trajectory
         lidar_rng, gps_rng, odometry_rng = self._streams()
         poses = trajectory.poses

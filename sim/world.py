@@ -14,10 +14,12 @@ world are decided in the plane by `sim.geometry2d`.
 
 from __future__ import annotations
 
+import functools
 import os
 import sys
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -45,7 +47,39 @@ def _silenced(*fds: int) -> Iterator[None]:
 
 with _silenced(1, 2):  # "pybullet build time: ..." on import
     import pybullet
-    from pybullet_utils.bullet_client import BulletClient
+
+
+class PhysicsClient:
+    """One pybullet connection of its own: `client.rayTestBatch(...)` calls pybullet with
+    this connection's `physicsClientId`, never the module-global default connection.
+
+    Unlike `pybullet_utils.BulletClient`, `disconnect()` forgets the id, so a later garbage
+    collection cannot disconnect another simulation that was given the same id meanwhile.
+    """
+
+    def __init__(self) -> None:
+        self._pid = os.getpid()
+        with _silenced(1):  # "argv[0]=" on connect
+            self.id = pybullet.connect(pybullet.DIRECT)
+        if self.id < 0:
+            raise SimError("pybullet could not open a DIRECT connection")
+
+    def __getattr__(self, name: str) -> Any:
+        attribute = getattr(pybullet, name)
+        if callable(attribute):
+            return functools.partial(attribute, physicsClientId=self.id)
+        return attribute
+
+    def disconnect(self) -> None:
+        """Close the connection (idempotent)."""
+        if self.id >= 0 and self._pid == os.getpid():
+            pybullet.disconnect(physicsClientId=self.id)
+        self.id = -1
+
+    def __del__(self) -> None:
+        if getattr(self, "id", -1) >= 0:
+            self.disconnect()
+
 
 # pybullet copies a mesh through shared memory with a cap on vertices per shape; stay far below.
 _MAX_VERTICES_PER_BODY = 16_000
@@ -72,13 +106,7 @@ def side_quads(obstacles: Sequence[Obstacle]) -> tuple[NDArray[np.float64], NDAr
     return np.concatenate(vertices), np.concatenate(indices).astype(np.int32)
 
 
-def connect_headless() -> BulletClient:
-    """A new pybullet client of its own (DIRECT: no window, no server), without its banner."""
-    with _silenced(1):  # "argv[0]=" on connect
-        return BulletClient(connection_mode=pybullet.DIRECT)
-
-
-def build_world(client: BulletClient, obstacles: Sequence[Obstacle]) -> list[int]:
+def build_world(client: PhysicsClient, obstacles: Sequence[Obstacle]) -> list[int]:
     """Create the static bodies of `obstacles` in `client`; returns their body ids."""
     bodies = []
     chunk: list[Obstacle] = []
@@ -100,7 +128,7 @@ def build_world(client: BulletClient, obstacles: Sequence[Obstacle]) -> list[int
     return bodies
 
 
-def build_robot(client: BulletClient, radius_m: float, height_m: float) -> int:
+def build_robot(client: PhysicsClient, radius_m: float, height_m: float) -> int:
     """A visual-only robot body (no collision shape, so rays pass through it)."""
     visual = client.createVisualShape(pybullet.GEOM_CYLINDER, radius=radius_m, length=height_m)
     return client.createMultiBody(
@@ -109,7 +137,7 @@ def build_robot(client: BulletClient, radius_m: float, height_m: float) -> int:
 
 
 def place_robot(
-    client: BulletClient, robot_id: int, pose: NDArray[np.float64], height_m: float
+    client: PhysicsClient, robot_id: int, pose: NDArray[np.float64], height_m: float
 ) -> None:
     """Put the robot body at the planar pose (x, y, θ) of the ground truth."""
     half = 0.5 * pose[2]
