@@ -343,7 +343,8 @@ class WorldConfig(_Model):
     name: str
     description: str = ""
     sim_rate_hz: Annotated[int, Field(ge=1, le=1000)] = 50
-    # rayTestBatch threads: 1 is as fast as 0 (all cores) here and leaves the cores to others.
+    # rayTestBatch threads. 0 (all cores) ran the office route 25% faster on an idle 2-core
+    # machine but takes both cores; 1 leaves the other core to parallel runs (benchmarks/sim_speed).
     ray_threads: Annotated[int, Field(ge=0, le=64)] = 1
     gps_origin: GpsOrigin
     geometry: Geometry = Geometry()

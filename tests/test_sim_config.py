@@ -193,3 +193,12 @@ def test_unreadable_or_malformed_files_are_config_errors(tmp_path):
         load_world(_write(tmp_path, "routes:\n  - [unclosed\n"))
     with pytest.raises(ConfigError, match="must be a mapping"):
         load_world(_write(tmp_path, "- 1\n- 2\n"))
+
+
+def test_the_example_in_the_worlds_readme_is_a_valid_world_that_drives_clear():
+    text = (WORLDS / "README.md").read_text()
+    example = text.split("```yaml\n", 1)[1].split("```", 1)[0]
+    world = world_from_dict(yaml.safe_load(example), "worlds/README.md", "example")
+    trajectory = _plan(world, "square")
+    assert trajectory.collision is None and trajectory.duration_s > 30
+    assert len(world.geometry.obstacles()) == 4 + 3 + 1 + 1
