@@ -28,6 +28,6 @@ __all__ = [
     "write_tum",
 ]
 
-from linslam.solver import REFINE_CHOICES, Solution, Stage, solve  # noqa: E402
+from linslam.solver import REFINE_CHOICES, Solution, Stage, solve
 
 __all__ += ["REFINE_CHOICES", "Solution", "Stage", "solve"]

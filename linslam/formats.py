@@ -89,12 +89,16 @@ def read_g2o(path: str | Path, report: G2oReadReport | None = None) -> PoseGraph
         if tag == "VERTEX_SE2":
             if len(tokens) != 5:
                 raise InputError(
-                    f"VERTEX_SE2 needs 4 values (id x y theta), found {len(tokens) - 1}", path, number
+                    f"VERTEX_SE2 needs 4 values (id x y theta), found {len(tokens) - 1}",
+                    path,
+                    number,
                 )
             node = _int(tokens[1], path, number, "vertex id")
             if node in vertex_lines:
                 raise InputError(
-                    f"vertex {node} is defined twice (first on line {vertex_lines[node]})", path, number
+                    f"vertex {node} is defined twice (first on line {vertex_lines[node]})",
+                    path,
+                    number,
                 )
             vertex_lines[node] = number
             vertex_ids.append(node)
@@ -115,7 +119,12 @@ def read_g2o(path: str | Path, report: G2oReadReport | None = None) -> PoseGraph
         else:
             report.skipped_tags[tag] += 1
     if report.skipped:
-        logger.info("%s: skipped %d lines of unknown tags %s", path, report.skipped, dict(report.skipped_tags))
+        logger.info(
+            "%s: skipped %d lines of unknown tags %s",
+            path,
+            report.skipped,
+            dict(report.skipped_tags),
+        )
     if not vertex_ids and not i_ids:
         raise InputError("no VERTEX_SE2 or EDGE_SE2 lines: is this a 2D g2o file?", path)
     if not i_ids:
@@ -158,7 +167,7 @@ def format_g2o(graph: PoseGraph, poses: NDArray[np.float64] | None = None) -> st
     out: list[str] = []
     if poses is not None:
         for node, (x, y, theta) in zip(graph.node_ids, poses, strict=True):
-            out.append(f"VERTEX_SE2 {node} {x!r} {y!r} {theta!r}")
+            out.append(f"VERTEX_SE2 {node} {float(x)!r} {float(y)!r} {float(theta)!r}")
     upper = graph.information[:, _UPPER[:, 0], _UPPER[:, 1]]
     ids = graph.node_ids
     for i, k, T, u in zip(ids[graph.edge_i], ids[graph.edge_k], graph.T_ik, upper, strict=True):
@@ -177,7 +186,9 @@ def write_g2o(path: str | Path, graph: PoseGraph, poses: NDArray[np.float64] | N
 # --- TUM trajectories: `t x y z qx qy qz qw` (evo's convention) ---------------------------
 
 
-def poses_to_tum(timestamps_s: NDArray[np.float64], poses: NDArray[np.float64]) -> NDArray[np.float64]:
+def poses_to_tum(
+    timestamps_s: NDArray[np.float64], poses: NDArray[np.float64]
+) -> NDArray[np.float64]:
     """`(N, 8)` TUM rows of planar poses: z = 0, the heading as a quaternion about z."""
     poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
     half = 0.5 * poses[:, 2]
@@ -195,7 +206,9 @@ def tum_to_poses(rows: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArra
     return rows[:, 0], np.column_stack([rows[:, 1], rows[:, 2], yaw])
 
 
-def write_tum(path: str | Path, timestamps_s: NDArray[np.float64], poses: NDArray[np.float64]) -> None:
+def write_tum(
+    path: str | Path, timestamps_s: NDArray[np.float64], poses: NDArray[np.float64]
+) -> None:
     """Write planar poses as a TUM trajectory file, atomically."""
     rows = poses_to_tum(np.asarray(timestamps_s, dtype=np.float64), poses)
     with atomic_write(path) as handle:
@@ -210,5 +223,7 @@ def read_tum(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.float64]
     except (OSError, ValueError) as error:
         raise InputError(f"not a TUM trajectory: {error}", path) from None
     if rows.shape[1] != 8:
-        raise InputError(f"TUM rows need 8 columns (t x y z qx qy qz qw), found {rows.shape[1]}", path)
+        raise InputError(
+            f"TUM rows need 8 columns (t x y z qx qy qz qw), found {rows.shape[1]}", path
+        )
     return tum_to_poses(rows)

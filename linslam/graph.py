@@ -84,7 +84,9 @@ class PoseGraph:
         T_ik = np.asarray(T_ik, dtype=np.float64).reshape(-1, 3)
         m = len(i_ids)
         if len(k_ids) != m or len(T_ik) != m:
-            raise InputError(f"constraint arrays disagree in length: {m}, {len(k_ids)}, {len(T_ik)}")
+            raise InputError(
+                f"constraint arrays disagree in length: {m}, {len(k_ids)}, {len(T_ik)}"
+            )
         if information is None:
             if variance is None:
                 raise InputError("give each constraint an information matrix or a variance")
@@ -102,7 +104,9 @@ class PoseGraph:
             ids = raw[order]
             if len(ids) > 1 and np.any(ids[1:] == ids[:-1]):
                 dup = ids[1:][ids[1:] == ids[:-1]]
-                raise InputError(f"keyframe ids appear twice: {format_node_list(np.unique(dup))}", source)
+                raise InputError(
+                    f"keyframe ids appear twice: {format_node_list(np.unique(dup))}", source
+                )
         poses = None
         if initial_poses is not None:
             poses = np.asarray(initial_poses, dtype=np.float64).reshape(-1, 3)

@@ -91,8 +91,11 @@ def seed_headings(
     p_node = set_positions[group]
     outside = group[graph.edge_i] != group[graph.edge_k]
     ends, glob, loc = _both_ends(
-        graph.edge_i[outside], graph.edge_k[outside], graph.T_ik[outside],
-        p_node[graph.edge_i[outside]], p_node[graph.edge_k[outside]],
+        graph.edge_i[outside],
+        graph.edge_k[outside],
+        graph.T_ik[outside],
+        p_node[graph.edge_i[outside]],
+        p_node[graph.edge_k[outside]],
     )
     w2 = np.concatenate([weight[outside]] * 2)
     node_sum = registration_sums(ends, glob, loc, w2, n)
@@ -101,10 +104,15 @@ def seed_headings(
     # Set-level registration in the reference frames, for sets whose ends see nothing outside.
     inter = reduced.inter
     ends, glob, loc = _both_ends(
-        reduced.edge_a[inter], reduced.edge_b[inter], reduced.T_ab[inter],
-        set_positions[reduced.edge_a[inter]], set_positions[reduced.edge_b[inter]],
+        reduced.edge_a[inter],
+        reduced.edge_b[inter],
+        reduced.T_ab[inter],
+        set_positions[reduced.edge_a[inter]],
+        set_positions[reduced.edge_b[inter]],
     )
-    set_sum = registration_sums(ends, glob, loc, np.concatenate([1.0 / reduced.variance[inter]] * 2), G)
+    set_sum = registration_sums(
+        ends, glob, loc, np.concatenate([1.0 / reduced.variance[inter]] * 2), G
+    )
     set_theta = np.angle(set_sum)
 
     sizes = np.bincount(group, minlength=G)
@@ -135,7 +143,9 @@ def seed_headings(
     member = multi[group]
     unknown = member & ~known
     if unknown.any():
-        delta[unknown] = _middle_deviations(graph, tree, reduced, known, unknown, delta, lambda_ratio)
+        delta[unknown] = _middle_deviations(
+            graph, tree, reduced, known, unknown, delta, lambda_ratio
+        )
     theta[member] = wrap_angle(theta_ref[group[member]] + phi[member] + delta[member])
     theta_first = wrap_angle(theta_ref + delta[first])
     theta_first[~multi] = theta[first[~multi]]

@@ -48,7 +48,10 @@ def linear_headings(graph: PoseGraph, theta_guess: NDArray[np.float64], anchor: 
     w, _ = _marginals(graph)
     # Graph Laplacian normal equations, anchor column removed.
     L = sp.coo_matrix(
-        (np.concatenate([w, w, -w, -w]), (np.concatenate([i, k, i, k]), np.concatenate([i, k, k, i]))),
+        (
+            np.concatenate([w, w, -w, -w]),
+            (np.concatenate([i, k, i, k]), np.concatenate([i, k, k, i])),
+        ),
         shape=(n, n),
     ).tocsc()
     b = np.bincount(k, w * rhs, n) - np.bincount(i, w * rhs, n)
@@ -67,7 +70,9 @@ def linear_positions(
     n = graph.num_nodes
     i, k = graph.edge_i, graph.edge_k
     _, info_t = _marginals(graph)
-    c, s = np.cos(theta[i]), np.sin(theta[i])
+    # g2o's error is `R_ikᵀ (R_iᵀ (p_k - p_i) - t_ik)`: its information lives in the frame
+    # rotated by θ_i + θ_ik, so that is the rotation that carries it to the global frame.
+    c, s = np.cos(theta[i] + graph.T_ik[:, 2]), np.sin(theta[i] + graph.T_ik[:, 2])
     R = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
     W = R @ info_t @ R.transpose(0, 2, 1)  # information of p_k - p_i in the global frame
     d = rotate_batch(theta[i], graph.T_ik[:, :2])  # expected p_k - p_i
@@ -185,7 +190,9 @@ def gauss_newton(
                 for a, b in ((0, 0), (1, 1), (0, 1), (1, 0))
             ]
         )[keep]
-        hessian_diag = np.bincount(rows[keep][rows[keep] == cols[keep]], blocks[rows[keep] == cols[keep]], num_free)
+        hessian_diag = np.bincount(
+            rows[keep][rows[keep] == cols[keep]], blocks[rows[keep] == cols[keep]], num_free
+        )
         while True:
             values = np.concatenate([blocks, damping * np.maximum(hessian_diag, 1e-12)])
             if factor is None:

@@ -80,7 +80,8 @@ def scale_from_quartic(coefficients: NDArray[np.float64]) -> float:
     if len(minima) == 0:
         raise ArithmeticError("the scale quartic has no minimum; the map has no extent")
     J = np.polyval(coefficients, minima)
-    best = np.flatnonzero(J <= J.min() * (1.0 + 1e-12) + 1e-300)
+    # J(0) = E bounds the scale of J; minima within round-off of the least are ties.
+    best = np.flatnonzero(J.min() + 1e-12 * (abs(E) + abs(J.min())) >= J)
     return float(minima[best][np.argmax(minima[best])])
 
 

@@ -68,7 +68,9 @@ class SE2:
 
     def inverse(self) -> SE2:
         c, s = math.cos(self.theta), math.sin(self.theta)
-        return SE2(-(c * self.x + s * self.y), s * self.x - c * self.y, float(wrap_angle(-self.theta)))
+        return SE2(
+            -(c * self.x + s * self.y), s * self.x - c * self.y, float(wrap_angle(-self.theta))
+        )
 
     @overload
     def __matmul__(self, other: SE2) -> SE2: ...

@@ -63,7 +63,9 @@ class SimilaritySystem:
     num_groups: int
 
 
-def virtual_directions(reduced: ReducedGraph, node_ids: NDArray[np.int64]) -> tuple[NDArray, NDArray]:
+def virtual_directions(
+    reduced: ReducedGraph, node_ids: NDArray[np.int64]
+) -> tuple[NDArray, NDArray]:
     """Unit direction `u_g` of every set's virtual node in its own frame, and its variance.
 
     Raises:
@@ -118,9 +120,17 @@ def build_similarity_system(
 
     if triangles is not None and len(triangles):
         # p_k - p_i - ω (p_j - p_i) = 0
-        rows_p = [np.concatenate([c, d]) for c, d in zip(rows_p, [2 * triangles.k, 2 * triangles.i, 2 * triangles.j], strict=True)]
+        rows_p = [
+            np.concatenate([c, d])
+            for c, d in zip(
+                rows_p, [2 * triangles.k, 2 * triangles.i, 2 * triangles.j], strict=True
+            )
+        ]
         om = triangles.omega
-        vals_p = [np.concatenate([c, d]) for c, d in zip(vals_p, [np.ones_like(om), om - 1.0, -om], strict=True)]
+        vals_p = [
+            np.concatenate([c, d])
+            for c, d in zip(vals_p, [np.ones_like(om), om - 1.0, -om], strict=True)
+        ]
         weight = np.concatenate([weight, triangles.weight])
 
     R = len(weight)

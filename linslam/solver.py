@@ -22,7 +22,13 @@ from linslam.cost import chi2
 from linslam.errors import InputError
 from linslam.graph import PoseGraph
 from linslam.headings import seed_headings
-from linslam.refine import express_in_frame_of, gauss_newton, linear_headings, linear_positions, poses_from
+from linslam.refine import (
+    express_in_frame_of,
+    gauss_newton,
+    linear_headings,
+    linear_positions,
+    poses_from,
+)
 from linslam.scale import quartic_coefficients, scale_from_quartic
 from linslam.se2 import SE2, align_batch
 from linslam.similarity import Triangles, build_similarity_system, solve_shape

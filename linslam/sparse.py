@@ -87,7 +87,9 @@ class SparseCholesky:
         cvxopt.cholmod.solve(self._symbolic, b)
         x = np.array(b).reshape(rhs.shape)
         if not np.all(np.isfinite(x)):
-            raise SolverError(f"the {self.what} system gave a non-finite solution; the graph is degenerate")
+            raise SolverError(
+                f"the {self.what} system gave a non-finite solution; the graph is degenerate"
+            )
         return x
 
 

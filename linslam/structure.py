@@ -74,7 +74,9 @@ def grow_spanning_tree(graph: PoseGraph) -> SpanningTree:
     consecutive = np.flatnonzero(hi - lo == 1)
     if n == 1 or len(np.unique(hi[consecutive])) == n - 1:
         # The most certain parallel constraint per consecutive pair: sort by variance, keep first.
-        by_variance = consecutive[np.lexsort((variance[consecutive], hi[consecutive]))]
+        # Ties are broken by the measurement itself, so the choice never depends on edge order.
+        c = consecutive
+        by_variance = c[np.lexsort((*graph.T_ik[c].T[::-1], variance[c], hi[c]))]
         first = np.ones(len(by_variance), dtype=bool)
         first[1:] = hi[by_variance][1:] != hi[by_variance][:-1]
         chosen = by_variance[first]
@@ -86,9 +88,7 @@ def grow_spanning_tree(graph: PoseGraph) -> SpanningTree:
 
     T_parent_node = np.zeros((n, 3))
     has_parent = parent >= 0
-    T_parent_node[has_parent] = _edge_poses_from(
-        graph, parent_edge[has_parent], parent[has_parent]
-    )
+    T_parent_node[has_parent] = _edge_poses_from(graph, parent_edge[has_parent], parent[has_parent])
     return SpanningTree(order, parent, parent_edge, T_parent_node)
 
 
@@ -115,7 +115,9 @@ def _grow_in_keyframe_order(
             best = neighbours[inside].max()
             candidates = edges[inside & (neighbours == best)]
             parent[node] = best
-            parent_edge[node] = candidates[np.argmin(variance[candidates])]
+            parent_edge[node] = candidates[
+                np.lexsort((*graph.T_ik[candidates].T[::-1], variance[candidates]))[0]
+            ]
         in_tree[node] = True
         order.append(node)
         for nb in neighbours[~queued[neighbours]]:
@@ -199,7 +201,11 @@ def merge_coincident(
             constraint's uncertainty (`default_eps`).
     """
     n = graph.num_nodes
-    eps = default_eps(graph, tree) if eps_m is None else np.broadcast_to(np.asarray(eps_m, float), (n,))
+    eps = (
+        default_eps(graph, tree)
+        if eps_m is None
+        else np.broadcast_to(np.asarray(eps_m, float), (n,))
+    )
     variance = graph.translation_variance()
     step = np.hypot(tree.T_parent_node[:, 0], tree.T_parent_node[:, 1])
     joins = (tree.parent >= 0) & (step < eps)
@@ -228,7 +234,8 @@ def merge_coincident(
     # Constraint i->k becomes first(a)->first(b): T_fa_i @ T_ik @ T_fb_k⁻¹.
     a, b = group[graph.edge_i], group[graph.edge_k]
     T_ab = compose_batch(
-        compose_batch(T_first_node[graph.edge_i], graph.T_ik), inverse_batch(T_first_node[graph.edge_k])
+        compose_batch(T_first_node[graph.edge_i], graph.T_ik),
+        inverse_batch(T_first_node[graph.edge_k]),
     )
     edge_variance = variance + var_to_first[graph.edge_i] + var_to_first[graph.edge_k]
 

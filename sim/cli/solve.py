@@ -1,10 +1,89 @@
-"""`linslam solve`: solve a g2o pose graph with the linear back-end."""
+"""`linslam solve`: solve a g2o pose graph with the linear back-end.
+
+    linslam solve IN.g2o -o OUT.g2o [--refine none|linear|gauss-newton] [--eps M] [--json]
+
+Prints a short summary (or one JSON object with `--json`). On any error, prints one line,
+exits non-zero and writes nothing to OUT.
+"""
 
 from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
 
 from sim.cli import app
 
 
+def solve_summary(graph, solution, read_seconds: float) -> dict:
+    """The JSON-ready summary of a solve (keys documented in the README)."""
+    return {
+        "file": graph.source,
+        "nodes": graph.num_nodes,
+        "edges": graph.num_edges,
+        "coincident_sets": len(solution.coincident_sets),
+        "coincident_keyframes": int(sum(len(s) for s in solution.coincident_sets)),
+        "scale": solution.scale,
+        "chi2": solution.chi2,
+        "seconds": solution.seconds,
+        "read_seconds": read_seconds,
+        "stages": {
+            stage.name: {"seconds": stage.seconds, "chi2": stage.chi2} for stage in solution.stages
+        },
+    }
+
+
 @app.command()
-def solve() -> None:
-    """(placeholder until the solver lands)"""
+def solve(
+    graph_path: Annotated[Path, typer.Argument(metavar="IN.g2o", help="2D pose graph (g2o).")],
+    output: Annotated[
+        Path | None,
+        typer.Option("-o", "--output", metavar="OUT.g2o", help="Write the solved graph here."),
+    ] = None,
+    refine: Annotated[
+        str, typer.Option(help="Stages after the seed: none, linear or gauss-newton.")
+    ] = "linear",
+    eps: Annotated[
+        float | None,
+        typer.Option(
+            metavar="M",
+            help="Coincident-keyframe threshold in metres (default: 3σ of each constraint).",
+        ),
+    ] = None,
+    as_json: Annotated[
+        bool, typer.Option("--json", help="Print one JSON object instead of a summary.")
+    ] = False,
+) -> None:
+    """Solve IN.g2o by the seed's linear method; write the poses to OUT.g2o."""
+    import time
+
+    from linslam import read_g2o
+    from linslam import solve as solve_graph
+    from linslam.formats import G2oReadReport, write_g2o
+
+    start = time.perf_counter()
+    report = G2oReadReport()
+    graph = read_g2o(graph_path, report)
+    read_seconds = time.perf_counter() - start
+    solution = solve_graph(graph, refine=refine, eps=eps)  # type: ignore[arg-type]
+    if output is not None:
+        write_g2o(output, graph, solution.poses)
+    summary = solve_summary(graph, solution, read_seconds)
+    summary["skipped_lines"] = dict(report.skipped_tags)
+    if as_json:
+        typer.echo(json.dumps(summary))
+        return
+    typer.echo(
+        f"{graph_path}: {graph.num_nodes} keyframes, {graph.num_edges} constraints, "
+        f"{summary['coincident_sets']} coincident sets "
+        f"({summary['coincident_keyframes']} keyframes)"
+    )
+    if report.skipped:
+        typer.echo(f"  skipped {report.skipped} lines of unknown tags: {dict(report.skipped_tags)}")
+    for stage in solution.stages:
+        typer.echo(f"  {stage.name:<13} χ² {stage.chi2:14.6g}   {stage.seconds * 1e3:9.1f} ms")
+    typer.echo(f"  total         χ² {solution.chi2:14.6g}   {solution.seconds * 1e3:9.1f} ms")
+    if output is not None:
+        typer.echo(f"  wrote {output}")

@@ -1,0 +1,37 @@
+"""`linslam synth`: write a synthetic pose graph with known ground truth (g2o + TUM)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from sim.cli import app
+
+
+@app.command()
+def synth(
+    output: Annotated[Path, typer.Argument(metavar="OUT.g2o", help="Where to write the graph.")],
+    keyframes: Annotated[int, typer.Option(min=3, help="Number of keyframes.")] = 500,
+    seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
+    noise: Annotated[
+        bool, typer.Option("--noise/--no-noise", help="Add measurement noise.")
+    ] = True,
+) -> None:
+    """A random trajectory with in-place spins and revisits; ground truth beside it (.tum)."""
+    import numpy as np
+
+    from linslam.formats import write_g2o, write_tum
+    from linslam.synthetic import synthetic_graph
+
+    sample = synthetic_graph(
+        keyframes, seed=seed, noise=noise, loop_radius_m=2.0, max_loops=keyframes // 3
+    )
+    write_g2o(output, sample.graph, sample.true_poses)
+    truth_path = output.with_suffix(".truth.tum")
+    write_tum(truth_path, np.arange(keyframes, dtype=float), sample.true_poses)
+    typer.echo(
+        f"wrote {output} ({sample.graph.num_nodes} keyframes, "
+        f"{sample.graph.num_edges} constraints) and {truth_path}"
+    )
