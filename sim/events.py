@@ -1,6 +1,7 @@
 """What a simulation emits, in time order: sensor readings, ground truth, collisions.
 
-Poses are (3,) float64 arrays x, y (m, world frame: ENU at the GPS origin) and θ (rad).
+Poses are (3,) float64 arrays x, y (m, world frame: ENU at the GPS origin) and θ (rad,
+wrapped to [-π, π)).
 """
 
 from __future__ import annotations

@@ -30,7 +30,22 @@ from sim.routes import Trajectory, plan_route
 from sim.wheel_odometry import integrate_wheel_odometry
 from sim.world import PhysicsClient, build_robot, build_world, place_robot
 
+__all__ = [
+    "Collision",
+    "Event",
+    "GpsFix",
+    "GroundTruth",
+    "LidarScan",
+    "Simulation",
+    "WheelOdometry",
+]
+
 _ROBOT_HEIGHT_M = 0.4
+
+
+def _wrapped(pose: NDArray[np.float64]) -> NDArray[np.float64]:
+    """A copy of (x, y, θ) with θ in [-π, π) (the trajectory keeps θ continuous)."""
+    return np.array([pose[0], pose[1], (pose[2] + np.pi) % (2.0 * np.pi) - np.pi])
 
 
 class Simulation:
@@ -70,9 +85,7 @@ class Simulation:
         if not 0.0 <= t_s <= self.duration_s + 1e-9:
             raise SimError(f"t_s = {t_s} s is outside the run [0, {self.duration_s} s]")
         times, poses = self.trajectory.t_s, self.trajectory.poses
-        pose = np.array([np.interp(t_s, times, poses[:, i]) for i in range(3)])
-        pose[2] = np.remainder(pose[2] + np.pi, 2.0 * np.pi) - np.pi
-        return pose
+        return _wrapped([np.interp(t_s, times, poses[:, i]) for i in range(3)])
 
     def _streams(self) -> tuple[np.random.Generator, ...]:
         return tuple(np.random.default_rng(s) for s in np.random.SeedSequence(self.seed).spawn(3))
@@ -103,9 +116,9 @@ class Simulation:
         for step in range(len(poses)):
             t_s = float(times[step])
             pose = poses[step]
-            yield GroundTruth(t_s, pose.copy())
+            yield GroundTruth(t_s, _wrapped(pose))
             if step % self._odometry_every == 0:
-                yield WheelOdometry(t_s, odometry[step].copy())
+                yield WheelOdometry(t_s, _wrapped(odometry[step]))
             if step % self._lidar_every == 0:
                 place_robot(self._client, self._robot_id, pose, _ROBOT_HEIGHT_M)
                 yield LidarScan(t_s, self.lidar.scan(pose, lidar_rng), angles)
@@ -114,7 +127,7 @@ class Simulation:
         if trajectory.collision is not None:
             yield Collision(
                 trajectory.collision.step / world.sim_rate_hz,
-                poses[-1].copy(),
+                _wrapped(poses[-1]),
                 trajectory.collision.obstacle,
             )
 

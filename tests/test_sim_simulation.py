@@ -47,7 +47,7 @@ def test_scans_and_fixes_are_taken_at_the_ground_truth_pose_of_their_time():
             x, y, theta = sim.ground_truth_at(scan.t_s)
             assert np.allclose([x, y], pose[:2], atol=1e-12) and -np.pi <= theta < np.pi
             assert abs(np.angle(np.exp(1j * (theta - pose[2])))) < 1e-12
-            assert np.array_equal(scan.ranges_m, sim.lidar.true_ranges_m(pose))
+            assert np.allclose(scan.ranges_m, sim.lidar.true_ranges_m(pose), rtol=0, atol=1e-9)
             assert scan.angles_rad.shape == scan.ranges_m.shape == (720,)
     origin = world.gps_origin
     for fix in _by_kind(events, GpsFix):
@@ -104,3 +104,17 @@ def test_a_closed_simulation_refuses_to_run():
 def test_an_unknown_route_names_the_known_ones():
     with pytest.raises(SimError, match="no route 'nope'; it has: short"):
         Simulation(box_room(), route="nope")
+
+
+def test_rays_never_hit_the_robot_itself():
+    """The robot body has no collision shape: in an empty world every beam is out of range."""
+    _, events = _events(box_room(geometry={}, lidar={"max_range_m": 5.0}))
+    scans = _by_kind(events, LidarScan)
+    assert len(scans) > 100 and all(np.all(np.isinf(scan.ranges_m)) for scan in scans)
+
+
+def test_event_headings_are_wrapped():
+    _, events = _events(box_room())
+    headings = [e.pose[2] for e in events if isinstance(e, GroundTruth | WheelOdometry)]
+    assert min(headings) >= -np.pi and max(headings) < np.pi
+    assert max(np.abs(headings)) > 3.0  # the route faces west at times
