@@ -97,8 +97,8 @@ class LoopClosureConfig(_Frozen):
     coarse_voxel_m: float = Field(1.0, gt=0)  # first pass: a wide basin for the prior's error
     fine_voxel_m: float = Field(0.25, gt=0)
     inlier_distance_m: float = Field(0.2, gt=0)
-    min_inlier_ratio: float = Field(0.6, ge=0, le=1)
-    max_rmse_m: float = Field(0.1, gt=0)
+    min_inlier_ratio: float = Field(0.75, ge=0, le=1)
+    max_rmse_m: float = Field(0.06, gt=0)
     max_prior_translation_m: float = Field(1.5, gt=0)  # disagreement with the back-end's estimate
     max_prior_rotation_deg: float = Field(10.0, gt=0)
     min_confidence: float = Field(0.05, ge=0, le=1)  # scan geometry; aisles alias along their axis

@@ -4,7 +4,7 @@ Candidates are earlier keyframes near the back-end's current estimate of the new
 (never ground truth), older than a minimum keyframe gap, nearest first. Each is verified by
 `kiss_icp.registration.Registration.align_points_to_map` of the new keyframe's scan against a
 `VoxelHashMap` of the candidate's neighbourhood (its scan and a few neighbours', placed by the
-back-end's estimate), started from the back-end's relative estimate: first with coarse voxels
+front-end's odometry), started from the back-end's relative estimate: first with coarse voxels
 (a wide basin for the estimate's drift), then fine ones. KISS-ICP returns only a pose, so the
 acceptance test is ours: inlier ratio and residual at a distance threshold, agreement with the
 prior, and a scan geometry that constrains every direction (aisles alias along their axis).
@@ -82,19 +82,19 @@ class LoopClosureVerifier:
         )
 
     def _local_map_points(
-        self, keyframes: list[Keyframe], estimate: NDArray[np.float64], i: int, last: int
+        self, keyframes: list[Keyframe], i: int, last: int
     ) -> NDArray[np.float64]:
-        """Map points of keyframes around `i` (not past `last`), in `i`'s frame."""
+        """Map points of keyframes around `i` (not past `last`), in `i`'s frame.
+
+        Neighbours are placed by the front-end's own odometry, which is locally accurate
+        whatever the back-end's estimate is (a distorted estimate would smear the map into
+        ghost copies that a wrong alignment matches as well as the right one).
+        """
         m = self.config.local_map_keyframes
-        js = range(max(0, i - m), min(last, i + m) + 1)
-        T_i_w = inverse_batch(estimate[i])
+        T_i_odom = keyframes[i].T_odom_base.inverse()
         parts = []
-        for j in js:
-            T_i_j = compose_batch(T_i_w, estimate[j])
-            xy = keyframes[j].points_map[:, :2]
-            c, s = math.cos(T_i_j[2]), math.sin(T_i_j[2])
-            moved = xy @ np.array([[c, s], [-s, c]]) + T_i_j[:2]
-            parts.append(moved)
+        for j in range(max(0, i - m), min(last, i + m) + 1):
+            parts.append((T_i_odom @ keyframes[j].T_odom_base) @ keyframes[j].points_map[:, :2])
         xy = np.concatenate(parts)
         return np.column_stack([xy, np.zeros(len(xy))])
 
@@ -119,7 +119,7 @@ class LoopClosureVerifier:
         """Verify candidate `i` for keyframe `k` given the back-end's `(N, 3)` estimate."""
         c = self.config
         prior = SE2.from_array(compose_batch(inverse_batch(estimate[i]), estimate[k]))
-        map_points = self._local_map_points(keyframes, estimate, i, k - c.min_keyframe_gap)
+        map_points = self._local_map_points(keyframes, i, k - c.min_keyframe_gap)
         query = keyframes[k].points_query
         T = se2_to_matrix4(prior)
         T = self._align(query, map_points, T, c.coarse_voxel_m)

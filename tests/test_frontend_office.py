@@ -1,0 +1,153 @@
+"""The front-end on the simulated office loop: odometry drift, keyframes, loop closures,
+noise calibration and the back-end protocol."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from frontends.config import FrontEndConfig
+from frontends.offline import evaluate_log, interpolate_poses, sensor_log_from_events
+from frontends.pipeline import OdometryOnlyBackEnd
+from frontends.uncertainty import calibrate_odometry_noise, odometry_errors
+from linslam.formats import read_g2o, write_g2o
+from linslam.graph import EdgeKind
+from linslam.se2 import SE2, between_batch
+from sim.config import load_world
+from sim.simulation import Simulation
+
+WORLDS = Path(__file__).resolve().parents[1] / "worlds"
+
+
+@pytest.fixture(scope="module")
+def office_log():
+    with Simulation(load_world(WORLDS / "office.yaml"), route="loop", seed=0) as sim:
+        return sensor_log_from_events(sim.run())
+
+
+@pytest.fixture(scope="module")
+def backend():
+    return OdometryOnlyBackEnd()
+
+
+@pytest.fixture(scope="module")
+def office(office_log, backend):
+    return evaluate_log(office_log, FrontEndConfig(), backend=backend)
+
+
+@pytest.fixture(scope="module")
+def truth_keyframes(office_log, office):
+    return interpolate_poses(
+        office_log.truth_times_s, office_log.truth_poses, office.frontend.keyframe_times_s
+    )
+
+
+def test_office_odometry_drifts_under_1pct_of_distance_and_1deg_per_100m(office):
+    m = office.metrics
+    assert m["distance_travelled_m"] > 50.0
+    assert m["odometry_drift_pct"] <= 1.0
+    assert m["odometry_heading_drift_deg_per_100m"] <= 1.0
+    assert m["odometry_max_translation_error_m"] < 0.2
+
+
+def test_office_loop_closures_have_no_false_accepts_and_close_half_the_revisits(office):
+    loops = office.metrics["loops"]
+    assert loops["true_revisits"] >= 20
+    assert loops["false_accepted"] == 0
+    assert loops["accepted"] == loops["true_accepted"] > 0
+    assert loops["closed_revisits"] >= 0.5 * loops["true_revisits"]
+
+
+def test_office_in_place_rotations_give_coincident_keyframes(office):
+    """The 360° and 180° turns on the spot make keyframes with near-zero translation (§2.3)."""
+    steps = np.array([o.T_ik.as_array() for o in office.frontend.odometry_constraints])
+    sigma_xy = np.sqrt([o.covariance[0, 0] for o in office.frontend.odometry_constraints])
+    coincident = (np.hypot(steps[:, 0], steps[:, 1]) < 3 * sigma_xy) & (
+        np.abs(steps[:, 2]) > math.radians(10.0)
+    )
+    # 540° of turning in place at 15° per keyframe: about 36 such keyframes
+    assert coincident.sum() >= 30
+
+
+def test_office_noise_model_defaults_agree_with_ground_truth(office, truth_keyframes):
+    frontend = office.frontend
+    steps, errors = odometry_errors(frontend.keyframe_odometry_poses, truth_keyframes)
+    covariances = [o.covariance for o in frontend.odometry_constraints]
+    np.testing.assert_allclose(steps, [o.T_ik.as_array() for o in frontend.odometry_constraints])
+    nees = np.mean(
+        [e @ np.linalg.solve(c, e) / 3 for e, c in zip(errors, covariances, strict=True)]
+    )
+    assert 0.5 < nees < 2.0
+    fitted = calibrate_odometry_noise(frontend.keyframe_odometry_poses, truth_keyframes)
+    assert fitted.nees == pytest.approx(1.0, abs=0.25)
+    # the defaults are this fit, rounded: a refit lands within a factor of two of them
+    defaults = frontend.config.uncertainty
+    assert 0.5 < fitted.config.var_xy_per_m / defaults.var_xy_per_m < 2.0
+
+
+def test_office_loop_closure_covariance_matches_its_errors(office, truth_keyframes):
+    accepted = [v for v in office.frontend.candidates if v.accepted]
+    true = between_batch(
+        truth_keyframes[[v.i for v in accepted]], truth_keyframes[[v.k for v in accepted]]
+    )
+    errors = between_batch(true, np.array([v.T_ik.as_array() for v in accepted]))
+    covariance = office.frontend.closures[0].covariance
+    nees = np.mean([e @ np.linalg.solve(covariance, e) / 3 for e in errors])
+    assert 0.2 < nees < 3.0
+
+
+def test_office_graph_has_every_keyframe_and_constraint_and_round_trips_g2o(office, tmp_path):
+    frontend = office.frontend
+    graph = frontend.pose_graph()
+    n = len(frontend.keyframes)
+    assert graph.num_nodes == n
+    odometry = graph.kind == EdgeKind.ODOMETRY
+    assert odometry.sum() == n - 1
+    assert (graph.kind == EdgeKind.LOOP).sum() == len(frontend.closures) > 0
+    np.testing.assert_array_equal(graph.edge_k[odometry] - graph.edge_i[odometry], 1)
+    write_g2o(tmp_path / "office.g2o", graph)
+    again = read_g2o(tmp_path / "office.g2o")
+    np.testing.assert_allclose(again.T_ik, graph.T_ik)
+    np.testing.assert_allclose(again.information, graph.information)
+
+
+class _ScaledBackEnd(OdometryOnlyBackEnd):
+    """Claims the robot went three times as far as it did: a back-end's wrong estimate."""
+
+    def add_keyframe(self, T_prev_new: SE2, covariance: np.ndarray) -> int:
+        return super().add_keyframe(
+            SE2(3 * T_prev_new.x, 3 * T_prev_new.y, T_prev_new.theta), covariance
+        )
+
+
+def test_loop_candidates_come_from_the_backends_estimate_not_ground_truth(office_log, office):
+    """With an estimate three times too large the true places are no longer near each other:
+    candidates change, and every one sent still has to pass verification."""
+    scaled = evaluate_log(office_log, FrontEndConfig(), backend=_ScaledBackEnd())
+    pairs = {(v.i, v.k) for v in office.frontend.candidates}
+    scaled_pairs = {(v.i, v.k) for v in scaled.frontend.candidates}
+    assert scaled_pairs != pairs
+    assert scaled.metrics["loops"]["false_accepted"] == 0
+
+
+def test_frontend_sends_keyframes_and_closures_to_the_backend(office, backend):
+    """The back-end's chain of the keyframes' relative poses is the odometry itself."""
+    difference = between_batch(backend.estimate(), office.frontend.keyframe_odometry_poses)
+    np.testing.assert_allclose(difference, 0.0, atol=1e-9)
+    assert len(backend.constraints) == len(office.frontend.closures)
+    assert all(kind == EdgeKind.LOOP for *_, kind in backend.constraints)
+
+
+def test_false_closure_injection_is_labelled_false_against_ground_truth(office_log):
+    config = FrontEndConfig.model_validate({"false_loops": {"fraction": 0.3, "seed": 4}})
+    result = evaluate_log(office_log, config)
+    injected = [r for r in result.loop_rows if r["source"].startswith("injected")]
+    accepted = result.metrics["loops"]["accepted"]
+    assert 0.15 * accepted < len(injected) < 0.45 * accepted
+    assert all(r["true"] == 0 for r in injected)
+    assert {r["source"] for r in injected} == {"injected_corrupt", "injected_add"}
+    # the verified closures are still there, still labelled true
+    assert result.metrics["loops"]["false_accepted"] == 0
