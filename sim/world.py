@@ -81,8 +81,9 @@ class PhysicsClient:
             self.disconnect()
 
 
-# pybullet copies a mesh through shared memory with a cap on vertices per shape; stay far below.
-_MAX_VERTICES_PER_BODY = 16_000
+# pybullet caps the vertices of one mesh shape (measured: 72,000 accepted, 216,000 refused),
+# so large worlds are split into several static bodies.
+_MAX_VERTICES_PER_BODY = 60_000
 
 
 def side_quads(obstacles: Sequence[Obstacle]) -> tuple[NDArray[np.float64], NDArray[np.int32]]:
@@ -115,9 +116,12 @@ def build_world(client: PhysicsClient, obstacles: Sequence[Obstacle]) -> list[in
         size = 0 if obstacle is None else 4 * len(obstacle.outline_xy)
         if chunk and (obstacle is None or chunk_vertices + size > _MAX_VERTICES_PER_BODY):
             vertices, indices = side_quads(chunk)
-            shape = client.createCollisionShape(
-                pybullet.GEOM_MESH, vertices=vertices.tolist(), indices=indices.tolist()
-            )
+            try:
+                shape = client.createCollisionShape(
+                    pybullet.GEOM_MESH, vertices=vertices.tolist(), indices=indices.tolist()
+                )
+            except pybullet.error:
+                shape = -1
             if shape < 0:
                 raise SimError(f"pybullet refused a mesh of {len(vertices)} vertices")
             bodies.append(client.createMultiBody(baseMass=0, baseCollisionShapeIndex=shape))

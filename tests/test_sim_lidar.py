@@ -94,3 +94,23 @@ def test_more_beams_than_one_pybullet_batch_are_cast_in_several():
     assert ranges.shape == (beams,)
     assert np.max(np.abs(ranges - _box_room_ranges(pose, lidar.angles_rad))) < 1e-6
     client.disconnect()
+
+
+def test_a_world_too_big_for_one_pybullet_mesh_is_split_and_entirely_visible():
+    trees = {
+        "center": [0.0, 0.0],
+        "radius_m": 0.3,
+        "grid": {"count": [1000, 1], "step_m": [2.0, 0]},
+    }
+    world = box_room(
+        geometry={"cylinders": [trees]},
+        routes={"r": {"start": [1, 5], "segments": [{"type": "wait", "seconds": 1}]}},
+    )
+    client = PhysicsClient()
+    bodies = build_world(client, world.geometry.obstacles())
+    assert len(bodies) == 2
+    for x in (0.0, 1000.0, 1998.0):  # first, middle, last tree
+        hit = client.rayTestBatch([[x, 5.0, 0.5]], [[x, -5.0, 0.5]])[0]
+        # the trunk is a polygon inscribed in the circle, within 5 mm of it
+        assert hit[0] in bodies and hit[2] * 10.0 == pytest.approx(5.0 - 0.3, abs=0.005)
+    client.disconnect()
