@@ -32,27 +32,28 @@ class Lidar:
         self.angles_rad = config.angles_rad()
         self._client = client
         self._num_threads = num_threads
+        # Ray end points go to pybullet as numpy arrays, reused: faster than lists (measured).
+        beams = len(self.angles_rad)
+        self._starts = np.empty((beams, 3))
+        self._ends = np.empty((beams, 3))
+        self._ends[:, 2] = config.mount_height_m
 
     def true_ranges_m(self, pose: NDArray[np.float64]) -> NDArray[np.float64]:
         """Noise-free ranges (B,) from the planar pose (x, y, θ); `inf` where nothing is hit."""
-        config = self.config
+        reach = self.config.max_range_m
         x, y, theta = float(pose[0]), float(pose[1]), float(pose[2])
-        beams = len(self.angles_rad)
         world_angles = theta + self.angles_rad
-        reach = config.max_range_m
-        ends = np.column_stack(
-            [
-                x + reach * np.cos(world_angles),
-                y + reach * np.sin(world_angles),
-                np.full(beams, config.mount_height_m),
-            ]
-        ).tolist()
-        start = [x, y, config.mount_height_m]
+        self._starts[:] = (x, y, self.config.mount_height_m)
+        self._ends[:, 0] = x + reach * np.cos(world_angles)
+        self._ends[:, 1] = y + reach * np.sin(world_angles)
+        beams = len(world_angles)
         hits = []
         for first in range(0, beams, MAX_RAYS_PER_BATCH):
-            chunk = ends[first : first + MAX_RAYS_PER_BATCH]
+            batch = slice(first, first + MAX_RAYS_PER_BATCH)
             hits.extend(
-                self._client.rayTestBatch([start] * len(chunk), chunk, numThreads=self._num_threads)
+                self._client.rayTestBatch(
+                    self._starts[batch], self._ends[batch], numThreads=self._num_threads
+                )
             )
         # A miss reports hitFraction 1.0, so one pass over the results suffices; a return at
         # exactly max_range_m is counted as out of range.
