@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 import pytest
@@ -112,3 +114,18 @@ def test_linslam_simulate_writes_a_log_and_prints_one_summary_line(tmp_path, cap
     assert "cannot read the world file" in capsys.readouterr().err
     assert main(["simulate", str(world_file), "--route", "nope", "--out", str(tmp_path / "y")]) == 2
     assert not (tmp_path / "y").exists()
+
+
+def _record_in_worker(args) -> dict[str, str]:
+    world, seed, out = args
+    record(world, None, seed, out)
+    return _hashes(out)
+
+
+def test_worker_processes_record_the_same_logs_as_this_process(logs, tmp_path):
+    world, (first, _, other) = logs
+    context = multiprocessing.get_context("fork")
+    jobs = [(world, 0, tmp_path / "w0"), (world, 1, tmp_path / "w1")]
+    with ProcessPoolExecutor(max_workers=2, mp_context=context) as pool:
+        hashes = list(pool.map(_record_in_worker, jobs))
+    assert hashes == [_hashes(first), _hashes(other)]
