@@ -1,0 +1,97 @@
+"""The hard cases for lidar odometry: a fast spin in place and a featureless corridor.
+
+Both must neither crash nor diverge: the odometry stays within 0.2 m and 3° of the truth, and
+the front-end says where it is unsure (low scan confidence, inflated covariance).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from frontends.config import FrontEndConfig
+from frontends.offline import evaluate_log, sensor_log_from_events
+from sim.config import load_world, world_from_dict
+from sim.simulation import Simulation
+
+WORLDS = Path(__file__).resolve().parents[1] / "worlds"
+
+
+def _office_spin_world():
+    """The office with a 360° spin in the corridor, started and stopped abruptly (angular
+    acceleration 100 rad/s², 18° per scan): KISS-ICP's constant-velocity prediction loses
+    track there (measured: from 9° per scan at some places, everywhere at 18°)."""
+    data = yaml.safe_load((WORLDS / "office.yaml").read_text())
+    data["robot"].update(
+        {"max_turn_rate_radps": math.radians(180.0), "max_angular_accel_radps2": 100.0}
+    )
+    data["routes"] = {
+        "spin": {
+            "start": [25, 15],
+            "heading_deg": 90,
+            "segments": [{"type": "rotate", "angle_deg": 360}],
+        }
+    }
+    return world_from_dict(data, "office.yaml + spin", "office_spin")
+
+
+@pytest.fixture(scope="module")
+def spin_log():
+    with Simulation(_office_spin_world(), route="spin", seed=0) as sim:
+        return sensor_log_from_events(sim.run())
+
+
+@pytest.fixture(scope="module")
+def corridor_log():
+    with Simulation(load_world(WORLDS / "corridor.yaml"), route="through", seed=0) as sim:
+        return sensor_log_from_events(sim.run())
+
+
+def _within_bounds(metrics: dict) -> bool:
+    return (
+        metrics["odometry_max_translation_error_m"] <= 0.2
+        and metrics["odometry_max_heading_error_deg"] <= 3.0
+    )
+
+
+def test_spin_in_place_at_18deg_per_scan_keeps_track_with_the_wheel_guess(spin_log):
+    turns = np.degrees(np.abs(np.diff(np.unwrap(spin_log.truth_poses[::5, 2]))))
+    assert turns.max() >= 17.5  # the regression really turns ~18° between scans
+    result = evaluate_log(spin_log, FrontEndConfig())
+    assert _within_bounds(result.metrics)
+    # a keyframe per scan (18° > 15°), all coincident with the first (§2.3)
+    poses = result.frontend.keyframe_odometry_poses
+    assert len(poses) >= 20
+    assert np.hypot(*(poses[:, :2] - poses[0, :2]).T).max() < 0.05
+
+
+def test_spin_in_place_reports_heading_uncertainty_that_grows_with_the_turn(spin_log):
+    frontend = evaluate_log(spin_log, FrontEndConfig()).frontend
+    model_still = frontend.config.uncertainty.var_theta_floor_rad2
+    for step in frontend.odometry_constraints:
+        assert step.covariance[2, 2] > model_still + 0.9 * (
+            frontend.config.uncertainty.var_theta_per_rad * abs(step.T_ik.theta)
+        )
+
+
+def test_spin_in_place_loses_track_with_constant_velocity_prediction(spin_log):
+    """The trap the wheel guess fixes: KISS-ICP's own prediction at 18° per scan from rest."""
+    config = FrontEndConfig.model_validate({"odometry": {"initial_guess": "constant_velocity"}})
+    assert not _within_bounds(evaluate_log(spin_log, config).metrics)
+
+
+def test_featureless_corridor_is_reported_degenerate_and_odometry_stays_on_track(corridor_log):
+    result = evaluate_log(corridor_log, FrontEndConfig())
+    m = result.metrics
+    assert m["low_confidence_scans"] >= 0.5 * m["scans"]
+    assert _within_bounds(m)
+    # the keyframes' covariance says the motion along the corridor (x) is not observed
+    frontend = result.frontend
+    low = [o for o in frontend.odometry_constraints if frontend.keyframes[o.k].confidence < 0.05]
+    assert len(low) >= 20
+    for o in low:
+        assert o.covariance[0, 0] > 10.0 * o.covariance[1, 1]
