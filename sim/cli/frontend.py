@@ -25,7 +25,7 @@ def frontend(
         int | None, typer.Option("--seed", help="seed of the false-closure injection")
     ] = None,
     overwrite: Annotated[
-        bool, typer.Option("--overwrite", help="replace a non-empty --out")
+        bool, typer.Option("--overwrite/--no-overwrite", help="replace a non-empty --out")
     ] = False,
     progress: Annotated[bool, typer.Option("--progress/--no-progress")] = True,
 ) -> None:
