@@ -51,6 +51,7 @@ Readings (DESIGN.md "Outliers (§5)" and issue 3), each a deliberate choice:
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 from dataclasses import dataclass
@@ -60,6 +61,8 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from pydantic import BaseModel, ConfigDict, Field, model_validator
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
 
 from linslam.errors import InputError
 from linslam.graph import EdgeKind, PoseGraph
@@ -99,6 +102,10 @@ class OutlierOptions(BaseModel):
     unverifiable: Literal["exclude", "admit"] = "exclude"
     passes: int = Field(2, ge=1, description="repeat without the rejected constraints")
     calibrate_noise: bool = Field(True, description="rescale covariances to the data")
+    extended_max_hops: float = Field(
+        6.0, ge=0, description="longer search for the unverifiable; 0: none"
+    )
+    extended_paths: int = Field(3, ge=1, description="constraint-disjoint longer paths")
 
     @model_validator(mode="after")
     def _check(self) -> OutlierOptions:
@@ -597,6 +604,129 @@ class _SupportGraph:
         d2 = np.einsum("ni,nij,nj->n", err, np.linalg.inv(CA + Cz[owner]), err)
         return _Alternatives(edges, owner, np.bincount(owner, minlength=len(edges)), A, CA, d2)
 
+    def extended_alternatives(
+        self, edges: ArrayLike, allowed: NDArray[np.bool_], noise_scale: float
+    ) -> _Alternatives:
+        """Longer alternative paths for constraints the 3-hop search left without any.
+
+        Shortest paths (scipy's Dijkstra) through the odometry chain and the `allowed`
+        constraints only, a run of `max_run_keyframes` weighing one hop and a constraint
+        one hop, up to `extended_max_hops`; up to `extended_paths` of them that share no
+        constraint, found one after the other with the constraints used so far removed. The
+        search stops as soon as the χ² majority is decided, or after a path of odometry only.
+        """
+        opt = self.options
+        edges = np.asarray(edges, dtype=np.int64).reshape(-1)
+        n, R = self.seg.n, self.R
+        seg, ei, ek, cost = self.seg.data, self.ei.data, self.ek.data, self.cost.data
+        steps = np.flatnonzero(seg[1:] == seg[:-1])
+        con = np.flatnonzero(allowed)
+        lo = np.concatenate([steps, np.minimum(ei[con], ek[con])])
+        hi = np.concatenate([steps + 1, np.maximum(ei[con], ek[con])])
+        weight = np.concatenate([np.full(len(steps), 1.0 / R), 1.0 + 0.01 * cost[con]])
+        which = np.concatenate([np.full(len(steps), -1), con])
+        # one graph edge per node pair: the lightest (the chain, else the likeliest constraint)
+        key = lo * n + hi
+        order = np.lexsort((weight, key))
+        first = order[np.r_[True, key[order][1:] != key[order][:-1]]] if len(order) else order
+        lo, hi, weight, which = lo[first], hi[first], weight[first], which[first]
+        pair_of = {int(k_): p for p, k_ in enumerate((lo * n + hi).tolist())}
+        G = csr_matrix(
+            (
+                np.concatenate([weight, weight]),
+                (np.concatenate([lo, hi]), np.concatenate([hi, lo])),
+            ),
+            shape=(n, n),
+        )
+        indptr, indices = G.indptr, G.indices
+
+        def positions(p: int) -> list[int]:
+            out = []
+            for r, c in ((lo[p], hi[p]), (hi[p], lo[p])):
+                row = indices[indptr[r] : indptr[r + 1]]
+                out.append(int(indptr[r] + np.searchsorted(row, c)))
+            return out
+
+        owners: list[int] = []
+        Ts: list[NDArray] = []
+        Cs: list[NDArray] = []
+        chi2s: list[float] = []
+        for pos, e in enumerate(edges.tolist()):
+            i, k = int(ei[e]), int(ek[e])
+            z, Cz = self.T.data[e], self.cov.data[e]
+            removed: list[tuple[int, float]] = []
+            agree = disagree = 0
+            for _ in range(opt.extended_paths):
+                dist, pred = dijkstra(
+                    G,
+                    directed=True,
+                    indices=i,
+                    return_predecessors=True,
+                    limit=opt.extended_max_hops,
+                )
+                if not np.isfinite(dist[k]):
+                    break
+                nodes = [k]
+                while nodes[-1] != i:
+                    nodes.append(int(pred[nodes[-1]]))
+                nodes.reverse()
+                hops: list[tuple[int, int, int]] = []
+                used: list[int] = []
+                run_start = None
+                for u, v in itertools.pairwise(nodes):
+                    p = pair_of[min(u, v) * n + max(u, v)]
+                    if which[p] < 0:
+                        run_start = u if run_start is None else run_start
+                        continue
+                    if run_start is not None:
+                        hops.append((_RUN, run_start, u))
+                        run_start = None
+                    c = int(which[p])
+                    hops.append((_CON, c, 0 if ei[c] == u else 1))
+                    used.append(p)
+                if run_start is not None:
+                    hops.append((_RUN, run_start, k))
+                T, C = self._compose_sequence(hops)
+                err = between_batch(T[None], z[None])[0]
+                d2 = float(err @ np.linalg.solve(C + Cz, err))
+                owners.append(pos)
+                Ts.append(T)
+                Cs.append(C)
+                chi2s.append(d2)
+                if d2 / noise_scale <= opt.chi2_gate:
+                    agree += 1
+                else:
+                    disagree += 1
+                decided = 2 * agree >= opt.extended_paths or 2 * disagree > opt.extended_paths
+                if decided or not used:
+                    break
+                for p in used:
+                    for q in positions(p):
+                        removed.append((q, float(G.data[q])))
+                        G.data[q] = 1e9  # beyond any limit: the constraint is out
+            for q, w in removed:
+                G.data[q] = w
+        owner = np.asarray(owners, dtype=np.int64)
+        return _Alternatives(
+            edges,
+            owner,
+            np.bincount(owner, minlength=len(edges)),
+            np.asarray(Ts, dtype=np.float64).reshape(-1, 3),
+            np.asarray(Cs, dtype=np.float64).reshape(-1, 3, 3),
+            np.asarray(chi2s, dtype=np.float64),
+        )
+
+    def _compose_sequence(self, hops: list[tuple[int, int, int]]) -> tuple[NDArray, NDArray]:
+        """Compose any number of hops, with the right-perturbation covariance."""
+        arr = np.asarray(hops, dtype=np.int64).reshape(-1, 3)
+        T_h, C_h = self._hop_transforms(arr[:, 0], arr[:, 1], arr[:, 2])
+        T, C = np.zeros(3), np.zeros((3, 3))
+        for t, c in zip(T_h, C_h, strict=True):
+            Ad = _adjoint(inverse_batch(t)[None])[0]
+            C = Ad @ C @ Ad.T + c
+            T = compose_batch(T, t)
+        return T, C
+
     def decide(self, alt: _Alternatives, noise_scale: float = 1.0) -> list[_Decision]:
         """The §5 test of each constraint against its alternatives; every covariance is
         multiplied by `noise_scale` (see `calibrate_noise_scale`)."""
@@ -796,6 +926,22 @@ def detect_outliers(graph: PoseGraph, options: OutlierOptions | None = None) -> 
         logger.debug("outlier pass %d: %d verdicts changed", p + 1, changed)
         if p > 0 and changed == 0:
             break
+    unverified = tested[verdicts[tested] == Verdict.UNVERIFIABLE]
+    if options.extended_max_hops > 0 and len(unverified):
+        allowed = np.zeros(m, bool)
+        allowed[tested] = verdicts[tested] == Verdict.ADMITTED
+        alt = sg.extended_alternatives(unverified, allowed, noise_scale)
+        for e, d in zip(unverified, sg.decide(alt, noise_scale), strict=True):
+            if d.verdict == Verdict.UNVERIFIABLE:
+                reasons[e] = (
+                    f"{d.reason}, nor within {options.extended_max_hops:g} through admitted "
+                    "constraints"
+                )
+            else:
+                verdicts[e], counts[e] = d.verdict, d.num_alternatives
+                reasons[e] = (
+                    f"extended search (up to {options.extended_max_hops:g} hops): {d.reason}"
+                )
     return OutlierReport(
         verdicts=verdicts,
         reasons=tuple(reasons),
