@@ -267,8 +267,9 @@ class WheelOdometryConfig(_Model):
     """Wheel encoders: per-wheel random walk, wheel-radius and wheel-base calibration errors."""
 
     rate_hz: Positive = 50.0
-    # Each wheel's travel error grows like sigma * sqrt(|travel|): independent of the rate.
-    wheel_noise_per_sqrt_m: NonNegative = 0.005
+    # Each wheel's travel error grows like k * sqrt(|travel|), independent of the rate; with
+    # k = 0.002 and a 0.4 m wheel base the heading is off by about 4° (1σ) after 100 m.
+    wheel_noise_per_sqrt_m: NonNegative = 0.002
     scale_error_left: Annotated[float, Field(gt=-0.5, lt=0.5)] = 0.0
     scale_error_right: Annotated[float, Field(gt=-0.5, lt=0.5)] = 0.0
     wheel_base_error: Annotated[float, Field(gt=-0.5, lt=0.5)] = 0.0
