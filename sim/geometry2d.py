@@ -104,7 +104,9 @@ class ObstacleMap:
         return None
 
 
-def circle_outline(center_xy: Sequence[float], radius_m: float, max_sagitta_m: float = 0.005):
+def circle_outline(
+    center_xy: Sequence[float], radius_m: float, max_sagitta_m: float = 0.005
+) -> NDArray[np.float64]:
     """A regular polygon inscribed in a circle, fine enough that it departs < max_sagitta_m."""
     sides = int(
         np.clip(np.ceil(np.pi / np.arccos(max(0.0, 1.0 - max_sagitta_m / radius_m))), 12, 128)
@@ -125,10 +127,13 @@ def rectangle_outline(
     return corners @ np.array([[c, s], [-s, c]]) + np.asarray(center_xy, dtype=np.float64)
 
 
-def segments_intersect(p1, p2, q1, q2) -> bool:
+Point = Sequence[float]
+
+
+def segments_intersect(p1: Point, p2: Point, q1: Point, q2: Point) -> bool:
     """Whether two closed segments cross or touch (orientation test)."""
 
-    def orient(a, b, c) -> float:
+    def orient(a: Point, b: Point, c: Point) -> float:
         return (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
 
     d1, d2 = orient(q1, q2, p1), orient(q1, q2, p2)
@@ -136,7 +141,7 @@ def segments_intersect(p1, p2, q1, q2) -> bool:
     if ((d1 > 0) != (d2 > 0)) and ((d3 > 0) != (d4 > 0)) and 0 not in (d1, d2, d3, d4):
         return True
 
-    def on_segment(a, b, c) -> bool:
+    def on_segment(a: Point, b: Point, c: Point) -> bool:
         return (
             orient(a, b, c) == 0
             and min(a[0], b[0]) <= c[0] <= max(a[0], b[0])
