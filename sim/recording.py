@@ -128,6 +128,8 @@ def record(
     the log is still written, and the summary's `collision` says where and with what.
     """
     out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise SimError(f"{out_dir}: exists and is not a folder; choose another output folder")
     if out_dir.exists() and any(out_dir.iterdir()) and not overwrite:
         raise SimError(
             f"{out_dir}: the output folder exists and is not empty; delete it or pass overwrite"

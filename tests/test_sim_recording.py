@@ -93,6 +93,9 @@ def test_an_existing_log_is_kept_unless_overwrite_is_asked(tmp_path):
     record(box_room(), None, 0, out, overwrite=True)
     assert not (out / "notes.txt").exists() and (out / "summary.json").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["log"]
+    (tmp_path / "file").write_text("")
+    with pytest.raises(SimError, match="is not a folder"):
+        record(box_room(), None, 0, tmp_path / "file")
 
 
 def test_linslam_simulate_writes_a_log_and_prints_one_summary_line(tmp_path, capsys):
