@@ -67,7 +67,7 @@ def speed(console: Console, logs: dict[str, SensorLog], repeats: int) -> None:
         "loop candidates",
         "bare KISS-ICP scans/s",
         "front-end scans/s",
-        "ratio",
+        "time vs bare",
         "of which loop closure",
     ):
         table.add_column(column, justify="right")
