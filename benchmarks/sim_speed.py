@@ -3,16 +3,17 @@
     .venv/bin/python -m benchmarks.sim_speed
 
 Runs the office world's default route (720-beam lidar at 10 Hz, GPS switched on at 1 Hz)
-and variants measured in the same run, each twice (the faster run counts: the machine is
-shared). The realtime factor is simulated seconds over wall seconds, the whole run
-included (planning, pybullet set-up, every event); the CPU column is the same over the
-process's CPU time, which other users' load does not inflate. Ratios are against the first
-row.
+and variants measured in the same run, each three times (the fastest run counts: the
+machine is shared). The realtime factor is simulated seconds over wall seconds, the whole
+run included (planning, pybullet set-up, every event); the CPU column is the same over the
+process's CPU time, which other users' load does not inflate (the load average is printed
+for that reason). Ratios are against the first row.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from pathlib import Path
 
@@ -49,7 +50,7 @@ def _measure(world: WorldConfig, route: str | None, repeats: int) -> tuple[float
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
     office = load_world(WORLDS / "office.yaml")
     spec = _variant(office, gps={"enabled": True, "rate_hz": 1.0})
@@ -78,8 +79,13 @@ def main() -> None:
         factor = sim_s / wall_s
         cells = (label, sim_s, wall_s, factor, sim_s / cpu_s, factor / reference)
         print("{:55s} {:7.1f} {:7.2f} {:11.1f} {:8.1f} {:6.2f}".format(*cells))
+    cpu_reference = results[0][1] / results[0][3]
     verdict = "meets" if reference >= 50.0 else "MISSES"
-    print(f"\nthe spec row runs {reference:.1f}x faster than real time: {verdict} the 50x target")
+    load = ", ".join(f"{value:.2f}" for value in os.getloadavg())
+    print(
+        f"\nthe spec row runs {reference:.1f}x faster than real time ({cpu_reference:.1f}x per "
+        f"CPU second): {verdict} the 50x target; load average {load} on {os.cpu_count()} cores"
+    )
 
 
 if __name__ == "__main__":
