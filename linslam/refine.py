@@ -22,6 +22,7 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from linslam.cost import chi2, edge_errors
+from linslam.gps import GpsMeasurements
 from linslam.graph import PoseGraph
 from linslam.se2 import compose_batch, rotate_batch, wrap_angle
 from linslam.sparse import SparseCholesky, solve_normal
@@ -63,10 +64,73 @@ def linear_headings(graph: PoseGraph, theta_guess: NDArray[np.float64], anchor: 
     return theta
 
 
+def chordal_headings(graph: PoseGraph, gps: GpsMeasurements) -> NDArray[np.float64]:
+    """`(N,)` headings from one linear least squares over positions and heading vectors.
+
+    With GPS the headings must see the fixes, and they do so only through positions far
+    apart. Relaxing each heading to a free vector `r_i = (cos θ_i, sin θ_i)` makes both
+    `p_k - p_i = [r_i] t_ik` and `r_k = R(θ_ik) r_i` linear, so positions, headings and the
+    GPS priors `p_i = enu_i` are solved together (the chordal relaxation); `θ_i = arg r_i`.
+    No unwrapping is needed, and GPS fixes the gauge.
+    """
+    n, m = graph.num_nodes, graph.num_edges
+    i, k = graph.edge_i, graph.edge_k
+    cov = graph.covariance()
+    w_t = 2.0 / (cov[:, 0, 0] + cov[:, 1, 1])
+    w_th = 1.0 / cov[:, 2, 2]
+    tx, ty = graph.T_ik[:, 0], graph.T_ik[:, 1]
+    ct, st = np.cos(graph.T_ik[:, 2]), np.sin(graph.T_ik[:, 2])
+    ones = np.ones(m)
+    # Unknowns per keyframe: x, y, c, s. Each block: (columns, coefficients) of m rows.
+    blocks = [
+        (
+            [4 * k, 4 * i, 4 * i + 2, 4 * i + 3],
+            [ones, -ones, -tx, ty],
+            w_t,
+        ),  # x_k - x_i - (c tx - s ty)
+        (
+            [4 * k + 1, 4 * i + 1, 4 * i + 2, 4 * i + 3],
+            [ones, -ones, -ty, -tx],
+            w_t,
+        ),  # y: s tx + c ty
+        ([4 * k + 2, 4 * i + 2, 4 * i + 3], [ones, -ct, st], w_th),  # c_k = ct c_i - st s_i
+        ([4 * k + 3, 4 * i + 2, 4 * i + 3], [ones, -st, -ct], w_th),  # s_k = st c_i + ct s_i
+    ]
+    rows, cols, vals, weights = [], [], [], []
+    for r0, (columns, coefficients, weight) in enumerate(blocks):
+        for c, v in zip(columns, coefficients, strict=True):
+            rows.append(r0 * m + np.arange(m))
+            cols.append(c)
+            vals.append(v)
+        weights.append(weight)
+    f, g = gps.keyframe, len(gps)
+    for axis in (0, 1):
+        rows.append(4 * m + axis * g + np.arange(g))
+        cols.append(4 * f + axis)
+        vals.append(np.ones(g))
+        weights.append(gps.sigma_m**-2)
+    rhs = np.concatenate([np.zeros(4 * m), gps.enu_m[:, 0], gps.enu_m[:, 1]])
+    A = sp.csr_matrix(
+        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+        shape=(4 * m + 2 * g, 4 * n),
+    )
+    AtW = A.T.multiply(np.concatenate(weights)[None, :]).tocsr()
+    z = solve_normal((AtW @ A).tocsc(), AtW @ rhs, "chordal heading")
+    return np.arctan2(z[3::4], z[2::4])
+
+
 def linear_positions(
-    graph: PoseGraph, theta: NDArray[np.float64], anchor: int = 0, anchor_xy: NDArray | None = None
+    graph: PoseGraph,
+    theta: NDArray[np.float64],
+    anchor: int | None = 0,
+    anchor_xy: NDArray | None = None,
+    gps: GpsMeasurements | None = None,
 ) -> NDArray[np.float64]:
-    """`(N, 2)` positions by weighted linear least squares given the headings `theta`."""
+    """`(N, 2)` positions by weighted linear least squares given the headings `theta`.
+
+    GPS fixes, if given, enter as position priors `p_i ≈ enu_i` with information `I/σ²`;
+    they fix the translation, so then no keyframe needs to be held (`anchor=None`).
+    """
     n = graph.num_nodes
     i, k = graph.edge_i, graph.edge_k
     _, info_t = _marginals(graph)
@@ -93,14 +157,20 @@ def linear_positions(
     np.add.at(g, 2 * k + 1, Wd[:, 1])
     np.add.at(g, 2 * i, -Wd[:, 0])
     np.add.at(g, 2 * i + 1, -Wd[:, 1])
-    xy0 = np.zeros(2) if anchor_xy is None else np.asarray(anchor_xy, dtype=np.float64)
+    if gps is not None and len(gps):
+        w = gps.sigma_m**-2
+        dofs = np.concatenate([2 * gps.keyframe, 2 * gps.keyframe + 1])
+        H = H + sp.coo_matrix((np.tile(w, 2), (dofs, dofs)), shape=H.shape).tocsc()
+        g += np.bincount(dofs, np.concatenate([w * gps.enu_m[:, 0], w * gps.enu_m[:, 1]]), 2 * n)
     free = np.ones(2 * n, dtype=bool)
-    free[[2 * anchor, 2 * anchor + 1]] = False
     xy = np.zeros(2 * n)
-    xy[~free] = xy0
-    if n > 1:
-        rhs = g[free] - H[free][:, ~free] @ xy0
-        xy[free] = solve_normal(H[free][:, free], rhs, "position")
+    if anchor is not None:
+        xy0 = np.zeros(2) if anchor_xy is None else np.asarray(anchor_xy, dtype=np.float64)
+        free[[2 * anchor, 2 * anchor + 1]] = False
+        xy[~free] = xy0
+        g = g - H[:, ~free] @ xy0
+    if free.any():
+        xy[free] = solve_normal(H[free][:, free], g[free], "position")
     return xy.reshape(n, 2)
 
 
@@ -137,14 +207,25 @@ def _jacobians(graph: PoseGraph, poses: NDArray) -> tuple[NDArray, NDArray, NDAr
     return e, J_i, J_k
 
 
+def gps_chi2(gps: GpsMeasurements | None, poses: NDArray[np.float64]) -> float:
+    """χ² of the GPS priors `Σ |p_i - enu_i|² / σ²` (0 without GPS)."""
+    if gps is None or not len(gps):
+        return 0.0
+    r = poses[gps.keyframe, :2] - gps.enu_m
+    return float(np.sum(r**2 * gps.sigma_m[:, None] ** -2))
+
+
 def gauss_newton(
     graph: PoseGraph,
     poses: NDArray[np.float64],
-    anchor: int = 0,
+    anchor: int | None = 0,
     max_iterations: int = 50,
     relative_tolerance: float = 1e-10,
+    gps: GpsMeasurements | None = None,
 ) -> tuple[NDArray[np.float64], GaussNewtonReport]:
     """Polish `(N, 3)` poses to a minimum of g2o's χ², holding keyframe `anchor` fixed.
+
+    With GPS the cost adds the position priors and `anchor` may be None (GPS fixes the frame).
 
     Levenberg-style damping: a step is taken only if it lowers χ², otherwise the damping
     grows and the step is retried, so χ² never rises. The normal matrix keeps one sparsity
@@ -154,20 +235,31 @@ def gauss_newton(
     poses = np.array(poses, dtype=np.float64)
     info = graph.information
     i, k = graph.edge_i, graph.edge_k
-    current = chi2(graph, poses)
+
+    def cost(p: NDArray) -> float:
+        return chi2(graph, p) + gps_chi2(gps, p)
+
+    current = cost(poses)
     start = current
 
     # Fixed triplet pattern of the lower triangle over the free unknowns.
-    free_index = np.arange(3 * n) - 3 * (np.arange(3 * n) >= 3 * anchor)
-    free_index[3 * anchor : 3 * anchor + 3] = -1
+    free_index = np.arange(3 * n)
+    if anchor is not None:
+        free_index -= 3 * (free_index >= 3 * anchor)
+        free_index[3 * anchor : 3 * anchor + 3] = -1
     blk_r, blk_c = np.repeat(np.arange(3), 3), np.tile(np.arange(3), 3)
     pairs = ((i, i), (k, k), (i, k), (k, i))
     rows = np.concatenate([(3 * a[:, None] + blk_r[None]).ravel() for a, _ in pairs])
     cols = np.concatenate([(3 * b[:, None] + blk_c[None]).ravel() for _, b in pairs])
     rows, cols = free_index[rows], free_index[cols]
     keep = (rows >= 0) & (cols >= 0) & (rows >= cols)
-    num_free = 3 * n - 3
+    num_free = int(np.sum(free_index >= 0))
     diag = np.arange(num_free)
+    has_gps = gps is not None and len(gps) > 0
+    if has_gps:
+        gps_w = np.repeat(gps.sigma_m**-2, 2)
+        gps_dofs = free_index[np.column_stack([3 * gps.keyframe, 3 * gps.keyframe + 1]).ravel()]
+        gps_keep = gps_dofs >= 0
     rows_all = np.concatenate([rows[keep], diag])
     cols_all = np.concatenate([cols[keep], diag])
 
@@ -190,11 +282,17 @@ def gauss_newton(
                 for a, b in ((0, 0), (1, 1), (0, 1), (1, 0))
             ]
         )[keep]
-        hessian_diag = np.bincount(
-            rows[keep][rows[keep] == cols[keep]], blocks[rows[keep] == cols[keep]], num_free
-        )
+        on_diag = rows[keep] == cols[keep]
+        hessian_diag = np.bincount(rows[keep][on_diag], blocks[on_diag], num_free)
+        gps_diag = 0.0
+        if has_gps:  # priors p_i - enu_i: identity Jacobian on the position
+            residual = (poses[gps.keyframe, :2] - gps.enu_m).ravel()
+            g = g + np.bincount(gps_dofs[gps_keep], (gps_w * residual)[gps_keep], num_free)
+            gps_diag = np.bincount(gps_dofs[gps_keep], gps_w[gps_keep], num_free)
+            hessian_diag = hessian_diag + gps_diag
         while True:
-            values = np.concatenate([blocks, damping * np.maximum(hessian_diag, 1e-12)])
+            diagonal = gps_diag + damping * np.maximum(hessian_diag, 1e-12)
+            values = np.concatenate([blocks, diagonal])
             if factor is None:
                 factor = SparseCholesky(rows_all, cols_all, values, num_free, "Gauss-Newton")
             else:
@@ -203,7 +301,7 @@ def gauss_newton(
             step[free_index >= 0] = -factor.solve(g)
             trial = poses + step.reshape(n, 3)
             trial[:, 2] = wrap_angle(trial[:, 2])
-            value = chi2(graph, trial)
+            value = cost(trial)
             if value <= current:
                 break
             damping *= 10.0

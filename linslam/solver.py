@@ -20,9 +20,11 @@ from numpy.typing import NDArray
 
 from linslam.cost import chi2
 from linslam.errors import InputError
+from linslam.gps import GpsMeasurements, GpsOptions, GpsTriangles, align_to_fixes, gps_triangles
 from linslam.graph import PoseGraph
 from linslam.headings import seed_headings
 from linslam.refine import (
+    chordal_headings,
     express_in_frame_of,
     gauss_newton,
     linear_headings,
@@ -57,12 +59,16 @@ class Solution:
         stages: the stages run, in order ("seed", then "linear", then "gauss-newton").
         coincident_sets: keyframe indices of every coincident set of 2+ members (§2.3).
         scale: the scale `x` chosen by the quartic (§3).
+        frame: "enu" when GPS fixed the frame, else "first-keyframe" (or "prior").
+        gps_triangles: how many GPS triangles entered the similarity system (§4.2).
     """
 
     poses: NDArray[np.float64]
     stages: tuple[Stage, ...]
     coincident_sets: tuple[NDArray[np.intp], ...]
     scale: float
+    frame: str = "first-keyframe"
+    gps_triangles: int = 0
 
     @property
     def seconds(self) -> float:
@@ -84,15 +90,24 @@ class SeedResult:
     scale: float
 
 
+def triangles_between_sets(triangles: GpsTriangles, reduced: ReducedGraph) -> Triangles:
+    """GPS triangles over keyframes, re-indexed to coincident sets; degenerate ones dropped."""
+    g = reduced.group
+    i, j, k = g[triangles.i], g[triangles.j], g[triangles.k]
+    ok = (i != j) & (i != k) & (j != k)
+    return Triangles(i[ok], j[ok], k[ok], triangles.omega[ok], triangles.weight[ok])
+
+
 def solve_seed(
     graph: PoseGraph,
     eps_m: float | None = None,
     lambda_ratio: float = 0.0,
-    triangles: Triangles | None = None,
+    gps: GpsTriangles | None = None,
 ) -> SeedResult:
     """The seed's method alone (§2-§6): poses without any initial guess or iteration."""
     tree = grow_spanning_tree(graph)
     reduced = merge_coincident(graph, tree, eps_m)
+    triangles = None if gps is None else triangles_between_sets(gps, reduced)
     system = build_similarity_system(reduced, graph.node_ids, triangles)
     phi = solve_shape(system)
     inter = reduced.inter
@@ -111,10 +126,22 @@ def solve_seed(
     return SeedResult(poses, tree, reduced, set_positions, x)
 
 
-def refine_linear(graph: PoseGraph, poses: NDArray[np.float64]) -> NDArray[np.float64]:
-    """The two linear stages: headings unwrapped by `poses`, then positions (keyframe 0 fixed)."""
-    theta = linear_headings(graph, poses[:, 2], anchor=0)
-    xy = linear_positions(graph, theta, anchor=0, anchor_xy=poses[0, :2])
+def refine_linear(
+    graph: PoseGraph, poses: NDArray[np.float64], gps: GpsMeasurements | None = None
+) -> NDArray[np.float64]:
+    """The two linear stages: headings, then positions given the headings.
+
+    Without GPS the headings are unwrapped by `poses` and keyframe 0 keeps its pose from
+    `poses`. With GPS the headings come from the chordal relaxation, which sees the fixes,
+    and the positions take the fixes as priors (the output frame is ENU).
+    """
+    if gps is None:
+        theta = linear_headings(graph, poses[:, 2], anchor=0)
+        xy = linear_positions(graph, theta, anchor=0, anchor_xy=poses[0, :2])
+    else:
+        theta = chordal_headings(graph, gps)
+        theta = theta + 2.0 * np.pi * np.round((poses[:, 2] - theta) / (2.0 * np.pi))
+        xy = linear_positions(graph, theta, anchor=None, gps=gps)
     return poses_from(theta, xy)
 
 
@@ -124,7 +151,8 @@ def solve(
     eps: float | None = None,
     lambda_ratio: float = 0.0,
     prior: SE2 | None = None,
-    triangles: Triangles | None = None,
+    gps: GpsMeasurements | None = None,
+    gps_options: GpsOptions | None = None,
 ) -> Solution:
     """Solve a pose graph by the seed's linear method, then refine.
 
@@ -135,7 +163,9 @@ def solve(
             constraint's own uncertainty (3σ, DESIGN.md).
         lambda_ratio: λ of the optional ratio rows for coincident-set headings (§6.2).
         prior: pose of the first keyframe in the output frame (default: identity).
-        triangles: extra similar-triangle rows (GPS, §4.2) among coincident sets.
+        gps: GPS positions of keyframes in a local ENU frame (§4.2); the output is then in
+            that frame. At least two fixed keyframes are needed to fix it.
+        gps_options: settings of the GPS triangles.
 
     Raises:
         GraphError: not connected or not localizable (names the keyframes).
@@ -145,28 +175,50 @@ def solve(
         raise InputError(f"refine must be one of {', '.join(REFINE_CHOICES)}, not {refine!r}")
     if eps is not None and not (np.isfinite(eps) and eps >= 0.0):
         raise InputError(f"eps must be a non-negative number of metres, not {eps!r}")
+    if gps is not None:
+        if prior is not None:
+            raise InputError("give either a prior for the first keyframe or GPS, not both")
+        if len(gps) < 2:
+            raise InputError(
+                f"GPS needs fixes at two or more keyframes to fix a frame, got {len(gps)}"
+            )
+        if gps.keyframe.max() >= graph.num_nodes:
+            raise InputError(
+                f"a GPS fix refers to keyframe index {gps.keyframe.max()}, beyond the graph"
+            )
     stages: list[Stage] = []
 
     start = time.perf_counter()
+    triangles = None if gps is None else gps_triangles(gps, gps_options or GpsOptions())
     seed = solve_seed(graph, eps, lambda_ratio, triangles)
     poses = seed.poses
+    if gps is not None:  # the output frame is ENU: rigid alignment to the fixes
+        theta, t = align_to_fixes(poses[:, :2], gps)
+        poses = align_batch(poses, SE2.from_xy_theta(t[0], t[1], theta))
     stages.append(Stage("seed", time.perf_counter() - start, chi2(graph, poses)))
+
+    def in_output_frame(p: NDArray[np.float64]) -> NDArray[np.float64]:
+        return p if gps is not None else express_in_frame_of(p, 0)
 
     if refine in ("linear", "gauss-newton"):
         start = time.perf_counter()
-        poses = express_in_frame_of(refine_linear(graph, poses), 0)
+        poses = in_output_frame(refine_linear(graph, poses, gps))
         stages.append(Stage("linear", time.perf_counter() - start, chi2(graph, poses)))
     if refine == "gauss-newton":
         start = time.perf_counter()
-        poses, _ = gauss_newton(graph, poses, anchor=0)
-        poses = express_in_frame_of(poses, 0)
+        poses, _ = gauss_newton(graph, poses, anchor=None if gps is not None else 0, gps=gps)
+        poses = in_output_frame(poses)
         stages.append(Stage("gauss-newton", time.perf_counter() - start, chi2(graph, poses)))
 
+    frame = "enu" if gps is not None else "first-keyframe"
     if prior is not None:
         poses = align_batch(poses, prior)
+        frame = "prior"
     return Solution(
         poses=poses,
         stages=tuple(stages),
         coincident_sets=tuple(seed.reduced.coincident_sets()),
         scale=seed.scale,
+        frame=frame,
+        gps_triangles=0 if triangles is None else len(triangles),
     )

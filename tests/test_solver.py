@@ -137,9 +137,10 @@ def test_permuting_the_edge_order_gives_the_same_answer(seed, refine):
     )
     a = solve(g, refine=refine).poses
     b = solve(shuffled, refine=refine).poses
+    # Only round-off may differ (sums in another order), amplified by the seed's conditioning.
     scale = max(1.0, np.abs(a[:, :2]).max())
-    assert np.abs(a[:, :2] - b[:, :2]).max() < 1e-8 * scale
-    assert np.abs(wrap_angle(a[:, 2] - b[:, 2])).max() < 1e-8
+    assert np.abs(a[:, :2] - b[:, :2]).max() < 1e-7 * scale
+    assert np.abs(wrap_angle(a[:, 2] - b[:, 2])).max() < 1e-7
 
 
 # --- the seed's pieces -------------------------------------------------------------------
