@@ -24,20 +24,31 @@ Readings (DESIGN.md "Outliers (§5)" and issue 3), each a deliberate choice:
   σ² per transform). Band thresholds default to the terciles of the graph's own variances
   (`variance_thresholds_m2` fixes them). A run hop counts as one hop of the lowest band (the
   chain is trusted); among equal-prior paths, fewer hops and shorter runs come first.
-- **The test.** With at least `min_alternatives_for_iqr` alternatives: for each of `x`, `y`
-  (the translation in `i`'s frame) and `θ` (relative to the alternatives' median, wrapped),
-  the fences are `Q1 - k·IQR` and `Q3 + k·IQR` of the alternatives, each widened by
+- **The test.** With at least `min_alternatives_for_iqr` (8) alternatives: for each of `x`,
+  `y` (the translation in `i`'s frame) and `θ` (relative to the alternatives' median,
+  wrapped), the fences are `Q1 - k·IQR` and `Q3 + k·IQR` of the alternatives, each widened by
   `fence_noise_sigma` standard deviations of the tested constraint's own noise plus the
   median alternative's (alternatives that share their constraints can agree more tightly than
   one noisy measurement can match; without the widening, good constraints fall outside).
-  With fewer alternatives the quartiles mean nothing: each alternative is compared with the
-  constraint by a χ² gate on their difference, with the two covariances summed, and the
-  constraint is admitted when at least half of them agree.
+  With fewer alternatives the quartiles of so few values are pulled apart by one or two paths
+  through other false closures: each alternative is compared with the constraint by a χ²
+  gate on their difference, with the two covariances summed, and the constraint is admitted
+  when at least half of them agree.
+- **Noise calibration.** The covariances of real data sets are often far off (intel's are
+  ~300 times too large for its data: constraints agree with their alternatives at a median χ²
+  of 0.008 against 2.37 for χ²(3)). Gates and fence widening use the file's covariances
+  times `noise_scale`, the median χ² of all constraint/alternative pairs over the χ²(3)
+  median (robust while most pairs are inliers; `calibrate_noise=False` keeps the file's).
 - **Unverifiable.** A constraint with no alternative path within the hop budget cannot be
-  checked. Batch mode reports it as UNVERIFIABLE; `unverifiable="exclude"` (the default)
-  keeps it out of the system — §5 admits only what other paths confirm, and a true closure
-  left out costs little, while a false one let in can wreck the map — and `"admit"` lets it
-  in. Online, such a constraint is PENDING and is re-examined as support arrives.
+  checked by §5's paths. Batch mode then runs an *extended search*: up to `extended_paths`
+  shortest paths of up to `extended_max_hops` hops through the odometry chain and the
+  ADMITTED constraints only (support must come from verified constraints), sharing no
+  constraint, judged by the χ² majority. (On manhattan two true closures need 4 and 5 hops;
+  left out, they alone raise the χ² over the file's edges by 1.57x.) What is still without
+  any path is UNVERIFIABLE; `unverifiable="exclude"` (the default) keeps it out of the
+  system — §5 admits only what other paths confirm, and a false closure let in can wreck the
+  map — and `"admit"` lets it in. Online, such a constraint is PENDING and is re-examined as
+  support arrives; `OnlineOutlierFilter.resolve_pending` runs the extended search on demand.
 - **Passes.** Pass 1 lets every constraint serve in the paths of the others; pass 2 (and on,
   up to `passes`) repeats the test with the constraints rejected by the previous pass taken
   out of the paths, so a false closure cannot spoil the alternatives of a true one twice.
@@ -89,7 +100,7 @@ class OutlierOptions(BaseModel):
     max_hops: int = Field(3, ge=1, le=3, description="longest alternative path, in hops")
     max_alternatives: int = Field(32, ge=1, description="alternative paths kept per constraint")
     iqr_k: float = Field(1.5, gt=0, description="fences at Q1 - k·IQR and Q3 + k·IQR")
-    min_alternatives_for_iqr: int = Field(4, ge=2, description="fewer: the χ² fallback")
+    min_alternatives_for_iqr: int = Field(8, ge=2, description="fewer: the χ² fallback")
     fence_noise_sigma: float = Field(5.0, ge=0, description="fence widening, in noise σ")
     fence_noise_quantile: float = Field(
         0.5, ge=0, le=1, description="which alternative's variance widens the fences"
@@ -106,6 +117,9 @@ class OutlierOptions(BaseModel):
         6.0, ge=0, description="longer search for the unverifiable; 0: none"
     )
     extended_paths: int = Field(3, ge=1, description="constraint-disjoint longer paths")
+    iqr_with_chi2_majority: bool = Field(
+        False, description="inside the fences, still reject if most alternatives disagree"
+    )
 
     @model_validator(mode="after")
     def _check(self) -> OutlierOptions:
@@ -288,17 +302,17 @@ class _Alternatives:
 _CHI2_3DOF_MEDIAN = 2.365974  # scipy.stats.chi2(3).median()
 
 
-def calibrate_noise_scale(chi2_values: ArrayLike) -> float:
+def calibrate_noise_scale(chi2_values: ArrayLike, min_pairs: int = 50) -> float:
     """The factor that makes the file's covariances match the data: the median χ² of
     constraints against their alternative paths over the χ²(3) median.
 
     Real data sets are often far off (intel: the optimum's χ² is 45 over 2352 degrees of
     freedom; constraints agree with their alternatives at a median χ² of 0.008). The median
     is robust to outliers as long as most pairs are inliers. Clipped to [1e-6, 1e6]; 1 when
-    there is nothing to calibrate on.
+    there are fewer than `min_pairs` values to calibrate on.
     """
     values = np.asarray(chi2_values, dtype=np.float64)
-    if len(values) == 0:
+    if len(values) < min_pairs:
         return 1.0
     return float(np.clip(np.median(values) / _CHI2_3DOF_MEDIAN, 1e-6, 1e6))
 
@@ -742,6 +756,7 @@ class _SupportGraph:
         for w in np.flatnonzero(counts == 0):
             decisions[w] = _Decision(Verdict.UNVERIFIABLE, none_reason, 0, False)
 
+        agree_all = np.bincount(owner, alt.chi2 / noise_scale <= opt.chi2_gate, E)
         # the IQR test, vectorised over constraints with enough alternatives (padded by NaN)
         by_iqr = counts >= opt.min_alternatives_for_iqr
         sel = by_iqr[owner]
@@ -781,6 +796,12 @@ class _SupportGraph:
                     reason = (
                         f"{name} = {tested[r, c]:.4g} {unit} ({what}) outside the IQR fences "
                         f"[{low[r, c]:.4g}, {high[r, c]:.4g}] of {n} alternative paths"
+                    )
+                    decisions[w] = _Decision(Verdict.REJECTED, reason, n, True)
+                elif opt.iqr_with_chi2_majority and 2 * agree_all[w] < n:
+                    reason = (
+                        f"inside the IQR fences of {n} alternative paths, but disagrees with "
+                        f"{n - int(agree_all[w])} of them (χ² gate {opt.chi2_gate:.4g})"
                     )
                     decisions[w] = _Decision(Verdict.REJECTED, reason, n, True)
                 else:
@@ -1037,6 +1058,8 @@ class OnlineOutlierFilter:
         self._reason: list[str] = []
         self._num_alternatives: list[int] = []
         self._final: list[bool] = []
+        self._extended: list[bool] = []  # verdict reached by the extended search
+        self._is_constraint: list[bool] = []  # false on the odometry chain
         self._provisional: dict[int, set[int]] = {}  # node -> provisional edges at it
         self._changes: list[VerdictChange] = []
         self._variances = _Buffer((), np.float64)
@@ -1167,21 +1190,30 @@ class OnlineOutlierFilter:
         return self._noise_scale
 
     def _record_new(self, i_id: int, k_id: int, verdict: Verdict, reason: str, final: bool):
+        self._is_constraint.append(not final)
+        self._extended.append(False)
         self._edge_ids.append((i_id, k_id))
         self._verdict.append(verdict)
         self._reason.append(reason)
         self._num_alternatives.append(0)
         self._final.append(final)
 
-    def _apply(self, alt: _Alternatives) -> None:
+    def _apply(self, alt: _Alternatives, extended: bool = False) -> None:
         sg = self._sg
         for e, d in zip(alt.edges.tolist(), sg.decide(alt, self._scale()), strict=True):
+            if d.verdict == Verdict.UNVERIFIABLE and (extended or self._extended[e]):
+                continue  # nothing new: keep the verdict (or pending state) it has
             verdict = Verdict.PENDING if d.verdict == Verdict.UNVERIFIABLE else d.verdict
             reason = d.reason if d.verdict != Verdict.UNVERIFIABLE else "pending: " + d.reason
+            if extended:
+                reason = (
+                    f"extended search (up to {self.options.extended_max_hops:g} hops): {reason}"
+                )
             old = self._verdict[e]
             self._verdict[e], self._reason[e] = verdict, reason
             self._num_alternatives[e] = d.num_alternatives
             self._final[e] = d.by_iqr
+            self._extended[e] = extended
             i, k = int(sg.ei.data[e]), int(sg.ek.data[e])
             for node in (i, k):
                 members = self._provisional.setdefault(node, set())
@@ -1194,6 +1226,18 @@ class OnlineOutlierFilter:
             if verdict != old:
                 i_id, k_id = self._edge_ids[e]
                 self._changes.append(VerdictChange(e, i_id, k_id, old, verdict, reason))
+
+    def resolve_pending(self) -> None:
+        """Give every PENDING constraint the batch mode's extended search: longer paths
+        through ADMITTED constraints only (e.g. at the end of a run, for closures no later
+        constraint will support). Its changes are queued like any other; a constraint it
+        cannot resolve stays PENDING. The verdicts it reaches stay provisional."""
+        pending = [e for e, v in enumerate(self._verdict) if v == Verdict.PENDING]
+        if not pending or self.options.extended_max_hops <= 0:
+            return
+        allowed = (self.verdicts == Verdict.ADMITTED) & np.asarray(self._is_constraint)
+        alt = self._sg.extended_alternatives(pending, allowed, self._scale())
+        self._apply(alt, extended=True)
 
     def _within_two_hops(self, i: int, k: int) -> set[int]:
         """Provisional edges whose two ends both lie within two hops of node i or node k."""
