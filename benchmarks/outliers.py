@@ -1,0 +1,123 @@
+"""Outlier rejection (§5): false loop closures injected, caught, and what they do to the answer.
+
+    .venv/bin/python -m benchmarks.outliers [--files intel manhattan] [--seeds 0 1 2]
+        [--fraction 0.1] [--refine linear gauss-newton] [--box-m 3 | --box-m map]
+
+For each shared data set (../shared/data, skipped when absent) and seed, `fraction` of the
+file's loop-closure count is injected as false closures (`inject_false_loops`: random
+non-consecutive pairs, translation uniform in a square of half-width `--box-m`, heading
+uniform, information of a real closure), then `detect_outliers` runs. The table gives the
+rejection scores and the χ² over the file's own edges (the injected ones excluded) of three
+solves in the same run: the clean file, the spoiled file solved as is, and the spoiled file
+solved on the admitted constraints only, with ratios to the clean run. Targets (issue 3):
+recall ≥ 0.95, precision ≥ 0.9, χ² with rejection ≤ 1.2x the clean run's; without rejection
+the injection must visibly hurt. The detection time is shown as a ratio to the clean linear
+solve measured in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+FILES = ("intel", "manhattan")
+TARGET_RECALL, TARGET_PRECISION, TARGET_CHI2_RATIO = 0.95, 0.9, 1.2
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--files", nargs="+", default=list(FILES), help="data set stems")
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--fraction", type=float, default=0.1, help="false / true closures")
+    parser.add_argument("--refine", nargs="+", default=["linear", "gauss-newton"])
+    parser.add_argument("--box-m", default="3", help="half-width in metres, or 'map'")
+    args = parser.parse_args(argv)
+    box = None if args.box_m == "map" else float(args.box_m)
+
+    import numpy as np
+    from rich.console import Console
+    from rich.table import Table
+
+    from linslam import EdgeKind, chi2, read_g2o, solve
+    from linslam.injection import inject_false_loops
+    from linslam.outliers import admitted_graph, detect_outliers, evaluate_rejection
+
+    table = Table(
+        title=f"§5 outlier rejection: {args.fraction:.0%} of the loop closures injected as "
+        f"false ones (box half-width {args.box_m} m); χ² over the file's own edges"
+    )
+    for column in ("file", "seed", "refine", "injected", "flagged", "TP", "FP", "recall",
+                   "precision", "χ² clean", "χ² injected", "ratio", "χ² rejected", "ratio",
+                   "detect / solve time"):  # fmt: skip
+        table.add_column(column, justify="left" if column in ("file", "refine") else "right")
+    failures: list[str] = []
+    for stem in args.files:
+        path = DATA / f"{stem}.g2o"
+        if not path.exists():
+            print(f"skip {stem}: {path} is absent")
+            continue
+        graph = read_g2o(path)
+        n_loops = int(np.sum(graph.kind == EdgeKind.LOOP))
+        clean = {}
+        start = time.perf_counter()
+        clean["linear"] = chi2(graph, solve(graph, refine="linear").poses)
+        t_solve = time.perf_counter() - start
+        for refine in args.refine:
+            if refine not in clean:
+                clean[refine] = chi2(graph, solve(graph, refine=refine).poses)
+        for seed in args.seeds:
+            count = round(args.fraction * n_loops)
+            spoiled, injected = inject_false_loops(graph, count, seed, translation_half_width_m=box)
+            start = time.perf_counter()
+            report = detect_outliers(spoiled)
+            t_detect = time.perf_counter() - start
+            scores = evaluate_rejection(report, injected)
+            kept = admitted_graph(spoiled, report)
+            for refine in args.refine:
+                c_clean = clean[refine]
+                c_spoiled = chi2(graph, solve(spoiled, refine=refine).poses)
+                c_rejected = chi2(graph, solve(kept, refine=refine).poses)
+                table.add_row(
+                    stem,
+                    str(seed),
+                    refine,
+                    str(scores["injected"]),
+                    str(scores["flagged"]),
+                    str(scores["true_positives"]),
+                    str(scores["false_positives"]),
+                    f"{scores['recall']:.3f}",
+                    f"{scores['precision']:.3f}",
+                    f"{c_clean:.4g}",
+                    f"{c_spoiled:.4g}",
+                    f"{c_spoiled / c_clean:.3g}x",
+                    f"{c_rejected:.4g}",
+                    f"{c_rejected / c_clean:.3f}x",
+                    f"{t_detect / t_solve:.2f}",
+                )
+                if c_rejected / c_clean > TARGET_CHI2_RATIO:
+                    failures.append(
+                        f"{stem} seed {seed} {refine}: χ² ratio {c_rejected / c_clean:.3f}"
+                    )
+                if c_spoiled / c_clean <= TARGET_CHI2_RATIO:
+                    failures.append(f"{stem} seed {seed} {refine}: injection did not hurt")
+            if scores["recall"] < TARGET_RECALL or scores["precision"] < TARGET_PRECISION:
+                failures.append(
+                    f"{stem} seed {seed}: recall {scores['recall']:.3f}, "
+                    f"precision {scores['precision']:.3f}"
+                )
+    console = Console(width=220)  # the table is wide; keep it whole in logs too
+    console.print(table)
+    if failures:
+        console.print("targets missed: " + "; ".join(failures))
+        return 1
+    console.print(
+        f"targets met: recall ≥ {TARGET_RECALL}, precision ≥ {TARGET_PRECISION}, "
+        f"χ² with rejection ≤ {TARGET_CHI2_RATIO}x clean, injection without rejection hurts"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
