@@ -16,7 +16,6 @@ city10000; `--limit` streams only the first N keyframes (the subgraph they span)
 from __future__ import annotations
 
 import argparse
-import time
 from pathlib import Path
 
 import numpy as np
@@ -46,39 +45,18 @@ def _first_keyframes(graph, limit: int | None):
 def _stream_linslam_online(graph) -> tuple[np.ndarray, np.ndarray, float] | str:
     """Feed linslam's `OnlineBackEnd` the same stream; (poses, per-keyframe ms, s) or why not.
 
-    Assumed API (linslam/online.py, being written): `OnlineBackEnd()`,
-    `add_keyframe(node_id)`, `add_constraint(i_id, k_id, T_ik, information)`, `estimate()`
-    returning `(N, 3)` poses of the keyframes so far, first keyframe at identity.
+    Uses `linslam.online.stream_graph` (the online module's own driver: `add_keyframe` with
+    the odometry, the keyframe's other constraints, then `estimate()`, timed per keyframe).
     """
     try:
-        from linslam.online import OnlineBackEnd
+        from linslam.online import stream_graph
     except ImportError as error:
-        return f"linslam.online.OnlineBackEnd is not available yet ({error})"
-    later = np.maximum(graph.edge_i, graph.edge_k)
-    order = np.argsort(later, kind="stable")
-    bounds = np.searchsorted(later[order], np.arange(graph.num_nodes + 1))
-    ids = graph.node_ids
-    update_ms = np.zeros(graph.num_nodes)
+        return f"skipped, linslam.online.stream_graph is not available yet ({error})"
     try:
-        backend = OnlineBackEnd()
-        start = time.perf_counter()
-        for k in range(graph.num_nodes):
-            tic = time.perf_counter()
-            backend.add_keyframe(int(ids[k]))
-            for e in order[bounds[k] : bounds[k + 1]]:
-                backend.add_constraint(
-                    int(ids[graph.edge_i[e]]),
-                    int(ids[graph.edge_k[e]]),
-                    graph.T_ik[e],
-                    graph.information[e],
-                )
-            backend.estimate()
-            update_ms[k] = 1e3 * (time.perf_counter() - tic)
-        poses = np.asarray(backend.estimate(), dtype=np.float64)
-        seconds = time.perf_counter() - start
-    except TypeError as error:  # the guessed API differs from the real one
-        return f"OnlineBackEnd's API differs from the one this benchmark assumes: {error}"
-    return poses, update_ms, seconds
+        result = stream_graph(graph, refine="linear")
+    except Exception as error:  # a bug in the online back-end must not hide iSAM2's figures
+        return f"FAILED with {type(error).__name__}: {error}"
+    return result.poses, result.update_ms, result.seconds
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -118,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
         console.print(f"{stem}: linslam online …", style="dim")
         online = _stream_linslam_online(graph)
         if isinstance(online, str):
-            notes.append(f"linslam online skipped on {stem}: {online}")
+            notes.append(f"linslam online on {stem}: {online}")
             continue
         poses, update_ms, seconds = online
         p99 = float(np.percentile(update_ms, 99))
