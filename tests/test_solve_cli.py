@@ -64,3 +64,26 @@ def test_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys, text, messag
 def test_unknown_refine_is_refused(graph_file, capsys):
     assert main(["solve", str(graph_file), "--refine", "newton"]) == 2
     assert "refine must be one of" in capsys.readouterr().err
+
+
+def test_injected_outliers_are_reported_and_caught(tmp_path, capsys):
+    sample = synthetic_graph(300, seed=2, noise=True, max_loops=120)
+    path = tmp_path / "in.g2o"
+    write_g2o(path, sample.graph, sample.true_poses)
+    summaries = {}
+    for flags in ([], ["--reject-outliers"]):
+        args = ["solve", str(path), "--add-outliers", "12", "--seed", "5", "--json", *flags]
+        assert main(args) == 0
+        summaries[bool(flags)] = json.loads(capsys.readouterr().out)["outliers"]
+    off, on = summaries[False], summaries[True]
+    assert off["injected"] == on["injected"] == 12
+    assert off["flagged"] == 0
+    assert on["true_positives"] >= 11 and on["false_positives"] <= 1
+    assert {"chi2_original_edges", "solved_edges"} <= on.keys()
+    # Rejection restores the answer; without it the false loops visibly hurt.
+    assert on["chi2_original_edges"] < 0.2 * off["chi2_original_edges"]
+
+
+def test_usage_errors_exit_2_without_a_traceback(graph_file, capsys):
+    assert main(["solve", str(graph_file), "--bogus"]) == 2
+    assert "No such option" in capsys.readouterr().err

@@ -35,22 +35,17 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point: run the CLI, turning known errors into one line."""
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
-        app(args=argv, prog_name="linslam", standalone_mode=False)
+        # Standalone mode: usage errors print click's usage line and raise SystemExit(2).
+        app(args=argv, prog_name="linslam", standalone_mode=True)
+    except SystemExit as exit_:
+        code = exit_.code
+        return code if isinstance(code, int) else (0 if code is None else 1)
     except (LinslamError, SimError) as error:
         print(f"linslam: error: {error}", file=sys.stderr)
         return 2
-    except typer.Exit as exit_:
-        return int(exit_.exit_code or 0)
     except KeyboardInterrupt:
         print("linslam: interrupted", file=sys.stderr)
         return 130
-    except Exception as error:  # click usage errors carry their own exit code
-        import click
-
-        if isinstance(error, click.ClickException):
-            error.show()
-            return error.exit_code
-        raise
     return 0
 
 

@@ -1,6 +1,7 @@
 """`linslam solve`: solve a g2o pose graph with the linear back-end.
 
     linslam solve IN.g2o -o OUT.g2o [--refine none|linear|gauss-newton] [--eps M] [--json]
+                  [--add-outliers N --seed S] [--reject-outliers]
 
 Prints a short summary (or one JSON object with `--json`). On any error, prints one line,
 exits non-zero and writes nothing to OUT.
@@ -35,6 +36,24 @@ def solve_summary(graph, solution, read_seconds: float) -> dict:
     }
 
 
+def outlier_summary(original, graph, solution, injected, rejection) -> dict:
+    """Injected and flagged constraints, and the answer's χ² over the file's own edges."""
+    import numpy as np
+
+    from linslam import chi2
+    from linslam.outliers import evaluate_rejection
+
+    injected = np.zeros(graph.num_edges, bool) if injected is None else injected
+    if rejection is not None:
+        scores = evaluate_rejection(rejection, injected)
+        scores["solved_edges"] = int(rejection.admitted_mask.sum())
+    else:
+        scores = {"injected": int(injected.sum()), "flagged": 0, "true_positives": 0}
+        scores |= {"false_positives": 0, "solved_edges": graph.num_edges}
+    scores["chi2_original_edges"] = chi2(original, solution.poses)
+    return scores
+
+
 @app.command()
 def solve(
     graph_path: Annotated[Path, typer.Argument(metavar="IN.g2o", help="2D pose graph (g2o).")],
@@ -55,6 +74,13 @@ def solve(
     as_json: Annotated[
         bool, typer.Option("--json", help="Print one JSON object instead of a summary.")
     ] = False,
+    add_outliers: Annotated[
+        int, typer.Option(min=0, metavar="N", help="Inject N random false loop closures first.")
+    ] = 0,
+    seed: Annotated[int, typer.Option(help="Seed of the injected outliers.")] = 0,
+    reject_outliers: Annotated[
+        bool, typer.Option("--reject-outliers", help="Test constraints by cycle consistency (§5).")
+    ] = False,
 ) -> None:
     """Solve IN.g2o by the seed's linear method; write the poses to OUT.g2o."""
     import time
@@ -67,11 +93,30 @@ def solve(
     report = G2oReadReport()
     graph = read_g2o(graph_path, report)
     read_seconds = time.perf_counter() - start
-    solution = solve_graph(graph, refine=refine, eps=eps)  # type: ignore[arg-type]
-    if output is not None:
+    original = graph
+    injected = None
+    if add_outliers:
+        from linslam.injection import inject_false_loops
+
+        graph, injected = inject_false_loops(graph, add_outliers, seed)
+    solved_graph = graph
+    rejection = None
+    outlier_seconds = 0.0
+    if reject_outliers:
+        from linslam.outliers import admitted_graph, detect_outliers
+
+        start = time.perf_counter()
+        rejection = detect_outliers(graph)
+        outlier_seconds = time.perf_counter() - start
+        solved_graph = admitted_graph(graph, rejection)
+    solution = solve_graph(solved_graph, refine=refine, eps=eps)  # type: ignore[arg-type]
+    if output is not None:  # every constraint is kept in the file, flagged ones included
         write_g2o(output, graph, solution.poses)
-    summary = solve_summary(graph, solution, read_seconds)
+    summary = solve_summary(solved_graph, solution, read_seconds)
     summary["skipped_lines"] = dict(report.skipped_tags)
+    if injected is not None or rejection is not None:
+        summary["outliers"] = outlier_summary(original, graph, solution, injected, rejection)
+        summary["outliers"]["seconds"] = outlier_seconds
     if as_json:
         typer.echo(json.dumps(summary))
         return
@@ -82,6 +127,13 @@ def solve(
     )
     if report.skipped:
         typer.echo(f"  skipped {report.skipped} lines of unknown tags: {dict(report.skipped_tags)}")
+    if "outliers" in summary:
+        o = summary["outliers"]
+        typer.echo(
+            f"  outliers: {o['injected']} injected, {o['flagged']} flagged "
+            f"({o['true_positives']} true, {o['false_positives']} false); "
+            f"χ² over the file's edges {o['chi2_original_edges']:.6g}"
+        )
     for stage in solution.stages:
         typer.echo(f"  {stage.name:<13} χ² {stage.chi2:14.6g}   {stage.seconds * 1e3:9.1f} ms")
     typer.echo(f"  total         χ² {solution.chi2:14.6g}   {solution.seconds * 1e3:9.1f} ms")
