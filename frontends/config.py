@@ -24,16 +24,18 @@ class _Frozen(BaseModel):
 class OdometryConfig(_Frozen):
     """KISS-ICP settings for a planar lidar.
 
-    `voxel_size_m`: 0.25 m resolves office walls and still spans campus façades; it also
-    widens KISS-ICP's correspondence search (the 27 neighbouring voxels), which is what lets
-    it follow a turn. `initial_guess`: "wheel" seeds every registration with the wheel-odometry
-    increment when one is given (the fix for in-place rotations, see `frontends.odometry`),
-    "constant_velocity" is KISS-ICP's own motion model.
+    `voxel_size_m`: 0.4 m, measured on the office, warehouse, corridor and campus worlds
+    (`benchmarks/frontend_speed.py`): as accurate indoors as 0.25 m, better outdoors (0.36 m
+    against 1.1 m worst error on campus/short) and twice as fast there; it also sets
+    KISS-ICP's correspondence search (the 27 neighbouring voxels), which bounds the turn it
+    can follow between scans. `initial_guess`: "wheel" seeds every registration with the
+    wheel-odometry increment when one is given (the fix for in-place rotations, see
+    `frontends.odometry`), "constant_velocity" is KISS-ICP's own motion model.
     """
 
     max_range_m: float = Field(30.0, gt=0)
     min_range_m: float = Field(0.1, ge=0)
-    voxel_size_m: float = Field(0.25, gt=0)
+    voxel_size_m: float = Field(0.4, gt=0)
     max_points_per_voxel: int = Field(20, ge=1)
     deskew: bool = False  # simulated scans are instantaneous
     threads: int = Field(1, ge=0)  # 0: as many as TBB wants
@@ -44,7 +46,7 @@ class OdometryConfig(_Frozen):
     initial_guess: Literal["wheel", "constant_velocity"] = "wheel"
     # below this scan-geometry confidence (`frontends.odometry.scan_confidence`) the motion
     # along the weak direction is taken from the prediction, not from ICP
-    degenerate_confidence: float = Field(0.05, ge=0, le=1)
+    degenerate_confidence: float = Field(0.1, ge=0, le=1)
     normal_baseline_m: float = Field(0.2, gt=0)  # chord over which surface normals are taken
 
     @model_validator(mode="after")
@@ -70,19 +72,20 @@ class KeyframeConfig(_Frozen):
 
 class UncertaintyConfig(_Frozen):
     """The odometry noise model of `frontends.uncertainty` (variances grow linearly with
-    distance and turn, like a random walk). Defaults: calibrated against ground truth on the
-    simulator's office loop (`frontends.uncertainty.calibrate_odometry_noise`, printed by
+    distance and turn, like a random walk). Defaults: fitted against ground truth on the
+    simulator's office loop, warehouse aisles and campus short routes together
+    (`frontends.uncertainty.calibrate_odometry_noise`; per-route fits printed by
     `python -m benchmarks.frontend_speed`, checked in tests/test_frontend_office.py).
 
     Where the scan is degenerate (`odometry.degenerate_confidence`), the translation variance
     along the weak direction is divided by the confidence (capped at `max_inflation`).
     """
 
-    var_xy_per_m: float = Field(6.5e-5, ge=0)  # m²/m
-    var_xy_floor_m2: float = Field(1.8e-5, gt=0)  # m² (σ ≈ 4 mm: coincident keyframes)
-    var_theta_per_m: float = Field(1.0e-6, ge=0)  # rad²/m
-    var_theta_per_rad: float = Field(4.5e-6, ge=0)  # rad²/rad
-    var_theta_floor_rad2: float = Field(1e-8, gt=0)  # rad²
+    var_xy_per_m: float = Field(1.0e-4, ge=0)  # m²/m
+    var_xy_floor_m2: float = Field(5.4e-5, gt=0)  # m² (σ ≈ 7 mm: coincident keyframes)
+    var_theta_per_m: float = Field(5e-7, ge=0)  # rad²/m
+    var_theta_per_rad: float = Field(3.5e-6, ge=0)  # rad²/rad
+    var_theta_floor_rad2: float = Field(5e-7, gt=0)  # rad²
     max_inflation: float = Field(1e4, ge=1)
 
 
@@ -102,9 +105,9 @@ class LoopClosureConfig(_Frozen):
     max_prior_translation_m: float = Field(1.5, gt=0)  # disagreement with the back-end's estimate
     max_prior_rotation_deg: float = Field(10.0, gt=0)
     min_confidence: float = Field(0.05, ge=0, le=1)  # scan geometry; aisles alias along their axis
-    # σ of an accepted closure, per axis: calibrated on the office and warehouse routes
-    sigma_xy_m: float = Field(0.015, gt=0)
-    sigma_theta_deg: float = Field(0.08, gt=0)
+    # σ of an accepted closure, per axis: RMS errors on the office, warehouse and campus routes
+    sigma_xy_m: float = Field(0.02, gt=0)
+    sigma_theta_deg: float = Field(0.06, gt=0)
 
 
 class FalseLoopConfig(_Frozen):

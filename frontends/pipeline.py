@@ -124,6 +124,7 @@ class FrontEnd:
         self._injector = FalseLoopInjector(c.false_loops)
         self._last_wheel: SE2 | None = None
         self._last_t_s: float | None = None
+        self._weakest: tuple[float, NDArray[np.float64]] | None = None
 
     # --- the stream ----------------------------------------------------------------------
 
@@ -171,6 +172,9 @@ class FrontEnd:
         self.scan_times_s.append(float(t_s))
         self.scan_poses.append(step.T_odom_base.as_array())
         self.scan_confidence.append(step.confidence)
+        # the step between keyframes is as weak as its weakest scan
+        if self._weakest is None or step.confidence < self._weakest[0]:
+            self._weakest = (step.confidence, step.weak_direction)
 
         if not self._keyframer.is_keyframe(step.T_odom_base):
             return ScanResult(t_s, step.T_odom_base, step.confidence, None)
@@ -189,10 +193,12 @@ class FrontEnd:
             covariance = self._noise.covariance(T_prev_new.as_array())
         else:
             T_prev_new = self.keyframes[-1].T_odom_base.inverse() @ step.T_odom_base
-            covariance = self._noise.covariance(
-                T_prev_new.as_array(), step.confidence, step.weak_direction
-            )
+            # the weak direction is expressed in that scan's frame; between keyframes the
+            # heading changes by at most θ_kf, close enough for an inflation
+            confidence, weak = self._weakest
+            covariance = self._noise.covariance(T_prev_new.as_array(), confidence, weak)
         self.keyframes.append(keyframe)
+        self._weakest = None
         start = time.perf_counter()
         index = self.backend.add_keyframe(T_prev_new, covariance)
         self.timings.backend_s += time.perf_counter() - start

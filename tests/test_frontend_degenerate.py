@@ -14,7 +14,8 @@ import pytest
 import yaml
 
 from frontends.config import FrontEndConfig
-from frontends.offline import evaluate_log, sensor_log_from_events
+from frontends.offline import evaluate_log, interpolate_poses, sensor_log_from_events
+from frontends.uncertainty import odometry_errors
 from sim.config import load_world, world_from_dict
 from sim.simulation import Simulation
 
@@ -69,13 +70,20 @@ def test_spin_in_place_at_18deg_per_scan_keeps_track_with_the_wheel_guess(spin_l
     assert np.hypot(*(poses[:, :2] - poses[0, :2]).T).max() < 0.05
 
 
-def test_spin_in_place_reports_heading_uncertainty_that_grows_with_the_turn(spin_log):
+def test_spin_in_place_steps_are_coincident_and_their_covariance_is_not_overconfident(spin_log):
+    """Each 18° step of the spin is a coincident keyframe pair whose reported covariance
+    (heading σ grows with the turn) covers its actual error against the truth."""
     frontend = evaluate_log(spin_log, FrontEndConfig()).frontend
-    model_still = frontend.config.uncertainty.var_theta_floor_rad2
-    for step in frontend.odometry_constraints:
-        assert step.covariance[2, 2] > model_still + 0.9 * (
-            frontend.config.uncertainty.var_theta_per_rad * abs(step.T_ik.theta)
-        )
+    truth = interpolate_poses(
+        spin_log.truth_times_s, spin_log.truth_poses, frontend.keyframe_times_s
+    )
+    _, errors = odometry_errors(frontend.keyframe_odometry_poses, truth)
+    covariances = [o.covariance for o in frontend.odometry_constraints]
+    nees = [e @ np.linalg.solve(c, e) / 3 for e, c in zip(errors, covariances, strict=True)]
+    assert np.mean(nees) < 3.0
+    for o in frontend.odometry_constraints:
+        assert math.hypot(o.T_ik.x, o.T_ik.y) < 0.05
+        assert o.covariance[2, 2] > frontend.config.uncertainty.var_theta_floor_rad2
 
 
 def test_spin_in_place_loses_track_with_constant_velocity_prediction(spin_log):
@@ -91,7 +99,10 @@ def test_featureless_corridor_is_reported_degenerate_and_odometry_stays_on_track
     assert _within_bounds(m)
     # the keyframes' covariance says the motion along the corridor (x) is not observed
     frontend = result.frontend
-    low = [o for o in frontend.odometry_constraints if frontend.keyframes[o.k].confidence < 0.05]
+    threshold = frontend.config.odometry.degenerate_confidence
+    low = [
+        o for o in frontend.odometry_constraints if frontend.keyframes[o.k].confidence < threshold
+    ]
     assert len(low) >= 20
     for o in low:
         assert o.covariance[0, 0] > 10.0 * o.covariance[1, 1]
