@@ -37,9 +37,20 @@ class SparseCholesky:
         values: `(T,)` real or complex values.
         size: the matrix is `size x size`.
         what: names the system in error messages ("heading", "similarity (seed §2)").
+        simplicial: a simplicial (not supernodal) factor. Graph Laplacians of pose graphs have
+            small supernodes; there a simplicial factor solves ~3x faster (city10000's heading
+            system: 0.46 ms against 1.7 ms), which matters when one factor serves many solves.
     """
 
-    def __init__(self, rows: NDArray, cols: NDArray, values: NDArray, size: int, what: str):
+    def __init__(
+        self,
+        rows: NDArray,
+        cols: NDArray,
+        values: NDArray,
+        size: int,
+        what: str,
+        simplicial: bool = False,
+    ):
         cvxopt = _cvxopt()
         self.what = what
         self.size = size
@@ -47,10 +58,14 @@ class SparseCholesky:
         self._rows = cvxopt.matrix(np.asarray(rows, dtype=np.int64))
         self._cols = cvxopt.matrix(np.asarray(cols, dtype=np.int64))
         matrix = self._matrix(values)
+        if simplicial:
+            cvxopt.cholmod.options["supernodal"] = 0
         try:
             self._symbolic = cvxopt.cholmod.symbolic(matrix)
         except (ArithmeticError, ValueError) as error:
             raise SolverError(f"cannot analyse the {what} system: {error}") from None
+        finally:
+            cvxopt.cholmod.options["supernodal"] = 2
         self._numeric(matrix)
 
     @staticmethod

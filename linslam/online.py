@@ -1,0 +1,954 @@
+"""The online back-end: keyframes, constraints and GPS fixes arrive one at a time (§2.3).
+
+`OnlineBackEnd` runs the seed's Processes 1 and 2 as data arrive: every keyframe's
+predecessor is the previous keyframe (the chain); on arrival a keyframe closer than `ε` to
+its predecessor joins the predecessor's coincident set and adds no position unknown (and no
+virtual node); otherwise it opens a set whose virtual node is defined there and then by its
+odometry constraint. Every constraint appends its two similar-triangle rows (one at each
+end's set, DESIGN.md's Process 1 reading) to growable buffers. Nothing proportional to the
+graph is rebuilt per call.
+
+**The estimate (`refine="linear"`, the default, incremental).** The batch's linear stages
+(DESIGN.md, "Beyond the seed") are two sparse least-squares problems on graph Laplacians:
+headings `θ_k - θ_i = θ_ik + 2π n_ik`, then positions `p_k - p_i = R(θ_i) t_ik`. They depend
+on the seed only through the unwrapping integers `n_ik`. Online, `n_ik` is read off the
+current estimate when the constraint arrives and checked after the solve that includes it
+(a residual beyond π is re-unwrapped and solved again); on intel, manhattan, city10000 and
+kitti_00 the final estimate equals the batch's (tests/test_online.py).
+
+Each Laplacian is solved with a factor that is *grown*, never rebuilt per keyframe:
+
+- a sparse Cholesky factor of the system as it was at the last refactorisation;
+- keyframes since then hang off it as a pendant chain (their odometry edges). A pendant
+  chain's Schur complement onto the factor is zero, so the chain is eliminated exactly in
+  O(length): a keyframe attached only by its odometry leaves every earlier solution exact,
+  and its own pose follows by propagation in O(1) without any solve;
+- every other constraint since then (loop closures) is a low-rank term handled by the
+  Woodbury identity, `Z = M⁻¹U` kept and extended row by row as the chain grows;
+- after `max_extra` such constraints the factor is rebuilt (amortised).
+
+This is exact for the heading system and, when every translation information is isotropic
+(city10000), for the positions too. With anisotropic translation information (manhattan,
+intel, kitti_00) the position system's matrix rotates with the headings, so it is solved by
+conjugate gradients warm-started from the last estimate and preconditioned by the grown
+factor (a few iterations; the factor is rebuilt when they exceed `max_pcg_iterations`).
+
+**Decision (measured, DESIGN.md asks to measure).** On city10000's heading system a
+simplicial CHOLMOD solve costs 0.46 ms, a numeric refactorisation 7 ms and a new symbolic
+analysis 25-50 ms; PCG preconditioned by a stale factor needs up to `r + 1` iterations
+(one solve each) after `r` new constraints, whereas Woodbury needs one solve (with the new
+columns beside the right-hand side) whatever `r`. Woodbury on the grown factor is therefore
+the main path, PCG only where the matrix itself changes. Figures: benchmarks/online_stream.py.
+
+`refine="none"` (the seed) and `"gauss-newton"` are computed from the accumulated buffers
+when `estimate()` is called, with the batch stages (not incrementally).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from linslam.cost import chi2
+from linslam.errors import GraphError, InputError
+from linslam.graph import EdgeKind, PoseGraph
+from linslam.se2 import SE2, compose_batch, inverse_batch, wrap_angle
+from linslam.sparse import SparseCholesky
+from linslam.structure import EPS_FLOOR_M, EPS_SIGMAS, ReducedGraph, SpanningTree
+
+logger = logging.getLogger(__name__)
+
+ONLINE_REFINE_CHOICES = ("none", "linear", "gauss-newton")
+TWO_PI = 2.0 * math.pi
+
+
+class _Rows:
+    """A growable numpy array (amortised O(1) append along the first axis)."""
+
+    def __init__(self, tail: tuple[int, ...] = (), dtype=np.float64, capacity: int = 64):
+        self.data = np.zeros((capacity, *tail), dtype=dtype)
+        self.n = 0
+
+    def append(self, value) -> int:
+        if self.n == len(self.data):
+            grown = np.zeros((2 * len(self.data), *self.data.shape[1:]), dtype=self.data.dtype)
+            grown[: self.n] = self.data[: self.n]
+            self.data = grown
+        self.data[self.n] = value
+        self.n += 1
+        return self.n - 1
+
+    @property
+    def view(self) -> NDArray:
+        return self.data[: self.n]
+
+
+class _GrowingLaplacian:
+    """Solves `A x = b` for a weighted block graph Laplacian that grows, node 0 anchored at 0.
+
+    `A = Σ_e B_eᵀ W_e B_e` with `B_e x = x_k - x_i`, `d x d` weights (d = 1 or 2), right-hand
+    sides of `c` columns, arrays shaped `(n, d, c)`. `A` is held as `M + U C Uᵀ`: `M` is the
+    factor of the system at the last rebuild plus a pendant chain of the keyframes added
+    since (eliminated exactly), `U C Uᵀ` the other constraints added since (Woodbury).
+    """
+
+    def __init__(self, d: int, what: str, max_extra: int):
+        self.d = d
+        self.what = what
+        self.max_extra = max_extra
+        self.factor: SparseCholesky | None = None
+        self.n0 = 1  # nodes covered by the factor (node 0 is the anchor)
+        self.chain_winv = _Rows((d, d))  # per node: inverse weight of its edge to node - 1
+        self.extra_i: list[int] = []
+        self.extra_k: list[int] = []
+        self.extra_winv: list[NDArray] = []
+        self.pending = 0  # extra constraints whose Z columns are not computed yet
+        self.Z = np.zeros((64, d, d * max_extra + 8 * d))  # M⁻¹U, rows extended as the chain grows
+        self.z_rows = 0
+        self.z_cols = 0
+        self.S_factor: NDArray | None = None
+
+    @property
+    def num_extra(self) -> int:
+        return len(self.extra_i)
+
+    def add_node(self, winv: NDArray) -> None:
+        self.chain_winv.append(winv)
+
+    def add_extra(self, i: int, k: int, winv: NDArray) -> None:
+        self.extra_i.append(i)
+        self.extra_k.append(k)
+        self.extra_winv.append(winv)
+        self.pending += 1
+
+    def needs_rebuild(self) -> bool:
+        return self.num_extra > self.max_extra
+
+    def rebuild(self, n: int, i: NDArray, k: NDArray, W: NDArray, chain_winv: NDArray) -> None:
+        """Factor the whole system (all `n` nodes, every constraint `(i, k, W)`) afresh."""
+        d = self.d
+        self.chain_winv.n = 0
+        for w in chain_winv:
+            self.chain_winv.append(w)
+        self.extra_i, self.extra_k, self.extra_winv = [], [], []
+        self.pending = 0
+        self.z_rows = 0
+        self.z_cols = 0
+        self.S_factor = None
+        self.n0 = n
+        if n <= 1:
+            self.factor = None
+            return
+        # Lower-triangle triplets of the block Laplacian over nodes 1..n-1 (node 0 removed).
+        a, b = np.meshgrid(np.arange(d), np.arange(d), indexing="ij")
+        a, b = a.ravel(), b.ravel()
+        rows, cols, vals = [], [], []
+        w = W.reshape(len(W), d * d)
+        for r_end, c_end, sign in ((i, i, 1.0), (k, k, 1.0), (k, i, -1.0), (i, k, -1.0)):
+            rows.append((d * (r_end[:, None] - 1) + a[None]).ravel())
+            cols.append((d * (c_end[:, None] - 1) + b[None]).ravel())
+            vals.append(sign * w.ravel())
+        rows, cols, vals = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
+        keep = (rows >= cols) & (cols >= 0)
+        self.factor = SparseCholesky(
+            rows[keep], cols[keep], vals[keep], d * (n - 1), self.what, simplicial=True
+        )
+
+    def _solve_m(self, R: NDArray) -> NDArray:
+        """`M⁻¹ R` for `(n, d, q)` right-hand sides (row 0, the anchor, is ignored)."""
+        n, d, q = R.shape
+        n0 = self.n0
+        out = np.zeros_like(R)
+        m = n - n0
+        old = R[1:n0].copy()
+        if m:
+            # Pendant chain: node j carries the sum of the right-hand sides at and after it.
+            tail = np.cumsum(R[n0:][::-1], axis=0)[::-1]
+            if n0 > 1:
+                old[-1] += tail[0]
+        if n0 > 1:
+            out[1:n0] = self.factor.solve(old.reshape((n0 - 1) * d, q)).reshape(n0 - 1, d, q)
+        if m:
+            winv = self.chain_winv.data[n0:n]
+            steps = np.einsum("mab,mbq->maq", winv, tail) if d > 1 else winv * tail
+            out[n0:] = out[n0 - 1] + np.cumsum(steps, axis=0)
+        return out
+
+    def _columns(self, first: int, n: int) -> NDArray:
+        """`U` columns `(n, d, d r)` of extra constraints `first..`: +I at k, -I at i."""
+        r = self.num_extra - first
+        d = self.d
+        U = np.zeros((n, d, d * r))
+        eye = np.eye(d)
+        for c in range(r):
+            i, k = self.extra_i[first + c], self.extra_k[first + c]
+            U[k, :, d * c : d * c + d] += eye
+            U[i, :, d * c : d * c + d] -= eye
+        return U
+
+    def _reserve(self, rows: int, cols: int) -> None:
+        """Room in `Z` for `rows` nodes and `cols` columns (amortised doubling)."""
+        cap_rows, d, cap_cols = self.Z.shape
+        if rows <= cap_rows and cols <= cap_cols:
+            return
+        grown = np.zeros((max(rows, 2 * cap_rows), d, max(cols, cap_cols, d * self.max_extra + 8 * d)))
+        grown[: self.z_rows, :, : self.z_cols] = self.Z[: self.z_rows, :, : self.z_cols]
+        self.Z = grown
+
+    def solve(self, b: NDArray) -> NDArray:
+        """`A⁻¹ b` for `(n, d, c)` right-hand sides, the anchor row of the answer zero."""
+        n, d, c = b.shape
+        self._reserve(n, d * self.num_extra)
+        if self.z_rows < n and self.z_cols:
+            # New chain nodes: the old columns have zero right-hand side there, so the pendant
+            # elimination gives them their parent's value.
+            self.Z[self.z_rows : n, :, : self.z_cols] = self.Z[self.z_rows - 1, :, : self.z_cols]
+        self.z_rows = n
+        rhs = b
+        first = self.num_extra - self.pending
+        if self.pending:
+            rhs = np.concatenate([self._columns(first, n), b], axis=2)
+        y = self._solve_m(rhs)
+        if self.pending:
+            cols = d * self.num_extra
+            self.Z[:n, :, self.z_cols : cols] = y[:, :, :-c]
+            y = y[:, :, -c:]
+            self.z_cols = cols
+            self.pending = 0
+            # S = C⁻¹ + Uᵀ Z, small and dense; its Cholesky serves every solve until it grows.
+            ei, ek = np.asarray(self.extra_i), np.asarray(self.extra_k)
+            UtZ = (self.Z[ek, :, :cols] - self.Z[ei, :, :cols]).reshape(cols, cols)
+            S = UtZ + _block_diagonal(np.asarray(self.extra_winv))
+            self.S_factor = np.linalg.cholesky(0.5 * (S + S.T))
+            self._ei_arr, self._ek_arr = ei, ek
+        if self.num_extra == 0:
+            return y
+        t = (y[self._ek_arr] - y[self._ei_arr]).reshape(-1, c)
+        s = _cho_solve(self.S_factor, t)
+        Zn = self.Z[:n].reshape(n * d, -1)[:, : self.z_cols]
+        return y - (Zn @ s).reshape(n, d, c)
+
+
+def _block_diagonal(blocks: NDArray) -> NDArray:
+    r, d, _ = blocks.shape
+    out = np.zeros((r * d, r * d))
+    for a in range(d):
+        for b in range(d):
+            out[np.arange(r) * d + a, np.arange(r) * d + b] = blocks[:, a, b]
+    return out
+
+
+def _cho_solve(L: NDArray, t: NDArray) -> NDArray:
+    import scipy.linalg
+
+    return scipy.linalg.cho_solve((L, True), t, check_finite=False)
+
+
+def _rotations(angle: NDArray) -> NDArray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+
+
+def _check_covariance(covariance, where: str) -> NDArray[np.float64]:
+    cov = np.asarray(covariance, dtype=np.float64)
+    if cov.shape != (3, 3) or not np.all(np.isfinite(cov)):
+        raise InputError(f"{where}: the covariance must be a finite 3x3 matrix, got {cov!r}")
+    if np.abs(cov - cov.T).max() > 1e-9 * max(np.abs(cov).max(), 1e-300):
+        raise InputError(f"{where}: the covariance is not symmetric")
+    if np.linalg.eigvalsh(cov)[0] <= 0.0:
+        raise InputError(f"{where}: the covariance is not positive definite; give full rank")
+    return cov
+
+
+def _pose_array(T, where: str) -> NDArray[np.float64]:
+    arr = T.as_array() if isinstance(T, SE2) else np.asarray(T, dtype=np.float64).reshape(-1)
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise InputError(f"{where}: the relative pose must be a finite SE2 (x, y, θ)")
+    return arr
+
+
+@dataclass(frozen=True)
+class GpsFix:
+    """A GPS fix as it arrived (wired into the equations by linslam.gps, §4.2)."""
+
+    keyframe: int
+    lat_deg: float
+    lon_deg: float
+    sigma_m: float
+
+
+@dataclass
+class OnlineStats:
+    """Counters of the work done: solves, factor rebuilds, PCG iterations."""
+
+    solves: int = 0
+    propagations: int = 0
+    heading_rebuilds: int = 0
+    position_rebuilds: int = 0
+    pcg_iterations: int = 0
+    rewraps: int = 0
+
+
+class OnlineBackEnd:
+    """Incremental linear back-end (module docstring).
+
+    Args:
+        refine: "linear" (incremental, default), "none" (the seed) or "gauss-newton".
+        eps: coincidence threshold in metres; None: 3σ of each odometry constraint's
+            translation (floor 1e-9 m), as the batch.
+        max_extra: constraints beyond the chain kept as a low-rank term before the factors
+            are rebuilt.
+        max_pcg_iterations: rebuild the position factor when PCG needs more than this.
+    """
+
+    def __init__(
+        self,
+        refine: str = "linear",
+        eps: float | None = None,
+        max_extra: int = 48,
+        max_pcg_iterations: int = 6,
+        pcg_tolerance: float = 1e-12,
+    ) -> None:
+        if refine not in ONLINE_REFINE_CHOICES:
+            raise InputError(
+                f"refine must be one of {', '.join(ONLINE_REFINE_CHOICES)}, not {refine!r}"
+            )
+        if eps is not None and not (np.isfinite(eps) and eps >= 0.0):
+            raise InputError(f"eps must be a non-negative number of metres, not {eps!r}")
+        self.refine = refine
+        self.eps = eps
+        self.max_pcg_iterations = max_pcg_iterations
+        self.pcg_tolerance = pcg_tolerance
+        self.stats = OnlineStats()
+        self.gps_fixes: list[GpsFix] = []
+        # Keyframes.
+        self._theta = _Rows()  # continuous headings of the current estimate
+        self._xy = _Rows((2,))
+        self._chain_edge = _Rows(dtype=np.intp)  # edge to the predecessor (-1 at keyframe 0)
+        self._group = _Rows(dtype=np.intp)  # coincident set (§2.3)
+        self._T_first = _Rows((3,))  # pose in the set's reference frame
+        self._var_first = _Rows()
+        self._b_theta = _Rows()  # heading right-hand side, kept up to date
+        # Constraints.
+        self._ei = _Rows(dtype=np.intp)
+        self._ek = _Rows(dtype=np.intp)
+        self._T = _Rows((3,))
+        self._info = _Rows((3, 3))
+        self._kind = _Rows(dtype=np.int8)
+        self._w_theta = _Rows()  # heading precision 1/Σθθ
+        self._lam = _Rows((2, 2))  # translation information inv(Σ_tt)
+        self._var = _Rows()  # the seed's single variance (§4.3)
+        self._turns = _Rows()
+        # Coincident sets and the similarity rows (Processes 1 and 2).
+        self._first_member = _Rows(dtype=np.intp)
+        self._set_parent_edge = _Rows(dtype=np.intp)
+        self._u = _Rows(dtype=np.complex128)  # virtual-node direction in the set's frame
+        self._var_v = _Rows()
+        self._ea = _Rows(dtype=np.intp)
+        self._eb = _Rows(dtype=np.intp)
+        self._T_ab = _Rows((3,))
+        self._var_ab = _Rows()
+        self._row_cols = _Rows((3,), dtype=np.intp)
+        self._row_vals = _Rows((3,), dtype=np.complex128)
+        self._row_w = _Rows()
+        # Solvers.
+        self._isotropic = True
+        self._headings = _GrowingLaplacian(1, "online heading", max_extra)
+        self._positions = _GrowingLaplacian(1, "online position", max_extra)
+        self._max_extra = max_extra
+        self._solved_edges = 0  # constraints included in the current estimate
+        self._dirty = False  # a constraint beyond the chain is not in the estimate yet
+        self._positions_stale = False  # the position factor needs rebuilding
+        self._graph: PoseGraph | None = None
+        self._other_estimate: tuple[int, int, NDArray] | None = None
+
+    # --- sizes -----------------------------------------------------------------------------
+
+    @property
+    def num_keyframes(self) -> int:
+        return self._theta.n
+
+    @property
+    def num_constraints(self) -> int:
+        return self._ei.n
+
+    @property
+    def num_sets(self) -> int:
+        return self._first_member.n
+
+    # --- Process 1: a keyframe -------------------------------------------------------------
+
+    def add_keyframe(self, T_prev_new: SE2, covariance: np.ndarray) -> int:
+        """Add a keyframe with its pose in the previous keyframe's frame; returns its index.
+
+        The first call's pose and covariance are ignored: keyframe 0 is the origin.
+        """
+        n = self.num_keyframes
+        if n == 0:
+            self._theta.append(0.0)
+            self._xy.append((0.0, 0.0))
+            self._chain_edge.append(-1)
+            self._group.append(0)
+            self._T_first.append((0.0, 0.0, 0.0))
+            self._var_first.append(0.0)
+            self._b_theta.append(0.0)
+            self._first_member.append(0)
+            self._set_parent_edge.append(-1)
+            self._u.append(1.0)
+            self._var_v.append(0.0)
+            self._headings.add_node(np.ones((1, 1)))
+            self._positions.add_node(np.eye(self._positions.d))
+            return 0
+        where = f"keyframe {n}"
+        T = _pose_array(T_prev_new, where)
+        cov = _check_covariance(covariance, where)
+        self._append_keyframe(n - 1, n, T, np.linalg.inv(cov), cov, T)
+        return n
+
+    def _append_keyframe(self, i, k, T_ik, info, cov, T_prev_new) -> None:
+        """Keyframe `n` with its odometry constraint stored as `(i, k, T_ik)` ({i, k} = {n-1, n})."""
+        n = self.num_keyframes
+        prev = n - 1
+        e = self._append_edge(i, k, T_ik, info, cov, EdgeKind.ODOMETRY, turns=0.0)
+        # The new keyframe's pose follows its predecessor's (exact for a pendant keyframe).
+        theta_prev = self._theta.data[prev]
+        self._theta.append(theta_prev + T_prev_new[2])
+        self._xy.append(self._xy.data[prev] + _rotate(theta_prev, T_prev_new[:2]))
+        self._chain_edge.append(e)
+        self._b_theta.append(0.0)
+        self._add_heading_rows(e)
+        self._headings.add_node(np.array([[1.0 / self._w_theta.data[e]]]))
+        self._positions.add_node(self._position_winv(e))
+
+        # Process 1 (§2.3): join the predecessor's coincident set, or open a new set.
+        sigma = math.sqrt(np.linalg.eigvalsh(cov[:2, :2])[-1])
+        eps = max(EPS_SIGMAS * sigma, EPS_FLOOR_M) if self.eps is None else self.eps
+        var_e = self._var.data[e]
+        if math.hypot(T_prev_new[0], T_prev_new[1]) < eps:
+            g = int(self._group.data[prev])
+            self._group.append(g)
+            self._T_first.append(compose_batch(self._T_first.data[prev], T_prev_new))
+            self._var_first.append(self._var_first.data[prev] + var_e)
+        else:
+            g = self._first_member.n
+            self._group.append(g)
+            self._T_first.append((0.0, 0.0, 0.0))
+            self._var_first.append(0.0)
+            self._first_member.append(n)
+            self._set_parent_edge.append(e)
+            self._u.append(1.0)
+            self._var_v.append(0.0)
+            if g == 1:
+                self._set_parent_edge.data[0] = e
+        self._reduce_edge(e)
+        if self._group.data[n] != self._group.data[prev]:
+            # The virtual nodes this edge defines exist now; their rows were waiting for them.
+            g = int(self._group.data[n])
+            self._define_virtual(g, e)
+            if g == 1:
+                self._define_virtual(0, e)
+            self._similarity_rows(e)
+
+    def _define_virtual(self, g: int, e: int) -> None:
+        """Direction of set `g`'s virtual node in its frame, from its defining edge `e` (§2.2)."""
+        T_ab = self._T_ab.data[e]
+        t_ab = T_ab[0] + 1j * T_ab[1]
+        t = -t_ab * np.exp(-1j * T_ab[2]) if self._eb.data[e] == g else t_ab
+        if abs(t) == 0.0:
+            raise GraphError(
+                f"keyframe {self._first_member.data[g]} coincides exactly with its predecessor, "
+                "so its virtual node is not localizable (seed §2.4); use a positive eps",
+                np.array([self._first_member.data[g]]),
+            )
+        self._u.data[g] = t / abs(t)
+        self._var_v.data[g] = self._var_ab.data[e]
+
+    # --- Process 2: a constraint -----------------------------------------------------------
+
+    def add_constraint(
+        self, i: int, k: int, T_ik: SE2, covariance: np.ndarray, kind: EdgeKind = EdgeKind.LOOP
+    ) -> None:
+        """Add the pose of keyframe `k` in keyframe `i`'s frame, with its 3x3 covariance."""
+        n = self.num_keyframes
+        where = f"constraint {i} -> {k}"
+        if not (0 <= int(i) < n and 0 <= int(k) < n):
+            raise InputError(f"{where}: both keyframes must exist (there are {n}); add them first")
+        if int(i) == int(k):
+            raise InputError(f"{where} joins a keyframe to itself; remove it")
+        T = _pose_array(T_ik, where)
+        cov = _check_covariance(covariance, where)
+        self._add_constraint(int(i), int(k), T, np.linalg.inv(cov), cov, EdgeKind(int(kind)))
+
+    def _add_constraint(self, i, k, T, info, cov, kind) -> None:
+        theta = self._theta.data
+        turns = round((theta[k] - theta[i] - T[2]) / TWO_PI)
+        e = self._append_edge(i, k, T, info, cov, kind, turns=float(turns))
+        self._add_heading_rows(e)
+        self._headings.add_extra(i, k, np.array([[1.0 / self._w_theta.data[e]]]))
+        self._positions.add_extra(i, k, self._position_winv(e))
+        self._reduce_edge(e)
+        self._similarity_rows(e)
+        self._dirty = True
+
+    def add_gps(self, keyframe: int, lat_deg: float, lon_deg: float, sigma_m: float) -> None:
+        """Store a GPS fix of a keyframe (§4.2). Hook: the fixes are kept in `gps_fixes`; the
+        linear stages do not use them yet (the batch's `refine="linear"` does not either)."""
+        if not 0 <= int(keyframe) < self.num_keyframes:
+            raise InputError(f"GPS fix for keyframe {keyframe}, which does not exist yet")
+        if not (np.isfinite(lat_deg) and np.isfinite(lon_deg) and np.isfinite(sigma_m)):
+            raise InputError(f"GPS fix of keyframe {keyframe} is not finite")
+        if sigma_m <= 0.0:
+            raise InputError(f"GPS fix of keyframe {keyframe}: sigma_m must be positive")
+        self.gps_fixes.append(GpsFix(int(keyframe), float(lat_deg), float(lon_deg), float(sigma_m)))
+
+    # --- buffers ---------------------------------------------------------------------------
+
+    def _append_edge(self, i, k, T, info, cov, kind, turns) -> int:
+        self._graph = None
+        e = self._ei.append(i)
+        self._ek.append(k)
+        self._T.append(T)
+        self._info.append(info)
+        self._kind.append(int(kind))
+        self._w_theta.append(1.0 / cov[2, 2])
+        lam = np.linalg.inv(cov[:2, :2])
+        self._lam.append(lam)
+        self._var.append(0.5 * (cov[0, 0] + cov[1, 1]))
+        self._turns.append(turns)
+        if self._isotropic and (
+            abs(lam[0, 0] - lam[1, 1]) > 1e-12 * lam[0, 0] or abs(lam[0, 1]) > 1e-12 * lam[0, 0]
+        ):
+            self._isotropic = False
+            self._positions_stale = True  # switch to 2x2 blocks and PCG
+        return e
+
+    def _add_heading_rows(self, e: int) -> None:
+        i, k = self._ei.data[e], self._ek.data[e]
+        value = self._w_theta.data[e] * (self._T.data[e, 2] + TWO_PI * self._turns.data[e])
+        self._b_theta.data[k] += value
+        self._b_theta.data[i] -= value
+
+    def _position_winv(self, e: int) -> NDArray:
+        lam = self._lam.data[e]
+        if self._isotropic:
+            return np.array([[1.0 / lam[0, 0]]])
+        if self._positions.d == 1:
+            return np.array([[1.0 / lam[0, 0]]])  # unused: the solver is rebuilt with d = 2
+        i = self._ei.data[e]
+        R = _rotations(np.array([self._theta.data[i] + self._T.data[e, 2]]))[0]
+        return R @ np.linalg.inv(lam) @ R.T
+
+    def _reduce_edge(self, e: int) -> None:
+        """Re-express constraint `e` between its ends' sets' reference frames (§2.3)."""
+        i, k = self._ei.data[e], self._ek.data[e]
+        self._ea.append(self._group.data[i])
+        self._eb.append(self._group.data[k])
+        T = compose_batch(
+            compose_batch(self._T_first.data[i], self._T.data[e]),
+            inverse_batch(self._T_first.data[k]),
+        )
+        self._T_ab.append(T)
+        self._var_ab.append(self._var.data[e] + self._var_first.data[i] + self._var_first.data[k])
+
+    def _similarity_rows(self, e: int) -> None:
+        """The constraint's two rows `p_o - p_s - ω (v_s - p_s) = 0`, one at each end (§2.2)."""
+        a, b = int(self._ea.data[e]), int(self._eb.data[e])
+        if a == b:
+            return  # inside a set: headings only (§6.2)
+        T = self._T_ab.data[e]
+        t_ab = T[0] + 1j * T[1]
+        t_ba = -t_ab * np.exp(-1j * T[2])
+        for s, o, t in ((a, b, t_ab), (b, a, t_ba)):
+            omega = t / self._u.data[s]
+            self._row_cols.append((2 * o, 2 * s, 2 * s + 1))
+            self._row_vals.append((1.0, omega - 1.0, -omega))
+            self._row_w.append(1.0 / (self._var_ab.data[e] + self._var_v.data[s]))
+
+    # --- the estimate ----------------------------------------------------------------------
+
+    def estimate(self) -> np.ndarray:
+        """`(N, 3)` poses of every keyframe so far, keyframe order, keyframe 0 at identity."""
+        n = self.num_keyframes
+        if n == 0:
+            return np.zeros((0, 3))
+        if self.refine != "linear":
+            return self._batch_stage_estimate()
+        if self._dirty or self._positions_stale:
+            self._solve()
+        else:
+            self.stats.propagations += 1
+        return np.column_stack([self._xy.view, wrap_angle(self._theta.view)])
+
+    def _solve(self) -> None:
+        n, m = self.num_keyframes, self.num_constraints
+        self.stats.solves += 1
+        ei, ek = self._ei.view, self._ek.view
+        chain = self._chain_edge.data[1:n]
+        if self._headings.needs_rebuild():
+            self._rebuild_headings()
+        theta = self._solve_headings(n)
+        # Unwrapping check of the constraints that just entered (the rest were checked before).
+        for _ in range(3):
+            new = np.arange(self._solved_edges, m)
+            T = self._T.data[new, 2]
+            residual = theta[ek[new]] - theta[ei[new]] - T - TWO_PI * self._turns.data[new]
+            bad = new[np.abs(residual) > math.pi]
+            if not len(bad):
+                break
+            self.stats.rewraps += len(bad)
+            for e in bad:
+                self._add_heading_rows_delta(e, -1.0)
+                r = theta[ek[e]] - theta[ei[e]] - self._T.data[e, 2]
+                self._turns.data[e] = round(r / TWO_PI)
+                self._add_heading_rows_delta(e, 1.0)
+            theta = self._solve_headings(n)
+        self._theta.data[:n] = theta
+
+        # Positions given the headings.
+        th_i = theta[ei]
+        T = self._T.view
+        d_global = _rotate_many(th_i, T[:, :2])
+        if self._isotropic:
+            if self._positions_stale or self._positions.needs_rebuild():
+                self._rebuild_positions(chain)
+            s = self._lam.data[:m, 0, 0]
+            g = _scatter(ei, ek, s[:, None] * d_global, n)
+            xy = self._positions.solve(g.reshape(n, 1, 2))[:, 0, :]
+        else:
+            W = self._global_information(th_i)
+            if self._positions_stale or self._positions.needs_rebuild():
+                self._rebuild_positions(chain, W)
+            g = _scatter(ei, ek, np.einsum("mab,mb->ma", W, d_global), n)
+            xy = self._pcg_positions(n, W, g, theta)
+        self._xy.data[:n] = xy
+        self._solved_edges = m
+        self._dirty = False
+
+    def _add_heading_rows_delta(self, e: int, sign: float) -> None:
+        i, k = self._ei.data[e], self._ek.data[e]
+        value = sign * self._w_theta.data[e] * (self._T.data[e, 2] + TWO_PI * self._turns.data[e])
+        self._b_theta.data[k] += value
+        self._b_theta.data[i] -= value
+
+    def _solve_headings(self, n: int) -> NDArray:
+        b = self._b_theta.data[:n].reshape(n, 1, 1)
+        return self._headings.solve(b)[:, 0, 0]
+
+    def _rebuild_headings(self) -> None:
+        n, m = self.num_keyframes, self.num_constraints
+        self.stats.heading_rebuilds += 1
+        w = self._w_theta.data[:m]
+        chain = self._chain_edge.data[1:n]
+        self._headings.rebuild(
+            n,
+            self._ei.view,
+            self._ek.view,
+            w.reshape(m, 1, 1),
+            np.concatenate([[[[1.0]]], (1.0 / w[chain]).reshape(-1, 1, 1)]),
+        )
+
+    def _global_information(self, th_i: NDArray) -> NDArray:
+        """Translation information of every constraint rotated into the global frame."""
+        m = len(th_i)
+        R = _rotations(th_i + self._T.data[:m, 2])
+        return R @ self._lam.data[:m] @ R.transpose(0, 2, 1)
+
+    def _rebuild_positions(self, chain: NDArray, W: NDArray | None = None) -> None:
+        n, m = self.num_keyframes, self.num_constraints
+        self.stats.position_rebuilds += 1
+        d = 1 if self._isotropic else 2
+        if self._positions.d != d:
+            self._positions = _GrowingLaplacian(d, "online position", self._max_extra)
+        if d == 1:
+            s = self._lam.data[:m, 0, 0]
+            weights = s.reshape(m, 1, 1)
+            winv = np.concatenate([[[[1.0]]], (1.0 / s[chain]).reshape(-1, 1, 1)])
+        else:
+            weights = W
+            winv = np.concatenate([np.eye(2)[None], np.linalg.inv(W[chain])])
+        self._positions.rebuild(n, self._ei.view, self._ek.view, weights, winv)
+        self._positions_stale = False
+
+    def _pcg_positions(self, n: int, W: NDArray, g: NDArray, theta: NDArray) -> NDArray:
+        """Conjugate gradients on the position system, warm-started, grown-factor preconditioned."""
+        ei, ek = self._ei.view, self._ek.view
+        # Warm start: the last estimate, new keyframes propagated with the new headings.
+        x = self._xy.data[:n].copy()
+        first_new = self._solved_keyframes_hint(n)
+        for j in range(first_new, n):
+            e = self._chain_edge.data[j]
+            x[j] = x[j - 1] + _edge_step(self, e, j, theta)
+        x[0] = 0.0
+
+        def apply(v: NDArray) -> NDArray:
+            diff = v[ek] - v[ei]
+            out = _scatter(ei, ek, np.einsum("mab,mb->ma", W, diff), n)
+            out[0] = 0.0
+            return out
+
+        def precondition(r: NDArray) -> NDArray:
+            return self._positions.solve(r.reshape(n, 2, 1))[:, :, 0]
+
+        g = g.copy()
+        g[0] = 0.0
+        r = g - apply(x)
+        z = precondition(r)
+        rz = float(np.vdot(r, z))
+        p = z
+        iterations = 0
+        # Stop when the preconditioned residual is tiny against the solution's energy x·g.
+        while rz > self.pcg_tolerance**2 * abs(float(np.vdot(x, g))) and iterations < 200:
+            Ap = apply(p)
+            alpha = rz / float(np.vdot(p, Ap))
+            x += alpha * p
+            r -= alpha * Ap
+            z = precondition(r)
+            rz_new = float(np.vdot(r, z))
+            p = z + (rz_new / rz) * p
+            rz = rz_new
+            iterations += 1
+        self.stats.pcg_iterations += iterations
+        if iterations > self.max_pcg_iterations:
+            self._positions_stale = True  # rebuild with the current headings next time
+        return x
+
+    def _solved_keyframes_hint(self, n: int) -> int:
+        # Keyframes after the last solve have propagated poses already; nothing to redo.
+        return n
+
+    def _batch_stage_estimate(self) -> NDArray:
+        """`refine="none"` or `"gauss-newton"`: the batch stages on the accumulated buffers."""
+        key = (self.num_keyframes, self.num_constraints)
+        if self._other_estimate is not None and self._other_estimate[:2] == key:
+            return self._other_estimate[2].copy()
+        from linslam.refine import express_in_frame_of, gauss_newton
+        from linslam.solver import refine_linear
+
+        graph = self.graph()
+        poses = self.seed_estimate()
+        if self.refine == "gauss-newton":
+            poses = express_in_frame_of(refine_linear(graph, poses), 0)
+            poses, _ = gauss_newton(graph, poses, anchor=0)
+            poses = express_in_frame_of(poses, 0)
+        self._other_estimate = (*key, poses)
+        return poses.copy()
+
+    # --- the seed from the online buffers --------------------------------------------------
+
+    def spanning_tree(self) -> SpanningTree:
+        """The chain as the batch's `SpanningTree` (the predecessor is the previous keyframe)."""
+        n = self.num_keyframes
+        parent = np.arange(n) - 1
+        edge = self._chain_edge.view.copy()
+        T_parent = np.zeros((n, 3))
+        if n > 1:
+            e = edge[1:]
+            T = self._T.data[e]
+            flipped = self._ek.data[e] != np.arange(1, n)
+            T[flipped] = inverse_batch(T[flipped])
+            T_parent[1:] = T
+        return SpanningTree(np.arange(n), parent, edge, T_parent)
+
+    def reduced_graph(self) -> ReducedGraph:
+        """The coincident sets and re-expressed constraints built on arrival (§2.3)."""
+        return ReducedGraph(
+            group=self._group.view.copy(),
+            first_member=self._first_member.view.copy(),
+            T_first_node=self._T_first.view.copy(),
+            var_to_first=self._var_first.view.copy(),
+            edge_a=self._ea.view.copy(),
+            edge_b=self._eb.view.copy(),
+            T_ab=self._T_ab.view.copy(),
+            variance=self._var_ab.view.copy(),
+            parent_edge=self._set_parent_edge.view.copy(),
+        )
+
+    def similarity_system(self):
+        """`L p = 0` as appended by Processes 1 and 2 (rows in arrival order)."""
+        import scipy.sparse as sp
+
+        from linslam.similarity import SimilaritySystem
+
+        R = self._row_w.n
+        G = self.num_sets
+        L = sp.csr_matrix(
+            (self._row_vals.view.ravel(), (np.repeat(np.arange(R), 3), self._row_cols.view.ravel())),
+            shape=(R, 2 * G),
+        )
+        return SimilaritySystem(L=L, weight=self._row_w.view.copy(), num_groups=G)
+
+    def seed_estimate(self) -> NDArray[np.float64]:
+        """The seed's poses (§2-§6) from the online buffers (solved afresh when called)."""
+        from linslam.headings import seed_headings
+        from linslam.refine import express_in_frame_of, poses_from
+        from linslam.scale import quartic_coefficients, scale_from_quartic
+        from linslam.similarity import solve_shape
+
+        graph = self.graph()
+        tree, reduced = self.spanning_tree(), self.reduced_graph()
+        phi = solve_shape(self.similarity_system())
+        inter = reduced.inter
+        x = 1.0
+        if reduced.num_groups > 1:
+            a = phi[reduced.edge_a[inter]] - phi[reduced.edge_b[inter]]
+            rho = np.hypot(reduced.T_ab[inter, 0], reduced.T_ab[inter, 1])
+            x = scale_from_quartic(quartic_coefficients(a, np.zeros_like(a), rho))
+        set_positions = x * phi
+        theta, theta_first = seed_headings(graph, tree, reduced, set_positions)
+        grp = reduced.group
+        t_first = reduced.T_first_node[:, 0] + 1j * reduced.T_first_node[:, 1]
+        p = set_positions[grp] + np.exp(1j * theta_first[grp]) * t_first
+        return express_in_frame_of(poses_from(theta, np.column_stack([p.real, p.imag])), 0)
+
+    def graph(self) -> PoseGraph:
+        """The pose graph so far (keyframe ids 0..N-1, constraints in arrival order)."""
+        if self._graph is None:
+            n = self.num_keyframes
+            if n == 0:
+                raise InputError("the online back-end has no keyframes yet")
+            ids = np.arange(n)
+            self._graph = PoseGraph.from_edges(
+                ids,
+                self._ei.view.copy(),
+                self._ek.view.copy(),
+                self._T.view.copy(),
+                information=self._info.view.copy(),
+                kind=self._kind.view.copy(),
+            )
+        return self._graph
+
+
+def _rotate(theta: float, xy: NDArray) -> NDArray:
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([c * xy[0] - s * xy[1], s * xy[0] + c * xy[1]])
+
+
+def _rotate_many(theta: NDArray, xy: NDArray) -> NDArray:
+    c, s = np.cos(theta), np.sin(theta)
+    return np.stack([c * xy[:, 0] - s * xy[:, 1], s * xy[:, 0] + c * xy[:, 1]], -1)
+
+
+def _edge_step(backend: OnlineBackEnd, e: int, j: int, theta: NDArray) -> NDArray:
+    """`p_j - p_{j-1}` implied by keyframe j's odometry constraint and the headings."""
+    i = backend._ei.data[e]
+    d = _rotate(theta[i], backend._T.data[e, :2])
+    return d if backend._ek.data[e] == j else -d
+
+
+def _scatter(ei: NDArray, ek: NDArray, v: NDArray, n: int) -> NDArray:
+    """`Σ_e B_eᵀ v_e`: +v at k, -v at i, per component."""
+    out = np.empty((n, v.shape[1]))
+    for c in range(v.shape[1]):
+        out[:, c] = np.bincount(ek, v[:, c], n) - np.bincount(ei, v[:, c], n)
+    return out
+
+
+# --- streaming a whole graph ------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class StreamResult:
+    """A graph streamed keyframe by keyframe through `OnlineBackEnd`.
+
+    Attributes:
+        poses: `(N, 3)` final estimate, keyframe order, first keyframe at identity.
+        update_ms: `(N,)` per keyframe: its `add_keyframe`, its constraints and `estimate()`.
+        seconds: the whole stream.
+        chi2: g2o χ² of the final estimate on the streamed graph.
+    """
+
+    poses: NDArray[np.float64]
+    update_ms: NDArray[np.float64]
+    seconds: float
+    chi2: float
+    stats: OnlineStats = field(default_factory=OnlineStats)
+
+    @property
+    def median_ms(self) -> float:
+        return float(np.median(self.update_ms))
+
+    @property
+    def p99_ms(self) -> float:
+        return float(np.percentile(self.update_ms, 99))
+
+    @property
+    def max_ms(self) -> float:
+        return float(np.max(self.update_ms))
+
+
+def stream_order(graph: PoseGraph) -> tuple[NDArray[np.intp], list[NDArray[np.intp]]]:
+    """Per keyframe its odometry constraint (to the previous keyframe) and the others that
+    become available with it (both ends exist), in file order.
+
+    The odometry constraint is the most certain of the parallel ones, ties broken by the
+    measurement, as the batch's spanning tree chooses it.
+
+    Raises:
+        GraphError: a keyframe has no constraint to the previous one (not a chain).
+    """
+    n = graph.num_nodes
+    i, k = graph.edge_i, graph.edge_k
+    lo, hi = np.minimum(i, k), np.maximum(i, k)
+    consecutive = np.flatnonzero(hi - lo == 1)
+    variance = graph.translation_variance()
+    c = consecutive[np.lexsort((*graph.T_ik[consecutive].T[::-1], variance[consecutive], hi[consecutive]))]
+    first = np.ones(len(c), dtype=bool)
+    first[1:] = hi[c][1:] != hi[c][:-1]
+    chosen = c[first]
+    odometry = np.full(n, -1, dtype=np.intp)
+    odometry[hi[chosen]] = chosen
+    missing = np.flatnonzero(odometry[1:] < 0) + 1
+    if len(missing):
+        from linslam.errors import format_node_list
+
+        raise GraphError(
+            f"keyframes {format_node_list(graph.node_ids[missing])} have no constraint to the "
+            "previous keyframe; the online back-end streams odometry chains only",
+            graph.node_ids[missing],
+        )
+    is_odometry = np.zeros(graph.num_edges, dtype=bool)
+    is_odometry[chosen] = True
+    others = np.flatnonzero(~is_odometry)
+    others = others[np.argsort(hi[others], kind="stable")]
+    bounds = np.searchsorted(hi[others], np.arange(n + 1))
+    return odometry, [others[bounds[j] : bounds[j + 1]] for j in range(n)]
+
+
+def stream_graph(graph: PoseGraph, refine: str = "linear", eps: float | None = None) -> StreamResult:
+    """Stream a graph keyframe by keyframe (each constraint as soon as both ends exist),
+    reading the whole estimate back after every keyframe."""
+    odometry, arrivals = stream_order(graph)
+    backend = OnlineBackEnd(refine=refine, eps=eps)
+    n = graph.num_nodes
+    info = graph.information
+    cov = graph.covariance()
+    T_all = graph.T_ik
+    T_inv = inverse_batch(T_all)
+    kinds = graph.kind
+    update_ms = np.zeros(n)
+    start = time.perf_counter()
+    for j in range(n):
+        tic = time.perf_counter()
+        if j == 0:
+            backend.add_keyframe(SE2(), np.eye(3))
+        else:
+            e = odometry[j]
+            T_prev_new = T_all[e] if graph.edge_k[e] == j else T_inv[e]
+            backend._append_keyframe(
+                int(graph.edge_i[e]), int(graph.edge_k[e]), T_all[e], info[e], cov[e], T_prev_new
+            )
+        for e in arrivals[j]:
+            backend._add_constraint(
+                int(graph.edge_i[e]), int(graph.edge_k[e]), T_all[e], info[e], cov[e],
+                EdgeKind(int(kinds[e])),
+            )  # fmt: skip
+        backend.estimate()
+        update_ms[j] = 1e3 * (time.perf_counter() - tic)
+    poses = backend.estimate()
+    seconds = time.perf_counter() - start
+    return StreamResult(poses, update_ms, seconds, chi2(graph, poses), backend.stats)
