@@ -9,11 +9,29 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from enum import IntEnum
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from linslam.errors import InputError, format_node_list
+
+
+def inverse_3x3(A: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Row-wise inverse of `(M, 3, 3)` matrices by the adjugate (no per-matrix LAPACK call)."""
+    a, b, c = A[:, 0, 0], A[:, 0, 1], A[:, 0, 2]
+    d, e, f = A[:, 1, 0], A[:, 1, 1], A[:, 1, 2]
+    g, h, i = A[:, 2, 0], A[:, 2, 1], A[:, 2, 2]
+    cof = np.stack(
+        [
+            np.stack([e * i - f * h, c * h - b * i, b * f - c * e], -1),
+            np.stack([f * g - d * i, a * i - c * g, c * d - a * f], -1),
+            np.stack([d * h - e * g, b * g - a * h, a * e - b * d], -1),
+        ],
+        -2,
+    )
+    det = a * cof[:, 0, 0] + b * cof[:, 1, 0] + c * cof[:, 2, 0]
+    return cof / det[:, None, None]
 
 
 class EdgeKind(IntEnum):
@@ -219,9 +237,13 @@ class PoseGraph:
         except KeyError:
             raise InputError(f"keyframe {node_id} is not in the graph") from None
 
+    @cached_property
+    def _covariance(self) -> NDArray[np.float64]:
+        return inverse_3x3(self.information)
+
     def covariance(self) -> NDArray[np.float64]:
-        """`(M, 3, 3)` covariances, the inverses of the information matrices."""
-        return np.linalg.inv(self.information)
+        """`(M, 3, 3)` covariances, the inverses of the information matrices (computed once)."""
+        return self._covariance
 
     def translation_variance(self) -> NDArray[np.float64]:
         """`(M,)` one variance per constraint, in m²: the mean of its x and y variances.

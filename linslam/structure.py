@@ -186,9 +186,12 @@ class ReducedGraph:
     def coincident_sets(self) -> list[NDArray[np.intp]]:
         """Keyframe indices of every set with two or more members, in tree order."""
         counts = np.bincount(self.group, minlength=self.num_groups)
-        order = np.argsort(self.group, kind="stable")
-        split = np.split(order, np.cumsum(counts)[:-1])
-        return [members for members in split if len(members) > 1]
+        members = np.flatnonzero(counts[self.group] > 1)
+        if len(members) == 0:
+            return []
+        members = members[np.argsort(self.group[members], kind="stable")]
+        starts = np.flatnonzero(np.diff(self.group[members], prepend=-1))
+        return np.split(members, starts[1:])
 
 
 def merge_coincident(
