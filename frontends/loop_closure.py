@@ -121,6 +121,10 @@ class LoopClosureVerifier:
         prior = SE2.from_array(compose_batch(inverse_batch(estimate[i]), estimate[k]))
         map_points = self._local_map_points(keyframes, i, k - c.min_keyframe_gap)
         query = keyframes[k].points_query
+        if len(query) == 0 or len(map_points) == 0:
+            return self._verdict(
+                i, k, estimate, prior, prior, 0.0, math.inf, keyframes[k].confidence
+            )
         T = se2_to_matrix4(prior)
         T = self._align(query, map_points, T, c.coarse_voxel_m)
         T = self._align(query, map_points, T, c.fine_voxel_m)
@@ -131,11 +135,27 @@ class LoopClosureVerifier:
             moved, distance_upper_bound=c.inlier_distance_m
         )
         inliers = np.isfinite(distance)
-        inlier_ratio = float(inliers.mean()) if len(inliers) else 0.0
+        inlier_ratio = float(inliers.mean())
         rmse = float(np.sqrt(np.mean(distance[inliers] ** 2))) if inliers.any() else math.inf
+        return self._verdict(
+            i, k, estimate, prior, T_ik, inlier_ratio, rmse, keyframes[k].confidence
+        )
+
+    def _verdict(
+        self,
+        i: int,
+        k: int,
+        estimate: NDArray[np.float64],
+        prior: SE2,
+        T_ik: SE2,
+        inlier_ratio: float,
+        rmse: float,
+        confidence: float,
+    ) -> LoopVerdict:
+        """The acceptance test, in order: overlap, residual, agreement with the prior, geometry."""
+        c = self.config
         dev = prior.inverse() @ T_ik
         dt, dtheta = math.hypot(dev.x, dev.y), math.degrees(abs(dev.theta))
-        confidence = keyframes[k].confidence
         if inlier_ratio < c.min_inlier_ratio:
             reason = "inliers"
         elif rmse > c.max_rmse_m:
@@ -146,7 +166,18 @@ class LoopClosureVerifier:
             reason = "degenerate"
         else:
             reason = "accepted"
-        verdict = LoopVerdict(
+        logger.debug(
+            "loop candidate %d -> %d: inliers %.2f rmse %.3f m prior %.2f m %.1f° conf %.2f: %s",
+            i,
+            k,
+            inlier_ratio,
+            rmse,
+            dt,
+            dtheta,
+            confidence,
+            reason,
+        )
+        return LoopVerdict(
             i=i,
             k=k,
             distance_m=float(np.hypot(*(estimate[k, :2] - estimate[i, :2]))),
@@ -159,18 +190,6 @@ class LoopClosureVerifier:
             confidence=confidence,
             reason=reason,
         )
-        logger.debug(
-            "loop candidate %d -> %d: inliers %.2f rmse %.3f m prior %.2f m %.1f° conf %.2f: %s",
-            i,
-            k,
-            inlier_ratio,
-            rmse,
-            dt,
-            dtheta,
-            confidence,
-            reason,
-        )
-        return verdict
 
     def covariance(self) -> NDArray[np.float64]:
         """3x3 covariance of an accepted `T_ik` (calibrated against ground truth)."""

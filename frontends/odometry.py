@@ -29,6 +29,8 @@ from linslam.se2 import SE2
 
 logger = logging.getLogger(__name__)
 
+_MIN_POINTS = 10  # fewer valid beams than this and ICP is not attempted
+
 
 def scan_to_points(
     ranges_m: NDArray[np.floating],
@@ -151,6 +153,7 @@ class KissOdometry:
     def __init__(self, config: OdometryConfig):
         self.config = config
         self._kiss = KissICP(kiss_config(config))
+        self._blind = False
         self.scans = 0
 
     def register_scan(
@@ -172,6 +175,18 @@ class KissOdometry:
         previous = SE2.from_matrix(kiss.last_pose)
         predicted = SE2.from_matrix(kiss.last_pose @ kiss.last_delta)
         confidence, weak = scan_confidence(points, c.normal_baseline_m)
+        if len(points) < _MIN_POINTS:
+            # nothing in range (an open field, a blinded sensor): dead-reckon on the prediction
+            logger.warning(
+                "a scan with %d valid beams: odometry follows the prediction", len(points)
+            )
+            T_odom_base = predicted if self.scans > 0 else SE2.identity()
+            kiss.last_pose = se2_to_matrix4(T_odom_base)
+            kiss.last_delta = se2_to_matrix4(previous.inverse() @ T_odom_base)
+            self.scans += 1
+            empty = np.zeros((0, 3))
+            return OdometryStep(T_odom_base, empty, empty, 0.0, weak)
+        self._blind = False
         timestamps = np.zeros(len(points))
         _, points_query = kiss.register_frame(points, timestamps)
         T_odom_base = SE2.from_matrix(kiss.last_pose)

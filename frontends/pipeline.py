@@ -144,7 +144,7 @@ class FrontEnd:
             wheel_pose: `(3,)` wheel-odometry pose `[x, y, θ]` at `t_s` in its own frame, or
                 None; its increments seed the registration (`odometry.initial_guess`).
         Raises:
-            InputError: time not increasing, mismatched arrays, a scan with no valid beam.
+            InputError: time not increasing, mismatched ranges and angles.
         """
         if self._last_t_s is not None and not t_s > self._last_t_s:
             raise InputError(
@@ -154,11 +154,6 @@ class FrontEnd:
         points = scan_to_points(
             ranges_m, angles_rad, c.odometry.min_range_m, c.odometry.max_range_m
         )
-        if len(points) < 3:
-            raise InputError(
-                f"scan at t = {t_s} s has {len(points)} valid beams; KISS-ICP needs a few: check "
-                "the lidar's range limits"
-            )
         guess = None
         if wheel_pose is not None:
             wheel = SE2.from_array(wheel_pose)

@@ -106,3 +106,23 @@ def test_featureless_corridor_is_reported_degenerate_and_odometry_stays_on_track
     assert len(low) >= 20
     for o in low:
         assert o.covariance[0, 0] > 10.0 * o.covariance[1, 1]
+
+
+def test_scans_with_nothing_in_range_dead_reckon_on_the_wheels_without_crashing():
+    """An open field (one wall, 50 m away: beyond the lidar's 30 m): no beam returns."""
+    world = world_from_dict(
+        {
+            "gps_origin": {"lat_deg": 48.0, "lon_deg": 11.0},
+            "geometry": {"walls": [{"start": [-50, -60], "end": [-50, 60]}]},
+            "routes": {"drive": {"start": [0, 0], "segments": [{"type": "goto", "to": [5, 0]}]}},
+        },
+        "open field",
+        "open_field",
+    )
+    with Simulation(world, route="drive", seed=0) as sim:
+        log = sensor_log_from_events(sim.run())
+    assert np.isinf(log.ranges_m).all()
+    m = evaluate_log(log, FrontEndConfig()).metrics
+    assert m["low_confidence_scans"] == m["scans"]
+    assert m["keyframes"] >= 9
+    assert _within_bounds(m)
