@@ -26,6 +26,7 @@ app = typer.Typer(
 # Sub-commands register themselves on import (one module per command).
 from sim.cli import compare as _compare  # noqa: E402, F401
 from sim.cli import frontend as _frontend  # noqa: E402, F401
+from sim.cli import run as _run  # noqa: E402, F401
 from sim.cli import simulate as _simulate  # noqa: E402, F401
 from sim.cli import solve as _solve  # noqa: E402, F401
 from sim.cli import synth as _synth  # noqa: E402, F401

@@ -1,0 +1,208 @@
+"""The PNG figures of a run (matplotlib, Agg backend: headless).
+
+    map.png           lidar points of every keyframe placed by linslam's poses, its trajectory
+    trajectories.png  ground truth, odometry, linslam and each baseline; GPS fixes
+    loops.png         loop-closure edges: admitted, flagged by the outlier module, injected
+                      false ones (distinct styles); coincident sets (§2.3)
+    errors.png        translation error over time, per method
+
+Estimates without GPS live in their first keyframe's frame; for the figures they are moved
+onto the ground truth by the same SE(2) alignment as the ATE. With GPS, linslam is drawn as
+it is, in ENU (the world frame).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sim.metrics import align_to_reference, translation_errors
+
+if TYPE_CHECKING:
+    from sim.experiment import RunData
+
+#: Colour and line style of each method, everywhere.
+STYLE = {
+    "ground_truth": {"color": "black", "linestyle": "-", "linewidth": 2.2, "label": "ground truth"},
+    "odometry": {"color": "tab:gray", "linestyle": "--", "linewidth": 1.2, "label": "odometry"},
+    "linslam": {"color": "tab:blue", "linestyle": "-", "linewidth": 1.6, "label": "linslam"},
+    "gtsam_lm": {"color": "tab:orange", "linestyle": "-.", "linewidth": 1.2, "label": "GTSAM LM"},
+    "isam2": {"color": "tab:green", "linestyle": ":", "linewidth": 1.4, "label": "iSAM2"},
+    "lago": {
+        "color": "tab:purple",
+        "linestyle": (0, (5, 1, 1, 1)),
+        "linewidth": 1.2,
+        "label": "LAGO",
+    },
+}
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def world_frame_poses(data: RunData) -> dict[str, NDArray[np.float64]]:
+    """Each method's poses in the world frame: as output when in ENU, else aligned (ATE)."""
+    out = {}
+    for method, poses in data.estimates.items():
+        if method in data.enu_frame:
+            out[method] = poses
+        else:
+            out[method] = align_to_reference(data.truth, poses)
+    return out
+
+
+def _map_points(data: RunData, poses: NDArray[np.float64], max_points: int = 60_000) -> NDArray:
+    parts = []
+    for keyframe, pose in zip(data.frontend.keyframes, poses, strict=True):
+        xy = keyframe.points_map[:, :2]
+        c, s = np.cos(pose[2]), np.sin(pose[2])
+        parts.append(xy @ np.array([[c, s], [-s, c]]) + pose[:2])
+    points = np.concatenate(parts) if parts else np.zeros((0, 2))
+    if len(points) > max_points:  # evenly thinned: the figure, not the data, is the limit
+        points = points[np.linspace(0, len(points) - 1, max_points).astype(int)]
+    return points
+
+
+def _finish(ax, title: str) -> None:
+    ax.set_title(title)
+    ax.set_xlabel("east x [m]")
+    ax.set_ylabel("north y [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, alpha=0.3)
+
+
+def _map_figure(plt, data: RunData, world: dict[str, NDArray]) -> object:
+    fig, ax = plt.subplots(figsize=(9, 7), dpi=110)
+    points = _map_points(data, world["linslam"])
+    ax.scatter(points[:, 0], points[:, 1], s=0.4, c="0.25", linewidths=0, label="lidar points")
+    ax.plot(*world["linslam"][:, :2].T, **STYLE["linslam"])
+    ax.legend(loc="best", fontsize=8, markerscale=8)
+    _finish(ax, f"map from linslam's poses: {data.world.name}/{data.route}")
+    return fig
+
+
+def _trajectory_figure(plt, data: RunData, world: dict[str, NDArray]) -> object:
+    fig, ax = plt.subplots(figsize=(9, 7), dpi=110)
+    ax.plot(*data.truth[:, :2].T, **STYLE["ground_truth"])
+    for method, poses in world.items():
+        ax.plot(*poses[:, :2].T, **STYLE.get(method, {"label": method}))
+    if data.gps is not None and len(data.gps):
+        ax.scatter(
+            *data.gps.enu_m.T,
+            s=10,
+            marker="x",
+            c="tab:red",
+            alpha=0.7,
+            label=f"GPS fixes ({'used' if data.gps_used else 'not used'})",
+        )
+    ax.legend(loc="best", fontsize=8)
+    aligned = ", ".join(sorted(set(world) - data.enu_frame))
+    _finish(ax, f"trajectories (SE(2)-aligned to ground truth: {aligned})")
+    return fig
+
+
+def _loop_figure(plt, data: RunData, world: dict[str, NDArray]) -> object:
+    from matplotlib.collections import LineCollection
+
+    fig, ax = plt.subplots(figsize=(9, 7), dpi=110)
+    xy = world["linslam"][:, :2]
+    ax.plot(*xy.T, color="0.6", linewidth=1.0, label="linslam trajectory")
+    groups: dict[str, list] = {
+        "admitted": [],
+        "flagged": [],
+        "injected_admitted": [],
+        "injected_flagged": [],
+    }
+    for sent, record in zip(data.frontend.closures, data.backend.closures, strict=True):
+        segment = [xy[sent.i], xy[sent.k]]
+        key = "admitted" if record.in_solver else "flagged"
+        if sent.injected is not None:
+            key = "injected_" + key
+        groups[key].append(segment)
+    styles = {
+        "admitted": ("tab:green", "-", 0.8, "closure in the solver"),
+        "flagged": ("tab:red", "--", 1.2, "closure flagged by the outlier module"),
+        "injected_admitted": ("magenta", "-", 2.0, "INJECTED false closure, in the solver"),
+        "injected_flagged": ("darkorange", ":", 1.6, "injected false closure, flagged"),
+    }
+    for key, segments in groups.items():
+        if segments:
+            color, style, width, label = styles[key]
+            ax.add_collection(
+                LineCollection(
+                    segments,
+                    colors=color,
+                    linestyles=style,
+                    linewidths=width,
+                    alpha=0.8,
+                    label=f"{label} ({len(segments)})",
+                )
+            )
+    sets = data.coincident_sets
+    if sets:
+        centres = np.array([xy[s].mean(axis=0) for s in sets])
+        sizes = np.array([len(s) for s in sets])
+        ax.scatter(
+            *centres.T,
+            s=20 + 6 * sizes,
+            facecolors="none",
+            edgecolors="tab:blue",
+            linewidths=1.5,
+            label=f"coincident sets ({len(sets)}; size ~ members)",
+        )
+    ax.legend(loc="best", fontsize=8)
+    _finish(ax, "loop closures and coincident sets (on linslam's poses)")
+    return fig
+
+
+def _error_figure(plt, data: RunData) -> object:
+    fig, ax = plt.subplots(figsize=(9, 4.5), dpi=110)
+    t = data.keyframe_times_s
+    for method in data.estimates:
+        style = dict(STYLE.get(method, {"label": method}))
+        errors = translation_errors(data.truth, data.estimates[method])
+        style["label"] = f"{style['label']} (aligned)"
+        ax.plot(t, errors, **style)
+        if method in data.enu_frame:
+            enu = translation_errors(data.truth, data.estimates[method], align=False)
+            ax.plot(
+                t,
+                enu,
+                color=style["color"],
+                linewidth=0.8,
+                alpha=0.6,
+                label=f"{STYLE[method]['label']} (ENU, not aligned)",
+            )
+    ax.set_xlabel("simulated time [s]")
+    ax.set_ylabel("translation error [m]")
+    ax.set_yscale("log")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    ax.set_title("translation error of each keyframe")
+    return fig
+
+
+def write_plots(folder: Path, data: RunData) -> list[str]:
+    """Write the figures into `folder`; returns their file names."""
+    plt = _pyplot()
+    world = world_frame_poses(data)
+    figures = {
+        "map.png": _map_figure(plt, data, world),
+        "trajectories.png": _trajectory_figure(plt, data, world),
+        "loops.png": _loop_figure(plt, data, world),
+        "errors.png": _error_figure(plt, data),
+    }
+    for name, fig in figures.items():
+        fig.tight_layout()
+        fig.savefig(folder / name)
+        plt.close(fig)
+    return list(figures)
