@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,6 +29,17 @@ from frontends.odometry import se2_to_matrix4
 from linslam.se2 import SE2, compose_batch, inverse_batch
 
 logger = logging.getLogger(__name__)
+
+
+_CACHED_MAPS = 256
+
+
+@dataclass(frozen=True)
+class _LocalMap:
+    points: NDArray[np.float64]
+    coarse: VoxelHashMap
+    fine: VoxelHashMap
+    tree: cKDTree | None
 
 
 @dataclass(frozen=True)
@@ -80,31 +92,51 @@ class LoopClosureVerifier:
         self._registration = Registration(
             max_num_iterations=100, convergence_criterion=1e-4, max_num_threads=threads
         )
+        # local maps depend only on the front-end's odometry, so they are built once per
+        # (candidate, newest neighbour) and reused while later keyframes revisit the place
+        self._maps: OrderedDict[tuple[int, int], _LocalMap] = OrderedDict()
 
-    def _local_map_points(
-        self, keyframes: list[Keyframe], i: int, last: int
-    ) -> NDArray[np.float64]:
-        """Map points of keyframes around `i` (not past `last`), in `i`'s frame.
+    def _local_map(self, keyframes: list[Keyframe], i: int, last: int) -> _LocalMap:
+        """The map of keyframes around `i` (not past `last`), in `i`'s frame.
 
         Neighbours are placed by the front-end's own odometry, which is locally accurate
         whatever the back-end's estimate is (a distorted estimate would smear the map into
         ghost copies that a wrong alignment matches as well as the right one).
         """
         m = self.config.local_map_keyframes
+        hi = min(last, i + m)
+        key = (i, hi)
+        if key in self._maps:
+            self._maps.move_to_end(key)
+            return self._maps[key]
         T_i_odom = keyframes[i].T_odom_base.inverse()
-        parts = []
-        for j in range(max(0, i - m), min(last, i + m) + 1):
-            parts.append((T_i_odom @ keyframes[j].T_odom_base) @ keyframes[j].points_map[:, :2])
+        parts = [
+            (T_i_odom @ keyframes[j].T_odom_base) @ keyframes[j].points_map[:, :2]
+            for j in range(max(0, i - m), hi + 1)
+        ]
         xy = np.concatenate(parts)
-        return np.column_stack([xy, np.zeros(len(xy))])
+        points = np.column_stack([xy, np.zeros(len(xy))])
+        local = _LocalMap(
+            points=points,
+            coarse=self._voxel_map(points, self.config.coarse_voxel_m),
+            fine=self._voxel_map(points, self.config.fine_voxel_m),
+            tree=cKDTree(xy) if len(xy) else None,
+        )
+        self._maps[key] = local
+        if len(self._maps) > _CACHED_MAPS:
+            self._maps.popitem(last=False)
+        return local
 
-    def _align(
-        self, points: NDArray[np.float64], map_points: NDArray[np.float64], T: NDArray, voxel: float
-    ) -> NDArray[np.float64]:
+    def _voxel_map(self, points: NDArray[np.float64], voxel: float) -> VoxelHashMap:
         voxel_map = VoxelHashMap(
             voxel_size=voxel, max_distance=4.0 * self._max_range_m, max_points_per_voxel=20
         )
-        voxel_map.add_points(map_points)
+        voxel_map.add_points(points)
+        return voxel_map
+
+    def _align(
+        self, points: NDArray[np.float64], voxel_map: VoxelHashMap, T: NDArray, voxel: float
+    ) -> NDArray[np.float64]:
         return self._registration.align_points_to_map(
             points=points,
             voxel_map=voxel_map,
@@ -119,21 +151,19 @@ class LoopClosureVerifier:
         """Verify candidate `i` for keyframe `k` given the back-end's `(N, 3)` estimate."""
         c = self.config
         prior = SE2.from_array(compose_batch(inverse_batch(estimate[i]), estimate[k]))
-        map_points = self._local_map_points(keyframes, i, k - c.min_keyframe_gap)
+        local = self._local_map(keyframes, i, k - c.min_keyframe_gap)
         query = keyframes[k].points_query
-        if len(query) == 0 or len(map_points) == 0:
+        if len(query) == 0 or local.tree is None:
             return self._verdict(
                 i, k, estimate, prior, prior, 0.0, math.inf, keyframes[k].confidence
             )
         T = se2_to_matrix4(prior)
-        T = self._align(query, map_points, T, c.coarse_voxel_m)
-        T = self._align(query, map_points, T, c.fine_voxel_m)
+        T = self._align(query, local.coarse, T, c.coarse_voxel_m)
+        T = self._align(query, local.fine, T, c.fine_voxel_m)
         T_ik = SE2.from_matrix(T)
 
         moved = T_ik @ query[:, :2]
-        distance, _ = cKDTree(map_points[:, :2]).query(
-            moved, distance_upper_bound=c.inlier_distance_m
-        )
+        distance, _ = local.tree.query(moved, distance_upper_bound=c.inlier_distance_m)
         inliers = np.isfinite(distance)
         inlier_ratio = float(inliers.mean())
         rmse = float(np.sqrt(np.mean(distance[inliers] ** 2))) if inliers.any() else math.inf
