@@ -64,6 +64,8 @@ from linslam.structure import EPS_FLOOR_M, EPS_SIGMAS, ReducedGraph, SpanningTre
 logger = logging.getLogger(__name__)
 
 ONLINE_REFINE_CHOICES = ("none", "linear", "gauss-newton")
+#: PCG tolerance of an `exact` estimate: relative preconditioned residual at round-off.
+EXACT_TOLERANCE = 1e-13
 TWO_PI = 2.0 * math.pi
 
 
@@ -108,7 +110,8 @@ class _GrowingLaplacian:
         self.extra_k: list[int] = []
         self.extra_winv: list[NDArray] = []
         self.pending = 0  # extra constraints whose Z columns are not computed yet
-        self.Z = np.zeros((64, d, d * max_extra + 8 * d))  # M⁻¹U, rows extended as the chain grows
+        # (M⁻¹U)ᵀ, columns extended as the chain grows.
+        self.ZT = np.zeros((d * max_extra + 8 * d, 64, d))
         self.z_rows = 0
         self.z_cols = 0
         self.S_factor: NDArray | None = None
@@ -192,22 +195,23 @@ class _GrowingLaplacian:
         return U
 
     def _reserve(self, rows: int, cols: int) -> None:
-        """Room in `Z` for `rows` nodes and `cols` columns (amortised doubling)."""
-        cap_rows, d, cap_cols = self.Z.shape
+        """Room in `ZT` for `rows` nodes and `cols` columns (amortised doubling)."""
+        cap_cols, cap_rows, d = self.ZT.shape
         if rows <= cap_rows and cols <= cap_cols:
             return
-        grown = np.zeros((max(rows, 2 * cap_rows), d, max(cols, cap_cols, d * self.max_extra + 8 * d)))
-        grown[: self.z_rows, :, : self.z_cols] = self.Z[: self.z_rows, :, : self.z_cols]
-        self.Z = grown
+        grown = np.zeros((max(cols, cap_cols), max(rows, 2 * cap_rows), d))
+        grown[: self.z_cols, : self.z_rows] = self.ZT[: self.z_cols, : self.z_rows]
+        self.ZT = grown
 
     def solve(self, b: NDArray) -> NDArray:
         """`A⁻¹ b` for `(n, d, c)` right-hand sides, the anchor row of the answer zero."""
         n, d, c = b.shape
         self._reserve(n, d * self.num_extra)
+        ZT = self.ZT
         if self.z_rows < n and self.z_cols:
             # New chain nodes: the old columns have zero right-hand side there, so the pendant
             # elimination gives them their parent's value.
-            self.Z[self.z_rows : n, :, : self.z_cols] = self.Z[self.z_rows - 1, :, : self.z_cols]
+            ZT[: self.z_cols, self.z_rows : n] = ZT[: self.z_cols, self.z_rows - 1 : self.z_rows]
         self.z_rows = n
         rhs = b
         first = self.num_extra - self.pending
@@ -216,13 +220,13 @@ class _GrowingLaplacian:
         y = self._solve_m(rhs)
         if self.pending:
             cols = d * self.num_extra
-            self.Z[:n, :, self.z_cols : cols] = y[:, :, :-c]
+            ZT[self.z_cols : cols, :n] = y[:, :, :-c].transpose(2, 0, 1)
             y = y[:, :, -c:]
             self.z_cols = cols
             self.pending = 0
             # S = C⁻¹ + Uᵀ Z, small and dense; its Cholesky serves every solve until it grows.
             ei, ek = np.asarray(self.extra_i), np.asarray(self.extra_k)
-            UtZ = (self.Z[ek, :, :cols] - self.Z[ei, :, :cols]).reshape(cols, cols)
+            UtZ = (ZT[:cols, ek] - ZT[:cols, ei]).transpose(1, 2, 0).reshape(cols, cols)
             S = UtZ + _block_diagonal(np.asarray(self.extra_winv))
             self.S_factor = np.linalg.cholesky(0.5 * (S + S.T))
             self._ei_arr, self._ek_arr = ei, ek
@@ -230,8 +234,10 @@ class _GrowingLaplacian:
             return y
         t = (y[self._ek_arr] - y[self._ei_arr]).reshape(-1, c)
         s = _cho_solve(self.S_factor, t)
-        Zn = self.Z[:n].reshape(n * d, -1)[:, : self.z_cols]
-        return y - (Zn @ s).reshape(n, d, c)
+        # einsum, not BLAS: on a shared 2-core machine multithreaded OpenBLAS made this
+        # product 15x slower (15.7 ms against 1.05 ms for 98 columns of 9082 rows).
+        correction = np.einsum("cq,cr->qr", s, ZT[: self.z_cols].reshape(self.z_cols, -1))
+        return y - correction[:, : n * d].T.reshape(n, d, c)
 
 
 def _block_diagonal(blocks: NDArray) -> NDArray:
@@ -303,7 +309,8 @@ class OnlineBackEnd:
             translation (floor 1e-9 m), as the batch.
         max_extra: constraints beyond the chain kept as a low-rank term before the factors
             are rebuilt.
-        max_pcg_iterations: rebuild the position factor when PCG needs more than this.
+        weight_drift_rad: anisotropic translation information only: rebuild the position factor
+            when a heading moved more than this since the last rebuild (module docstring).
     """
 
     def __init__(
@@ -311,8 +318,7 @@ class OnlineBackEnd:
         refine: str = "linear",
         eps: float | None = None,
         max_extra: int = 48,
-        max_pcg_iterations: int = 6,
-        pcg_tolerance: float = 1e-12,
+        weight_drift_rad: float = 0.02,
     ) -> None:
         if refine not in ONLINE_REFINE_CHOICES:
             raise InputError(
@@ -322,8 +328,7 @@ class OnlineBackEnd:
             raise InputError(f"eps must be a non-negative number of metres, not {eps!r}")
         self.refine = refine
         self.eps = eps
-        self.max_pcg_iterations = max_pcg_iterations
-        self.pcg_tolerance = pcg_tolerance
+        self.weight_drift_rad = weight_drift_rad
         self.stats = OnlineStats()
         self.gps_fixes: list[GpsFix] = []
         # Keyframes.
@@ -364,6 +369,9 @@ class OnlineBackEnd:
         self._solved_edges = 0  # constraints included in the current estimate
         self._dirty = False  # a constraint beyond the chain is not in the estimate yet
         self._positions_stale = False  # the position factor needs rebuilding
+        self._exact = True  # the estimate is the least-squares solution to round-off
+        self._W_lag = _Rows((2, 2))  # anisotropic: information rotated by lagged headings
+        self._theta_ref: NDArray | None = None  # headings of the last position rebuild
         self._graph: PoseGraph | None = None
         self._other_estimate: tuple[int, int, NDArray] | None = None
 
@@ -534,14 +542,15 @@ class OnlineBackEnd:
         self._b_theta.data[i] -= value
 
     def _position_winv(self, e: int) -> NDArray:
+        """Inverse weight of constraint `e` for the position solver (records the lagged W)."""
         lam = self._lam.data[e]
-        if self._isotropic:
-            return np.array([[1.0 / lam[0, 0]]])
-        if self._positions.d == 1:
-            return np.array([[1.0 / lam[0, 0]]])  # unused: the solver is rebuilt with d = 2
         i = self._ei.data[e]
         R = _rotations(np.array([self._theta.data[i] + self._T.data[e, 2]]))[0]
-        return R @ np.linalg.inv(lam) @ R.T
+        W = R @ lam @ R.T
+        self._W_lag.append(W)
+        if self._isotropic or self._positions.d == 1:
+            return np.array([[1.0 / lam[0, 0]]])  # (d = 1 is rebuilt with d = 2 if anisotropic)
+        return np.linalg.inv(W)
 
     def _reduce_edge(self, e: int) -> None:
         """Re-express constraint `e` between its ends' sets' reference frames (§2.3)."""
@@ -571,20 +580,27 @@ class OnlineBackEnd:
 
     # --- the estimate ----------------------------------------------------------------------
 
-    def estimate(self) -> np.ndarray:
-        """`(N, 3)` poses of every keyframe so far, keyframe order, keyframe 0 at identity."""
+    def estimate(self, exact: bool = False) -> np.ndarray:
+        """`(N, 3)` poses of every keyframe so far, keyframe order, keyframe 0 at identity.
+
+        Headings, and positions with isotropic translation information, are always the exact
+        least-squares solution of the graph so far. Anisotropic positions are iterated to
+        `pcg_tolerance` (relative), or to round-off when `exact`.
+        """
         n = self.num_keyframes
         if n == 0:
             return np.zeros((0, 3))
         if self.refine != "linear":
             return self._batch_stage_estimate()
         if self._dirty or self._positions_stale:
-            self._solve()
+            self._solve(exact)
+        elif exact and not self._exact:
+            self._solve(exact)
         else:
             self.stats.propagations += 1
         return np.column_stack([self._xy.view, wrap_angle(self._theta.view)])
 
-    def _solve(self) -> None:
+    def _solve(self, exact: bool = False) -> None:
         n, m = self.num_keyframes, self.num_constraints
         self.stats.solves += 1
         ei, ek = self._ei.view, self._ek.view
@@ -620,11 +636,28 @@ class OnlineBackEnd:
             g = _scatter(ei, ek, s[:, None] * d_global, n)
             xy = self._positions.solve(g.reshape(n, 1, 2))[:, 0, :]
         else:
-            W = self._global_information(th_i)
-            if self._positions_stale or self._positions.needs_rebuild():
+            drift = 0.0
+            if self._theta_ref is not None:
+                n0 = len(self._theta_ref)
+                drift = float(np.abs(theta[:n0] - self._theta_ref).max())
+            W = None
+            if (
+                self._positions_stale
+                or self._positions.needs_rebuild()
+                or drift > self.weight_drift_rad
+            ):
+                W = self._global_information(th_i)
                 self._rebuild_positions(chain, W)
-            g = _scatter(ei, ek, np.einsum("mab,mb->ma", W, d_global), n)
-            xy = self._pcg_positions(n, W, g, theta)
+            # Lagged weights: each constraint's information rotated by the headings of the last
+            # rebuild (or of its arrival), so the grown factor is exact for them (Woodbury).
+            W_lag = self._W_lag.view
+            g = _scatter(ei, ek, np.einsum("mab,mb->ma", W_lag, d_global), n)
+            xy = self._positions.solve(g.reshape(n, 2, 1))[:, :, 0]
+            if exact:
+                W = self._global_information(th_i) if W is None else W
+                g = _scatter(ei, ek, np.einsum("mab,mb->ma", W, d_global), n)
+                xy = self._pcg_positions(n, W, g, xy, EXACT_TOLERANCE)
+        self._exact = self._isotropic or exact
         self._xy.data[:n] = xy
         self._solved_edges = m
         self._dirty = False
@@ -671,18 +704,18 @@ class OnlineBackEnd:
         else:
             weights = W
             winv = np.concatenate([np.eye(2)[None], np.linalg.inv(W[chain])])
+            self._W_lag.data[:m] = W
+            self._theta_ref = self._theta.data[:n].copy()
         self._positions.rebuild(n, self._ei.view, self._ek.view, weights, winv)
         self._positions_stale = False
 
-    def _pcg_positions(self, n: int, W: NDArray, g: NDArray, theta: NDArray) -> NDArray:
-        """Conjugate gradients on the position system, warm-started, grown-factor preconditioned."""
+    def _pcg_positions(
+        self, n: int, W: NDArray, g: NDArray, x: NDArray, tolerance: float
+    ) -> NDArray:
+        """Conjugate gradients on the position system with the current headings' weights,
+        warm-started at `x` (the lagged-weight solution), preconditioned by the grown factor."""
         ei, ek = self._ei.view, self._ek.view
-        # Warm start: the last estimate, new keyframes propagated with the new headings.
-        x = self._xy.data[:n].copy()
-        first_new = self._solved_keyframes_hint(n)
-        for j in range(first_new, n):
-            e = self._chain_edge.data[j]
-            x[j] = x[j - 1] + _edge_step(self, e, j, theta)
+        x = x.copy()
         x[0] = 0.0
 
         def apply(v: NDArray) -> NDArray:
@@ -702,7 +735,7 @@ class OnlineBackEnd:
         p = z
         iterations = 0
         # Stop when the preconditioned residual is tiny against the solution's energy x·g.
-        while rz > self.pcg_tolerance**2 * abs(float(np.vdot(x, g))) and iterations < 200:
+        while rz > tolerance**2 * abs(float(np.vdot(x, g))) and iterations < 200:
             Ap = apply(p)
             alpha = rz / float(np.vdot(p, Ap))
             x += alpha * p
@@ -713,13 +746,7 @@ class OnlineBackEnd:
             rz = rz_new
             iterations += 1
         self.stats.pcg_iterations += iterations
-        if iterations > self.max_pcg_iterations:
-            self._positions_stale = True  # rebuild with the current headings next time
         return x
-
-    def _solved_keyframes_hint(self, n: int) -> int:
-        # Keyframes after the last solve have propagated poses already; nothing to redo.
-        return n
 
     def _batch_stage_estimate(self) -> NDArray:
         """`refine="none"` or `"gauss-newton"`: the batch stages on the accumulated buffers."""
@@ -833,13 +860,6 @@ def _rotate_many(theta: NDArray, xy: NDArray) -> NDArray:
     return np.stack([c * xy[:, 0] - s * xy[:, 1], s * xy[:, 0] + c * xy[:, 1]], -1)
 
 
-def _edge_step(backend: OnlineBackEnd, e: int, j: int, theta: NDArray) -> NDArray:
-    """`p_j - p_{j-1}` implied by keyframe j's odometry constraint and the headings."""
-    i = backend._ei.data[e]
-    d = _rotate(theta[i], backend._T.data[e, :2])
-    return d if backend._ek.data[e] == j else -d
-
-
 def _scatter(ei: NDArray, ek: NDArray, v: NDArray, n: int) -> NDArray:
     """`Σ_e B_eᵀ v_e`: +v at k, -v at i, per component."""
     out = np.empty((n, v.shape[1]))
@@ -919,11 +939,16 @@ def stream_order(graph: PoseGraph) -> tuple[NDArray[np.intp], list[NDArray[np.in
     return odometry, [others[bounds[j] : bounds[j + 1]] for j in range(n)]
 
 
-def stream_graph(graph: PoseGraph, refine: str = "linear", eps: float | None = None) -> StreamResult:
+def stream_graph(
+    graph: PoseGraph, refine: str = "linear", eps: float | None = None, **options
+) -> StreamResult:
     """Stream a graph keyframe by keyframe (each constraint as soon as both ends exist),
-    reading the whole estimate back after every keyframe."""
+    reading the whole estimate back after every keyframe; the last one is `exact`.
+
+    `options` go to `OnlineBackEnd`.
+    """
     odometry, arrivals = stream_order(graph)
-    backend = OnlineBackEnd(refine=refine, eps=eps)
+    backend = OnlineBackEnd(refine=refine, eps=eps, **options)
     n = graph.num_nodes
     info = graph.information
     cov = graph.covariance()
@@ -947,8 +972,8 @@ def stream_graph(graph: PoseGraph, refine: str = "linear", eps: float | None = N
                 int(graph.edge_i[e]), int(graph.edge_k[e]), T_all[e], info[e], cov[e],
                 EdgeKind(int(kinds[e])),
             )  # fmt: skip
-        backend.estimate()
+        backend.estimate(exact=j == n - 1)
         update_ms[j] = 1e3 * (time.perf_counter() - tic)
-    poses = backend.estimate()
+    poses = backend.estimate(exact=True)
     seconds = time.perf_counter() - start
     return StreamResult(poses, update_ms, seconds, chi2(graph, poses), backend.stats)
