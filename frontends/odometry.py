@@ -1,15 +1,18 @@
 """Lidar odometry: each 2D scan goes to KISS-ICP as 3D points with z = 0.
 
 KISS-ICP seeds every registration with a constant-velocity prediction and searches
-correspondences only in the 27 voxels around each point, so a turn larger than the basin
-between two scans loses track (measured: fine at 4.5°/scan, lost at 9°/scan with 0.1 m
-voxels). In-place rotations start from rest, where constant velocity predicts no turn at
-all. The fix measured in `benchmarks/frontend_speed.py` and kept as a regression test
-(`tests/test_frontend_odometry.py`): seed each registration with the wheel-odometry increment
-when the sensor stream has one (`initial_guess: wheel`); wheel heading is good to a few
-degrees per turn, well inside the basin. Poses come back as 4x4 and are projected to SE(2)
-at once; the projected pose is written back so KISS-ICP's state stays planar.
+correspondences only in the 27 voxels around each point, so a change of turn rate larger
+than that basin between two scans loses track. With the simulator's default angular
+acceleration (2 rad/s²) the prediction keeps up; a spin started abruptly does not. Measured
+(`python -m benchmarks.frontend_speed`, 360° spins at 5 places of the office, 0.4 m voxels):
+constant velocity keeps track in 5/5 spins at 4.5°/scan, 4-5/5 at 9°, 1/5 at 18°, 0/5 at
+30°; seeded with the wheel-odometry increment (`initial_guess: wheel`) it keeps track in
+5/5 at every rate, worst error under 0.08 m and 0.3°. Wheel odometry is therefore the
+initial guess whenever the stream has it; the 18°/scan spin is a regression test
+(`tests/test_frontend_degenerate.py`). Poses come back as 4x4 and are projected to SE(2) at
+once; the projected pose is written back so KISS-ICP's state stays planar.
 """
+
 
 from __future__ import annotations
 

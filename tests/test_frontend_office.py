@@ -151,3 +151,16 @@ def test_false_closure_injection_is_labelled_false_against_ground_truth(office_l
     assert {r["source"] for r in injected} == {"injected_corrupt", "injected_add"}
     # the verified closures are still there, still labelled true
     assert result.metrics["loops"]["false_accepted"] == 0
+
+
+def test_process_scan_refuses_time_going_backwards_and_mismatched_beams(office_log):
+    from frontends.pipeline import FrontEnd
+    from linslam.errors import InputError
+
+    frontend = FrontEnd(FrontEndConfig(), OdometryOnlyBackEnd())
+    ranges, angles = office_log.ranges_m, office_log.angles_rad
+    frontend.process_scan(1.0, ranges[0], angles)
+    with pytest.raises(InputError, match="not after"):
+        frontend.process_scan(1.0, ranges[1], angles)
+    with pytest.raises(InputError, match="ranges"):
+        frontend.process_scan(2.0, ranges[1][:100], angles)
