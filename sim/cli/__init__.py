@@ -24,6 +24,7 @@ app = typer.Typer(
 )
 
 # Sub-commands register themselves on import (one module per command).
+from sim.cli import ablate as _ablate  # noqa: E402, F401
 from sim.cli import compare as _compare  # noqa: E402, F401
 from sim.cli import frontend as _frontend  # noqa: E402, F401
 from sim.cli import run as _run  # noqa: E402, F401
