@@ -44,9 +44,10 @@ def main(argv: list[str] | None = None) -> int:
     from linslam.injection import inject_false_loops
     from linslam.outliers import admitted_graph, detect_outliers, evaluate_rejection
 
+    box_text = "the map's half-extent" if box is None else f"±{box:g} m"
     table = Table(
         title=f"§5 outlier rejection: {args.fraction:.0%} of the loop closures injected as "
-        f"false ones (box half-width {args.box_m} m); χ² over the file's own edges"
+        f"false ones (translations within {box_text}); χ² over the file's own edges"
     )
     for column in ("file", "seed", "refine", "injected", "flagged", "TP", "FP", "recall",
                    "precision", "χ² clean", "χ² injected", "ratio", "χ² rejected", "ratio",

@@ -336,8 +336,12 @@ class _SupportGraph:
         self.cov = _Buffer((3, 3), np.float64)
         self.cost = _Buffer((), np.float64)  # -log(1 - p): path costs add
         self.usable = _Buffer((), np.bool_, fill=False)
+        self.is_constraint = _Buffer((), np.bool_, fill=False)
         self.adj: list[list[tuple[int, int, int]]] = []
         self._csr: tuple[NDArray, ...] | None = None
+        # online: constraints added since the grid index was last built
+        self._recent: list[tuple[int, int, int, int]] = []
+        self.online = False
 
     # -- building --
 
@@ -365,17 +369,20 @@ class _SupportGraph:
         self.cov.append(cov)
         self.cost.append(cost)
         self.usable.append(constraint)
+        self.is_constraint.append(constraint)
         if constraint:
             self.adj[i].append((k, e, 0))
             self.adj[k].append((i, e, 1))
+            self._recent.append((i, k, e, 0))
+            self._recent.append((k, i, e, 1))
         return e
 
     def build_csr(self) -> None:
         """Index the oriented constraints by the cells `(start // R, end // R)` of a grid over
-        node pairs, so a batch query for "leaving near i, arriving near k" reads only the
-        cells it needs (batch mode; online queries walk the adjacency lists)."""
+        node pairs, so a query for "leaving near i, arriving near k" reads only the cells it
+        needs. Online, constraints added later wait in a short list until the next build."""
         ei, ek = self.ei.data, self.ek.data
-        con = np.flatnonzero(self.usable.data)
+        con = np.flatnonzero(self.is_constraint.data)
         start = np.concatenate([ei[con], ek[con]])
         other = np.concatenate([ek[con], ei[con]])
         eid = np.concatenate([con, con])
@@ -385,44 +392,45 @@ class _SupportGraph:
         order = np.argsort(cell, kind="stable")
         ptr = np.searchsorted(cell[order], np.arange(n_cells * n_cells + 1))
         self._csr = (n_cells, ptr, start[order], other[order], eid[order], direction[order])
+        self._recent = []
 
     # -- queries --
 
     def _gather_windows(
         self, lo: NDArray[np.int64], hi: NDArray[np.int64], K: NDArray[np.int64], reach: int
     ) -> tuple[NDArray[np.int64], ...]:
-        """Oriented constraints leaving nodes `lo[w]..hi[w]`, for every window `w` (batch mode:
-        only those arriving within `reach` cells' worth of `K[w]`):
+        """Oriented constraints leaving nodes `lo[w]..hi[w]` and arriving within `reach` of
+        `K[w]` (a superset: the grid's cells), for every window `w`:
         `(owner, start, other, eid, dir)`."""
-        if self._csr is not None:
-            n_cells, ptr, start, other, eid, direction = self._csr
-            R = self.R
-            span = reach // R + 1
-            s_cells = (lo // R)[:, None] + np.arange(2 * span + 1)[None, :]
-            o_cells = (K // R - span)[:, None] + np.arange(2 * span + 1)[None, :]
-            ok_s = s_cells <= (hi // R)[:, None]
-            ok_o = (o_cells >= 0) & (o_cells < n_cells)
-            cells = s_cells[:, :, None] * n_cells + o_cells[:, None, :]
-            valid = ok_s[:, :, None] & ok_o[:, None, :]
-            owner = np.broadcast_to(np.arange(len(lo))[:, None, None], cells.shape)[valid]
-            cells = cells[valid]
-            first, last = ptr[cells], ptr[cells + 1]
-            lengths = last - first
-            owner = np.repeat(owner, lengths)
-            offsets = np.cumsum(lengths) - lengths
-            pos = np.arange(int(lengths.sum())) - np.repeat(offsets - first, lengths)
-            return owner, start[pos], other[pos], eid[pos], direction[pos]
-        rows = [
-            (w, a, o, e, d)
-            for w in range(len(lo))
-            for a in range(int(lo[w]), int(hi[w]) + 1)
-            for (o, e, d) in self.adj[a]
-        ]
-        if not rows:
-            empty = np.zeros(0, np.int64)
-            return empty, empty, empty, empty, empty
-        arr = np.asarray(rows, dtype=np.int64)
-        return arr[:, 0], arr[:, 1], arr[:, 2], arr[:, 3], arr[:, 4]
+        if self.online and (self._csr is None or len(self._recent) > max(512, self.ei.n // 8)):
+            self.build_csr()
+        n_cells, ptr, start, other, eid, direction = self._csr
+        R = self.R
+        span = reach // R + 1
+        s_cells = (lo // R)[:, None] + np.arange(2 * span + 1)[None, :]
+        o_cells = (K // R - span)[:, None] + np.arange(2 * span + 1)[None, :]
+        ok_s = (s_cells <= (hi // R)[:, None]) & (s_cells < n_cells)
+        ok_o = (o_cells >= 0) & (o_cells < n_cells)
+        cells = s_cells[:, :, None] * n_cells + o_cells[:, None, :]
+        valid = ok_s[:, :, None] & ok_o[:, None, :]
+        owner = np.broadcast_to(np.arange(len(lo))[:, None, None], cells.shape)[valid]
+        cells = cells[valid]
+        first, last = ptr[cells], ptr[cells + 1]
+        lengths = last - first
+        owner = np.repeat(owner, lengths)
+        offsets = np.cumsum(lengths) - lengths
+        pos = np.arange(int(lengths.sum())) - np.repeat(offsets - first, lengths)
+        found = [owner, start[pos], other[pos], eid[pos], direction[pos]]
+        if self._recent:
+            recent = np.asarray(self._recent, dtype=np.int64)
+            hit_w, hit_r = np.nonzero(
+                (recent[None, :, 0] >= lo[:, None])
+                & (recent[None, :, 0] <= hi[:, None])
+                & (np.abs(recent[None, :, 1] - K[:, None]) <= reach + R)
+            )
+            extra = [hit_w] + [recent[hit_r, c] for c in range(4)]
+            found = [np.concatenate([a, b]) for a, b in zip(found, extra, strict=True)]
+        return tuple(found)
 
     def candidate_paths(self, edges: NDArray[np.int64]) -> tuple[NDArray, NDArray]:
         """Alternative paths from `i` to `k` of each constraint in `edges`, best first.
@@ -907,6 +915,7 @@ def _support_graph_of(
     sg.cov.set_all(cov)
     sg.cost.set_all(-np.log1p(-prior))
     sg.usable.set_all(~is_chain)
+    sg.is_constraint.set_all(~is_chain)
     for e in np.flatnonzero(~is_chain):
         i, k = int(graph.edge_i[e]), int(graph.edge_k[e])
         sg.adj[i].append((k, int(e), 0))
@@ -1051,6 +1060,7 @@ class OnlineOutlierFilter:
     def __init__(self, options: OutlierOptions | None = None) -> None:
         self.options = options or OutlierOptions()
         self._sg = _SupportGraph(self.options)
+        self._sg.online = True
         self._index: dict[int, int] = {}
         self._node_ids: list[int] = []
         self._edge_ids: list[tuple[int, int]] = []
@@ -1060,7 +1070,7 @@ class OnlineOutlierFilter:
         self._final: list[bool] = []
         self._extended: list[bool] = []  # verdict reached by the extended search
         self._is_constraint: list[bool] = []  # false on the odometry chain
-        self._provisional: dict[int, set[int]] = {}  # node -> provisional edges at it
+        self._provisional: set[int] = set()  # edges whose verdict may still change
         self._changes: list[VerdictChange] = []
         self._variances = _Buffer((), np.float64)
         self._thresholds = self.options.variance_thresholds_m2
@@ -1132,14 +1142,12 @@ class OnlineOutlierFilter:
         e = self._sg.append_edge(i, k, T, cov, -math.log1p(-prior), True)
         self._record_new(i_id, k_id, Verdict.PENDING, "not examined yet", False)
 
-        alt = self._sg.alternatives([e])
-        if len(alt.chi2):
-            self._chi2.append_many(alt.chi2)
-        self._apply(alt)
-        # the constraints it may support: provisional ones with both ends within two hops
+        # the new constraint, and the provisional ones it may support (both ends within two
+        # hops of it), examined together
         affected = sorted(self._within_two_hops(i, k) - {e})
-        if affected:
-            self._apply(self._sg.alternatives(affected))
+        alt = self._sg.alternatives([e, *affected])
+        self._chi2.append_many(alt.chi2[alt.owner == 0])
+        self._apply(alt)
         return e
 
     # -- output --
@@ -1214,13 +1222,10 @@ class OnlineOutlierFilter:
             self._num_alternatives[e] = d.num_alternatives
             self._final[e] = d.by_iqr
             self._extended[e] = extended
-            i, k = int(sg.ei.data[e]), int(sg.ek.data[e])
-            for node in (i, k):
-                members = self._provisional.setdefault(node, set())
-                if d.by_iqr:
-                    members.discard(e)
-                else:
-                    members.add(e)
+            if d.by_iqr:
+                self._provisional.discard(e)
+            else:
+                self._provisional.add(e)
             # a final rejection takes it out of every path; provisional ones still serve
             sg.usable.data[e] = not (d.by_iqr and verdict == Verdict.REJECTED)
             if verdict != old:
@@ -1241,14 +1246,12 @@ class OnlineOutlierFilter:
 
     def _within_two_hops(self, i: int, k: int) -> set[int]:
         """Provisional edges whose two ends both lie within two hops of node i or node k."""
+        if not self._provisional:
+            return set()
         sg, R = self._sg, self._sg.R
-        adj = sg.adj
-        seg = sg.seg.data
-        n = sg.seg.n
+        adj, seg, n = sg.adj, sg.seg.data, sg.seg.n
 
-        def window(x: int, lo_x: int | None = None, hi_x: int | None = None) -> tuple[int, int]:
-            lo_x = x if lo_x is None else lo_x
-            hi_x = x if hi_x is None else hi_x
+        def window(x: int, lo_x: int, hi_x: int) -> tuple[int, int]:
             lo, hi = max(0, lo_x - R), min(n - 1, hi_x + R)
             while seg[lo] != seg[x]:
                 lo += 1
@@ -1256,7 +1259,7 @@ class OnlineOutlierFilter:
                 hi -= 1
             return lo, hi
 
-        level1 = [window(i), window(k)]
+        level1 = [window(i, i, i), window(k, k, k)]
         points1 = {o for s in (i, k) for (o, _, _) in adj[s]}
         intervals = [window(lo, lo, hi) for lo, hi in level1]
         points: set[int] = set(points1)
@@ -1264,20 +1267,18 @@ class OnlineOutlierFilter:
             for x in range(lo, hi + 1):
                 points.update(o for (o, _, _) in adj[x])
         for q in points1:
-            intervals.append(window(q))
+            intervals.append(window(q, q, q))
             points.update(o for (o, _, _) in adj[q])
-
-        def inside(x: int) -> bool:
-            return x in points or any(lo <= x <= hi for lo, hi in intervals)
-
-        found: set[int] = set()
-        for lo, hi in intervals:
-            for x in range(lo, hi + 1):
-                found.update(self._provisional.get(x, ()))
-        for x in points:
-            found.update(self._provisional.get(x, ()))
-        ei, ek = sg.ei.data, sg.ek.data
-        return {e for e in found if inside(int(ei[e])) and inside(int(ek[e]))}
+        intervals.extend((q, q) for q in points)
+        bounds = np.asarray(intervals, dtype=np.int64)
+        # reachable nodes as a mask: +1 at each interval start, -1 after its end
+        mark = np.zeros(n + 1, np.int64)
+        np.add.at(mark, bounds[:, 0], 1)
+        np.add.at(mark, bounds[:, 1] + 1, -1)
+        inside = np.cumsum(mark[:n]) > 0
+        edges = np.fromiter(self._provisional, dtype=np.int64, count=len(self._provisional))
+        near = inside[sg.ei.data[edges]] & inside[sg.ek.data[edges]]
+        return set(edges[near].tolist())
 
 
 def replay_online(graph: PoseGraph, options: OutlierOptions | None = None) -> OnlineOutlierFilter:
