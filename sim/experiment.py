@@ -319,6 +319,7 @@ class RunTimings:
     backend_s: float = 0.0
     final_solve_s: float = 0.0
     loop_wall_s: float = 0.0
+    loop_cpu_s: float = 0.0
     baselines_s: dict[str, float] = field(default_factory=dict)
     evaluation_s: float = 0.0
     outputs_s: float = 0.0
@@ -340,8 +341,8 @@ class RunData:
     solver_mask: NDArray[np.bool_]  # (M,) constraints the solver used
     estimates: dict[str, NDArray[np.float64]]  # method -> (N, 3), its own output frame
     enu_frame: set[str]  # methods whose output is in the world (ENU) frame
-    gps: GpsMeasurements | None  # fixes attached to keyframes, in the world frame
-    gps_used: bool
+    gps: GpsMeasurements | None  # fixes attached to keyframes (ENU), used by the back-end or not
+    gps_used: bool  # the back-end had the fixes
     coincident_sets: list[NDArray[np.intp]]
     timings: RunTimings
     extra: dict[str, Any] = field(default_factory=dict)
@@ -374,7 +375,8 @@ def simulate_and_estimate(
     world = load_world(config.world)
     world = world.model_copy(update={"ray_threads": threads})
     route = world.default_route if config.route is None else config.route
-    gps_on = bool(config.gps and world.gps.enabled)
+    gps_world = bool(world.gps.enabled)  # fixes are collected for the evaluation
+    gps_on = bool(config.gps and gps_world)  # ... and given to the back-end
     frontend_config = _frontend_config(config, threads)
     backend = GatedBackEnd(config.refine, OutlierOptions() if config.outliers else None)
     frontend = FrontEnd(frontend_config, backend)
@@ -387,6 +389,7 @@ def simulate_and_estimate(
     collision = None
     scan_s = 0.0
     start = time.perf_counter()
+    cpu_start = time.process_time()
     with Simulation(world, route=route, seed=config.seed) as sim:
         duration = sim.duration_s
         bar = _progress_bar(duration, f"{world.name}/{route}", progress)
@@ -402,10 +405,11 @@ def simulate_and_estimate(
                     result = frontend.process_scan(
                         event.t_s, event.ranges_m, event.angles_rad, wheel
                     )
-                    if result.keyframe is not None and gps_on:
+                    if result.keyframe is not None and gps_world:
                         times = [kf.t_s for kf in frontend.keyframes]
                         for k, fix in attacher.on_keyframe(times):
-                            backend.add_gps(k, fix.lat_deg, fix.lon_deg, fix.sigma_m)
+                            if gps_on:
+                                backend.add_gps(k, fix.lat_deg, fix.lon_deg, fix.sigma_m)
                     scan_s += time.perf_counter() - tic
                     if bar is not None:
                         bar.update(round(event.t_s, 1) - bar.n)
@@ -416,20 +420,22 @@ def simulate_and_estimate(
                                 refresh=False,
                             )
                 elif isinstance(event, GpsFix):
-                    if gps_on:
+                    if gps_world:
                         attacher.pending.append(event)
                 else:
                     collision = event
         finally:
             if bar is not None:
                 bar.close()
-    if gps_on:
+    if gps_world:
         times = [kf.t_s for kf in frontend.keyframes]
         for k, fix in attacher.on_end(times):
-            backend.add_gps(k, fix.lat_deg, fix.lon_deg, fix.sigma_m)
+            if gps_on:
+                backend.add_gps(k, fix.lat_deg, fix.lon_deg, fix.sigma_m)
     backend.finish()
     online = backend.estimate()
     timings.loop_wall_s = time.perf_counter() - start
+    timings.loop_cpu_s = time.process_time() - cpu_start
     t = frontend.timings
     timings.odometry_s = t.odometry_s
     timings.loop_closure_s = t.loop_closure_s
@@ -453,13 +459,14 @@ def simulate_and_estimate(
     truth = interpolate_poses(np.array(truth_t), np.array(truth_pose), keyframe_times)
     origin = world.gps_origin
     gps = _gps_measurements(
-        backend.gps, GeodeticOrigin(origin.lat_deg, origin.lon_deg, origin.alt_m)
+        [(k, f.lat_deg, f.lon_deg, f.sigma_m) for k, f in attacher.attached],
+        GeodeticOrigin(origin.lat_deg, origin.lon_deg, origin.alt_m),
     )
 
     estimates: dict[str, NDArray[np.float64]] = {}
     enu_frame: set[str] = set()
     start = time.perf_counter()
-    gps_used = gps is not None and len(gps) >= 2
+    gps_used = gps_on and gps is not None and len(gps) >= 2
     if gps_used:
         solution = solve(solver_graph, refine=config.refine, gps=gps)
         estimates["linslam"] = solution.poses
@@ -574,11 +581,20 @@ def compute_metrics(data: RunData) -> dict[str, Any]:
         "simulated_s": data.duration_s,
         "ate_m": {m: ate[m] for m in METHODS if m in ate},
     }
-    if data.gps_used:
+    if data.gps is not None and len(data.gps) >= 2:
+        # no alignment: each method's output as it is (only linslam with GPS is in ENU)
         metrics["ate_enu_m"] = {
             m: absolute_trajectory_error(truth, data.estimates[m], align=False)
             for m in METHODS
-            if m in data.enu_frame
+            if m in data.estimates
+        }
+        # georeferenced after the fact: a rigid fit of the keyframes to their GPS fixes
+        metrics["ate_georeferenced_m"] = {
+            m: absolute_trajectory_error(
+                truth, georeference(data.estimates[m], data.gps), align=False
+            )
+            for m in METHODS
+            if m in data.estimates
         }
         metrics["gps_sigma_m"] = float(data.world.gps.sigma_m)
     metrics["rpe"] = {m: rpe[m] for m in METHODS if m in rpe}
@@ -612,7 +628,7 @@ def compute_metrics(data: RunData) -> dict[str, Any]:
     metrics["gps_fixes"] = {
         "world_has_gps": gps_world,
         "used": data.gps_used,
-        "attached": 0 if data.gps is None else len(data.backend.gps),
+        "given_to_backend": len(data.backend.gps),
         "keyframes_with_fix": 0 if data.gps is None else len(data.gps),
         "in_solver": "final batch solve (OnlineBackEnd stores fixes, linear stages do not use them)"
         if data.gps_used
@@ -632,12 +648,25 @@ def compute_metrics(data: RunData) -> dict[str, Any]:
         "final_solve": t.final_solve_s,
         "baselines": dict(t.baselines_s),
     }
+    metrics["timing_s"]["in_loop_cpu"] = t.loop_cpu_s
+    # simulated seconds per wall second of the loop (simulator + front-end + back-end); the CPU
+    # figure is the same over process CPU time, steadier on a shared machine
     metrics["realtime_factor"] = data.duration_s / t.loop_wall_s if t.loop_wall_s > 0 else None
+    metrics["realtime_factor_cpu"] = data.duration_s / t.loop_cpu_s if t.loop_cpu_s > 0 else None
     metrics["chi2"] = _chi2_of(data)
     if "gtsam_error" in data.extra:
         metrics["gtsam_error"] = data.extra["gtsam_error"]
     metrics["collision"] = data.extra.get("collision")
     return metrics
+
+
+def georeference(poses: NDArray[np.float64], gps: GpsMeasurements) -> NDArray[np.float64]:
+    """`(N, 3)` poses moved into ENU by the rigid motion that best fits their GPS fixes."""
+    from linslam.gps import align_to_fixes
+    from linslam.se2 import align_batch
+
+    theta, t = align_to_fixes(poses[:, :2], gps)
+    return align_batch(poses, SE2.from_xy_theta(float(t[0]), float(t[1]), theta))
 
 
 def _chi2_of(data: RunData) -> dict[str, float]:
@@ -760,6 +789,15 @@ def _alive(pid: int) -> bool:
     return True
 
 
+def _make_readable(folder: Path) -> None:
+    """Ordinary permissions (temporary files and folders are created private)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    folder.chmod(0o777 & ~umask)
+    for path in folder.iterdir():
+        path.chmod(0o666 & ~umask)
+
+
 def _check_replaceable(out_dir: Path) -> None:
     """An existing output folder is replaced only if it is empty or a previous run's."""
     if out_dir.exists() and not out_dir.is_dir():
@@ -797,9 +835,21 @@ def run_experiment(
     out_dir = Path(out_dir)
     config.validate()
     _check_replaceable(out_dir)
+    data = simulate_and_estimate(config, progress=progress, threads=threads)
+    return write_run(data, out_dir, threads=threads)
+
+
+def write_run(data: RunData, out_dir: Path, *, threads: int | None = None) -> dict[str, Any]:
+    """Evaluate a run and write its folder whole or not at all; returns `metrics.json`'s dict.
+
+    The files go into a hidden temporary sibling (`.<name>.partial-<pid>-…`), renamed onto
+    `out_dir` at the end; on any error, or Ctrl-C, it is removed. A partial folder left by a
+    killed process is removed by the next run into the same parent.
+    """
+    out_dir = Path(out_dir)
+    _check_replaceable(out_dir)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     _remove_stale_partials(out_dir)
-    data = simulate_and_estimate(config, progress=progress, threads=threads)
     start = time.perf_counter()
     metrics = compute_metrics(data)
     data.timings.evaluation_s = time.perf_counter() - start
@@ -813,9 +863,15 @@ def run_experiment(
         write_run_folder(tmp, data, metrics, threads)
         metrics["timing_s"]["outputs"] = time.perf_counter() - start
         (tmp / "metrics.json").write_text(json.dumps(_jsonable(metrics), indent=2) + "\n")
+        _make_readable(tmp)
         _check_replaceable(out_dir)
         if out_dir.exists():
-            old = out_dir.parent / f".{out_dir.name}{_PARTIAL}{os.getpid()}-old"
+            old = Path(
+                tempfile.mkdtemp(
+                    prefix=f".{out_dir.name}{_PARTIAL}{os.getpid()}-old-", dir=out_dir.parent
+                )
+            )
+            old.rmdir()
             out_dir.rename(old)
             tmp.rename(out_dir)
             shutil.rmtree(old, ignore_errors=True)
@@ -836,4 +892,5 @@ __all__ = [
     "default_run_dir",
     "run_experiment",
     "simulate_and_estimate",
+    "write_run",
 ]

@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
+from linslam.se2 import compose_batch
 from sim.metrics import align_to_reference, translation_errors
 
 if TYPE_CHECKING:
@@ -116,37 +117,44 @@ def _loop_figure(plt, data: RunData, world: dict[str, NDArray]) -> object:
     fig, ax = plt.subplots(figsize=(9, 7), dpi=110)
     xy = world["linslam"][:, :2]
     ax.plot(*xy.T, color="0.6", linewidth=1.0, label="linslam trajectory")
+    # A closure is drawn from keyframe i to where it says k is (i's pose composed with T_ik):
+    # a true closure lands on k (a short stub), a false one visibly elsewhere.
     groups: dict[str, list] = {
         "admitted": [],
         "flagged": [],
         "injected_admitted": [],
         "injected_flagged": [],
     }
+    poses = world["linslam"]
     for sent, record in zip(data.frontend.closures, data.backend.closures, strict=True):
-        segment = [xy[sent.i], xy[sent.k]]
+        claimed = compose_batch(poses[sent.i], sent.T_ik.as_array())
+        segment = [xy[sent.i], claimed[:2]]
         key = "admitted" if record.in_solver else "flagged"
         if sent.injected is not None:
             key = "injected_" + key
         groups[key].append(segment)
     styles = {
-        "admitted": ("tab:green", "-", 0.8, "closure in the solver"),
-        "flagged": ("tab:red", "--", 1.2, "closure flagged by the outlier module"),
-        "injected_admitted": ("magenta", "-", 2.0, "INJECTED false closure, in the solver"),
-        "injected_flagged": ("darkorange", ":", 1.6, "injected false closure, flagged"),
+        "admitted": ("tab:green", "-", 1.0, "o", "closure in the solver"),
+        "flagged": ("tab:red", "--", 1.4, "s", "closure flagged by the outlier module"),
+        "injected_admitted": ("magenta", "-", 2.0, "^", "INJECTED false closure, in the solver"),
+        "injected_flagged": ("darkorange", ":", 1.8, "v", "injected false closure, flagged"),
     }
     for key, segments in groups.items():
-        if segments:
-            color, style, width, label = styles[key]
-            ax.add_collection(
-                LineCollection(
-                    segments,
-                    colors=color,
-                    linestyles=style,
-                    linewidths=width,
-                    alpha=0.8,
-                    label=f"{label} ({len(segments)})",
-                )
-            )
+        if not segments:
+            continue
+        color, style, width, marker, label = styles[key]
+        segments = np.asarray(segments)
+        ax.add_collection(
+            LineCollection(segments, colors=color, linestyles=style, linewidths=width, alpha=0.8)
+        )
+        ax.scatter(
+            *segments[:, 1].T,
+            s=14,
+            marker=marker,
+            c=color,
+            alpha=0.8,
+            label=f"{label} ({len(segments)}): i -> claimed k",
+        )
     sets = data.coincident_sets
     if sets:
         centres = np.array([xy[s].mean(axis=0) for s in sets])

@@ -4,8 +4,11 @@ Definitions used in the tables (also in `sim.metrics`):
 
 - ATE: translation RMSE of the keyframes after SE(2) alignment to ground truth (evo's APE,
   translation part, `align=True, correct_scale=False`).
-- ATE (ENU): the same without alignment, for estimates in the world (ENU) frame: linslam with
-  GPS. The baselines get no GPS, so they have no ENU figure.
+- ATE (ENU): the same without alignment, each method's output as it is: only linslam with GPS
+  outputs ENU; the others (and linslam without GPS) are in their first keyframe's frame, so
+  this figure says how far from georeferenced they are. Shown when the world has GPS.
+- ATE (georeferenced): without alignment to ground truth, after a rigid fit of the keyframes
+  to their GPS fixes (what a user without GPS in the back-end would do afterwards).
 - RPE: evo's RPE, translation part and rotation angle, Δ = 1 keyframe, consecutive pairs.
 - χ²: g2o's cost of each method's poses on the graph the solver used (DESIGN.md).
 """
@@ -41,8 +44,9 @@ def render_report(metrics: dict[str, Any], config: ExperimentConfig, figures: li
         "",
         f"{_num(m['simulated_s'])} s simulated, {m['keyframes']} keyframes from {m['scans']} "
         f"scans, {m['coincident_sets']} coincident sets ({m['coincident_keyframes']} keyframes), "
-        f"real-time factor **{_num(m['realtime_factor'], 3)}x** (simulator, front-end and "
-        "back-end in the loop).",
+        f"real-time factor **{_num(m['realtime_factor'], 3)}x** wall, "
+        f"{_num(m['realtime_factor_cpu'], 3)}x CPU (simulator, front-end and back-end in the "
+        "loop).",
         "",
         f"Settings: GPS {'on' if config.gps else 'off'} (used: {m['gps_fixes']['used']}), "
         f"outlier module {'on' if config.outliers else 'off'}, false loops "
@@ -50,16 +54,19 @@ def render_report(metrics: dict[str, Any], config: ExperimentConfig, figures: li
         "",
         "## Accuracy",
         "",
-        "| method | ATE [m] | ATE ENU [m] | RPE trans RMSE [m] | RPE rot RMSE [deg] | χ² (g2o) |",
-        "|---|---:|---:|---:|---:|---:|",
+        "| method | ATE [m] | ATE ENU [m] | ATE georef. [m] | RPE trans RMSE [m] "
+        "| RPE rot RMSE [deg] | χ² (g2o) |",
+        "|---|---:|---:|---:|---:|---:|---:|",
     ]
     enu = m.get("ate_enu_m", {})
+    georef = m.get("ate_georeferenced_m", {})
     for method in METHODS:
         if method not in m["ate_m"]:
             continue
         rpe = m["rpe"][method]
         lines.append(
             f"| {_NAMES[method]} | {_num(m['ate_m'][method])} | {_num(enu.get(method))} | "
+            f"{_num(georef.get(method))} | "
             f"{_num(rpe['translation_m']['rmse'])} | {_num(rpe['rotation_deg']['rmse'])} | "
             f"{_num(m['chi2'].get(method))} |"
         )
