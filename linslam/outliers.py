@@ -51,13 +51,16 @@ Readings (DESIGN.md "Outliers (§5)" and issue 3), each a deliberate choice:
   support arrives; `OnlineOutlierFilter.resolve_pending` runs the extended search on demand.
 - **Passes.** Pass 1 lets every constraint serve in the paths of the others; pass 2 (and on,
   up to `passes`) repeats the test with the constraints rejected by the previous pass taken
-  out of the paths, so a false closure cannot spoil the alternatives of a true one twice.
+  out of the paths, so a false closure once rejected no longer spoils the alternatives of
+  the true ones.
 - **Online revision rule.** A verdict reached by the IQR test on at least
   `min_alternatives_for_iqr` alternatives is final. A PENDING verdict, or one reached by the
   χ² fallback on fewer alternatives, is provisional: it is re-examined each time a new
-  constraint arrives whose ends lie within two hops of both of its ends. Rejected
-  constraints never serve in paths. Every change of verdict is queued for the solver
-  (`take_changes`): PENDING→ADMITTED means add it, ADMITTED→REJECTED means remove it.
+  constraint arrives whose ends lie within two hops of both of its ends. A final rejection
+  takes a constraint out of every path; provisional verdicts (even rejections) still serve,
+  so that one early false closure cannot veto every true one after it. Every change of
+  verdict is queued for the solver (`take_changes`): →ADMITTED means add it, ADMITTED→
+  means remove it.
 """
 
 from __future__ import annotations
