@@ -57,7 +57,7 @@ from numpy.typing import NDArray
 from linslam.cost import chi2
 from linslam.errors import GraphError, InputError
 from linslam.graph import EdgeKind, PoseGraph
-from linslam.se2 import SE2, compose_batch, inverse_batch, wrap_angle
+from linslam.se2 import SE2, inverse_batch, wrap_angle
 from linslam.sparse import SparseCholesky
 from linslam.structure import EPS_FLOOR_M, EPS_SIGMAS, ReducedGraph, SpanningTree
 
@@ -126,7 +126,7 @@ class _GrowingLaplacian:
     def add_extra(self, i: int, k: int, winv: NDArray) -> None:
         self.extra_i.append(i)
         self.extra_k.append(k)
-        self.extra_winv.append(winv)
+        self.extra_winv.append(np.asarray(winv, dtype=np.float64).reshape(self.d, self.d))
         self.pending += 1
 
     def needs_rebuild(self) -> bool:
@@ -135,9 +135,11 @@ class _GrowingLaplacian:
     def rebuild(self, n: int, i: NDArray, k: NDArray, W: NDArray, chain_winv: NDArray) -> None:
         """Factor the whole system (all `n` nodes, every constraint `(i, k, W)`) afresh."""
         d = self.d
-        self.chain_winv.n = 0
-        for w in chain_winv:
-            self.chain_winv.append(w)
+        rows = self.chain_winv
+        if len(rows.data) < n:
+            rows.data = np.zeros((2 * n, d, d))
+        rows.data[:n] = chain_winv
+        rows.n = n
         self.extra_i, self.extra_k, self.extra_winv = [], [], []
         self.pending = 0
         self.z_rows = 0
@@ -419,28 +421,33 @@ class OnlineBackEnd:
         return n
 
     def _append_keyframe(self, i, k, T_ik, info, cov, T_prev_new) -> None:
-        """Keyframe `n` with its odometry constraint stored as `(i, k, T_ik)` ({i, k} = {n-1, n})."""
+        """Keyframe `n`, its odometry constraint stored as `(i, k, T_ik)`, {i, k} = {n-1, n}."""
         n = self.num_keyframes
         prev = n - 1
         e = self._append_edge(i, k, T_ik, info, cov, EdgeKind.ODOMETRY, turns=0.0)
         # The new keyframe's pose follows its predecessor's (exact for a pendant keyframe).
-        theta_prev = self._theta.data[prev]
+        theta_prev = float(self._theta.data[prev])
+        c, s = math.cos(theta_prev), math.sin(theta_prev)
+        x_prev, y_prev = self._xy.data[prev]
+        tx, ty = float(T_prev_new[0]), float(T_prev_new[1])
         self._theta.append(theta_prev + T_prev_new[2])
-        self._xy.append(self._xy.data[prev] + _rotate(theta_prev, T_prev_new[:2]))
+        self._xy.append((x_prev + c * tx - s * ty, y_prev + s * tx + c * ty))
         self._chain_edge.append(e)
         self._b_theta.append(0.0)
         self._add_heading_rows(e)
-        self._headings.add_node(np.array([[1.0 / self._w_theta.data[e]]]))
+        self._headings.add_node(1.0 / self._w_theta.data[e])
         self._positions.add_node(self._position_winv(e))
 
         # Process 1 (§2.3): join the predecessor's coincident set, or open a new set.
-        sigma = math.sqrt(np.linalg.eigvalsh(cov[:2, :2])[-1])
+        # ε: EPS_SIGMAS σ of the translation, σ² the largest eigenvalue of its 2x2 covariance.
+        a, b, d = cov[0, 0], cov[0, 1], cov[1, 1]
+        sigma = math.sqrt(0.5 * (a + d) + math.hypot(0.5 * (a - d), b))
         eps = max(EPS_SIGMAS * sigma, EPS_FLOOR_M) if self.eps is None else self.eps
         var_e = self._var.data[e]
-        if math.hypot(T_prev_new[0], T_prev_new[1]) < eps:
+        if math.hypot(tx, ty) < eps:
             g = int(self._group.data[prev])
             self._group.append(g)
-            self._T_first.append(compose_batch(self._T_first.data[prev], T_prev_new))
+            self._T_first.append(_compose(self._T_first.data[prev], T_prev_new))
             self._var_first.append(self._var_first.data[prev] + var_e)
         else:
             g = self._first_member.n
@@ -497,7 +504,7 @@ class OnlineBackEnd:
         turns = round((theta[k] - theta[i] - T[2]) / TWO_PI)
         e = self._append_edge(i, k, T, info, cov, kind, turns=float(turns))
         self._add_heading_rows(e)
-        self._headings.add_extra(i, k, np.array([[1.0 / self._w_theta.data[e]]]))
+        self._headings.add_extra(i, k, 1.0 / self._w_theta.data[e])
         self._positions.add_extra(i, k, self._position_winv(e))
         self._reduce_edge(e)
         self._similarity_rows(e)
@@ -524,7 +531,9 @@ class OnlineBackEnd:
         self._info.append(info)
         self._kind.append(int(kind))
         self._w_theta.append(1.0 / cov[2, 2])
-        lam = np.linalg.inv(cov[:2, :2])
+        a, b, d = cov[0, 0], cov[0, 1], cov[1, 1]
+        det = a * d - b * b
+        lam = np.array([[d / det, -b / det], [-b / det, a / det]])
         self._lam.append(lam)
         self._var.append(0.5 * (cov[0, 0] + cov[1, 1]))
         self._turns.append(turns)
@@ -544,23 +553,30 @@ class OnlineBackEnd:
     def _position_winv(self, e: int) -> NDArray:
         """Inverse weight of constraint `e` for the position solver (records the lagged W)."""
         lam = self._lam.data[e]
-        i = self._ei.data[e]
-        R = _rotations(np.array([self._theta.data[i] + self._T.data[e, 2]]))[0]
+        if self._isotropic or self._positions.d == 1:
+            self._W_lag.append(lam)  # rotation-invariant; reset by the d = 2 rebuild if needed
+            return 1.0 / lam[0, 0]
+        phi = self._theta.data[self._ei.data[e]] + self._T.data[e, 2]
+        c, s = math.cos(phi), math.sin(phi)
+        R = np.array([[c, -s], [s, c]])
         W = R @ lam @ R.T
         self._W_lag.append(W)
-        if self._isotropic or self._positions.d == 1:
-            return np.array([[1.0 / lam[0, 0]]])  # (d = 1 is rebuilt with d = 2 if anisotropic)
-        return np.linalg.inv(W)
+        # inverse of R Λ Rᵀ is R Λ⁻¹ Rᵀ, Λ⁻¹ the translation covariance
+        a, b, d = lam[0, 0], lam[0, 1], lam[1, 1]
+        det = a * d - b * b
+        return R @ np.array([[d / det, -b / det], [-b / det, a / det]]) @ R.T
 
     def _reduce_edge(self, e: int) -> None:
         """Re-express constraint `e` between its ends' sets' reference frames (§2.3)."""
         i, k = self._ei.data[e], self._ek.data[e]
-        self._ea.append(self._group.data[i])
-        self._eb.append(self._group.data[k])
-        T = compose_batch(
-            compose_batch(self._T_first.data[i], self._T.data[e]),
-            inverse_batch(self._T_first.data[k]),
-        )
+        a, b = self._group.data[i], self._group.data[k]
+        self._ea.append(a)
+        self._eb.append(b)
+        T = self._T.data[e]
+        if self._first_member.data[a] != i:
+            T = _compose(self._T_first.data[i], T)
+        if self._first_member.data[b] != k:
+            T = _compose(T, _inverse(self._T_first.data[k]))
         self._T_ab.append(T)
         self._var_ab.append(self._var.data[e] + self._var_first.data[i] + self._var_first.data[k])
 
@@ -592,9 +608,7 @@ class OnlineBackEnd:
             return np.zeros((0, 3))
         if self.refine != "linear":
             return self._batch_stage_estimate()
-        if self._dirty or self._positions_stale:
-            self._solve(exact)
-        elif exact and not self._exact:
+        if self._dirty or self._positions_stale or (exact and not self._exact):
             self._solve(exact)
         else:
             self.stats.propagations += 1
@@ -803,9 +817,9 @@ class OnlineBackEnd:
 
         R = self._row_w.n
         G = self.num_sets
+        rows = np.repeat(np.arange(R), 3)
         L = sp.csr_matrix(
-            (self._row_vals.view.ravel(), (np.repeat(np.arange(R), 3), self._row_cols.view.ravel())),
-            shape=(R, 2 * G),
+            (self._row_vals.view.ravel(), (rows, self._row_cols.view.ravel())), shape=(R, 2 * G)
         )
         return SimilaritySystem(L=L, weight=self._row_w.view.copy(), num_groups=G)
 
@@ -850,9 +864,23 @@ class OnlineBackEnd:
         return self._graph
 
 
-def _rotate(theta: float, xy: NDArray) -> NDArray:
-    c, s = math.cos(theta), math.sin(theta)
-    return np.array([c * xy[0] - s * xy[1], s * xy[0] + c * xy[1]])
+def _wrap(theta: float) -> float:
+    return (theta + math.pi) % TWO_PI - math.pi
+
+
+def _compose(T_ab, T_bc) -> tuple[float, float, float]:
+    """`T_ab @ T_bc` of two `(x, y, θ)` poses, scalar arithmetic (as `compose_batch`)."""
+    c, s = math.cos(T_ab[2]), math.sin(T_ab[2])
+    return (
+        T_ab[0] + c * T_bc[0] - s * T_bc[1],
+        T_ab[1] + s * T_bc[0] + c * T_bc[1],
+        _wrap(T_ab[2] + T_bc[2]),
+    )
+
+
+def _inverse(T) -> tuple[float, float, float]:
+    c, s = math.cos(T[2]), math.sin(T[2])
+    return (-(c * T[0] + s * T[1]), s * T[0] - c * T[1], _wrap(-T[2]))
 
 
 def _rotate_many(theta: NDArray, xy: NDArray) -> NDArray:
@@ -916,7 +944,8 @@ def stream_order(graph: PoseGraph) -> tuple[NDArray[np.intp], list[NDArray[np.in
     lo, hi = np.minimum(i, k), np.maximum(i, k)
     consecutive = np.flatnonzero(hi - lo == 1)
     variance = graph.translation_variance()
-    c = consecutive[np.lexsort((*graph.T_ik[consecutive].T[::-1], variance[consecutive], hi[consecutive]))]
+    keys = (*graph.T_ik[consecutive].T[::-1], variance[consecutive], hi[consecutive])
+    c = consecutive[np.lexsort(keys)]
     first = np.ones(len(c), dtype=bool)
     first[1:] = hi[c][1:] != hi[c][:-1]
     chosen = c[first]

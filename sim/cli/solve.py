@@ -2,6 +2,7 @@
 
     linslam solve IN.g2o -o OUT.g2o [--refine none|linear|gauss-newton] [--eps M] [--json]
                   [--add-outliers N --seed S] [--reject-outliers]
+    linslam solve IN.g2o --online [--json]   (stream keyframe by keyframe, linslam.online)
 
 Prints a short summary (or one JSON object with `--json`). On any error, prints one line,
 exits non-zero and writes nothing to OUT.
@@ -81,6 +82,10 @@ def solve(
     reject_outliers: Annotated[
         bool, typer.Option("--reject-outliers", help="Test constraints by cycle consistency (§5).")
     ] = False,
+    online: Annotated[
+        bool,
+        typer.Option("--online", help="Stream keyframe by keyframe through linslam.online."),
+    ] = False,
 ) -> None:
     """Solve IN.g2o by the seed's linear method; write the poses to OUT.g2o."""
     import time
@@ -109,6 +114,9 @@ def solve(
         rejection = detect_outliers(graph)
         outlier_seconds = time.perf_counter() - start
         solved_graph = admitted_graph(graph, rejection)
+    if online:
+        _solve_online(solved_graph, graph_path, output, refine, eps, as_json, read_seconds)
+        return
     solution = solve_graph(solved_graph, refine=refine, eps=eps)  # type: ignore[arg-type]
     if output is not None:  # every constraint is kept in the file, flagged ones included
         write_g2o(output, graph, solution.poses)
@@ -137,5 +145,35 @@ def solve(
     for stage in solution.stages:
         typer.echo(f"  {stage.name:<13} χ² {stage.chi2:14.6g}   {stage.seconds * 1e3:9.1f} ms")
     typer.echo(f"  total         χ² {solution.chi2:14.6g}   {solution.seconds * 1e3:9.1f} ms")
+    if output is not None:
+        typer.echo(f"  wrote {output}")
+
+
+def _solve_online(graph, graph_path, output, refine, eps, as_json, read_seconds) -> None:
+    from linslam.formats import write_g2o
+    from linslam.online import stream_graph
+
+    result = stream_graph(graph, refine=refine, eps=eps)
+    if output is not None:
+        write_g2o(output, graph, result.poses)
+    summary = {
+        "file": graph.source,
+        "nodes": graph.num_nodes,
+        "edges": graph.num_edges,
+        "online": True,
+        "refine": refine,
+        "chi2": result.chi2,
+        "seconds": result.seconds,
+        "read_seconds": read_seconds,
+        "update_ms": {"median": result.median_ms, "p99": result.p99_ms, "max": result.max_ms},
+    }
+    if as_json:
+        typer.echo(json.dumps(summary))
+        return
+    typer.echo(
+        f"{graph_path}: {graph.num_nodes} keyframes streamed online, χ² {result.chi2:.6g}, "
+        f"{result.seconds:.2f} s; per keyframe median {result.median_ms:.3f} ms, "
+        f"p99 {result.p99_ms:.2f} ms, max {result.max_ms:.1f} ms"
+    )
     if output is not None:
         typer.echo(f"  wrote {output}")
