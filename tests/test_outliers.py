@@ -294,6 +294,29 @@ def test_online_closure_is_pending_until_support_arrives_then_a_wrong_one_is_rej
     assert [(c.edge, c.new) for c in flt.take_changes()] == [(wrong, Verdict.REJECTED)]
 
 
+def test_online_revokes_an_admitted_closure_when_true_ones_outvote_it():
+    """Two false closures that agree with each other (perceptual aliasing) are admitted
+    together; true closures arriving later outvote them, and the changes say remove them."""
+    rng = np.random.default_rng(13)
+    flt = OnlineOutlierFilter()
+    poses = _straight_chain(flt, 400, rng)
+
+    def closure(i: int, k: int) -> np.ndarray:
+        return _noisy(between_batch(poses[i], poses[k])[None], rng)[0]
+
+    # the same 2 m / 0.4 rad error on both: consistent with each other, not with the chain
+    shift = np.array([0.0, 2.0, 0.4])
+    alias = [flt.add_constraint(a, a + 380, compose_batch(closure(a, a + 380), shift), INFORMATION)
+             for a in (10, 12)]  # fmt: skip
+    assert all(flt.verdict(e) == Verdict.ADMITTED for e in alias)
+    flt.take_changes()
+    true = [flt.add_constraint(a, a + 380, closure(a, a + 380), INFORMATION) for a in (9, 11, 13)]
+    assert all(flt.verdict(e) == Verdict.ADMITTED for e in true)
+    assert all(flt.verdict(e) == Verdict.REJECTED for e in alias)
+    revoked = {c.edge for c in flt.take_changes() if c.old == Verdict.ADMITTED}
+    assert revoked == set(alias)
+
+
 def test_online_pending_closure_resolved_by_the_extended_search():
     rng = np.random.default_rng(12)
     flt = OnlineOutlierFilter()
