@@ -5,14 +5,14 @@ correspondences only in the 27 voxels around each point, so a change of turn rat
 than that basin between two scans loses track. With the simulator's default angular
 acceleration (2 rad/s²) the prediction keeps up; a spin started abruptly does not. Measured
 (`python -m benchmarks.frontend_speed`, 360° spins at 5 places of the office, 0.4 m voxels):
-constant velocity keeps track in 5/5 spins at 4.5°/scan, 4-5/5 at 9°, 1/5 at 18°, 0/5 at
-30°; seeded with the wheel-odometry increment (`initial_guess: wheel`) it keeps track in
-5/5 at every rate, worst error under 0.08 m and 0.3°. Wheel odometry is therefore the
+constant velocity keeps track in 5/5 spins at 4.5°/scan, 5/5 at 9° (4/5 with 0.25 m
+voxels), 1/5 at 18° and 0/5 at 30°; seeded with the wheel-odometry increment
+(`initial_guess: wheel`) it keeps track in 5/5 at every rate, worst error under 0.08 m and
+0.3°. Wheel odometry is therefore the
 initial guess whenever the stream has it; the 18°/scan spin is a regression test
 (`tests/test_frontend_degenerate.py`). Poses come back as 4x4 and are projected to SE(2) at
 once; the projected pose is written back so KISS-ICP's state stays planar.
 """
-
 
 from __future__ import annotations
 
