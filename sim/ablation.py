@@ -798,12 +798,11 @@ def _metric_rows(
     shared: dict[str, Any] = {}
     per_method: dict[str, dict[str, Any]] = {m: {} for m in methods}
     for name, value in metrics.items():
-        if isinstance(value, Mapping) and any(m in value for m in methods):
-            for sub, sub_value in value.items():
-                if sub in per_method:
-                    per_method[sub].update(_flatten(name, sub_value))
-                else:
-                    shared.update(_flatten(f"{name}.{sub}", sub_value))
+        # Per-method iff every key is a method: timing_s has an "odometry" key too (the
+        # front-end's time), which is not the odometry method's.
+        if isinstance(value, Mapping) and value and set(value) <= set(methods):
+            for method, method_value in value.items():
+                per_method[method].update(_flatten(name, method_value))
         else:
             shared.update(_flatten(name, value))
     if cell_seconds is not None:
@@ -902,7 +901,8 @@ def results_markdown(rows: Sequence[Mapping[str, Any]]) -> str:
     lines = [
         "# Ablation results",
         "",
-        "ATE in metres: mean ± sample standard deviation over seeds (n seeds per cell).",
+        "ATE in metres: mean ± sample standard deviation over the n seeds of each "
+        "configuration (the mean alone when n = 1).",
         "`ate_m`: after rigid alignment to ground truth; `ate_enu_m`: in the ENU frame, "
         "without alignment (GPS on).",
         "",
@@ -921,7 +921,7 @@ def results_markdown(rows: Sequence[Mapping[str, Any]]) -> str:
             lines.append("|" + "|".join(["---"] * 4 + ["--:"] * (1 + len(methods))) + "|")
             for config, by_method in configs.items():
                 n = max(count for _, _, count in by_method.values())
-                cells = [_mean_std(*by_method[m][:2]) if m in by_method else "—" for m in methods]
+                cells = [_mean_std(*by_method[m]) if m in by_method else "—" for m in methods]
                 route, gps, outliers, fraction = config
                 lines.append(
                     f"| {route} | {gps} | {outliers} | {format_fraction(fraction)} | {n} | "
@@ -942,8 +942,8 @@ def results_markdown(rows: Sequence[Mapping[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def _mean_std(mean: float, std: float) -> str:
-    return f"{mean:.3f} ± {std:.3f}"
+def _mean_std(mean: float, std: float, n: int) -> str:
+    return f"{mean:.3f} ± {std:.3f}" if n > 1 else f"{mean:.3f}"  # no spread from one seed
 
 
 def _plot_results(rows: Sequence[Mapping[str, Any]], path: Path) -> None:

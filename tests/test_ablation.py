@@ -50,6 +50,13 @@ def counting_cell(calls_log: str, fail: frozenset[str], cell: Cell, out_dir: Pat
     return synthetic_cell(cell, out_dir, num_keyframes=60)
 
 
+def interrupting_cell(calls_log: str, stop_at: str, cell: Cell, out_dir: Path) -> dict:
+    """The counting cell, but Ctrl-C arrives while `stop_at` runs."""
+    if cell.name == stop_at:
+        raise KeyboardInterrupt
+    return counting_cell(calls_log, frozenset(), cell, out_dir)
+
+
 def calls(log: Path) -> list[str]:
     return log.read_text().split() if log.exists() else []
 
@@ -157,6 +164,24 @@ def test_a_sweep_resumes_recomputing_only_missing_and_failed_cells(tmp_path):
     assert not (out / "cells" / ".staging").exists()
 
 
+def test_an_interrupted_sweep_keeps_its_finished_cells_and_resumes(tmp_path):
+    grid = AblationGrid(worlds=(CAMPUS,), seeds=2, gps=(False,), outliers=(True, False))
+    names = [c.name for c in grid.cells()]
+    log, out = tmp_path / "calls.log", tmp_path / "sweep"
+    stopping = functools.partial(interrupting_cell, str(log), names[2])
+    with pytest.raises(KeyboardInterrupt):
+        run_ablation(grid, out, jobs=1, cell_function=stopping)
+    done = sorted(p.name for p in (out / "cells").iterdir())
+    assert done == sorted(names[:2])  # one worker, grid order: the cells before the stop
+    assert {r["status"] for r in read_csv(out / "results.csv")} == {"ok"}
+    log.unlink()
+    summary = run_ablation(
+        grid, out, jobs=1, cell_function=functools.partial(counting_cell, str(log), frozenset())
+    )
+    assert sorted(calls(log)) == sorted(names[2:])
+    assert (summary.skipped, summary.computed) == (2, 2)
+
+
 def test_a_done_cell_computed_with_other_settings_is_refused(tmp_path):
     grid = AblationGrid(worlds=(CAMPUS,), seeds=1, gps=(False,))
     run_ablation(grid, tmp_path, jobs=1, cell_function=probing_cell)
@@ -261,3 +286,27 @@ def test_cli_refuses_a_missing_world_file(tmp_path, capsys):
     code = main(["ablate", str(tmp_path / "nope.yaml"), "--seeds", "1", "--out", str(tmp_path)])
     assert code == 2
     assert "nope.yaml: no such world file" in capsys.readouterr().err
+
+
+# --- end to end, on the real runner ---------------------------------------------------------
+
+
+def test_ablate_on_the_office_shows_what_the_outlier_module_is_worth(tmp_path, capsys):
+    """Office loop, 1 seed, 20% false closures, outlier module on and off (no baselines)."""
+    out = tmp_path / "sweep"
+    arguments = ["ablate", OFFICE, "--seeds", "1", "--outliers", "on,off"]
+    arguments += ["--false-loops", "0.2", "--no-baselines", "--jobs", "2", "--out", str(out)]
+    assert main(arguments) == 0
+    rows = read_csv(out / "results.csv")
+    ate = {(r["outliers"], r["method"]): float(r["ate_m"]) for r in rows}
+    assert set(ate) == {(o, m) for o in ("on", "off") for m in ("odometry", "linslam")}
+    assert ate["on", "linslam"] < 0.1  # metres: the false closures were kept out
+    assert ate["off", "linslam"] > 10 * ate["on", "linslam"]
+    assert {r["loops.false_injected"] for r in rows} != {"0"}
+    assert "| loop | off | on | 0.2 | 1 |" in (out / "results.md").read_text()
+    grid = AblationGrid(worlds=(OFFICE,), seeds=1, outliers=(True, False), false_loops=(0.2,))
+    for cell in grid.cells():
+        assert (cell_dir(out, cell) / "linslam.tum").is_file()  # the runner's whole folder
+    capsys.readouterr()
+    assert main(arguments) == 0  # resumes: nothing to redo
+    assert "2 cells: 2 already done, 0 computed" in capsys.readouterr().out

@@ -90,7 +90,8 @@ def ablate(
     def start(to_run: int, done: int) -> None:
         if done:
             typer.echo(f"{done} cells already done in {out}; running the other {to_run}")
-        bars.append(tqdm(total=to_run, unit="cell", desc="ablate"))
+        if to_run:
+            bars.append(tqdm(total=to_run, unit="cell", desc="ablate"))
 
     def finished(outcome: CellOutcome) -> None:
         if not outcome.ok:
