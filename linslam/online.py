@@ -765,6 +765,8 @@ class OnlineBackEnd:
     def _batch_stage_estimate(self) -> NDArray:
         """`refine="none"` or `"gauss-newton"`: the batch stages on the accumulated buffers."""
         key = (self.num_keyframes, self.num_constraints)
+        if self.num_constraints == 0:
+            return np.zeros((1, 3))  # keyframe 0 alone, at the origin
         if self._other_estimate is not None and self._other_estimate[:2] == key:
             return self._other_estimate[2].copy()
         from linslam.refine import express_in_frame_of, gauss_newton

@@ -1,0 +1,256 @@
+"""The online back-end: equal to the batch solve, incremental, and Processes 1-2 on arrival."""
+
+import json
+
+import numpy as np
+import pytest
+from shared_data import data_file
+
+from linslam import SE2, GraphError, InputError, PoseGraph, read_g2o, solve
+from linslam.graph import EdgeKind
+from linslam.online import OnlineBackEnd, stream_graph, stream_order
+from linslam.refine import express_in_frame_of
+from linslam.se2 import between_batch, wrap_angle
+from linslam.similarity import build_similarity_system
+from linslam.structure import grow_spanning_tree, merge_coincident
+from linslam.synthetic import synthetic_graph
+
+
+def relative_difference(poses, reference):
+    """Largest position difference relative to the extent, and largest heading difference."""
+    extent = np.ptp(reference[:, :2], axis=0).max()
+    position = np.abs(poses[:, :2] - reference[:, :2]).max() / extent
+    heading = np.abs(wrap_angle(poses[:, 2] - reference[:, 2])).max()
+    return position, heading
+
+
+def anisotropic(graph: PoseGraph, seed: int = 0) -> PoseGraph:
+    """The same constraints with random anisotropic, correlated translation information."""
+    rng = np.random.default_rng(seed)
+    m = graph.num_edges
+    angle = rng.uniform(0, np.pi, m)
+    c, s = np.cos(angle), np.sin(angle)
+    R = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+    scale = np.stack([rng.uniform(50, 400, m), rng.uniform(400, 4000, m)], -1)
+    info = graph.information.copy()
+    info[:, :2, :2] = R @ (scale[:, :, None] * np.eye(2)) @ R.transpose(0, 2, 1)
+    info[:, :2, 2] = info[:, 2, :2] = 0.0
+    return PoseGraph.from_edges(
+        graph.node_ids,
+        graph.node_ids[graph.edge_i],
+        graph.node_ids[graph.edge_k],
+        graph.T_ik,
+        information=info,
+        kind=graph.kind,
+    )
+
+
+# --- equal to the batch ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("noise, tolerance", [(False, 1e-9), (True, 1e-6)])
+def test_final_estimate_equals_the_batch_solve(noise, tolerance):
+    sample = synthetic_graph(250, seed=3, noise=noise)
+    graph = sample.graph
+    result = stream_graph(graph)
+    batch = solve(graph, refine="linear")
+    position, heading = relative_difference(result.poses, batch.poses)
+    assert position < tolerance and heading < tolerance
+    assert result.chi2 == pytest.approx(batch.chi2, rel=tolerance, abs=1e-12)
+    if not noise:  # and both are the truth
+        truth = express_in_frame_of(sample.true_poses, 0)
+        position, heading = relative_difference(result.poses, truth)
+        assert position < 1e-9 and heading < 1e-9
+    assert len(batch.coincident_sets) > 0  # the stream went through coincident sets
+
+
+def test_anisotropic_information_equals_the_batch_solve():
+    graph = anisotropic(synthetic_graph(200, seed=4, noise=True).graph)
+    # Lagged weights (rebuilt only after 0.5 rad of drift): the exact polish must iterate.
+    streamed = stream_graph(graph, weight_drift_rad=0.5)
+    batch = solve(graph, refine="linear")
+    position, heading = relative_difference(streamed.poses, batch.poses)
+    assert position < 1e-6 and heading < 1e-6
+    # The 2x2-block path ran: rebuilt factors, and the exact polish iterated.
+    assert streamed.stats.position_rebuilds >= 1 and streamed.stats.pcg_iterations > 0
+
+
+def test_every_intermediate_estimate_equals_the_batch_of_the_graph_so_far():
+    graph = synthetic_graph(120, seed=5, noise=True).graph
+    odometry, arrivals = stream_order(graph)
+    backend = OnlineBackEnd(max_extra=5)  # several factor rebuilds on the way
+    cov = graph.covariance()
+    checked = 0
+    for j in range(graph.num_nodes):
+        if j == 0:
+            backend.add_keyframe(SE2(), np.eye(3))
+        else:
+            e = odometry[j]
+            backend.add_keyframe(SE2.from_array(graph.T_ik[e]), cov[e])
+        for e in arrivals[j]:
+            backend.add_constraint(
+                int(graph.edge_i[e]), int(graph.edge_k[e]), SE2.from_array(graph.T_ik[e]),
+                cov[e], EdgeKind(int(graph.kind[e])),
+            )  # fmt: skip
+        estimate = backend.estimate()
+        assert estimate.shape == (j + 1, 3)
+        if j % 15 == 14:
+            batch = solve(backend.graph(), refine="linear")
+            position, heading = relative_difference(estimate, batch.poses)
+            assert position < 1e-8 and heading < 1e-8, j
+            checked += 1
+    assert checked == 8 and backend.stats.heading_rebuilds > 0
+
+
+def test_a_keyframe_attached_by_odometry_alone_needs_no_solve():
+    backend = OnlineBackEnd()
+    backend.add_keyframe(SE2(), np.eye(3))
+    backend.add_keyframe(SE2(1.0, 0.0, 0.3), np.eye(3) * 1e-2)
+    backend.add_keyframe(SE2(1.0, 0.2, -0.1), np.eye(3) * 1e-2)
+    backend.add_constraint(0, 2, SE2(1.9, 0.6, 0.2), np.eye(3) * 1e-2)
+    before = backend.estimate()
+    assert backend.stats.solves == 1
+    index = backend.add_keyframe(SE2(0.5, 0.0, 0.4), np.eye(3) * 1e-2)
+    after = backend.estimate()
+    assert index == 3 and backend.stats.solves == 1
+    np.testing.assert_allclose(after[:3], before)
+    np.testing.assert_allclose(between_batch(after[2], after[3]), [0.5, 0.0, 0.4], atol=1e-12)
+    batch = solve(backend.graph(), refine="linear")
+    np.testing.assert_allclose(after, batch.poses, atol=1e-12)
+
+
+# --- Processes 1 and 2 on arrival (§2.3) -------------------------------------------------------
+
+
+def test_coincident_sets_and_similarity_rows_match_the_batch_structures():
+    graph = synthetic_graph(150, seed=7, noise=True).graph
+    backend = OnlineBackEnd()
+    stream_graph_into(backend, graph)
+    online_graph = backend.graph()
+    tree = grow_spanning_tree(online_graph)
+    reduced = merge_coincident(online_graph, tree)
+    mine = backend.reduced_graph()
+    assert len(reduced.coincident_sets()) > 0
+    np.testing.assert_array_equal(mine.group, reduced.group)
+    np.testing.assert_array_equal(mine.first_member, reduced.first_member)
+    np.testing.assert_array_equal(mine.parent_edge, reduced.parent_edge)
+    np.testing.assert_allclose(mine.T_first_node, reduced.T_first_node, atol=1e-12)
+    np.testing.assert_allclose(mine.T_ab, reduced.T_ab, atol=1e-12)
+    np.testing.assert_allclose(mine.variance, reduced.variance, rtol=1e-12)
+    # The rows appended on arrival span the batch's system: same normal matrix.
+    batch = build_similarity_system(reduced, online_graph.node_ids)
+    online = backend.similarity_system()
+
+    def normal(system):
+        return (system.L.conj().T @ (system.L.multiply(system.weight[:, None]))).toarray()
+
+    np.testing.assert_allclose(normal(online), normal(batch), rtol=1e-10, atol=1e-10)
+
+
+def test_a_keyframe_that_joins_a_set_adds_no_position_unknown():
+    backend = OnlineBackEnd()
+    cov = np.diag([1e-4, 1e-4, 1e-4])
+    backend.add_keyframe(SE2(), cov)
+    backend.add_keyframe(SE2(1.0, 0.0, 0.0), cov)
+    assert backend.num_sets == 2
+    rows = backend.similarity_system().L.shape[0]
+    backend.add_keyframe(SE2(0.0, 0.0, 1.2), cov)  # rotation in place: 0 m < 3σ = 3 cm
+    assert backend.num_sets == 2 and backend.similarity_system().L.shape == (rows, 4)
+    backend.add_keyframe(SE2(1.0, 0.0, 0.0), cov)
+    assert backend.num_sets == 3
+    expected = [1.0 + np.cos(1.2), np.sin(1.2), 1.2]  # keyframe 2's pose composed with 1 m
+    np.testing.assert_allclose(backend.estimate()[3], expected, atol=1e-12)
+
+
+def test_seed_and_gauss_newton_stages_equal_the_batch():
+    graph = synthetic_graph(100, seed=8, noise=True).graph
+    for refine in ("none", "gauss-newton"):
+        result = stream_graph(graph, refine=refine)
+        batch = solve(graph, refine=refine)
+        position, heading = relative_difference(result.poses, batch.poses)
+        assert position < 1e-6 and heading < 1e-6, refine
+
+
+# --- real data ---------------------------------------------------------------------------
+
+
+def first_keyframes(graph: PoseGraph, limit: int) -> PoseGraph:
+    keep = (graph.edge_i < limit) & (graph.edge_k < limit)
+    ids = graph.node_ids
+    return PoseGraph.from_edges(
+        ids[:limit], ids[graph.edge_i[keep]], ids[graph.edge_k[keep]], graph.T_ik[keep],
+        information=graph.information[keep], kind=graph.kind[keep],
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("name, limit", [("intel", None), ("manhattan", 1500)])
+def test_real_data_stream_equals_the_batch(name, limit):
+    graph = read_g2o(data_file(name))
+    if limit is not None:
+        graph = first_keyframes(graph, limit)
+    result = stream_graph(graph)
+    batch = solve(graph, refine="linear")
+    position, heading = relative_difference(result.poses, batch.poses)
+    assert position < 1e-6 and heading < 1e-6
+    assert result.chi2 == pytest.approx(batch.chi2, rel=1e-6)
+    assert result.stats.rewraps == 0  # arrival unwrapping agreed with the seed's
+
+
+# --- bad input, hooks, CLI ---------------------------------------------------------------------
+
+
+def test_bad_input_is_refused_with_a_clear_error():
+    backend = OnlineBackEnd()
+    backend.add_keyframe(SE2(), np.eye(3))
+    backend.add_keyframe(SE2(1.0, 0.0, 0.0), np.eye(3))
+    with pytest.raises(InputError, match="both keyframes must exist"):
+        backend.add_constraint(0, 5, SE2(), np.eye(3))
+    with pytest.raises(InputError, match="itself"):
+        backend.add_constraint(1, 1, SE2(), np.eye(3))
+    with pytest.raises(InputError, match="positive definite"):
+        backend.add_constraint(0, 1, SE2(), np.diag([1.0, 1.0, 0.0]))
+    with pytest.raises(InputError, match="3x3"):
+        backend.add_keyframe(SE2(), np.eye(2))
+    with pytest.raises(InputError, match="refine"):
+        OnlineBackEnd(refine="magic")
+    with pytest.raises(InputError, match="does not exist"):
+        backend.add_gps(7, 45.0, 7.0, 2.0)
+    backend.add_gps(1, 45.0, 7.0, 2.0)
+    assert backend.gps_fixes[0].keyframe == 1
+
+
+def test_a_graph_that_is_not_a_chain_cannot_be_streamed():
+    graph = PoseGraph.from_edges(None, [0, 0], [2, 1], np.tile([1.0, 0, 0], (2, 1)), variance=1.0)
+    with pytest.raises(GraphError, match="previous keyframe"):
+        stream_graph(graph)
+
+
+def test_cli_online_json_reports_stream_timings(tmp_path, capsys):
+    from linslam.formats import write_g2o
+    from sim.cli import main
+
+    sample = synthetic_graph(60, seed=9, noise=True)
+    path = tmp_path / "in.g2o"
+    write_g2o(path, sample.graph, sample.true_poses)
+    assert main(["solve", str(path), "--online", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["nodes"] == 60 and summary["seconds"] > 0
+    assert set(summary["update_ms"]) == {"median", "p99", "max"}
+    assert summary["chi2"] == pytest.approx(solve(read_g2o(path)).chi2, rel=1e-6)
+
+
+def stream_graph_into(backend: OnlineBackEnd, graph: PoseGraph) -> None:
+    """Feed a chain graph through the public API (covariances)."""
+    odometry, arrivals = stream_order(graph)
+    cov = graph.covariance()
+    for j in range(graph.num_nodes):
+        if j == 0:
+            backend.add_keyframe(SE2(), np.eye(3))
+        else:
+            backend.add_keyframe(SE2.from_array(graph.T_ik[odometry[j]]), cov[odometry[j]])
+        for e in arrivals[j]:
+            backend.add_constraint(
+                int(graph.edge_i[e]), int(graph.edge_k[e]), SE2.from_array(graph.T_ik[e]),
+                cov[e], EdgeKind(int(graph.kind[e])),
+            )  # fmt: skip
+        backend.estimate()
