@@ -1,7 +1,7 @@
 """Outlier rejection (§5): false loop closures injected, caught, and what they do to the answer.
 
     .venv/bin/python -m benchmarks.outliers [--files intel manhattan] [--seeds 0 1 2]
-        [--fraction 0.1] [--refine linear gauss-newton] [--box-m 3 | --box-m map]
+        [--fraction 0.1] [--refine linear gauss-newton] [--box-m 3 | --box-m map] [--ablations]
 
 For each shared data set (../shared/data, skipped when absent) and seed, `fraction` of the
 file's loop-closure count is injected as false closures (`inject_false_loops`: random
@@ -12,7 +12,9 @@ solves in the same run: the clean file, the spoiled file solved as is, and the s
 solved on the admitted constraints only, with ratios to the clean run. Targets (issue 3):
 recall ≥ 0.95, precision ≥ 0.9, χ² with rejection ≤ 1.2x the clean run's; without rejection
 the injection must visibly hurt. The detection time is shown as a ratio to the clean linear
-solve measured in the same run.
+solve measured in the same run. `--ablations` adds a table of recall and precision with each
+of the module's readings switched off in turn (odometry runs as hops, the extended search, the
+noise calibration, the second pass).
 """
 
 from __future__ import annotations
@@ -33,6 +35,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fraction", type=float, default=0.1, help="false / true closures")
     parser.add_argument("--refine", nargs="+", default=["linear", "gauss-newton"])
     parser.add_argument("--box-m", default="3", help="half-width in metres, or 'map'")
+    parser.add_argument(
+        "--ablations", action="store_true", help="also score the readings switched off, one by one"
+    )
     args = parser.parse_args(argv)
     box = None if args.box_m == "map" else float(args.box_m)
 
@@ -110,6 +115,8 @@ def main(argv: list[str] | None = None) -> int:
                 )
     console = Console(width=220)  # the table is wide; keep it whole in logs too
     console.print(table)
+    if args.ablations:
+        console.print(_ablation_table(args.files, args.seeds, args.fraction, box))
     if failures:
         console.print("targets missed: " + "; ".join(failures))
         return 1
@@ -118,6 +125,54 @@ def main(argv: list[str] | None = None) -> int:
         f"χ² with rejection ≤ {TARGET_CHI2_RATIO}x clean, injection without rejection hurts"
     )
     return 0
+
+
+ABLATIONS = {
+    "default": {},
+    "hops are single constraints (no runs, no extended search)": {
+        "max_run_keyframes": 1,
+        "extended_max_hops": 0,
+    },
+    "no extended search": {"extended_max_hops": 0},
+    "no noise calibration": {"calibrate_noise": False},
+    "one pass": {"passes": 1},
+}
+
+
+def _ablation_table(files: list[str], seeds: list[int], fraction: float, box: float | None):
+    """Recall and precision with each reading of the module switched off (detection only)."""
+    import numpy as np
+    from rich.table import Table
+
+    from linslam import EdgeKind, read_g2o
+    from linslam.injection import inject_false_loops
+    from linslam.outliers import OutlierOptions, detect_outliers, evaluate_rejection
+
+    table = Table(title=f"ablations: recall / precision, mean (min) over seeds {seeds}")
+    table.add_column("variant")
+    graphs = {}
+    for stem in files:
+        path = DATA / f"{stem}.g2o"
+        if path.exists():
+            graphs[stem] = read_g2o(path)
+            table.add_column(f"{stem} recall", justify="right")
+            table.add_column(f"{stem} precision", justify="right")
+    for name, update in ABLATIONS.items():
+        options = OutlierOptions(**update)
+        row = [name]
+        for graph in graphs.values():
+            count = round(fraction * int(np.sum(graph.kind == EdgeKind.LOOP)))
+            recall, precision = [], []
+            for seed in seeds:
+                spoiled, injected = inject_false_loops(
+                    graph, count, seed, translation_half_width_m=box
+                )
+                scores = evaluate_rejection(detect_outliers(spoiled, options), injected)
+                recall.append(scores["recall"])
+                precision.append(scores["precision"])
+            row += [f"{np.mean(v):.3f} ({np.min(v):.3f})" for v in (recall, precision)]
+        table.add_row(*row)
+    return table
 
 
 if __name__ == "__main__":
