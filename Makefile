@@ -19,8 +19,7 @@ install: $(STAMP)
 
 ## the main job, headless
 run: $(STAMP)
-	$(BIN)/linslam synth runs/synthetic/graph.g2o --keyframes 2000
-	$(BIN)/linslam solve runs/synthetic/graph.g2o -o runs/synthetic/solved.g2o --refine gauss-newton
+	$(BIN)/linslam run
 
 ## the whole test suite (what CI runs)
 test: $(STAMP)
