@@ -12,7 +12,7 @@ No stage needs an initial guess; none is nonlinear except the optional polish.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal, get_args
 
 import numpy as np
@@ -42,11 +42,15 @@ REFINE_CHOICES: tuple[str, ...] = get_args(Refine)
 
 @dataclass(frozen=True)
 class Stage:
-    """One stage of a solve: its name, wall time in seconds and the χ² of its poses."""
+    """One stage of a solve: its name, wall time in seconds, its poses and their χ².
+
+    The poses are in the first keyframe's frame (ENU with GPS), before any caller's prior.
+    """
 
     name: str
     seconds: float
     chi2: float
+    poses: NDArray[np.float64] | None = field(default=None, repr=False, compare=False)
 
 
 @dataclass(frozen=True)
@@ -195,7 +199,7 @@ def solve(
     if gps is not None:  # the output frame is ENU: rigid alignment to the fixes
         theta, t = align_to_fixes(poses[:, :2], gps)
         poses = align_batch(poses, SE2.from_xy_theta(t[0], t[1], theta))
-    stages.append(Stage("seed", time.perf_counter() - start, chi2(graph, poses)))
+    stages.append(Stage("seed", time.perf_counter() - start, chi2(graph, poses), poses))
 
     def in_output_frame(p: NDArray[np.float64]) -> NDArray[np.float64]:
         return p if gps is not None else express_in_frame_of(p, 0)
@@ -203,12 +207,13 @@ def solve(
     if refine in ("linear", "gauss-newton"):
         start = time.perf_counter()
         poses = in_output_frame(refine_linear(graph, poses, gps))
-        stages.append(Stage("linear", time.perf_counter() - start, chi2(graph, poses)))
+        stages.append(Stage("linear", time.perf_counter() - start, chi2(graph, poses), poses))
     if refine == "gauss-newton":
         start = time.perf_counter()
         poses, _ = gauss_newton(graph, poses, anchor=None if gps is not None else 0, gps=gps)
         poses = in_output_frame(poses)
-        stages.append(Stage("gauss-newton", time.perf_counter() - start, chi2(graph, poses)))
+        seconds = time.perf_counter() - start
+        stages.append(Stage("gauss-newton", seconds, chi2(graph, poses), poses))
 
     frame = "enu" if gps is not None else "first-keyframe"
     if prior is not None:

@@ -96,9 +96,8 @@ def compare_file(path: Path) -> FileComparison:
         for stage in solution.stages:
             elapsed += stage.seconds
             result.scores[stage.name] = MethodScore(chi2=stage.chi2, seconds=elapsed)
-        # LM's start is the linear stage's answer, which this solve overwrote: solve again.
-        _progress(f"{path}: linslam solve (refine=linear), LM's start")
-        linear_poses = solve(graph, refine="linear").poses
+        # LM's start is the linear stage's answer (in the first keyframe's frame).
+        linear_poses = next(s.poses for s in solution.stages if s.name == "linear")
     except LinslamError as error:
         _progress(f"{path}: linslam failed: {error}")
         for key in ("seed", "linear", "gauss-newton"):
