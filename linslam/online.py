@@ -365,6 +365,8 @@ class OnlineBackEnd:
         self._row_w = _Rows()
         # Solvers.
         self._isotropic = True
+        self._ratio: float | None = 0.0  # position/heading weight ratio while it is one number
+        self._t_c = _Rows(dtype=np.complex128)  # translations as complex numbers
         self._headings = _GrowingLaplacian(1, "online heading", max_extra)
         self._positions = _GrowingLaplacian(1, "online position", max_extra)
         self._max_extra = max_extra
@@ -537,6 +539,14 @@ class OnlineBackEnd:
         self._lam.append(lam)
         self._var.append(0.5 * (cov[0, 0] + cov[1, 1]))
         self._turns.append(turns)
+        self._t_c.append(complex(T[0], T[1]))
+        if self._ratio is not None:
+            ratio = lam[0, 0] * cov[2, 2]  # position weight / heading weight
+            if self._ratio == 0.0:
+                self._ratio = ratio
+            elif abs(ratio - self._ratio) > 1e-12 * self._ratio:
+                self._ratio = None
+                self._positions_stale = True  # its own factor from now on
         if self._isotropic and (
             abs(lam[0, 0] - lam[1, 1]) > 1e-12 * lam[0, 0] or abs(lam[0, 1]) > 1e-12 * lam[0, 0]
         ):
@@ -639,11 +649,17 @@ class OnlineBackEnd:
             theta = self._solve_headings(n)
         self._theta.data[:n] = theta
 
-        # Positions given the headings.
+        # Positions given the headings: expected offsets R(θ_i) t_ik, one rotation per keyframe.
         th_i = theta[ei]
-        T = self._T.view
-        d_global = _rotate_many(th_i, T[:, :2])
-        if self._isotropic:
+        d_complex = np.exp(1j * theta)[ei] * self._t_c.view
+        d_global = np.column_stack([d_complex.real, d_complex.imag])
+        if self._isotropic and self._ratio is not None:
+            # Position weights proportional to heading weights (city10000: Σθθ = Σxx / 2):
+            # the same Laplacian up to the ratio, so the heading factor serves both.
+            s = self._lam.data[:m, 0, 0]
+            g = _scatter(ei, ek, s[:, None] * d_global, n) / self._ratio
+            xy = self._headings.solve(g.reshape(n, 1, 2))[:, 0, :]
+        elif self._isotropic:
             if self._positions_stale or self._positions.needs_rebuild():
                 self._rebuild_positions(chain)
             s = self._lam.data[:m, 0, 0]
@@ -883,11 +899,6 @@ def _compose(T_ab, T_bc) -> tuple[float, float, float]:
 def _inverse(T) -> tuple[float, float, float]:
     c, s = math.cos(T[2]), math.sin(T[2])
     return (-(c * T[0] + s * T[1]), s * T[0] - c * T[1], _wrap(-T[2]))
-
-
-def _rotate_many(theta: NDArray, xy: NDArray) -> NDArray:
-    c, s = np.cos(theta), np.sin(theta)
-    return np.stack([c * xy[:, 0] - s * xy[:, 1], s * xy[:, 0] + c * xy[:, 1]], -1)
 
 
 def _scatter(ei: NDArray, ek: NDArray, v: NDArray, n: int) -> NDArray:

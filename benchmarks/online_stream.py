@@ -1,0 +1,111 @@
+"""Online back-end against GTSAM iSAM2, keyframe by keyframe, same run, with the issue's targets.
+
+    .venv/bin/python -m benchmarks.online_stream [--files city10000 manhattan] [--limit N]
+        [--max-extra 48 ...] [--no-isam2]
+
+Both get the same stream (keyframes in order, each constraint as soon as both of its ends
+exist). iSAM2: one `update` per keyframe with its new factors, newest pose read back
+(`sim.baselines.gtsam_isam2_stream`). linslam: `linslam.online.stream_graph`, the whole
+trajectory's estimate read back after every keyframe, refine "linear".
+
+Targets (issue 3): total time <= 1/3 of iSAM2's, p99 <= iSAM2's, final χ² <= 1.6x the
+reference optimum. Several `--max-extra` values compare the low-rank budget between factor
+rebuilds (small: rebuild often; large: bigger Woodbury products). The linslam rows also show
+the final estimate's largest difference to the batch solve (relative to the extent).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+FACTORIZATION = {"city10000": "cholesky", "manhattan": "qr"}
+REFERENCE_CHI2 = {"intel": 45.0047, "manhattan": 3549.04, "city10000": 511.985, "kitti_00": 98.322}
+
+
+def first_keyframes(graph, limit: int | None):
+    """The subgraph of the first `limit` keyframes (all of it when None)."""
+    if limit is None or limit >= graph.num_nodes:
+        return graph
+    from linslam.graph import PoseGraph
+
+    keep = (graph.edge_i < limit) & (graph.edge_k < limit)
+    ids = graph.node_ids
+    return PoseGraph.from_edges(
+        ids[:limit], ids[graph.edge_i[keep]], ids[graph.edge_k[keep]], graph.T_ik[keep],
+        information=graph.information[keep], kind=graph.kind[keep],
+    )  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--files", nargs="+", default=["city10000", "manhattan"])
+    parser.add_argument("--limit", type=int, default=None, help="stream only N keyframes")
+    parser.add_argument("--max-extra", type=int, nargs="+", default=[48])
+    parser.add_argument("--no-isam2", action="store_true", help="skip iSAM2 (no ratios)")
+    args = parser.parse_args(argv)
+
+    from rich.console import Console
+    from rich.table import Table
+
+    from linslam import chi2, read_g2o, solve
+    from linslam.online import stream_graph
+
+    console = Console(width=200)
+    table = Table(title="keyframe-by-keyframe stream: linslam online vs GTSAM iSAM2 (same run)")
+    columns = ("file", "method", "N", "median ms", "p99 ms", "max ms", "total s", "χ²",
+               "χ²/opt", "total/iSAM2", "p99/iSAM2", "vs batch", "work")  # fmt: skip
+    for column in columns:
+        left = column in ("file", "method", "work")
+        table.add_column(column, justify="left" if left else "right")
+    for stem in args.files:
+        path = DATA / f"{stem}.g2o"
+        if not path.exists():
+            console.print(f"skip {stem}: {path} is absent")
+            continue
+        graph = first_keyframes(read_g2o(path), args.limit)
+        optimum = REFERENCE_CHI2.get(stem) if args.limit is None else None
+        isam = None
+        if not args.no_isam2:
+            from sim.baselines import gtsam_isam2_stream
+
+            factorization = FACTORIZATION.get(stem, "auto")
+            console.print(f"{stem}: iSAM2 ({factorization}), {graph.num_nodes} keyframes …")
+            isam = gtsam_isam2_stream(graph, factorization=factorization)
+            value = chi2(graph, isam.poses)
+            table.add_row(
+                stem, f"GTSAM iSAM2 ({isam.factorization})", str(graph.num_nodes),
+                f"{isam.median_ms:.3f}", f"{isam.p99_ms:.2f}", f"{isam.max_ms:.1f}",
+                f"{isam.seconds:.2f}", f"{value:.6g}",
+                f"{value / optimum:.3f}" if optimum else "", "1", "1", "", "",
+            )  # fmt: skip
+        batch = solve(graph, refine="linear").poses
+        extent = np.ptp(batch[:, :2], axis=0).max()
+        for max_extra in args.max_extra:
+            console.print(f"{stem}: linslam online (max_extra {max_extra}) …")
+            result = stream_graph(graph, refine="linear", max_extra=max_extra)
+            difference = np.abs(result.poses[:, :2] - batch[:, :2]).max() / extent
+            s = result.stats
+            work = (
+                f"{s.solves} solves, {s.propagations} propagations, rebuilds "
+                f"{s.heading_rebuilds}+{s.position_rebuilds}, PCG {s.pcg_iterations}"
+            )
+            table.add_row(
+                stem, f"linslam online ({max_extra})", str(graph.num_nodes),
+                f"{result.median_ms:.3f}", f"{result.p99_ms:.2f}", f"{result.max_ms:.1f}",
+                f"{result.seconds:.2f}", f"{result.chi2:.6g}",
+                f"{result.chi2 / optimum:.3f}" if optimum else "",
+                f"{result.seconds / isam.seconds:.3f}" if isam else "",
+                f"{result.p99_ms / isam.p99_ms:.3f}" if isam else "",
+                f"{difference:.1e}", work,
+            )  # fmt: skip
+    console.print(table)
+    console.print("targets: total/iSAM2 <= 0.333, p99/iSAM2 <= 1, χ²/opt <= 1.6")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
