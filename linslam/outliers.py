@@ -393,8 +393,17 @@ class _SupportGraph:
         n_cells = self.seg.n // self.R + 1
         cell = (start // self.R) * n_cells + other // self.R
         order = np.argsort(cell, kind="stable")
-        ptr = np.searchsorted(cell[order], np.arange(n_cells * n_cells + 1))
-        self._csr = (n_cells, ptr, start[order], other[order], eid[order], direction[order])
+        # only the occupied cells are stored (n_cells² can be huge when runs are short)
+        occupied, first = np.unique(cell[order], return_index=True)
+        last = np.append(first[1:], len(order))
+        self._csr = (
+            n_cells,
+            (occupied, first, last),
+            start[order],
+            other[order],
+            eid[order],
+            direction[order],
+        )
         self._recent = []
 
     # -- queries --
@@ -407,7 +416,7 @@ class _SupportGraph:
         `(owner, start, other, eid, dir)`."""
         if self.online and (self._csr is None or len(self._recent) > max(512, self.ei.n // 8)):
             self.build_csr()
-        n_cells, ptr, start, other, eid, direction = self._csr
+        n_cells, (occupied, cell_first, cell_last), start, other, eid, direction = self._csr
         R = self.R
         span = reach // R + 1
         s_cells = (lo // R)[:, None] + np.arange(2 * span + 1)[None, :]
@@ -418,7 +427,10 @@ class _SupportGraph:
         valid = ok_s[:, :, None] & ok_o[:, None, :]
         owner = np.broadcast_to(np.arange(len(lo))[:, None, None], cells.shape)[valid]
         cells = cells[valid]
-        first, last = ptr[cells], ptr[cells + 1]
+        at = np.minimum(np.searchsorted(occupied, cells), max(len(occupied) - 1, 0))
+        hit = (occupied[at] == cells) if len(occupied) else np.zeros(len(cells), bool)
+        first = np.where(hit, cell_first[at] if len(occupied) else 0, 0)
+        last = np.where(hit, cell_last[at] if len(occupied) else 0, 0)
         lengths = last - first
         owner = np.repeat(owner, lengths)
         offsets = np.cumsum(lengths) - lengths
@@ -664,6 +676,7 @@ class _SupportGraph:
             shape=(n, n),
         )
         indptr, indices = G.indptr, G.indices
+        rows = np.repeat(np.arange(n), np.diff(indptr))
 
         def positions(p: int) -> list[int]:
             out = []
@@ -682,19 +695,27 @@ class _SupportGraph:
             removed: list[tuple[int, float]] = []
             agree = disagree = 0
             for _ in range(opt.extended_paths):
+                # meet in the middle: search D/2 from both ends; the shortest path has an
+                # edge (u, v) with d_i(u) <= D/2 and d_k(v) <= D/2
                 dist, pred = dijkstra(
                     G,
                     directed=True,
-                    indices=i,
+                    indices=[i, k],
                     return_predecessors=True,
-                    limit=opt.extended_max_hops,
+                    limit=0.5 * opt.extended_max_hops,
                 )
-                if not np.isfinite(dist[k]):
+                through = dist[0][rows] + G.data + dist[1][indices]
+                best = int(np.argmin(through)) if len(through) else -1
+                if best < 0 or not through[best] <= opt.extended_max_hops:
                     break
-                nodes = [k]
+                u, v = int(rows[best]), int(indices[best])
+                nodes = [u]
                 while nodes[-1] != i:
-                    nodes.append(int(pred[nodes[-1]]))
+                    nodes.append(int(pred[0][nodes[-1]]))
                 nodes.reverse()
+                nodes.append(v)
+                while nodes[-1] != k:
+                    nodes.append(int(pred[1][nodes[-1]]))
                 hops: list[tuple[int, int, int]] = []
                 used: list[int] = []
                 run_start = None
