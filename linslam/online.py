@@ -28,17 +28,37 @@ Each Laplacian is solved with a factor that is *grown*, never rebuilt per keyfra
 - after `max_extra` such constraints the factor is rebuilt (amortised).
 
 This is exact for the heading system and, when every translation information is isotropic
-(city10000), for the positions too. With anisotropic translation information (manhattan,
-intel, kitti_00) the position system's matrix rotates with the headings, so it is solved by
-conjugate gradients warm-started from the last estimate and preconditioned by the grown
-factor (a few iterations; the factor is rebuilt when they exceed `max_pcg_iterations`).
+(city10000), for the positions too; when, as on city10000, the position weights are one
+multiple of the heading weights, the two Laplacians are proportional and the heading factor
+serves both. With anisotropic translation information (manhattan, intel, kitti_00) the
+position matrix rotates with the headings. Each constraint's information is then taken
+rotated by the headings at its arrival (or at the last rebuild): with these *lagged* weights
+the grown factor is exact again, and the position factor is rebuilt as soon as any
+constraint's rotation has drifted by more than `weight_drift_rad` (cf. iSAM2's
+relinearisation threshold). `estimate(exact=True)` (and the last estimate of
+`stream_graph`) polishes with conjugate gradients on the current weights, preconditioned by
+the grown factor, to round-off.
 
-**Decision (measured, DESIGN.md asks to measure).** On city10000's heading system a
-simplicial CHOLMOD solve costs 0.46 ms, a numeric refactorisation 7 ms and a new symbolic
-analysis 25-50 ms; PCG preconditioned by a stale factor needs up to `r + 1` iterations
-(one solve each) after `r` new constraints, whereas Woodbury needs one solve (with the new
-columns beside the right-hand side) whatever `r`. Woodbury on the grown factor is therefore
-the main path, PCG only where the matrix itself changes. Figures: benchmarks/online_stream.py.
+**Decisions (measured; the machine was shared, so times are inflated and noisy).**
+
+- Woodbury on a grown factor, not PCG on a stale one. On city10000's heading system a
+  simplicial CHOLMOD solve costs 0.46 ms (the supernodal one 1.7 ms: `simplicial=True`), a
+  numeric refactorisation 7 ms, symbolic analysis + numeric 25-50 ms. PCG preconditioned by
+  a stale factor needs up to `r + 1` solves after `r` new constraints; Woodbury needs one
+  solve (new columns beside the right-hand side) whatever `r`. On manhattan, PCG with a
+  stale 2x2-block factor took 13 iterations per update on average (the information is
+  anisotropic up to 2·10⁴:1, so a small heading change rotates it a lot): 30-40 s for the
+  stream, against 9.5 s for lagged weights.
+- The lagged-weight threshold, manhattan, estimate checked against the batch solve of the
+  graph so far every 100 keyframes: per-constraint drift 0.01 rad: worst χ² excess 5·10⁻⁴,
+  820 position rebuilds; 0.003 rad: 1·10⁻⁶, 1185 rebuilds (a per-keyframe drift of 0.02
+  rad gave 15%). Default 0.005 rad.
+- `max_extra` (low-rank budget between rebuilds): 24 / 48 / 96 on manhattan gave 12.0 / 9.5
+  / 33.6 s (one loaded run); 48 is the default.
+- Unwrapping on arrival agreed with the batch's seed-based unwrapping on all four data
+  sets (no re-unwrapping was needed; `stats.rewraps` counts them).
+
+Figures: `benchmarks/online_stream.py`.
 
 `refine="none"` (the seed) and `"gauss-newton"` are computed from the accumulated buffers
 when `estimate()` is called, with the batch stages (not incrementally).
@@ -320,7 +340,7 @@ class OnlineBackEnd:
         refine: str = "linear",
         eps: float | None = None,
         max_extra: int = 48,
-        weight_drift_rad: float = 0.02,
+        weight_drift_rad: float = 0.005,
     ) -> None:
         if refine not in ONLINE_REFINE_CHOICES:
             raise InputError(
@@ -375,7 +395,7 @@ class OnlineBackEnd:
         self._positions_stale = False  # the position factor needs rebuilding
         self._exact = True  # the estimate is the least-squares solution to round-off
         self._W_lag = _Rows((2, 2))  # anisotropic: information rotated by lagged headings
-        self._theta_ref: NDArray | None = None  # headings of the last position rebuild
+        self._phi_lag = _Rows()  # per constraint: the rotation its lagged W was taken at
         self._graph: PoseGraph | None = None
         self._other_estimate: tuple[int, int, NDArray] | None = None
 
@@ -563,10 +583,11 @@ class OnlineBackEnd:
     def _position_winv(self, e: int) -> NDArray:
         """Inverse weight of constraint `e` for the position solver (records the lagged W)."""
         lam = self._lam.data[e]
+        phi = self._theta.data[self._ei.data[e]] + self._T.data[e, 2]
+        self._phi_lag.append(phi)
         if self._isotropic or self._positions.d == 1:
             self._W_lag.append(lam)  # rotation-invariant; reset by the d = 2 rebuild if needed
             return 1.0 / lam[0, 0]
-        phi = self._theta.data[self._ei.data[e]] + self._T.data[e, 2]
         c, s = math.cos(phi), math.sin(phi)
         R = np.array([[c, -s], [s, c]])
         W = R @ lam @ R.T
@@ -666,10 +687,8 @@ class OnlineBackEnd:
             g = _scatter(ei, ek, s[:, None] * d_global, n)
             xy = self._positions.solve(g.reshape(n, 1, 2))[:, 0, :]
         else:
-            drift = 0.0
-            if self._theta_ref is not None:
-                n0 = len(self._theta_ref)
-                drift = float(np.abs(theta[:n0] - self._theta_ref).max())
+            # How far each constraint's information has rotated since its weight was taken.
+            drift = float(np.abs(th_i + self._T.data[:m, 2] - self._phi_lag.view).max())
             W = None
             if (
                 self._positions_stale
@@ -735,7 +754,7 @@ class OnlineBackEnd:
             weights = W
             winv = np.concatenate([np.eye(2)[None], np.linalg.inv(W[chain])])
             self._W_lag.data[:m] = W
-            self._theta_ref = self._theta.data[:n].copy()
+            self._phi_lag.data[:m] = self._theta.data[self._ei.view] + self._T.data[:m, 2]
         self._positions.rebuild(n, self._ei.view, self._ek.view, weights, winv)
         self._positions_stale = False
 

@@ -75,6 +75,21 @@ def test_anisotropic_information_equals_the_batch_solve():
     assert streamed.stats.position_rebuilds >= 1 and streamed.stats.pcg_iterations > 0
 
 
+def test_isotropic_weights_not_proportional_to_headings_equal_the_batch_solve():
+    graph = synthetic_graph(150, seed=10, noise=True).graph
+    scale = np.random.default_rng(1).uniform(0.2, 5.0, graph.num_edges)
+    info = graph.information.copy()
+    info[:, :2, :2] *= scale[:, None, None]  # still isotropic, ratio to heading varies
+    graph = PoseGraph.from_edges(
+        graph.node_ids, graph.edge_i, graph.edge_k, graph.T_ik, information=info, kind=graph.kind
+    )
+    streamed = stream_graph(graph, max_extra=10)
+    batch = solve(graph, refine="linear")
+    position, heading = relative_difference(streamed.poses, batch.poses)
+    assert position < 1e-9 and heading < 1e-9
+    assert streamed.stats.position_rebuilds > 0 and streamed.stats.pcg_iterations == 0
+
+
 def test_every_intermediate_estimate_equals_the_batch_of_the_graph_so_far():
     graph = synthetic_graph(120, seed=5, noise=True).graph
     odometry, arrivals = stream_order(graph)
