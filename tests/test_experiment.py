@@ -137,10 +137,11 @@ def test_office_linslam_is_within_1_5x_of_gtsam_lm_on_the_same_graph(office_fold
 
 @pytest.mark.xfail(
     strict=True,
-    reason="KISS-ICP odometry on the simulated office is near drift-free (ATE ~1 cm over 84 m) "
-    "and the loop closures carry correlated ~1.5 cm errors: the optimum of the graph (GTSAM "
-    "LM's too) is no better than odometry. Needs a front-end with better closures, or a "
-    "drifting odometry.",
+    reason="on the office the odometry does not drift: KISS-ICP's local map (30 m range) "
+    "holds the whole 40 x 30 m floor, so its odometry is scan-to-map localisation with white "
+    "~1 cm pose errors (ATE 9.8 mm over 84 m; 9.3 mm on the 5 min tour). No back-end can halve "
+    "that: with ground-truth closures the optimum's ATE is 8.0 mm; with the real ones (2 cm "
+    "RMS error) linslam and GTSAM LM both reach 12.1 mm.",
 )
 def test_office_linslam_ate_is_at_most_half_of_odometry(office_folder):
     _, m = office_folder
