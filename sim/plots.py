@@ -106,8 +106,11 @@ def _trajectory_figure(plt, data: RunData, world: dict[str, NDArray]) -> object:
             label=f"GPS fixes ({'used' if data.gps_used else 'not used'})",
         )
     ax.legend(loc="best", fontsize=8)
-    aligned = ", ".join(sorted(set(world) - data.enu_frame))
-    _finish(ax, f"trajectories (SE(2)-aligned to ground truth: {aligned})")
+    aligned = ", ".join(m for m in world if m not in data.enu_frame)
+    title = f"trajectories; SE(2)-aligned to ground truth: {aligned}"
+    if data.enu_frame:
+        title += f"\nin ENU as output (GPS): {', '.join(sorted(data.enu_frame))}"
+    _finish(ax, title)
     return fig
 
 
