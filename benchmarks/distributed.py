@@ -5,11 +5,12 @@
 
 For each noisy synthetic graph (`synthetic_graph(n, seed=0, noise=True)`) and each shared data
 set (../shared/data, skipped when absent) the similarity system is built once; `solve_shape`
-(sparse Cholesky) is timed (median of 3) and every distributed method runs once. The table
-gives rounds, neighbour exchanges, seconds, the time ratio against the direct solve, the
-relative difference to the direct solution, and, where the system is small enough for a dense
-eigen-decomposition, the condition number κ of the Jacobi-scaled normal matrix that governs
-the rounds (the seed's form needs ~κ rounds, momentum ~√κ).
+(sparse Cholesky) is timed (median of 5, after a warm-up) and every distributed method runs
+once. The table gives rounds, neighbour exchanges, seconds, the time ratio against the direct
+solve, the relative difference to the direct solution, and, where the system is small enough
+for a dense eigen-decomposition, the condition numbers of the normal matrix H (which governs
+"seed": ~κ rounds) and of the Jacobi-scaled M⁻¹H ("jacobi"; "momentum" needs ~√κ). The full
+default run takes several minutes: the seed and Jacobi forms run to the round cap.
 """
 
 from __future__ import annotations
@@ -25,7 +26,8 @@ DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 DENSE_LIMIT = 800  # unknowns up to which κ is computed densely
 
 
-def _condition_number(system) -> float | None:
+def _condition_numbers(system) -> tuple[float, float] | None:
+    """κ(H) and κ(M⁻¹H) of the free unknowns, or None when too large for a dense solve."""
     from linslam.distributed import NodeNetwork
 
     net = NodeNetwork(system)
@@ -38,8 +40,9 @@ def _condition_number(system) -> float | None:
     for g in range(G):
         M_inv[2 * g : 2 * g + 2, 2 * g : 2 * g + 2] = net._M_inv[g]
     M_inv = M_inv[np.ix_(net.free, net.free)]
-    eig = np.linalg.eigvals(M_inv @ H).real
-    return float(eig.max() / eig.min())
+    plain = np.linalg.eigvalsh(H)
+    scaled = np.linalg.eigvals(M_inv @ H).real
+    return float(plain[-1] / plain[0]), float(scaled.max() / scaled.min())
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -72,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
         title=f"distributed iteration vs direct solve_shape (tol {args.tol:g} on the estimated "
         f"relative error, at most {args.max_iterations} rounds)"
     )
-    for column in ("graph", "sets G", "rows", "κ(M⁻¹H)", "method", "rounds", "exchanges",
+    for column in ("graph", "sets G", "rows", "κ(H)", "κ(M⁻¹H)", "method", "rounds", "exchanges",
                    "converged", "est. err", "rel. diff", "seconds", "direct s",
                    "time / direct"):  # fmt: skip
         table.add_column(column, justify="left" if column in ("graph", "method") else "right")
@@ -81,12 +84,12 @@ def main(argv: list[str] | None = None) -> int:
         system = build_similarity_system(reduced, graph.node_ids)
         solve_shape(system)  # warm-up: the first call also imports the sparse back-end
         direct_times = []
-        for _ in range(3):
+        for _ in range(5):
             start = time.perf_counter()
             phi = solve_shape(system)
             direct_times.append(time.perf_counter() - start)
         direct = statistics.median(direct_times)
-        kappa = _condition_number(system)
+        kappa = _condition_numbers(system)
         for method in args.methods:
             result = solve_shape_distributed(
                 system, tol=args.tol, method=method, max_iterations=args.max_iterations
@@ -96,7 +99,8 @@ def main(argv: list[str] | None = None) -> int:
                 name,
                 str(system.num_groups),
                 str(system.L.shape[0]),
-                "—" if kappa is None else f"{kappa:.2g}",
+                "—" if kappa is None else f"{kappa[0]:.2g}",
+                "—" if kappa is None else f"{kappa[1]:.2g}",
                 method,
                 str(result.iterations),
                 str(result.message_rounds),
