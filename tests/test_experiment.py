@@ -358,3 +358,61 @@ def test_stale_partial_of_a_dead_process_is_removed_but_a_live_ones_is_kept(box_
     write_run(_run(ExperimentConfig(str(box_world), baselines=False)), tmp_path / "run")
     names = sorted(p.name for p in tmp_path.iterdir())
     assert names == sorted(["run", live.name])
+
+
+# --- the parts of the loop -----------------------------------------------------------------------
+
+
+def test_gated_back_end_rebuilt_without_a_closure_equals_one_that_never_had_it():
+    from linslam.graph import EdgeKind
+    from linslam.online import OnlineBackEnd
+    from linslam.se2 import SE2
+    from sim.experiment import GatedBackEnd
+
+    rng = np.random.default_rng(7)
+    steps = [SE2.from_xy_theta(0.5, 0.0, 0.3) for _ in range(24)]  # a circle of ~1.7 m radius
+    cov = np.diag([1e-4, 1e-4, 1e-5])
+    closures = [(0, 20, SE2.from_xy_theta(*rng.normal(0, [0.5, 0.5, 0.1]))) for _ in range(2)]
+    gated, fresh = GatedBackEnd("linear", None), OnlineBackEnd()
+    for backend in (gated, fresh):
+        backend.add_keyframe(SE2.identity(), cov)
+        for k, step in enumerate(steps, start=1):
+            backend.add_keyframe(step, cov)
+            for i, j, T in closures if k == 20 else []:
+                if backend is gated or T is closures[1][2]:
+                    backend.add_constraint(i, j, T, cov, EdgeKind.LOOP)
+    assert not np.allclose(gated.estimate(), fresh.estimate(), atol=1e-6)
+    gated.closures[0].in_solver = False  # what a revised verdict (ADMITTED -> REJECTED) does
+    gated._rebuild()
+    assert gated.rebuilds == 1
+    np.testing.assert_allclose(gated.estimate(), fresh.estimate(), atol=1e-9)
+
+
+def test_gps_fixes_attach_online_as_the_batch_rule_attaches_them():
+    from types import SimpleNamespace
+
+    from linslam.gps import attach_fixes_by_time
+    from sim.experiment import _GpsAttacher
+
+    rng = np.random.default_rng(8)
+    keyframe_t = np.cumsum(rng.uniform(0.05, 1.5, 80))  # with pauses longer than max_dt
+    fix_t = np.arange(0.5, keyframe_t[-1] + 2.0, 1.0)
+    attacher = _GpsAttacher(0.5)
+    times: list[float] = []
+    fixes = iter(fix_t)
+    pending = next(fixes, None)
+    for t in keyframe_t:
+        while pending is not None and pending <= t:  # fixes arrive in time order
+            attacher.pending.append(SimpleNamespace(t_s=float(pending)))
+            pending = next(fixes, None)
+        times.append(float(t))
+        attacher.on_keyframe(times)
+    while pending is not None:
+        attacher.pending.append(SimpleNamespace(t_s=float(pending)))
+        pending = next(fixes, None)
+    attacher.on_end(times)
+    online = {fix.t_s: k for k, fix in attacher.attached}
+    batch = attach_fixes_by_time(fix_t, keyframe_t, 0.5)
+    assert len(online) + attacher.dropped == len(fix_t)
+    for t, k in zip(fix_t, batch, strict=True):
+        assert online.get(float(t), -1) == k
