@@ -85,6 +85,13 @@ TIMING_COLUMN_PREFIXES: tuple[str, ...] = ("timing_s", "realtime_factor", "cell_
 
 _KEY_COLUMNS = ("world", "route", "seed_index", "seed", "gps", "outliers", "false_loops")
 
+# The ATE figures summarised in results.md, when the cells have them (see sim.experiment).
+ATE_METRICS: dict[str, str] = {
+    "ate_m": "after the best rigid alignment to ground truth",
+    "ate_enu_m": "each method's output as it is, in the ENU frame (GPS on)",
+    "ate_georeferenced_m": "after a rigid fit of the keyframes to their GPS fixes (GPS on)",
+}
+
 
 class AblationError(SimError):
     """A sweep that cannot run as asked: bad grid values, a foreign or locked output folder."""
@@ -506,6 +513,8 @@ def _run_local(
     `spawn`, not `fork`: the driver may hold threads (tqdm, TBB from KISS-ICP, a pybullet
     client in tests) that a forked child would inherit in an undefined state.
     """
+    if not cells:
+        return
     context = multiprocessing.get_context("spawn")
     pool = ProcessPoolExecutor(max_workers=jobs, mp_context=context, initializer=_init_worker)
     try:
@@ -521,7 +530,14 @@ def _run_local(
             except BrokenProcessPool as error:
                 yield CellOutcome(cell.name, False, 0.0, error=f"worker process died: {error}")
     except BaseException:
+        # Interrupted (or the generator closed early): end the running cells too, so that
+        # no worker writes into the staging folder while the driver cleans it up.
+        workers = list((pool._processes or {}).values())  # no public handle on them
         pool.shutdown(wait=False, cancel_futures=True)
+        for worker in workers:
+            worker.terminate()
+        for worker in workers:
+            worker.join(timeout=10)
         raise
     pool.shutdown(wait=True)
 
@@ -532,6 +548,8 @@ def _run_ray(
     """Run cells as Ray tasks (`num_cpus=1`): on the Ray already initialised in this process,
     else on the cluster at `RAY_ADDRESS`, else on a local Ray of `jobs` CPUs (loopback only).
     """
+    if not cells:
+        return  # a finished sweep starts no Ray
     try:
         import ray
     except ImportError:
@@ -551,6 +569,8 @@ def _run_ray(
         else:
             ray.init(num_cpus=jobs, _node_ip_address="127.0.0.1", **options)
         started = True
+    pending: list[Any] = []
+    interrupted = True  # until every outcome has been handed over
     try:
         task = ray.remote(num_cpus=1, max_retries=0)(_execute_cell_packed).options(
             runtime_env={"env_vars": SINGLE_THREAD_ENV}
@@ -576,9 +596,13 @@ def _run_ray(
                         target.write_bytes(data)
                     outcome = CellOutcome(**{**asdict(outcome), "run_dir": str(run_dir)})
                 yield outcome
+        interrupted = False
     finally:
         if started:
             ray.shutdown()
+        elif interrupted:  # someone else's Ray: stop our tasks only
+            for reference in pending:
+                ray.cancel(reference, force=True)
 
 
 # --- the sweep --------------------------------------------------------------------------------
@@ -656,8 +680,9 @@ def run_ablation(
         failed: list[tuple[str, str]] = []
         computed: list[str] = []
         try:
-            if todo:
-                for outcome in run(cell_function, todo, jobs, staging):
+            # closing(): an interrupt in this loop still stops the pool or Ray at once.
+            with contextlib.closing(run(cell_function, todo, jobs, staging)) as outcomes:
+                for outcome in outcomes:
                     _record(out_dir, by_name[outcome.name], outcome)
                     if outcome.ok:
                         computed.append(outcome.name)
@@ -830,7 +855,7 @@ def _flatten(prefix: str, value: Any) -> dict[str, Any]:
 
 def _columns(rows: Sequence[Mapping[str, Any]]) -> list[str]:
     """Key columns, method, status, ATE first; then the rest in order of appearance."""
-    first = [*_KEY_COLUMNS, "method", "status", "ate_m", "ate_enu_m"]
+    first = [*_KEY_COLUMNS, "method", "status", *ATE_METRICS]
     seen: dict[str, None] = {}
     for row in rows:
         for column in row:
@@ -903,12 +928,12 @@ def results_markdown(rows: Sequence[Mapping[str, Any]]) -> str:
         "",
         "ATE in metres: mean ± sample standard deviation over the n seeds of each "
         "configuration (the mean alone when n = 1).",
-        "`ate_m`: after rigid alignment to ground truth; `ate_enu_m`: in the ENU frame, "
-        "without alignment (GPS on).",
+        "",
+        *(f"- `{metric}`: {meaning}" for metric, meaning in ATE_METRICS.items()),
         "",
     ]
     worlds = list(dict.fromkeys(row["world"] for row in rows))
-    for metric in ("ate_m", "ate_enu_m"):
+    for metric in ATE_METRICS:
         summaries = _summaries(rows, metric)
         for world in worlds:
             if world not in summaries:

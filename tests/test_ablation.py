@@ -37,6 +37,8 @@ def probing_cell(cell: Cell, out_dir: Path) -> dict:
     """The synthetic cell, plus the thread settings the worker ran with."""
     metrics = synthetic_cell(cell, out_dir, num_keyframes=60)
     metrics["worker_env"] = {key: os.environ.get(key) for key in SINGLE_THREAD_ENV}
+    # Threads of the worker after the cell ran (BLAS would have started its pool by now).
+    metrics["worker_threads"] = len(os.listdir("/proc/self/task"))
     (out_dir / "metrics.json").write_text(json.dumps(metrics))
     return metrics
 
@@ -209,6 +211,7 @@ def test_results_hold_every_cell_and_method_and_their_mean_and_std(tmp_path):
             assert float(by_method[method]["ate_m"]) == ate
         assert by_method["linslam"]["loops.injected"] == str(metrics["loops"]["injected"])
         assert by_method["linslam"]["worker_env.OMP_NUM_THREADS"] == "1"
+        assert by_method["linslam"]["worker_threads"] == "1"  # 3 in a plain spawned worker
         if cell.gps:
             assert float(by_method["linslam"]["ate_enu_m"]) == metrics["ate_enu_m"]["linslam"]
     # results.md: mean ± sample std over the 3 seeds, per configuration.
@@ -225,9 +228,14 @@ def test_results_hold_every_cell_and_method_and_their_mean_and_std(tmp_path):
 
 
 def _numbers(path: Path) -> list[dict[str, str]]:
-    """results.csv without the columns that time the machine."""
+    """results.csv without the columns that time the machine (or count a worker's threads:
+    Ray's workers run their own)."""
     return [
-        {k: v for k, v in row.items() if not k.startswith(TIMING_COLUMN_PREFIXES)}
+        {
+            k: v
+            for k, v in row.items()
+            if not k.startswith(TIMING_COLUMN_PREFIXES) and k != "worker_threads"
+        }
         for row in read_csv(path)
     ]
 
