@@ -90,6 +90,8 @@ def render_report(metrics: dict[str, Any], config: ExperimentConfig, figures: li
         "|---|---:|",
     ]
     for key, value in m["timing_s"].items():
+        if key == "outputs":
+            continue  # still being written while this page is
         if isinstance(value, dict):
             for name, seconds in value.items():
                 lines.append(f"| {key}: {name} | {_num(seconds, 3)} |")
