@@ -21,7 +21,8 @@ Every cell writes its own folder `OUT/cells/<world>.<route>.seed-<i>.gps-<on|off
 outliers-<on|off>.false-loops-<f>`; the folder appears whole (it is built in
 `OUT/cells/.staging` and renamed), with the cell's `metrics.json` and `cell.json` (its
 parameters). A cell is done iff its folder holds `metrics.json`; done cells are never
-redone, so a sweep that was stopped resumes where it stopped. A failing cell does not stop
+redone, so a sweep that was stopped resumes where it stopped (an interrupt ends the running
+cells, keeps the finished ones and still writes the results). A failing cell does not stop
 the sweep: its error is kept in `OUT/errors/<cell>.json` and in the results, and it is
 tried again by the next run.
 

@@ -5,18 +5,24 @@
 
 Cells already in DIR are not redone (an interrupted sweep resumes); failed cells are
 reported and retried by the next run. Writes DIR/results.csv, results.md and results.png.
-Exit code 0 when every cell is done, 1 when some failed, 2 on bad arguments.
+Exit code 0 when every cell is done, 1 when some failed, 2 on bad arguments, 130 when
+interrupted (Ctrl-C or SIGTERM: running cells are ended, finished ones kept).
 """
 
 from __future__ import annotations
 
 import os
+import signal
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
 from sim.cli import app
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
 
 
 @app.command()
@@ -98,6 +104,9 @@ def ablate(
             tqdm.write(f"cell {outcome.name} failed: {outcome.error}")
         bars[0].update(1)
 
+    # SIGTERM (a scheduler, `timeout`) stops the sweep like Ctrl-C: running cells are ended,
+    # finished ones kept, the results written; the next run resumes.
+    previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
         summary = run_ablation(
             grid,
@@ -108,6 +117,7 @@ def ablate(
             on_cell=finished,
         )
     finally:
+        signal.signal(signal.SIGTERM, previous)
         for bar in bars:
             bar.close()
     typer.echo(
