@@ -29,8 +29,9 @@ tried again by the next run.
 Executors: a local process pool (`spawn` workers, one thread each: BLAS, KISS-ICP and ray
 casting, so cells do not fight over cores) or Ray tasks (`num_cpus=1` each; local Ray, or
 the cluster at `RAY_ADDRESS`). A Ray task returns its folder's files to the driver, which
-writes them, so a cluster needs no shared file system. Both run the same cell function on
-the same cells, hence give the same numbers.
+writes them, so a cluster needs no shared file system for results; the world files must
+be at the same path on every node, and linslam installed there. Both executors run the same
+cell function on the same cells, hence give the same numbers.
 
 Outputs (written whole or not at all): `OUT/results.csv` (one row per cell × method),
 `OUT/results.md` (mean ± std of ATE per method and configuration, per world) and
@@ -734,7 +735,8 @@ def _check_done(out_dir: Path, cell: Cell) -> bool:
             f"{folder}: a cell folder without metrics.json (not written by ablate); delete it"
         )
     try:
-        recorded = json.loads((folder / "cell.json").read_text())["parameters"]
+        record = json.loads((folder / "cell.json").read_text())
+        recorded = record["parameters"]
     except (OSError, ValueError, KeyError):
         raise AblationError(
             f"{folder}/cell.json is missing or unreadable; delete the folder to recompute it"
@@ -746,6 +748,9 @@ def _check_done(out_dir: Path, cell: Cell) -> bool:
         raise AblationError(
             f"{folder} was computed with other settings ({detail}); use another --out"
         )
+    if record.get("world_sha256") not in (None, _world_sha256(cell.world)):
+        # Kept, not refused: an edited comment should not cost a sweep. Said, though.
+        logger.warning("%s: the world file changed since this cell was computed", folder)
     return True
 
 

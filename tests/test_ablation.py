@@ -192,6 +192,17 @@ def test_a_done_cell_computed_with_other_settings_is_refused(tmp_path):
         run_ablation(other, tmp_path, jobs=1, cell_function=probing_cell)
 
 
+def test_an_edited_world_file_keeps_its_done_cells_with_a_warning(tmp_path, caplog):
+    world = tmp_path / "campus.yaml"
+    shutil.copy(CAMPUS, world)
+    grid = AblationGrid(worlds=(str(world),), seeds=1, gps=(False,))
+    run_ablation(grid, tmp_path / "sweep", jobs=1, cell_function=probing_cell)
+    world.write_text(world.read_text() + "# a comment\n")
+    summary = run_ablation(grid, tmp_path / "sweep", jobs=1, cell_function=probing_cell)
+    assert (summary.skipped, summary.computed) == (1, 0)
+    assert "the world file changed" in caplog.text
+
+
 def test_results_hold_every_cell_and_method_and_their_mean_and_std(tmp_path):
     grid = AblationGrid(
         worlds=(CAMPUS,), seeds=3, gps=(True, False), outliers=(False,), false_loops=(0.2,)
