@@ -84,6 +84,9 @@ from linslam.structure import EPS_FLOOR_M, EPS_SIGMAS, ReducedGraph, SpanningTre
 logger = logging.getLogger(__name__)
 
 ONLINE_REFINE_CHOICES = ("none", "linear", "gauss-newton")
+#: Anisotropic drift with at most this many low-rank terms: numeric refactorisation on the
+#: old symbolic analysis and recomputed columns; with more, a full rebuild is cheaper.
+REWEIGHT_MAX_EXTRA = 6
 #: PCG tolerance of an `exact` estimate: relative preconditioned residual at round-off.
 EXACT_TOLERANCE = 1e-13
 TWO_PI = 2.0 * math.pi
@@ -128,6 +131,7 @@ class _GrowingLaplacian:
         self.chain_winv = _Rows((d, d))  # per node: inverse weight of its edge to node - 1
         self.extra_i: list[int] = []
         self.extra_k: list[int] = []
+        self.extra_edge: list[int] = []  # constraint index of each low-rank term
         self.extra_winv: list[NDArray] = []
         self.pending = 0  # extra constraints whose Z columns are not computed yet
         # (M⁻¹U)ᵀ, columns extended as the chain grows.
@@ -143,7 +147,8 @@ class _GrowingLaplacian:
     def add_node(self, winv: NDArray) -> None:
         self.chain_winv.append(winv)
 
-    def add_extra(self, i: int, k: int, winv: NDArray) -> None:
+    def add_extra(self, i: int, k: int, winv: NDArray, edge: int = -1) -> None:
+        self.extra_edge.append(edge)
         self.extra_i.append(i)
         self.extra_k.append(k)
         self.extra_winv.append(np.asarray(winv, dtype=np.float64).reshape(self.d, self.d))
@@ -161,6 +166,7 @@ class _GrowingLaplacian:
         rows.data[:n] = chain_winv
         rows.n = n
         self.extra_i, self.extra_k, self.extra_winv = [], [], []
+        self.extra_edge: list[int] = []
         self.pending = 0
         self.z_rows = 0
         self.z_cols = 0
@@ -180,9 +186,33 @@ class _GrowingLaplacian:
             vals.append(sign * w.ravel())
         rows, cols, vals = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
         keep = (rows >= cols) & (cols >= 0)
+        self._factor_edges = len(W)
+        self._factor_keep = keep
         self.factor = SparseCholesky(
             rows[keep], cols[keep], vals[keep], d * (n - 1), self.what, simplicial=True
         )
+
+    def reweight(self, W: NDArray, chain_winv: NDArray, extra_winv: NDArray) -> None:
+        """New weights for the same constraints: numeric refactorisation on the symbolic
+        analysis of the last rebuild, low-rank columns recomputed at the next solve.
+
+        Args:
+            W: `(M, d, d)` weights of every constraint so far, arrival order (the factor holds
+                the first ones, as at the rebuild).
+            chain_winv: `(n, d, d)` inverse weights of every keyframe's odometry constraint.
+            extra_winv: `(r, d, d)` inverse weights of the low-rank constraints, in order.
+        """
+        d = self.d
+        n = self.chain_winv.n
+        self.chain_winv.data[:n] = chain_winv[:n]
+        self.extra_winv = list(extra_winv)
+        self.pending = self.num_extra
+        self.z_cols = 0
+        self.S_factor = None
+        if self.factor is not None:
+            w = W[: self._factor_edges].reshape(-1, d * d)
+            vals = np.concatenate([w.ravel(), w.ravel(), -w.ravel(), -w.ravel()])
+            self.factor.update_values(vals[self._factor_keep])
 
     def _solve_m(self, R: NDArray) -> NDArray:
         """`M⁻¹ R` for `(n, d, q)` right-hand sides (row 0, the anchor, is ignored)."""
@@ -258,8 +288,7 @@ class _GrowingLaplacian:
         s = _cho_solve(self.S_factor, t)
         # einsum, not BLAS: on a shared 2-core machine multithreaded OpenBLAS made this
         # product 15x slower (15.7 ms against 1.05 ms for 98 columns of 9082 rows).
-        correction = np.einsum("cq,cr->qr", s, ZT[: self.z_cols].reshape(self.z_cols, -1))
-        return y - correction[:, : n * d].T.reshape(n, d, c)
+        return y - np.einsum("cq,cnd->ndq", s, ZT[: self.z_cols, :n])
 
 
 def _block_diagonal(blocks: NDArray) -> NDArray:
@@ -320,6 +349,7 @@ class OnlineStats:
     position_rebuilds: int = 0
     pcg_iterations: int = 0
     rewraps: int = 0
+    position_reweights: int = 0
 
 
 class OnlineBackEnd:
@@ -340,7 +370,7 @@ class OnlineBackEnd:
         refine: str = "linear",
         eps: float | None = None,
         max_extra: int = 48,
-        weight_drift_rad: float = 0.005,
+        weight_drift_rad: float = 0.003,
     ) -> None:
         if refine not in ONLINE_REFINE_CHOICES:
             raise InputError(
@@ -527,7 +557,7 @@ class OnlineBackEnd:
         e = self._append_edge(i, k, T, info, cov, kind, turns=float(turns))
         self._add_heading_rows(e)
         self._headings.add_extra(i, k, 1.0 / self._w_theta.data[e])
-        self._positions.add_extra(i, k, self._position_winv(e))
+        self._positions.add_extra(i, k, self._position_winv(e), e)
         self._reduce_edge(e)
         self._similarity_rows(e)
         self._dirty = True
@@ -690,13 +720,15 @@ class OnlineBackEnd:
             # How far each constraint's information has rotated since its weight was taken.
             drift = float(np.abs(th_i + self._T.data[:m, 2] - self._phi_lag.view).max())
             W = None
-            if (
-                self._positions_stale
-                or self._positions.needs_rebuild()
-                or drift > self.weight_drift_rad
-            ):
+            if self._positions_stale or self._positions.needs_rebuild():
                 W = self._global_information(th_i)
                 self._rebuild_positions(chain, W)
+            elif drift > self.weight_drift_rad:
+                W = self._global_information(th_i)
+                if self._positions.num_extra <= REWEIGHT_MAX_EXTRA:
+                    self._reweight_positions(chain, W)
+                else:
+                    self._rebuild_positions(chain, W)
             # Lagged weights: each constraint's information rotated by the headings of the last
             # rebuild (or of its arrival), so the grown factor is exact for them (Woodbury).
             W_lag = self._W_lag.view
@@ -735,10 +767,21 @@ class OnlineBackEnd:
         )
 
     def _global_information(self, th_i: NDArray) -> NDArray:
-        """Translation information of every constraint rotated into the global frame."""
+        """Translation information of every constraint rotated into the global frame.
+
+        `R Λ Rᵀ` in closed form (g2o's error lives in the frame rotated by θ_i + θ_ik).
+        """
         m = len(th_i)
-        R = _rotations(th_i + self._T.data[:m, 2])
-        return R @ self._lam.data[:m] @ R.transpose(0, 2, 1)
+        phi = th_i + self._T.data[:m, 2]
+        c, s = np.cos(phi), np.sin(phi)
+        lam = self._lam.data[:m]
+        a, b, d = lam[:, 0, 0], lam[:, 0, 1], lam[:, 1, 1]
+        cc, ss, cs = c * c, s * s, c * s
+        W = np.empty((m, 2, 2))
+        W[:, 0, 0] = cc * a - 2.0 * cs * b + ss * d
+        W[:, 1, 1] = ss * a + 2.0 * cs * b + cc * d
+        W[:, 0, 1] = W[:, 1, 0] = cs * (a - d) + (cc - ss) * b
+        return W
 
     def _rebuild_positions(self, chain: NDArray, W: NDArray | None = None) -> None:
         n, m = self.num_keyframes, self.num_constraints
@@ -757,6 +800,16 @@ class OnlineBackEnd:
             self._phi_lag.data[:m] = self._theta.data[self._ei.view] + self._T.data[:m, 2]
         self._positions.rebuild(n, self._ei.view, self._ek.view, weights, winv)
         self._positions_stale = False
+
+    def _reweight_positions(self, chain: NDArray, W: NDArray) -> None:
+        """Anisotropic weights rotated to the current headings, same symbolic analysis."""
+        m = self.num_constraints
+        self.stats.position_reweights += 1
+        W_inv = _inverse_2x2(W)
+        chain_winv = np.concatenate([np.eye(2)[None], W_inv[chain]])
+        self._positions.reweight(W, chain_winv, W_inv[np.asarray(self._positions.extra_edge, int)])
+        self._W_lag.data[:m] = W
+        self._phi_lag.data[:m] = self._theta.data[self._ei.view] + self._T.data[:m, 2]
 
     def _pcg_positions(
         self, n: int, W: NDArray, g: NDArray, x: NDArray, tolerance: float
@@ -899,6 +952,13 @@ class OnlineBackEnd:
                 kind=self._kind.view.copy(),
             )
         return self._graph
+
+
+def _inverse_2x2(W: NDArray) -> NDArray:
+    """Row-wise inverse of `(M, 2, 2)` symmetric matrices."""
+    a, b, d = W[:, 0, 0], W[:, 0, 1], W[:, 1, 1]
+    det = a * d - b * b
+    return np.stack([np.stack([d, -b], -1), np.stack([-b, a], -1)], -2) / det[:, None, None]
 
 
 def _wrap(theta: float) -> float:

@@ -58,6 +58,8 @@ class SparseCholesky:
         self._rows = cvxopt.matrix(np.asarray(rows, dtype=np.int64))
         self._cols = cvxopt.matrix(np.asarray(cols, dtype=np.int64))
         matrix = self._matrix(values)
+        self._A = matrix  # kept for `update_values`
+        self._ccs_of_triplet: NDArray | None = None
         if simplicial:
             cvxopt.cholmod.options["supernodal"] = 0
         try:
@@ -92,6 +94,26 @@ class SparseCholesky:
     def refactor(self, values: NDArray) -> None:
         """New values for the same triplets: reuse the symbolic analysis."""
         self._numeric(self._matrix(values))
+
+    def update_values(self, values: NDArray) -> None:
+        """As `refactor`, but writes the values into the kept matrix's pattern in place.
+
+        The triplets' place in the compressed columns is computed once (duplicates summed by
+        `bincount`), so repeated refactorisations skip rebuilding the sparse matrix.
+        """
+        cvxopt = _cvxopt()
+        if self._ccs_of_triplet is None:
+            rows, cols = np.array(self._rows).ravel(), np.array(self._cols).ravel()
+            _, self._ccs_of_triplet = np.unique(cols * self.size + rows, return_inverse=True)
+        values = np.asarray(values)
+        if self.is_complex:
+            summed = np.bincount(self._ccs_of_triplet, values.real) + 1j * np.bincount(
+                self._ccs_of_triplet, values.imag
+            )
+        else:
+            summed = np.bincount(self._ccs_of_triplet, values)
+        self._A.V = cvxopt.matrix(summed)
+        self._numeric(self._A)
 
     def solve(self, rhs: NDArray) -> NDArray:
         """`A⁻¹ rhs` for a vector or an `(n, k)` array; checks the answer is finite."""
