@@ -43,7 +43,7 @@ within 3·10⁵ rounds it converges only on graphs of a few sets (tests: 4-6 set
 scaling cuts `κ` 3-36x on those graphs. "momentum" needs of order `√κ(M⁻¹H)` iterations and met
 tol on every graph tried: synthetic 20-500 keyframes in 2·10³-10⁴ iterations, intel.g2o
 (1283 sets) in 6.4·10⁴, relative difference to `solve_shape` ≤ 2·10⁻⁹. On one machine it is
-10²-10³ times slower than the direct Cholesky solve: its merit is that no node ever holds the
+40-800 times slower than the direct Cholesky solve: its merit is that no node ever holds the
 whole system.
 """
 
