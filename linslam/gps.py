@@ -81,6 +81,15 @@ class GpsMeasurements:
     def __len__(self) -> int:
         return len(self.keyframe)
 
+    def subset(self, keep: NDArray[np.bool_]) -> GpsMeasurements:
+        """The fixes where `keep` is true."""
+        return GpsMeasurements(self.keyframe[keep], self.enu_m[keep], self.sigma_m[keep])
+
+    def chi2_of(self, poses: NDArray[np.float64]) -> NDArray[np.float64]:
+        """`(M,)` squared normalised residuals `|p_i - enu_i|² / σ²` of `(N, 3)` poses."""
+        r = poses[self.keyframe, :2] - self.enu_m
+        return np.sum(r**2, axis=1) / self.sigma_m**2
+
     @staticmethod
     def from_fixes(keyframe: ArrayLike, enu_m: ArrayLike, sigma_m: ArrayLike) -> GpsMeasurements:
         """Fuse several fixes of one keyframe by inverse-variance weighting, sort by keyframe."""
@@ -144,6 +153,10 @@ class GpsOptions:
         delta_req: stop after this many wide triangles (Process 4); None: as many as fixes.
         consecutive, wide: switch Process 3 and Process 4 on or off.
         seed: seeds the random draws.
+        gate_chi2: a fix whose normalised squared residual against the linear stage's answer
+            exceeds this is left out (multipath); 13.8 is the 99.9% point of χ² with 2 degrees
+            of freedom. None keeps every fix. Not applied with refine="none".
+        gate_rounds: at most this many solve-and-gate rounds (a fix may come back).
     """
 
     eps_m: float = 5.0
@@ -153,6 +166,8 @@ class GpsOptions:
     consecutive: bool = True
     wide: bool = True
     seed: int = 0
+    gate_chi2: float | None = 13.8
+    gate_rounds: int = 3
 
 
 @dataclass(frozen=True)

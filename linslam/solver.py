@@ -65,6 +65,7 @@ class Solution:
         scale: the scale `x` chosen by the quartic (§3).
         frame: "enu" when GPS fixed the frame, else "first-keyframe" (or "prior").
         gps_triangles: how many GPS triangles entered the similarity system (§4.2).
+        gps_rejected: `(M,)` true for the fixes the GPS gate left out (multipath), or None.
     """
 
     poses: NDArray[np.float64]
@@ -73,6 +74,7 @@ class Solution:
     scale: float
     frame: str = "first-keyframe"
     gps_triangles: int = 0
+    gps_rejected: NDArray[np.bool_] | None = None
 
     @property
     def seconds(self) -> float:
@@ -190,27 +192,45 @@ def solve(
             raise InputError(
                 f"a GPS fix refers to keyframe index {gps.keyframe.max()}, beyond the graph"
             )
+    options = gps_options or GpsOptions()
+    gate = options.gate_chi2 if (gps is not None and refine != "none") else None
+    rejected = None if gps is None else np.zeros(len(gps), dtype=bool)
     stages: list[Stage] = []
-
-    start = time.perf_counter()
-    triangles = None if gps is None else gps_triangles(gps, gps_options or GpsOptions())
-    seed = solve_seed(graph, eps, lambda_ratio, triangles)
-    poses = seed.poses
-    if gps is not None:  # the output frame is ENU: rigid alignment to the fixes
-        theta, t = align_to_fixes(poses[:, :2], gps)
-        poses = align_batch(poses, SE2.from_xy_theta(t[0], t[1], theta))
-    stages.append(Stage("seed", time.perf_counter() - start, chi2(graph, poses), poses))
 
     def in_output_frame(p: NDArray[np.float64]) -> NDArray[np.float64]:
         return p if gps is not None else express_in_frame_of(p, 0)
 
-    if refine in ("linear", "gauss-newton"):
+    # With GPS, seed and linear stage repeat while the gate changes its mind about a fix.
+    seed_seconds = linear_seconds = 0.0
+    for _ in range(1 if gate is None else max(1, options.gate_rounds)):
+        used_rejected = None if gps is None else rejected.copy()
+        used = None if gps is None else gps.subset(~used_rejected)
         start = time.perf_counter()
-        poses = in_output_frame(refine_linear(graph, poses, gps))
-        stages.append(Stage("linear", time.perf_counter() - start, chi2(graph, poses), poses))
+        triangles = None if used is None else gps_triangles(used, options)
+        seed = solve_seed(graph, eps, lambda_ratio, triangles)
+        seed_poses = seed.poses
+        if used is not None:  # the output frame is ENU: rigid alignment to the fixes
+            theta, t = align_to_fixes(seed_poses[:, :2], used)
+            seed_poses = align_batch(seed_poses, SE2.from_xy_theta(t[0], t[1], theta))
+        seed_seconds += time.perf_counter() - start
+        poses = seed_poses
+        if refine == "none":
+            break
+        start = time.perf_counter()
+        poses = in_output_frame(refine_linear(graph, seed_poses, used))
+        linear_seconds += time.perf_counter() - start
+        if gate is None:
+            break
+        outliers = gps.chi2_of(poses) > gate
+        if np.array_equal(outliers, rejected) or np.sum(~outliers) < 2:
+            break
+        rejected = outliers
+    stages.append(Stage("seed", seed_seconds, chi2(graph, seed_poses), seed_poses))
+    if refine in ("linear", "gauss-newton"):
+        stages.append(Stage("linear", linear_seconds, chi2(graph, poses), poses))
     if refine == "gauss-newton":
         start = time.perf_counter()
-        poses, _ = gauss_newton(graph, poses, anchor=None if gps is not None else 0, gps=gps)
+        poses, _ = gauss_newton(graph, poses, anchor=None if gps is not None else 0, gps=used)
         poses = in_output_frame(poses)
         seconds = time.perf_counter() - start
         stages.append(Stage("gauss-newton", seconds, chi2(graph, poses), poses))
@@ -226,4 +246,5 @@ def solve(
         scale=seed.scale,
         frame=frame,
         gps_triangles=0 if triangles is None else len(triangles),
+        gps_rejected=used_rejected,
     )

@@ -183,3 +183,21 @@ def test_both_kinds_of_triangles_can_be_switched_off():
     assert len(gps_triangles(gps, GpsOptions(consecutive=False, wide=False))) == 0
     kinds = set(gps_triangles(gps).kind.tolist())
     assert kinds == {3, 4}
+
+
+def test_multipath_fixes_are_gated_out_and_reported():
+    rng = np.random.default_rng(6)
+    truth = loop_1km()
+    graph = drifting_odometry(truth, rng, scale=1.01, heading_bias_rad=3e-4)
+    gps = fixes(truth, rng, every=5, sigma_m=3.0)
+    spoiled = gps.enu_m.copy()
+    bad = np.array([7, 30, 40, 41, 55, 77, 80, 95])
+    spoiled[bad] += rng.choice([-1, 1], size=(len(bad), 2)) * 40.0  # multipath, claimed 3 m
+    spoiled_gps = GpsMeasurements(gps.keyframe, spoiled, gps.sigma_m)
+    clean = solve(graph, gps=gps)
+    gated = solve(graph, gps=spoiled_gps)
+    ungated = solve(graph, gps=spoiled_gps, gps_options=GpsOptions(gate_chi2=None))
+    assert set(np.flatnonzero(gated.gps_rejected)) >= set(bad.tolist())
+    assert gated.gps_rejected.sum() <= len(bad) + 2
+    assert rmse(gated.poses, truth) < 1.1 * rmse(clean.poses, truth)
+    assert rmse(ungated.poses, truth) > rmse(gated.poses, truth)
