@@ -33,11 +33,12 @@ multiple of the heading weights, the two Laplacians are proportional and the hea
 serves both. With anisotropic translation information (manhattan, intel, kitti_00) the
 position matrix rotates with the headings. Each constraint's information is then taken
 rotated by the headings at its arrival (or at the last rebuild): with these *lagged* weights
-the grown factor is exact again, and the position factor is rebuilt as soon as any
-constraint's rotation has drifted by more than `weight_drift_rad` (cf. iSAM2's
-relinearisation threshold). `estimate(exact=True)` (and the last estimate of
-`stream_graph`) polishes with conjugate gradients on the current weights, preconditioned by
-the grown factor, to round-off.
+the grown factor is exact again (for the lagged weights), and the position factor's weights
+are refreshed as soon as any constraint's rotation has drifted by more than
+`weight_drift_rad` (cf. iSAM2's relinearisation threshold), so these intermediate
+estimates are the batch's up to a measured χ² excess of ~10⁻⁶. `estimate(exact=True)`
+(and the last estimate of `stream_graph`) polishes with conjugate gradients on the current
+weights, preconditioned by the grown factor, to round-off.
 
 **Decisions (measured; the machine was shared, so times are inflated and noisy).**
 
@@ -50,11 +51,14 @@ the grown factor, to round-off.
   anisotropic up to 2·10⁴:1, so a small heading change rotates it a lot): 30-40 s for the
   stream, against 9.5 s for lagged weights.
 - The lagged-weight threshold, manhattan, estimate checked against the batch solve of the
-  graph so far every 100 keyframes: per-constraint drift 0.01 rad: worst χ² excess 5·10⁻⁴,
-  820 position rebuilds; 0.003 rad: 1·10⁻⁶, 1185 rebuilds (a per-keyframe drift of 0.02
-  rad gave 15%). Default 0.005 rad.
+  graph so far every 100 keyframes: per-constraint drift 0.01 rad: worst χ² excess 5·10⁻⁴;
+  0.005 rad: 2·10⁻⁴; 0.003 rad (default): 1·10⁻⁶ (a per-keyframe drift of 0.02 rad gave 15%).
+  At 0.003 rad most loop closures on manhattan trigger a refresh: with at most
+  `REWEIGHT_MAX_EXTRA` low-rank terms a numeric refactorisation on the kept symbolic
+  analysis (~1.4 ms), else a full rebuild. Stream time (same machine load): rebuild only
+  8.5 s, refresh with up to 6 terms 5.2 s, up to 16 terms 5.7-6.9 s.
 - `max_extra` (low-rank budget between rebuilds): 24 / 48 / 96 on manhattan gave 12.0 / 9.5
-  / 33.6 s (one loaded run); 48 is the default.
+  / 33.6 s (one loaded run, before the refresh above); 48 is the default.
 - Unwrapping on arrival agreed with the batch's seed-based unwrapping on all four data
   sets (no re-unwrapping was needed; `stats.rewraps` counts them).
 
@@ -361,8 +365,9 @@ class OnlineBackEnd:
             translation (floor 1e-9 m), as the batch.
         max_extra: constraints beyond the chain kept as a low-rank term before the factors
             are rebuilt.
-        weight_drift_rad: anisotropic translation information only: rebuild the position factor
-            when a heading moved more than this since the last rebuild (module docstring).
+        weight_drift_rad: anisotropic translation information only: refresh the position
+            factor's weights when a constraint's information has rotated by more than this
+            since its weight was taken (module docstring).
     """
 
     def __init__(
