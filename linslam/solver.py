@@ -12,6 +12,7 @@ No stage needs an initial guess; none is nonlinear except the optional polish.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal, get_args
 
@@ -33,10 +34,11 @@ from linslam.refine import (
 )
 from linslam.scale import quartic_coefficients, scale_from_quartic
 from linslam.se2 import SE2, align_batch
-from linslam.similarity import Triangles, build_similarity_system, solve_shape
+from linslam.similarity import SimilaritySystem, Triangles, build_similarity_system, solve_shape
 from linslam.structure import ReducedGraph, SpanningTree, grow_spanning_tree, merge_coincident
 
 Refine = Literal["none", "linear", "gauss-newton"]
+ShapeSolver = Callable[[SimilaritySystem], NDArray[np.complex128]]
 REFINE_CHOICES: tuple[str, ...] = get_args(Refine)
 
 
@@ -109,13 +111,18 @@ def solve_seed(
     eps_m: float | None = None,
     lambda_ratio: float = 0.0,
     gps: GpsTriangles | None = None,
+    shape_solver: ShapeSolver = solve_shape,
 ) -> SeedResult:
-    """The seed's method alone (§2-§6): poses without any initial guess or iteration."""
+    """The seed's method alone (§2-§6): poses without any initial guess or iteration.
+
+    `shape_solver` solves `L p = 0` with the anchors: the direct sparse solve by default, or
+    e.g. `linslam.distributed.distributed_shape_solver("momentum")` (the appendix).
+    """
     tree = grow_spanning_tree(graph)
     reduced = merge_coincident(graph, tree, eps_m)
     triangles = None if gps is None else triangles_between_sets(gps, reduced)
     system = build_similarity_system(reduced, graph.node_ids, triangles)
-    phi = solve_shape(system)
+    phi = shape_solver(system)
     inter = reduced.inter
     if reduced.num_groups > 1:
         a = phi[reduced.edge_a[inter]] - phi[reduced.edge_b[inter]]
@@ -159,6 +166,7 @@ def solve(
     prior: SE2 | None = None,
     gps: GpsMeasurements | None = None,
     gps_options: GpsOptions | None = None,
+    shape_solver: ShapeSolver = solve_shape,
 ) -> Solution:
     """Solve a pose graph by the seed's linear method, then refine.
 
@@ -172,6 +180,7 @@ def solve(
         gps: GPS positions of keyframes in a local ENU frame (§4.2); the output is then in
             that frame. At least two fixed keyframes are needed to fix it.
         gps_options: settings of the GPS triangles.
+        shape_solver: how the seed's system is solved (direct by default; see `solve_seed`).
 
     Raises:
         GraphError: not connected or not localizable (names the keyframes).
@@ -207,7 +216,7 @@ def solve(
         used = None if gps is None else gps.subset(~used_rejected)
         start = time.perf_counter()
         triangles = None if used is None else gps_triangles(used, options)
-        seed = solve_seed(graph, eps, lambda_ratio, triangles)
+        seed = solve_seed(graph, eps, lambda_ratio, triangles, shape_solver)
         seed_poses = seed.poses
         if used is not None:  # the output frame is ENU: rigid alignment to the fixes
             theta, t = align_to_fixes(seed_poses[:, :2], used)

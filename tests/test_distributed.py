@@ -150,3 +150,17 @@ def test_the_drop_in_shape_solver_matches_solve_shape_and_refuses_to_stop_short(
     assert _relative_difference(phi, solve_shape(system)) < 1e-6
     with pytest.raises(SolverError, match="did not converge"):
         distributed_shape_solver(method="seed", max_iterations=300)(system)
+
+
+def test_the_distributed_iteration_plugs_into_the_whole_solve():
+    from linslam import solve
+    from linslam.distributed import distributed_shape_solver
+    from linslam.synthetic import synthetic_graph
+
+    sample = synthetic_graph(40, seed=11, noise=True)
+    direct = solve(sample.graph, refine="none")
+    iterative = solve(
+        sample.graph, refine="none", shape_solver=distributed_shape_solver("momentum", tol=1e-10)
+    )
+    scale = np.abs(direct.poses[:, :2]).max()
+    assert np.abs(iterative.poses[:, :2] - direct.poses[:, :2]).max() < 1e-6 * scale
