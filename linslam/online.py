@@ -57,6 +57,8 @@ weights, preconditioned by the grown factor, to round-off.
   `REWEIGHT_MAX_EXTRA` low-rank terms a numeric refactorisation on the kept symbolic
   analysis (~1.4 ms), else a full rebuild. Stream time (same machine load): rebuild only
   8.5 s, refresh with up to 6 terms 5.2 s, up to 16 terms 5.7-6.9 s.
+- Rejected: refreshing only past 0.03 rad and polishing by 3 PCG steps on the current
+  weights in between: worst χ² excess 4·10⁻³ at the same stream time (5.0 s).
 - `max_extra` (low-rank budget between rebuilds): 24 / 48 / 96 on manhattan gave 12.0 / 9.5
   / 33.6 s (one loaded run, before the refresh above); 48 is the default.
 - Unwrapping on arrival agreed with the batch's seed-based unwrapping on all four data
