@@ -269,3 +269,20 @@ def stream_graph_into(backend: OnlineBackEnd, graph: PoseGraph) -> None:
                 cov[e], EdgeKind(int(graph.kind[e])),
             )  # fmt: skip
         backend.estimate()
+
+
+def test_sparse_cholesky_update_values_equals_a_fresh_factorisation():
+    from linslam.sparse import SparseCholesky
+
+    rng = np.random.default_rng(2)
+    n = 30
+    rows = np.concatenate([np.arange(n), np.arange(1, n), np.arange(1, n)])  # a duplicate band
+    cols = np.concatenate([np.arange(n), np.arange(n - 1), np.arange(n - 1)])
+    values = np.concatenate([np.full(n, 4.0), np.full(2 * (n - 1), -0.5)])
+    factor = SparseCholesky(rows, cols, values, n, "test", simplicial=True)
+    new = values * rng.uniform(0.8, 1.2, len(values))
+    new[:n] += 2.0
+    factor.update_values(new)
+    fresh = SparseCholesky(rows, cols, new, n, "test")
+    b = rng.normal(size=n)
+    np.testing.assert_allclose(factor.solve(b), fresh.solve(b), rtol=1e-12)
