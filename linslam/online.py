@@ -802,7 +802,7 @@ class OnlineBackEnd:
             winv = np.concatenate([[[[1.0]]], (1.0 / s[chain]).reshape(-1, 1, 1)])
         else:
             weights = W
-            winv = np.concatenate([np.eye(2)[None], np.linalg.inv(W[chain])])
+            winv = np.concatenate([np.eye(2)[None], _inverse_2x2(W[chain])])
             self._W_lag.data[:m] = W
             self._phi_lag.data[:m] = self._theta.data[self._ei.view] + self._T.data[:m, 2]
         self._positions.rebuild(n, self._ei.view, self._ek.view, weights, winv)
