@@ -82,6 +82,7 @@ from numpy.typing import NDArray
 
 from linslam.cost import chi2
 from linslam.errors import GraphError, InputError
+from linslam.gps import GeodeticOrigin, GpsMeasurements, GpsOptions
 from linslam.graph import EdgeKind, PoseGraph
 from linslam.se2 import SE2, inverse_batch, wrap_angle
 from linslam.sparse import SparseCholesky
@@ -370,6 +371,8 @@ class OnlineBackEnd:
         weight_drift_rad: anisotropic translation information only: refresh the position
             factor's weights when a constraint's information has rotated by more than this
             since its weight was taken (module docstring).
+        gps_origin: origin of the local ENU frame of GPS fixes; None: the first fix.
+        gps_options: settings of the GPS triangles and gate (`linslam.gps.GpsOptions`).
     """
 
     def __init__(
@@ -378,6 +381,8 @@ class OnlineBackEnd:
         eps: float | None = None,
         max_extra: int = 48,
         weight_drift_rad: float = 0.003,
+        gps_origin: GeodeticOrigin | None = None,
+        gps_options: GpsOptions | None = None,
     ) -> None:
         if refine not in ONLINE_REFINE_CHOICES:
             raise InputError(
@@ -390,6 +395,9 @@ class OnlineBackEnd:
         self.weight_drift_rad = weight_drift_rad
         self.stats = OnlineStats()
         self.gps_fixes: list[GpsFix] = []
+        self.gps_origin = gps_origin
+        self.gps_options = gps_options
+        self._gps_estimate: tuple[tuple[int, int, int], NDArray] | None = None
         # Keyframes.
         self._theta = _Rows()  # continuous headings of the current estimate
         self._xy = _Rows((2,))
@@ -570,8 +578,8 @@ class OnlineBackEnd:
         self._dirty = True
 
     def add_gps(self, keyframe: int, lat_deg: float, lon_deg: float, sigma_m: float) -> None:
-        """Store a GPS fix of a keyframe (§4.2). Hook: the fixes are kept in `gps_fixes`; the
-        linear stages do not use them yet (the batch's `refine="linear"` does not either)."""
+        """A GPS fix of a keyframe (§4.2). Once two keyframes have fixes, estimates are in the
+        local ENU frame about `gps_origin` (else the first fix)."""
         if not 0 <= int(keyframe) < self.num_keyframes:
             raise InputError(f"GPS fix for keyframe {keyframe}, which does not exist yet")
         if not (np.isfinite(lat_deg) and np.isfinite(lon_deg) and np.isfinite(sigma_m)):
@@ -674,6 +682,8 @@ class OnlineBackEnd:
         n = self.num_keyframes
         if n == 0:
             return np.zeros((0, 3))
+        if len({fix.keyframe for fix in self.gps_fixes}) >= 2:
+            return self._estimate_with_gps()
         if self.refine != "linear":
             return self._batch_stage_estimate()
         if self._dirty or self._positions_stale or (exact and not self._exact):
@@ -856,6 +866,42 @@ class OnlineBackEnd:
             iterations += 1
         self.stats.pcg_iterations += iterations
         return x
+
+    def gps_measurements(self) -> GpsMeasurements | None:
+        """The fixes so far in ENU (repeated fixes of a keyframe fused), or None."""
+        if not self.gps_fixes:
+            return None
+        fixes = self.gps_fixes
+        gps, origin = GpsMeasurements.from_geodetic(
+            [f.keyframe for f in fixes],
+            [f.lat_deg for f in fixes],
+            [f.lon_deg for f in fixes],
+            [f.sigma_m for f in fixes],
+            origin=self.gps_origin,
+        )
+        self.gps_origin = origin  # the frame stays put once chosen
+        return gps
+
+    def _estimate_with_gps(self) -> NDArray:
+        """With GPS the estimate is the batch solve with GPS on the graph so far (§4.2).
+
+        This is the one path that is not incremental: the chordal heading stage and the GPS
+        gate (linslam.solver) work on the whole graph. It is cached until something arrives.
+        """
+        key = (self.num_keyframes, self.num_constraints, len(self.gps_fixes))
+        if self._gps_estimate is not None and self._gps_estimate[0] == key:
+            return self._gps_estimate[1].copy()
+        from linslam.solver import solve
+
+        poses = solve(
+            self.graph(),
+            refine=self.refine,
+            eps=self.eps,
+            gps=self.gps_measurements(),
+            gps_options=self.gps_options,
+        ).poses
+        self._gps_estimate = (key, poses)
+        return poses.copy()
 
     def _batch_stage_estimate(self) -> NDArray:
         """`refine="none"` or `"gauss-newton"`: the batch stages on the accumulated buffers."""

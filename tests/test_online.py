@@ -286,3 +286,49 @@ def test_sparse_cholesky_update_values_equals_a_fresh_factorisation():
     fresh = SparseCholesky(rows, cols, new, n, "test")
     b = rng.normal(size=n)
     np.testing.assert_allclose(factor.solve(b), fresh.solve(b), rtol=1e-12)
+
+
+def test_with_gps_the_online_estimate_is_the_batch_gps_solve_in_enu():
+    import pymap3d
+
+    from linslam import solve
+    from linslam.gps import GeodeticOrigin, GpsMeasurements
+    from linslam.synthetic import synthetic_graph
+
+    origin = GeodeticOrigin(47.3769, 8.5417, 408.0)
+    sample = synthetic_graph(120, seed=21, noise=True, max_loops=30)
+    g = sample.graph
+    truth = sample.true_poses
+    fix_keyframes = np.arange(0, g.num_nodes, 6)
+    rng = np.random.default_rng(0)
+    enu = truth[fix_keyframes, :2] + rng.normal(size=(len(fix_keyframes), 2)) * 0.5
+    lat, lon, _ = pymap3d.enu2geodetic(enu[:, 0], enu[:, 1], 0.0, *vars(origin).values())
+    backend = OnlineBackEnd(gps_origin=origin)
+    odometry = {
+        (int(i), int(k)): e
+        for e, (i, k) in enumerate(zip(g.edge_i, g.edge_k, strict=True))
+        if k == i + 1
+    }
+    for n in range(g.num_nodes):
+        if n == 0:
+            backend.add_keyframe(SE2.identity(), np.eye(3))
+        else:
+            e = odometry[(n - 1, n)]
+            backend.add_keyframe(SE2.from_array(g.T_ik[e]), np.linalg.inv(g.information[e]))
+        for e in np.flatnonzero(
+            (np.maximum(g.edge_i, g.edge_k) == n) & (np.abs(g.edge_k - g.edge_i) > 1)
+        ):
+            backend.add_constraint(
+                int(g.edge_i[e]),
+                int(g.edge_k[e]),
+                SE2.from_array(g.T_ik[e]),
+                np.linalg.inv(g.information[e]),
+                EdgeKind.LOOP,
+            )
+        for f in np.flatnonzero(fix_keyframes == n):
+            backend.add_gps(n, lat[f], lon[f], 0.5)
+    online = backend.estimate()
+    gps, _ = GpsMeasurements.from_geodetic(fix_keyframes, lat, lon, 0.5, origin=origin)
+    batch = solve(backend.graph(), gps=gps).poses
+    assert np.abs(online - batch).max() < 1e-9
+    assert np.sqrt(np.mean(np.sum((online[:, :2] - truth[:, :2]) ** 2, axis=1))) < 1.0
