@@ -33,9 +33,11 @@ format: $(STAMP)
 	$(BIN)/ruff format .
 	$(BIN)/ruff check --fix .
 
-## slow measurements: ratios against baselines measured in the same run
+## slow measurements (tens of minutes): ratios against baselines measured in the same run
+BENCHMARKS := solve_speed online_stream outliers distributed sim_speed frontend_speed \
+              pipeline_speed ablation_executors
 bench: $(STAMP)
-	$(BIN)/python -m benchmarks.run_all
+	@for b in $(BENCHMARKS); do echo "== benchmarks.$$b"; $(BIN)/python -m benchmarks.$$b || exit 1; done
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
