@@ -1,8 +1,9 @@
 """Configuration of the front-end: frozen pydantic models, one per stage, unknown keys refused.
 
-Defaults are chosen for the simulated 2D lidar (720 beams, 360°, 10 Hz, ≤ 30 m) in indoor and
-outdoor worlds. `load_frontend_config` reads a YAML file; the resolved config is written next
-to every result (`FrontEndConfig.model_dump`).
+Defaults are chosen for the simulated 2D lidars (indoors 12 m, outdoors 80 m) in indoor and
+outdoor worlds; `FrontEndConfig.for_sensor` sets the odometry's ranges to the lidar's.
+`load_frontend_config` reads a YAML file; the resolved config is written next to every result
+(`FrontEndConfig.model_dump`).
 """
 
 from __future__ import annotations
@@ -73,19 +74,19 @@ class KeyframeConfig(_Frozen):
 class UncertaintyConfig(_Frozen):
     """The odometry noise model of `frontends.uncertainty` (variances grow linearly with
     distance and turn, like a random walk). Defaults: fitted against ground truth on the
-    simulator's office loop, warehouse aisles and campus short routes together
-    (`frontends.uncertainty.calibrate_odometry_noise`; per-route fits printed by
-    `python -m benchmarks.frontend_speed`, checked in tests/test_frontend_office.py).
+    simulator's office loop and tour with its 12 m, 5 Hz lidar
+    (`frontends.uncertainty.calibrate_odometry_noise`: var_xy_per_m 2.4e-4 and 2.2e-4,
+    floors 1.0e-4 m², NEES 0.98; checked in tests/test_frontend_office.py).
 
     Where the scan is degenerate (`odometry.degenerate_confidence`), the translation variance
     along the weak direction is divided by the confidence (capped at `max_inflation`).
     """
 
-    var_xy_per_m: float = Field(1.0e-4, ge=0)  # m²/m
-    var_xy_floor_m2: float = Field(5.4e-5, gt=0)  # m² (σ ≈ 7 mm: coincident keyframes)
-    var_theta_per_m: float = Field(5e-7, ge=0)  # rad²/m
+    var_xy_per_m: float = Field(2.8e-4, ge=0)  # m²/m
+    var_xy_floor_m2: float = Field(8e-5, gt=0)  # m² (σ ≈ 7 mm: coincident keyframes)
+    var_theta_per_m: float = Field(3e-6, ge=0)  # rad²/m
     var_theta_per_rad: float = Field(3.5e-6, ge=0)  # rad²/rad
-    var_theta_floor_rad2: float = Field(5e-7, gt=0)  # rad²
+    var_theta_floor_rad2: float = Field(1.5e-6, gt=0)  # rad²
     max_inflation: float = Field(1e4, ge=1)
 
 
@@ -105,9 +106,22 @@ class LoopClosureConfig(_Frozen):
     max_prior_translation_m: float = Field(1.5, gt=0)  # disagreement with the back-end's estimate
     max_prior_rotation_deg: float = Field(10.0, gt=0)
     min_confidence: float = Field(0.05, ge=0, le=1)  # scan geometry; aisles alias along their axis
-    # σ of an accepted closure, per axis: RMS errors on the office, warehouse and campus routes
+    # σ of a closure whose point-to-line refinement did not converge (or is switched off)
     sigma_xy_m: float = Field(0.02, gt=0)
     sigma_theta_deg: float = Field(0.06, gt=0)
+    # uniqueness: re-registered from the accepted pose shifted this far (m) along each axis,
+    # no other pose farther than ambiguity_distance_m may reach the inlier ratio less the margin
+    ambiguity_shifts_m: tuple[float, ...] = (1.5, 3.0)
+    ambiguity_distance_m: float = Field(0.5, gt=0)
+    ambiguity_margin: float = Field(0.05, ge=0, le=1)
+    # the closure's covariance: covariance_scale · σ_r² H⁻¹ of its point-to-line registration
+    # plus the floors (`frontends.point_to_line`). The scale is fitted by maximum likelihood
+    # against ground truth (1427 closures, office loop and tour, 12 m lidar): 11.2, floors
+    # ~0; normalised error (NEES/3) 0.87 on the loop, 1.03 on the tour
+    point_to_line: bool = True
+    covariance_scale: float = Field(11.0, gt=0)
+    sigma_xy_floor_m: float = Field(0.002, gt=0)
+    sigma_theta_floor_deg: float = Field(0.01, gt=0)
 
 
 class FalseLoopConfig(_Frozen):
@@ -126,6 +140,15 @@ class FrontEndConfig(_Frozen):
     uncertainty: UncertaintyConfig = UncertaintyConfig()
     loop_closure: LoopClosureConfig = LoopClosureConfig()
     false_loops: FalseLoopConfig = FalseLoopConfig()
+
+    def for_sensor(self, min_range_m: float, max_range_m: float) -> FrontEndConfig:
+        """This config with the odometry's ranges set to the lidar's: KISS-ICP drops map
+        points farther than its max range from the robot, so the map is what the sensor
+        sees around it, not the whole building (that would make odometry a localiser)."""
+        odometry = self.odometry.model_copy(
+            update={"min_range_m": float(min_range_m), "max_range_m": float(max_range_m)}
+        )
+        return self.model_copy(update={"odometry": odometry})
 
 
 def load_frontend_config(path: str | Path | None) -> FrontEndConfig:

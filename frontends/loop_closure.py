@@ -7,11 +7,18 @@ Candidates are earlier keyframes near the back-end's current estimate of the new
 front-end's odometry), started from the back-end's relative estimate: first with coarse voxels
 (a wide basin for the estimate's drift), then fine ones. KISS-ICP returns only a pose, so the
 acceptance test is ours: inlier ratio and residual at a distance threshold, agreement with the
-prior, and a scan geometry that constrains every direction (aisles alias along their axis).
+prior, a scan geometry that constrains every direction (aisles alias along their axis), and
+uniqueness: registrations started a few metres off along each axis must not find a different
+pose that fits as well (measured on campus/long_loop with a 30 m lidar, where odometry drifts
+1.3 m: before this test 71 closures were accepted and all 71 were a lookalike stretch of road
+3.5 m off, their prior disagreement at the 1.5 m limit; with it, 0 false accepts). The
+accepted pose is polished point-to-line (`frontends.point_to_line`), whose information
+matrix, scaled by a factor calibrated against ground truth, is the closure's covariance.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections import OrderedDict
@@ -26,6 +33,7 @@ from scipy.spatial import cKDTree
 from frontends.config import LoopClosureConfig
 from frontends.keyframes import Keyframe
 from frontends.odometry import se2_to_matrix4
+from frontends.point_to_line import LineMap, align_point_to_line, line_map
 from linslam.se2 import SE2, compose_batch, inverse_batch
 
 logger = logging.getLogger(__name__)
@@ -40,6 +48,7 @@ class _LocalMap:
     coarse: VoxelHashMap
     fine: VoxelHashMap
     tree: cKDTree | None
+    lines: LineMap | None
 
 
 @dataclass(frozen=True)
@@ -48,7 +57,7 @@ class LoopVerdict:
 
     `T_ik_prior`: the back-end's relative estimate; `T_ik`: the registered one.
     `reason`: "accepted", or the first test that failed ("inliers", "rmse", "prior",
-    "degenerate").
+    "degenerate", "ambiguous").
     """
 
     i: int
@@ -62,6 +71,9 @@ class LoopVerdict:
     prior_rotation_deg: float
     confidence: float
     reason: str
+    covariance: NDArray[np.float64] | None = None  # (3, 3) of T_ik, from the registration
+    # σ_r² H⁻¹ of the point-to-line refinement, before the calibrated scale and floor
+    registration_covariance: NDArray[np.float64] | None = None
 
     @property
     def accepted(self) -> bool:
@@ -121,6 +133,7 @@ class LoopClosureVerifier:
             coarse=self._voxel_map(points, self.config.coarse_voxel_m),
             fine=self._voxel_map(points, self.config.fine_voxel_m),
             tree=cKDTree(xy) if len(xy) else None,
+            lines=line_map(xy) if len(xy) >= 3 else None,
         )
         self._maps[key] = local
         if len(self._maps) > _CACHED_MAPS:
@@ -161,15 +174,67 @@ class LoopClosureVerifier:
         T = self._align(query, local.coarse, T, c.coarse_voxel_m)
         T = self._align(query, local.fine, T, c.fine_voxel_m)
         T_ik = SE2.from_matrix(T)
+        raw = None
+        if c.point_to_line and local.lines is not None:
+            refined = align_point_to_line(keyframes[k].points_map[:, :2], local.lines, T_ik)
+            if refined.converged:
+                T_ik = refined.T
+                raw = refined.covariance()
 
-        moved = T_ik @ query[:, :2]
-        distance, _ = local.tree.query(moved, distance_upper_bound=c.inlier_distance_m)
-        inliers = np.isfinite(distance)
-        inlier_ratio = float(inliers.mean())
-        rmse = float(np.sqrt(np.mean(distance[inliers] ** 2))) if inliers.any() else math.inf
-        return self._verdict(
+        inlier_ratio, rmse = self._score(query, local, T_ik)
+        verdict = self._verdict(
             i, k, estimate, prior, T_ik, inlier_ratio, rmse, keyframes[k].confidence
         )
+        if verdict.accepted and c.ambiguity_shifts_m and self._ambiguous(query, local, T_ik):
+            verdict = dataclasses.replace(verdict, reason="ambiguous")
+        if raw is not None:
+            verdict = dataclasses.replace(
+                verdict, covariance=self._covariance(raw), registration_covariance=raw
+            )
+        return verdict
+
+    def _score(
+        self, query: NDArray[np.float64], local: _LocalMap, T_ik: SE2
+    ) -> tuple[float, float]:
+        """Inlier ratio and inlier RMSE of the query points moved by `T_ik`."""
+        assert local.tree is not None
+        moved = T_ik @ query[:, :2]
+        distance, _ = local.tree.query(moved, distance_upper_bound=self.config.inlier_distance_m)
+        inliers = np.isfinite(distance)
+        rmse = float(np.sqrt(np.mean(distance[inliers] ** 2))) if inliers.any() else math.inf
+        return float(inliers.mean()), rmse
+
+    def _ambiguous(self, query: NDArray[np.float64], local: _LocalMap, T_ik: SE2) -> bool:
+        """The uniqueness test: registrations started from the accepted pose shifted by
+        `ambiguity_shifts_m` along each axis must not settle on a clearly different pose that
+        fits about as well (a road's lookalike stretch, the next aisle, a tree row)."""
+        c = self.config
+        best, _ = self._score(query, local, T_ik)
+        for shift in c.ambiguity_shifts_m:
+            for dx, dy in ((shift, 0.0), (-shift, 0.0), (0.0, shift), (0.0, -shift)):
+                start = SE2(T_ik.x + dx, T_ik.y + dy, T_ik.theta)
+                T = self._align(query, local.coarse, se2_to_matrix4(start), c.coarse_voxel_m)
+                T = self._align(query, local.fine, T, c.fine_voxel_m)
+                other = SE2.from_matrix(T)
+                if math.hypot(other.x - T_ik.x, other.y - T_ik.y) < c.ambiguity_distance_m:
+                    continue
+                ratio, rmse = self._score(query, local, other)
+                if ratio >= best - c.ambiguity_margin and rmse <= c.max_rmse_m:
+                    return True
+        return False
+
+    def _covariance(self, registration: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The registration's covariance with the floor added (map smear, discretisation)."""
+        c = self.config
+        floor = np.diag(
+            [
+                c.sigma_xy_floor_m**2,
+                c.sigma_xy_floor_m**2,
+                math.radians(c.sigma_theta_floor_deg) ** 2,
+            ]
+        )
+        cov = c.covariance_scale * registration + floor
+        return 0.5 * (cov + cov.T)
 
     def _verdict(
         self,

@@ -225,8 +225,13 @@ class FrontEnd:
             self.candidates.append(verdict)
             if not verdict.accepted:
                 continue
+            covariance = (
+                verdict.covariance
+                if verdict.covariance is not None
+                else self._verifier.covariance()
+            )
             closure = LoopClosure(
-                i, k, verdict.T_ik, self._verifier.covariance(), candidate=len(self.candidates) - 1
+                i, k, verdict.T_ik, covariance, candidate=len(self.candidates) - 1
             )
             sent.extend(self._injector.inject(closure, estimate))
         self.timings.loop_closure_s += time.perf_counter() - start

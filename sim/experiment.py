@@ -352,8 +352,10 @@ class RunData:
         return self.graph.with_edges(self.solver_mask)
 
 
-def _frontend_config(config: ExperimentConfig, threads: int) -> FrontEndConfig:
-    base = FrontEndConfig()
+def _frontend_config(config: ExperimentConfig, world: WorldConfig, threads: int) -> FrontEndConfig:
+    # KISS-ICP keeps its local map within its max range of the robot: the sensor's range, so
+    # a 12 m indoor lidar does not get a 30 m map that holds the whole floor
+    base = FrontEndConfig().for_sensor(world.lidar.min_range_m, world.lidar.max_range_m)
     return base.model_copy(
         update={
             "odometry": base.odometry.model_copy(update={"threads": threads}),
@@ -377,7 +379,7 @@ def simulate_and_estimate(
     route = world.default_route if config.route is None else config.route
     gps_world = bool(world.gps.enabled)  # fixes are collected for the evaluation
     gps_on = bool(config.gps and gps_world)  # ... and given to the back-end
-    frontend_config = _frontend_config(config, threads)
+    frontend_config = _frontend_config(config, world, threads)
     backend = GatedBackEnd(config.refine, OutlierOptions() if config.outliers else None)
     frontend = FrontEnd(frontend_config, backend)
     attacher = _GpsAttacher(GPS_MAX_DT_S)

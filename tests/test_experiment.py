@@ -114,7 +114,7 @@ def test_office_metrics_have_the_issue_keys(office_folder):
     assert set(m["timing_s"]["baselines"]) == {"odometry", "gtsam_lm", "isam2", "lago"}
     assert m["realtime_factor"] > 1.0
     assert m["gps_fixes"]["world_has_gps"] is False and "ate_enu_m" not in m
-    assert m["simulated_s"] == pytest.approx(100.0, abs=5.0)
+    assert m["simulated_s"] == pytest.approx(115.0, abs=5.0)
 
 
 def test_office_loop_closes_loops_and_merges_in_place_turns(office_folder):
@@ -130,22 +130,20 @@ def test_office_linslam_is_within_1_5x_of_gtsam_lm_on_the_same_graph(office_fold
     _, m = office_folder
     ate = m["ate_m"]
     assert ate["linslam"] <= 1.5 * ate["gtsam_lm"]
-    assert ate["linslam"] < 0.05  # centimetre level on a 84 m loop
-    # same graph, same optimum: the linear answer's χ² is within 1% of LM's
-    assert m["chi2"]["linslam"] <= 1.01 * m["chi2"]["gtsam_lm"]
+    assert ate["linslam"] < 0.05  # centimetre level on a 95 m loop
+    # same graph, near the same optimum: the loop closures' covariances are anisotropic (from
+    # their registration's geometry), which the linear stages' scalar weights (§4.3) only
+    # approximate; measured 2.0 % above LM's χ² (0.3 % with the old isotropic closures)
+    assert m["chi2"]["linslam"] <= 1.03 * m["chi2"]["gtsam_lm"]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="on the office the odometry does not drift: KISS-ICP's local map (30 m range) "
-    "holds the whole 40 x 30 m floor, so its odometry is scan-to-map localisation with white "
-    "~1 cm pose errors (ATE 9.8 mm over 84 m; 9.3 mm on the 5 min tour). No back-end can halve "
-    "that: with ground-truth closures the optimum's ATE is 8.0 mm; with the real ones (2 cm "
-    "RMS error) linslam and GTSAM LM both reach 12.1 mm.",
-)
 def test_office_linslam_ate_is_at_most_half_of_odometry(office_folder):
+    """Issue 6. The office's 12 m lidar sees only part of the floor, so KISS-ICP's odometry
+    drifts (its local map forgets what it left behind) and the loop closures have work to do."""
     _, m = office_folder
+    assert m["ate_m"]["odometry"] > 0.03  # it drifts: centimetres, not millimetres
     assert m["ate_m"]["linslam"] <= 0.5 * m["ate_m"]["odometry"]
+    assert m["ate_m"]["linslam"] <= 1.5 * m["ate_m"]["gtsam_lm"]
 
 
 def test_office_final_estimate_is_the_online_back_end_and_equals_the_batch_solve(office):

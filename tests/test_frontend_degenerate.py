@@ -24,8 +24,10 @@ WORLDS = Path(__file__).resolve().parents[1] / "worlds"
 
 def _office_spin_world():
     """The office with a 360° spin in the corridor, started and stopped abruptly (angular
-    acceleration 100 rad/s², 18° per scan): KISS-ICP's constant-velocity prediction loses
-    track there (measured: from 9° per scan at some places, everywhere at 18°)."""
+    acceleration 100 rad/s², 180°/s: 36° per scan of the office's 5 Hz lidar): KISS-ICP's
+    constant-velocity prediction loses track there (measured with the 10 Hz, 30 m lidar the
+    office had before: from 9° per scan at some places, everywhere at 18°; with today's 12 m
+    lidar at 10 Hz it still kept track at 18°, at 5 Hz it loses it)."""
     data = yaml.safe_load((WORLDS / "office.yaml").read_text())
     data["robot"].update(
         {"max_turn_rate_radps": math.radians(180.0), "max_angular_accel_radps2": 100.0}
@@ -59,19 +61,19 @@ def _within_bounds(metrics: dict) -> bool:
     )
 
 
-def test_spin_in_place_at_18deg_per_scan_keeps_track_with_the_wheel_guess(spin_log):
-    turns = np.degrees(np.abs(np.diff(np.unwrap(spin_log.truth_poses[::5, 2]))))
-    assert turns.max() >= 17.5  # the regression really turns ~18° between scans
+def test_spin_in_place_at_36deg_per_scan_keeps_track_with_the_wheel_guess(spin_log):
+    turns = np.degrees(np.abs(np.diff(np.unwrap(spin_log.truth_poses[::10, 2]))))
+    assert turns.max() >= 35.0  # the regression really turns ~36° between scans
     result = evaluate_log(spin_log, FrontEndConfig())
     assert _within_bounds(result.metrics)
-    # a keyframe per scan (18° > 15°), all coincident with the first (§2.3)
+    # a keyframe per scan (36° > 15°), all coincident with the first (§2.3)
     poses = result.frontend.keyframe_odometry_poses
-    assert len(poses) >= 20
+    assert len(poses) >= 10
     assert np.hypot(*(poses[:, :2] - poses[0, :2]).T).max() < 0.05
 
 
 def test_spin_in_place_steps_are_coincident_and_their_covariance_is_not_overconfident(spin_log):
-    """Each 18° step of the spin is a coincident keyframe pair whose reported covariance
+    """Each 36° step of the spin is a coincident keyframe pair whose reported covariance
     (heading σ grows with the turn) covers its actual error against the truth."""
     frontend = evaluate_log(spin_log, FrontEndConfig()).frontend
     truth = interpolate_poses(
@@ -87,7 +89,7 @@ def test_spin_in_place_steps_are_coincident_and_their_covariance_is_not_overconf
 
 
 def test_spin_in_place_loses_track_with_constant_velocity_prediction(spin_log):
-    """The trap the wheel guess fixes: KISS-ICP's own prediction at 18° per scan from rest."""
+    """The trap the wheel guess fixes: KISS-ICP's own prediction at 36° per scan from rest."""
     config = FrontEndConfig.model_validate({"odometry": {"initial_guess": "constant_velocity"}})
     assert not _within_bounds(evaluate_log(spin_log, config).metrics)
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from frontends.config import FrontEndConfig
+from frontends.config import FalseLoopConfig, FrontEndConfig
 from frontends.offline import evaluate_log, interpolate_poses, sensor_log_from_events
 from frontends.pipeline import OdometryOnlyBackEnd
 from frontends.uncertainty import calibrate_odometry_noise, odometry_errors
@@ -22,9 +22,14 @@ from sim.simulation import Simulation
 WORLDS = Path(__file__).resolve().parents[1] / "worlds"
 
 
+OFFICE = load_world(WORLDS / "office.yaml")
+#: the front-end's ranges are the lidar's (as `linslam run` sets them)
+CONFIG = FrontEndConfig().for_sensor(OFFICE.lidar.min_range_m, OFFICE.lidar.max_range_m)
+
+
 @pytest.fixture(scope="module")
 def office_log():
-    with Simulation(load_world(WORLDS / "office.yaml"), route="loop", seed=0) as sim:
+    with Simulation(OFFICE, route="loop", seed=0) as sim:
         return sensor_log_from_events(sim.run())
 
 
@@ -35,7 +40,7 @@ def backend():
 
 @pytest.fixture(scope="module")
 def office(office_log, backend):
-    return evaluate_log(office_log, FrontEndConfig(), backend=backend)
+    return evaluate_log(office_log, CONFIG, backend=backend)
 
 
 @pytest.fixture(scope="module")
@@ -89,14 +94,21 @@ def test_office_noise_model_defaults_agree_with_ground_truth(office, truth_keyfr
 
 
 def test_office_loop_closure_covariance_matches_its_errors(office, truth_keyframes):
-    accepted = [v for v in office.frontend.candidates if v.accepted]
+    """Each closure's covariance comes from its own registration (point-to-line information,
+    scaled by the factor calibrated on the office loop and tour): consistent on average, and
+    it tells good closures from poor ones (the worse half by claimed σ errs more)."""
+    closures = office.frontend.closures
     true = between_batch(
-        truth_keyframes[[v.i for v in accepted]], truth_keyframes[[v.k for v in accepted]]
+        truth_keyframes[[c.i for c in closures]], truth_keyframes[[c.k for c in closures]]
     )
-    errors = between_batch(true, np.array([v.T_ik.as_array() for v in accepted]))
-    covariance = office.frontend.closures[0].covariance
-    nees = np.mean([e @ np.linalg.solve(covariance, e) / 3 for e in errors])
-    assert 0.2 < nees < 3.0
+    errors = between_batch(true, np.array([c.T_ik.as_array() for c in closures]))
+    covariances = np.array([c.covariance for c in closures])
+    nees = np.einsum("ni,nij,nj->n", errors, np.linalg.inv(covariances), errors) / 3
+    assert 0.6 < nees.mean() < 1.6
+    sigma = np.sqrt(covariances[:, 0, 0] + covariances[:, 1, 1])
+    error = np.hypot(errors[:, 0], errors[:, 1])
+    poor = sigma > np.median(sigma)
+    assert np.sqrt(np.mean(error[poor] ** 2)) > np.sqrt(np.mean(error[~poor] ** 2))
 
 
 def test_office_graph_has_every_keyframe_and_constraint_and_round_trips_g2o(office, tmp_path):
@@ -126,7 +138,7 @@ class _ScaledBackEnd(OdometryOnlyBackEnd):
 def test_loop_candidates_come_from_the_backends_estimate_not_ground_truth(office_log, office):
     """With an estimate three times too large the true places are no longer near each other:
     candidates change, and every one sent still has to pass verification."""
-    scaled = evaluate_log(office_log, FrontEndConfig(), backend=_ScaledBackEnd())
+    scaled = evaluate_log(office_log, CONFIG, backend=_ScaledBackEnd())
     pairs = {(v.i, v.k) for v in office.frontend.candidates}
     scaled_pairs = {(v.i, v.k) for v in scaled.frontend.candidates}
     assert scaled_pairs != pairs
@@ -142,7 +154,7 @@ def test_frontend_sends_keyframes_and_closures_to_the_backend(office, backend):
 
 
 def test_false_closure_injection_is_labelled_false_against_ground_truth(office_log):
-    config = FrontEndConfig.model_validate({"false_loops": {"fraction": 0.3, "seed": 4}})
+    config = CONFIG.model_copy(update={"false_loops": FalseLoopConfig(fraction=0.3, seed=4)})
     result = evaluate_log(office_log, config)
     injected = [r for r in result.loop_rows if r["source"].startswith("injected")]
     accepted = result.metrics["loops"]["accepted"]
@@ -157,7 +169,7 @@ def test_process_scan_refuses_time_going_backwards_and_mismatched_beams(office_l
     from frontends.pipeline import FrontEnd
     from linslam.errors import InputError
 
-    frontend = FrontEnd(FrontEndConfig(), OdometryOnlyBackEnd())
+    frontend = FrontEnd(CONFIG, OdometryOnlyBackEnd())
     ranges, angles = office_log.ranges_m, office_log.angles_rad
     frontend.process_scan(1.0, ranges[0], angles)
     with pytest.raises(InputError, match="not after"):

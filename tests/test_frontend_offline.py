@@ -85,7 +85,7 @@ def test_loops_csv_scores_every_candidate_and_labels_injected_closures_false(out
     injected = [r for r in rows if r["source"].startswith("injected")]
     assert verified and injected
     for row in verified:
-        assert row["verdict"] in {"accepted", "inliers", "rmse", "prior", "degenerate"}
+        assert row["verdict"] in {"accepted", "inliers", "rmse", "prior", "degenerate", "ambiguous"}
         assert 0.0 <= float(row["inlier_ratio"]) <= 1.0
         assert row["true"] in {"0", "1"}
     assert all(row["true"] == "0" for row in injected)

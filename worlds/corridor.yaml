@@ -1,5 +1,5 @@
 # A featureless corridor: 2.4 m wide and 100 m long, smooth walls, nothing else. With the
-# lidar's 30 m range the end walls are out of sight in the middle, so scan matching cannot
+# lidar's 12 m range the end walls are out of sight in the middle, so scan matching cannot
 # tell how far the robot moved along the corridor (the degenerate case front-ends must
 # detect). Indoors: no GPS.
 description: straight featureless corridor, 100 x 2.4 m, no GPS
@@ -11,7 +11,8 @@ geometry:
     - {start: [0, -1.3], end: [0, 1.3]}
     - {start: [100, -1.3], end: [100, 1.3]}
 robot: {max_speed_mps: 1.2, max_turn_rate_radps: 0.7}
-lidar: {beams: 720, max_range_m: 30.0}
+# an indoor 2D lidar: 12 m range, 0.5° resolution, 2 cm range noise
+lidar: {beams: 720, max_range_m: 12.0, range_noise_sigma_m: 0.02}
 gps: {enabled: false}
 routes:
   through:

@@ -53,23 +53,34 @@ geometry:
       height_m: 1.0
   # south room 3 (x 30..40) is left empty on purpose: a room with little inside
 robot: {radius_m: 0.3, wheel_base_m: 0.4, max_speed_mps: 1.2, max_turn_rate_radps: 0.7}
-lidar: {beams: 720, fov_deg: 360, min_range_m: 0.1, max_range_m: 30.0, range_noise_sigma_m: 0.01, rate_hz: 10}
+# an indoor 2D lidar of the RPLidar A1 class: 12 m range, 1° resolution, 5 Hz, 2 cm range noise.
+# (With 30 m the lidar saw the whole floor from the corridor and KISS-ICP's local map held all
+# of it: odometry turned into map localisation and did not drift, leaving loop closure no work.)
+lidar: {beams: 360, fov_deg: 360, min_range_m: 0.15, max_range_m: 12.0, range_noise_sigma_m: 0.02, rate_hz: 5}
 gps: {enabled: false}
 routes:
   loop:
     description: >-
-      about 100 s: east along the corridor, into a south room and a full turn there, back
-      out, a half turn at the east end, and back west past the start
-    start: [3, 15]
+      about 115 s, a loop: east along the corridor's south lane, into a south room and a full
+      turn there, on to the east end, back west along the north lane with a visit to a north
+      room and a half turn there, and over the start again (90° turns on the spot at the
+      corners)
+    start: [5, 14]
     heading_deg: 0
     segments:
-      - {type: goto, to: [25, 15]}
-      - {type: goto, to: [25, 6]}
+      - {type: goto, to: [25, 14]}
+      - {type: goto, to: [25, 8]}
       - {type: rotate, angle_deg: 360}
-      - {type: goto, to: [25, 15]}
-      - {type: goto, to: [36, 15]}
+      - {type: goto, to: [25, 14]}
+      - {type: goto, to: [31, 14]}
+      - {type: goto, to: [31, 16]}
+      - {type: goto, to: [15, 16]}
+      - {type: goto, to: [15, 21]}
       - {type: rotate, angle_deg: 180}
-      - {type: goto, to: [3, 15]}
+      - {type: goto, to: [15, 16]}
+      - {type: goto, to: [5, 16]}
+      - {type: goto, to: [5, 14]}
+      - {type: goto, to: [8, 14]}
   tour:
     description: >-
       about 5 min: every door on both sides, turns in rooms, the corridor driven twice

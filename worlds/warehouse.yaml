@@ -24,7 +24,9 @@ geometry:
     # building columns along the west and east walls
     - {center: [0.6, 10], radius_m: 0.3, height_m: 8, grid: {count: [2, 3], step_m: [58.8, 10]}}
 robot: {radius_m: 0.3, wheel_base_m: 0.4, max_speed_mps: 1.5, max_turn_rate_radps: 0.7}
-lidar: {beams: 720, max_range_m: 30.0}
+# an indoor 2D lidar: 12 m range, 0.5° resolution, 2 cm range noise (30 m, unrealistic
+# indoors, saw most of the hall at once)
+lidar: {beams: 720, max_range_m: 12.0, range_noise_sigma_m: 0.02}
 gps: {enabled: false}
 routes:
   aisles:

@@ -1,0 +1,120 @@
+"""Point-to-line refinement of a 2D scan alignment, and the information it carries.
+
+KISS-ICP's `align_points_to_map` is point-to-point against voxel-subsampled maps: a good wide
+basin, but its answer is only as fine as the voxels (measured on the office with a 12 m lidar:
+loop-closure errors of 3 cm RMS, 11 cm worst, errors of consecutive closures alike). Loop
+closures are therefore polished by Gauss-Newton on point-to-line residuals
+`r = nᵀ (T p - q)` (q: the nearest map point, n: the map's normal there), with Huber weights.
+
+The same Jacobian gives the closure's information: `H = Σ w J Jᵀ` over the inliers, with
+`J = [Rᵀn, nᵀ R (-p_y, p_x)]` for a perturbation `T · exp(δ)` on the right (in the scan's
+frame, as the g2o error `T_ik⁻¹ T_i⁻¹ T_k` is). `H` knows the geometry: in a corridor the
+direction along it has little information. `residual_sigma_m² · H⁻¹` is the textbook ICP
+covariance; it assumes independent residuals, which a scan is not (map smear, range noise
+correlated along a wall), so `frontends.loop_closure` scales it by a factor calibrated against
+ground truth and adds a floor.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from linslam.se2 import SE2
+
+
+@dataclass(frozen=True)
+class LineMap:
+    """Map points with their unit normals (`valid`: the neighbourhood was line-like)."""
+
+    xy: NDArray[np.float64]  # (M, 2)
+    normals: NDArray[np.float64]  # (M, 2)
+    valid: NDArray[np.bool_]  # (M,)
+    tree: cKDTree
+
+
+def line_map(xy: NDArray[np.float64], neighbours: int = 6, radius_m: float = 0.5) -> LineMap:
+    """Normals by PCA of each point's `neighbours` nearest points within `radius_m`; a
+    neighbourhood is line-like when its smaller eigenvalue is under a tenth of the larger."""
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    tree = cKDTree(xy)
+    k = min(neighbours + 1, len(xy))
+    distance, index = tree.query(xy, k=k, distance_upper_bound=radius_m)
+    distance = distance.reshape(len(xy), k)
+    index = index.reshape(len(xy), k)
+    found = np.isfinite(distance)
+    index = np.where(found, index, 0)
+    points = xy[index]  # (M, k, 2)
+    weight = found[..., None].astype(np.float64)
+    count = weight.sum(axis=1)
+    mean = (points * weight).sum(axis=1) / np.maximum(count, 1.0)
+    centred = (points - mean[:, None, :]) * weight
+    cov = np.einsum("mki,mkj->mij", centred, centred) / np.maximum(count, 1.0)[..., None]
+    eigenvalues, eigenvectors = np.linalg.eigh(cov)
+    normals = eigenvectors[:, :, 0]  # the smaller eigenvalue's vector: across the line
+    valid = (count[:, 0] >= 3) & (eigenvalues[:, 0] < 0.1 * np.maximum(eigenvalues[:, 1], 1e-12))
+    return LineMap(xy=xy, normals=normals, valid=valid, tree=tree)
+
+
+@dataclass(frozen=True)
+class LineAlignment:
+    """A refined alignment `T_map_scan` and what its residuals say about it."""
+
+    T: SE2
+    information: NDArray[np.float64]  # (3, 3) Σ w J Jᵀ (unit residual variance)
+    residual_sigma_m: float  # weighted RMS of the point-to-line residuals
+    inliers: int
+    converged: bool
+
+    def covariance(self, scale: float = 1.0) -> NDArray[np.float64]:
+        """`scale · σ_r² · H⁻¹` (pseudo-inverse where H is singular)."""
+        return scale * self.residual_sigma_m**2 * np.linalg.pinv(self.information)
+
+
+def align_point_to_line(
+    scan_xy: NDArray[np.float64],
+    target: LineMap,
+    T_initial: SE2,
+    max_distance_m: float = 0.3,
+    huber_m: float = 0.05,
+    iterations: int = 15,
+) -> LineAlignment:
+    """Gauss-Newton on Huber-weighted point-to-line residuals from `T_initial`."""
+    scan_xy = np.asarray(scan_xy, dtype=np.float64).reshape(-1, 2)
+    T = T_initial
+    H = np.zeros((3, 3))
+    sigma, inliers, converged = math.inf, 0, False
+    for _ in range(iterations):
+        c, s = math.cos(T.theta), math.sin(T.theta)
+        R = np.array([[c, -s], [s, c]])
+        moved = scan_xy @ R.T + [T.x, T.y]
+        distance, index = target.tree.query(moved, distance_upper_bound=max_distance_m)
+        ok = np.isfinite(distance)
+        ok[ok] = target.valid[index[ok]]
+        inliers = int(ok.sum())
+        if inliers < 10:
+            break
+        n = target.normals[index[ok]]
+        r = np.einsum("mi,mi->m", n, moved[ok] - target.xy[index[ok]])
+        p = scan_xy[ok]
+        n_scan = n @ R  # Rᵀ n, the normal in the scan's frame
+        J = np.column_stack([n_scan, n_scan[:, 1] * p[:, 0] - n_scan[:, 0] * p[:, 1]])
+        w = np.minimum(1.0, huber_m / np.maximum(np.abs(r), 1e-12))
+        H = (J * w[:, None]).T @ J
+        g = (J * w[:, None]).T @ r
+        sigma = float(np.sqrt(np.sum(w * r**2) / np.sum(w)))
+        try:
+            delta = -np.linalg.solve(H + 1e-9 * np.eye(3), g)
+        except np.linalg.LinAlgError:
+            break
+        T = T @ SE2.from_xy_theta(*delta)
+        if np.hypot(delta[0], delta[1]) < 1e-5 and abs(delta[2]) < 1e-6:
+            converged = True
+            break
+    return LineAlignment(
+        T=T, information=H, residual_sigma_m=sigma, inliers=inliers, converged=converged
+    )
