@@ -116,10 +116,10 @@ class LoopClosureConfig(_Frozen):
     ambiguity_margin: float = Field(0.05, ge=0, le=1)
     # the closure's covariance: covariance_scale · σ_r² H⁻¹ of its point-to-line registration
     # plus the floors (`frontends.point_to_line`). The scale is fitted by maximum likelihood
-    # against ground truth (1427 closures, office loop and tour, 12 m lidar): 11.2, floors
-    # ~0; normalised error (NEES/3) 0.87 on the loop, 1.03 on the tour
+    # against ground truth (1132 closures, office loop and tour, its 12 m 5 Hz lidar): 13.4,
+    # floors ~0; normalised error (NEES/3) 0.98 on the loop, 1.01 on the tour
     point_to_line: bool = True
-    covariance_scale: float = Field(11.0, gt=0)
+    covariance_scale: float = Field(13.0, gt=0)
     sigma_xy_floor_m: float = Field(0.002, gt=0)
     sigma_theta_floor_deg: float = Field(0.01, gt=0)
 

@@ -9,9 +9,9 @@ constant velocity keeps track in 5/5 spins at 4.5°/scan, 5/5 at 9° (4/5 with 0
 voxels), 1/5 at 18° and 0/5 at 30°; seeded with the wheel-odometry increment
 (`initial_guess: wheel`) it keeps track in 5/5 at every rate, worst error under 0.08 m and
 0.3°. Wheel odometry is therefore the initial guess whenever the stream has it; the
-36°/scan spin (the office lidar at 5 Hz) is a regression test
-(`tests/test_frontend_degenerate.py`). Poses come back as 4x4 and are projected to SE(2)
-at once; the projected pose is written back so KISS-ICP's state stays planar.
+18°/scan spin is a regression test (`tests/test_frontend_degenerate.py`). Poses come back as
+4x4 and are projected to SE(2) at once; the projected pose is written back so KISS-ICP's
+state stays planar.
 """
 
 from __future__ import annotations

@@ -24,13 +24,12 @@ WORLDS = Path(__file__).resolve().parents[1] / "worlds"
 
 def _office_spin_world():
     """The office with a 360° spin in the corridor, started and stopped abruptly (angular
-    acceleration 100 rad/s², 180°/s: 36° per scan of the office's 5 Hz lidar): KISS-ICP's
-    constant-velocity prediction loses track there (measured with the 10 Hz, 30 m lidar the
-    office had before: from 9° per scan at some places, everywhere at 18°; with today's 12 m
-    lidar at 10 Hz it still kept track at 18°, at 5 Hz it loses it)."""
+    acceleration 100 rad/s², 36° per scan): KISS-ICP's constant-velocity prediction loses
+    track there (measured with the old 30 m lidar from 18° per scan; the office's 12 m lidar
+    still kept track at 18°)."""
     data = yaml.safe_load((WORLDS / "office.yaml").read_text())
     data["robot"].update(
-        {"max_turn_rate_radps": math.radians(180.0), "max_angular_accel_radps2": 100.0}
+        {"max_turn_rate_radps": math.radians(360.0), "max_angular_accel_radps2": 100.0}
     )
     data["routes"] = {
         "spin": {
@@ -62,7 +61,7 @@ def _within_bounds(metrics: dict) -> bool:
 
 
 def test_spin_in_place_at_36deg_per_scan_keeps_track_with_the_wheel_guess(spin_log):
-    turns = np.degrees(np.abs(np.diff(np.unwrap(spin_log.truth_poses[::10, 2]))))
+    turns = np.degrees(np.abs(np.diff(np.unwrap(spin_log.truth_poses[::5, 2]))))
     assert turns.max() >= 35.0  # the regression really turns ~36° between scans
     result = evaluate_log(spin_log, FrontEndConfig())
     assert _within_bounds(result.metrics)

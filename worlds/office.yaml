@@ -53,10 +53,10 @@ geometry:
       height_m: 1.0
   # south room 3 (x 30..40) is left empty on purpose: a room with little inside
 robot: {radius_m: 0.3, wheel_base_m: 0.4, max_speed_mps: 1.2, max_turn_rate_radps: 0.7}
-# an indoor 2D lidar of the RPLidar A1 class: 12 m range, 1° resolution, 5 Hz, 2 cm range noise.
+# an indoor 2D lidar of the RPLidar A2 class: 12 m range, 0.5° resolution, 10 Hz, 3 cm noise.
 # (With 30 m the lidar saw the whole floor from the corridor and KISS-ICP's local map held all
 # of it: odometry turned into map localisation and did not drift, leaving loop closure no work.)
-lidar: {beams: 360, fov_deg: 360, min_range_m: 0.15, max_range_m: 12.0, range_noise_sigma_m: 0.02, rate_hz: 5}
+lidar: {beams: 720, fov_deg: 360, min_range_m: 0.15, max_range_m: 12.0, range_noise_sigma_m: 0.03, rate_hz: 10}
 gps: {enabled: false}
 routes:
   loop:
