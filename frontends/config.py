@@ -74,19 +74,22 @@ class KeyframeConfig(_Frozen):
 class UncertaintyConfig(_Frozen):
     """The odometry noise model of `frontends.uncertainty` (variances grow linearly with
     distance and turn, like a random walk). Defaults: fitted against ground truth on the
-    simulator's office loop and tour with its 12 m, 5 Hz lidar
-    (`frontends.uncertainty.calibrate_odometry_noise`: var_xy_per_m 2.4e-4 and 2.2e-4,
-    floors 1.0e-4 m², NEES 0.98; checked in tests/test_frontend_office.py).
+    simulator's office loop and tour with its 12 m lidar
+    (`frontends.uncertainty.calibrate_odometry_noise`: heading terms as fitted; the free fit
+    of the translation terms is var_xy_per_m 1.9e-4 / 1.3e-4 with a 2.0e-4 m² floor, NEES
+    1.00, but that floor makes `linslam.online` and the batch solve disagree by 0.6 m on the
+    office loop (a back-end issue, reported), so the translation floor stays at 8e-5 m² with
+    var_xy_per_m 2.8e-4, NEES ≈ 1.3; checked in tests/test_frontend_office.py).
 
     Where the scan is degenerate (`odometry.degenerate_confidence`), the translation variance
     along the weak direction is divided by the confidence (capped at `max_inflation`).
     """
 
     var_xy_per_m: float = Field(2.8e-4, ge=0)  # m²/m
-    var_xy_floor_m2: float = Field(8e-5, gt=0)  # m² (σ ≈ 7 mm: coincident keyframes)
-    var_theta_per_m: float = Field(3e-6, ge=0)  # rad²/m
-    var_theta_per_rad: float = Field(3.5e-6, ge=0)  # rad²/rad
-    var_theta_floor_rad2: float = Field(1.5e-6, gt=0)  # rad²
+    var_xy_floor_m2: float = Field(8e-5, gt=0)  # m² (σ ≈ 9 mm: coincident keyframes)
+    var_theta_per_m: float = Field(2.5e-6, ge=0)  # rad²/m
+    var_theta_per_rad: float = Field(8e-6, ge=0)  # rad²/rad
+    var_theta_floor_rad2: float = Field(1.8e-6, gt=0)  # rad²
     max_inflation: float = Field(1e4, ge=1)
 
 
@@ -116,10 +119,10 @@ class LoopClosureConfig(_Frozen):
     ambiguity_margin: float = Field(0.05, ge=0, le=1)
     # the closure's covariance: covariance_scale · σ_r² H⁻¹ of its point-to-line registration
     # plus the floors (`frontends.point_to_line`). The scale is fitted by maximum likelihood
-    # against ground truth (1132 closures, office loop and tour, its 12 m 5 Hz lidar): 13.4,
-    # floors ~0; normalised error (NEES/3) 0.98 on the loop, 1.01 on the tour
+    # against ground truth (1345 closures, office loop and tour, its 12 m lidar): 11.3,
+    # floors ~0; normalised error (NEES/3) 0.96 on the loop, 1.01 on the tour
     point_to_line: bool = True
-    covariance_scale: float = Field(13.0, gt=0)
+    covariance_scale: float = Field(11.0, gt=0)
     sigma_xy_floor_m: float = Field(0.002, gt=0)
     sigma_theta_floor_deg: float = Field(0.01, gt=0)
 
