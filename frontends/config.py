@@ -119,8 +119,9 @@ class LoopClosureConfig(_Frozen):
     ambiguity_margin: float = Field(0.05, ge=0, le=1)
     # the closure's covariance: covariance_scale · σ_r² H⁻¹ of its point-to-line registration
     # plus the floors (`frontends.point_to_line`). The scale is fitted by maximum likelihood
-    # against ground truth (1345 closures, office loop and tour, its 12 m lidar): 11.3,
-    # floors ~0; normalised error (NEES/3) 0.96 on the loop, 1.01 on the tour
+    # against ground truth (1365 closures, office loop and tour, its 12 m lidar): 11.2,
+    # floors ~0; normalised error (NEES/3) 0.94 on the loop, 1.01 on the tour
+    # (`frontends.uncertainty.calibrate_closure_noise`, checked in test_frontend_office.py)
     point_to_line: bool = True
     covariance_scale: float = Field(11.0, gt=0)
     sigma_xy_floor_m: float = Field(0.002, gt=0)

@@ -177,6 +177,9 @@ class LoopClosureVerifier:
         raw = None
         if c.point_to_line and local.lines is not None:
             refined = align_point_to_line(keyframes[k].points_map[:, :2], local.lines, T_ik)
+            # unconverged (15 % on the office: correspondences switching back and forth,
+            # median 0.9 mm, at most 7 mm) keep KISS-ICP's pose and the fixed σ: measured,
+            # taking them too made the office loop's ATE worse (45 -> 53 mm)
             if refined.converged:
                 T_ik = refined.T
                 raw = refined.covariance()

@@ -70,6 +70,15 @@ class LineAlignment:
     inliers: int
     converged: bool
 
+    @property
+    def usable(self) -> bool:
+        """Enough inliers for a pose and a full-rank information matrix."""
+        return (
+            self.inliers >= 10
+            and math.isfinite(self.residual_sigma_m)
+            and bool(np.linalg.matrix_rank(self.information) == 3)
+        )
+
     def covariance(self, scale: float = 1.0) -> NDArray[np.float64]:
         """`scale · σ_r² · H⁻¹` (pseudo-inverse where H is singular)."""
         return scale * self.residual_sigma_m**2 * np.linalg.pinv(self.information)
@@ -81,7 +90,7 @@ def align_point_to_line(
     T_initial: SE2,
     max_distance_m: float = 0.3,
     huber_m: float = 0.05,
-    iterations: int = 15,
+    iterations: int = 20,
 ) -> LineAlignment:
     """Gauss-Newton on Huber-weighted point-to-line residuals from `T_initial`."""
     scan_xy = np.asarray(scan_xy, dtype=np.float64).reshape(-1, 2)
@@ -112,7 +121,7 @@ def align_point_to_line(
         except np.linalg.LinAlgError:
             break
         T = T @ SE2.from_xy_theta(*delta)
-        if np.hypot(delta[0], delta[1]) < 1e-5 and abs(delta[2]) < 1e-6:
+        if np.hypot(delta[0], delta[1]) < 1e-4 and abs(delta[2]) < 1e-5:
             converged = True
             break
     return LineAlignment(

@@ -136,3 +136,63 @@ def calibrate_odometry_noise(
         rms_theta_error_rad=float(np.sqrt(np.mean(errors[:, 2] ** 2))),
         nees=float(nees),
     )
+
+
+@dataclass(frozen=True)
+class ClosureCalibration:
+    """A fitted loop-closure noise model `scale · C + diag(f_xy², f_xy², f_θ²)` (C: each
+    closure's registration covariance `σ_r² H⁻¹`) and how well it explains the errors."""
+
+    scale: float
+    sigma_xy_floor_m: float
+    sigma_theta_floor_rad: float
+    closures: int
+    nees: float  # mean of eᵀ Σ⁻¹ e / 3; ≈ 1 when consistent
+
+
+def calibrate_closure_noise(
+    errors: NDArray[np.float64], registration_covariances: NDArray[np.float64]
+) -> ClosureCalibration:
+    """Maximum-likelihood fit of the closure noise model to `(N, 3)` errors `T_true⁻¹ T_ik`
+    (in keyframe k's frame) and their `(N, 3, 3)` registration covariances.
+
+    Raises:
+        InputError: fewer than 10 closures or mismatched shapes.
+    """
+    from scipy.optimize import minimize
+
+    errors = np.asarray(errors, dtype=np.float64).reshape(-1, 3)
+    covariances = np.asarray(registration_covariances, dtype=np.float64).reshape(-1, 3, 3)
+    if len(errors) < 10 or len(errors) != len(covariances):
+        raise InputError(
+            f"closure calibration needs ≥ 10 errors with as many covariances, got "
+            f"{len(errors)} and {len(covariances)}"
+        )
+
+    def model(log_params: NDArray[np.float64]) -> NDArray[np.float64]:
+        scale, floor_xy, floor_theta = np.exp(log_params)
+        return scale * covariances + np.diag([floor_xy, floor_xy, floor_theta])[None]
+
+    def negative_log_likelihood(log_params: NDArray[np.float64]) -> float:
+        sigma = model(log_params)
+        _, log_det = np.linalg.slogdet(sigma)
+        mahalanobis = np.einsum("ni,nij,nj->n", errors, np.linalg.inv(sigma), errors)
+        return float(np.sum(log_det + mahalanobis))
+
+    start = np.log([1.0, 1e-4, 1e-6])
+    fit = minimize(
+        negative_log_likelihood,
+        start,
+        method="Nelder-Mead",
+        options={"maxiter": 4000, "xatol": 1e-6, "fatol": 1e-6},
+    )
+    sigma = model(fit.x)
+    nees = np.einsum("ni,nij,nj->n", errors, np.linalg.inv(sigma), errors) / 3.0
+    scale, floor_xy, floor_theta = np.exp(fit.x)
+    return ClosureCalibration(
+        scale=float(scale),
+        sigma_xy_floor_m=float(np.sqrt(floor_xy)),
+        sigma_theta_floor_rad=float(np.sqrt(floor_theta)),
+        closures=len(errors),
+        nees=float(nees.mean()),
+    )

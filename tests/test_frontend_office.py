@@ -12,7 +12,11 @@ import pytest
 from frontends.config import FalseLoopConfig, FrontEndConfig
 from frontends.offline import evaluate_log, interpolate_poses, sensor_log_from_events
 from frontends.pipeline import OdometryOnlyBackEnd
-from frontends.uncertainty import calibrate_odometry_noise, odometry_errors
+from frontends.uncertainty import (
+    calibrate_closure_noise,
+    calibrate_odometry_noise,
+    odometry_errors,
+)
 from linslam.formats import read_g2o, write_g2o
 from linslam.graph import EdgeKind
 from linslam.se2 import SE2, between_batch
@@ -110,6 +114,30 @@ def test_office_loop_closure_covariance_matches_its_errors(office, truth_keyfram
     error = np.hypot(errors[:, 0], errors[:, 1])
     poor = sigma > np.median(sigma)
     assert np.sqrt(np.mean(error[poor] ** 2)) > np.sqrt(np.mean(error[~poor] ** 2))
+
+
+def test_office_loop_closure_scale_refits_near_the_default(office, truth_keyframes):
+    """The default `covariance_scale` is a maximum-likelihood fit against ground truth: a refit
+    on this run lands within a factor of two of it, consistent (NEES ≈ 1), and the
+    registration's own covariance (`σ_r² H⁻¹`, scale 1) is several times overconfident."""
+    accepted = [
+        v
+        for v in office.frontend.candidates
+        if v.accepted and v.registration_covariance is not None
+    ]
+    # the others did not converge point-to-line and keep the fixed σ (`sigma_xy_m`)
+    assert len(accepted) >= 0.8 * sum(v.accepted for v in office.frontend.candidates)
+    true = between_batch(
+        truth_keyframes[[v.i for v in accepted]], truth_keyframes[[v.k for v in accepted]]
+    )
+    errors = between_batch(true, np.array([v.T_ik.as_array() for v in accepted]))
+    raw = np.array([v.registration_covariance for v in accepted])
+    fit = calibrate_closure_noise(errors, raw)
+    assert fit.nees == pytest.approx(1.0, abs=0.2)
+    default = office.frontend.config.loop_closure.covariance_scale
+    assert 0.5 < fit.scale / default < 2.0
+    raw_nees = np.einsum("ni,nij,nj->n", errors, np.linalg.inv(raw), errors).mean() / 3
+    assert raw_nees > 4.0
 
 
 def test_office_graph_has_every_keyframe_and_constraint_and_round_trips_g2o(office, tmp_path):
