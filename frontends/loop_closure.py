@@ -9,11 +9,18 @@ front-end's odometry), started from the back-end's relative estimate: first with
 acceptance test is ours: inlier ratio and residual at a distance threshold, agreement with the
 prior, a scan geometry that constrains every direction (aisles alias along their axis), and
 uniqueness: registrations started a few metres off along each axis must not find a different
-pose that fits as well (measured on campus/long_loop with a 30 m lidar, where odometry drifts
-1.3 m: before this test 71 closures were accepted and all 71 were a lookalike stretch of road
-3.5 m off, their prior disagreement at the 1.5 m limit; with it, 0 false accepts). The
-accepted pose is polished point-to-line (`frontends.point_to_line`), whose information
-matrix, scaled by a factor calibrated against ground truth, is the closure's covariance.
+pose that fits as well (a road's lookalike stretch, the next aisle). The accepted pose is
+polished point-to-line (`frontends.point_to_line`), whose information matrix, scaled by a factor
+calibrated against ground truth, is the closure's covariance.
+
+Measured on campus/long_loop with a 30 m lidar (odometry drifts 1.3 m before the loop closes):
+with KISS-ICP's pose alone the true closures failed the inlier test and 71 closures were
+accepted, all 71 a lookalike stretch of road 3.5 m off with a prior disagreement at the 1.5 m
+limit. With the point-to-line polish the true closures pass, the back-end's estimate is
+corrected and the lookalikes then fail the prior test: 896 accepted, 0 false, with or without
+the uniqueness test. The uniqueness test is a second guard: in a run where the polish
+converged less often it rejected 120 candidates, all of them false; on warehouse/aisles it
+rejects 19 true closures and no false one (closed revisits 69 -> 64 of 88).
 """
 
 from __future__ import annotations
