@@ -39,6 +39,14 @@ def frontend(
     from frontends.offline import process_log, read_sensor_log, write_outputs
 
     cfg = load_frontend_config(config)
+    if config is None:  # the built-in ranges follow the recorded lidar, as in `linslam run`
+        import numpy as np
+
+        scans_path = log_dir / "scans.npz"
+        if scans_path.is_file():
+            with np.load(scans_path) as npz:
+                if {"min_range_m", "max_range_m"} <= set(npz.files):
+                    cfg = cfg.for_sensor(float(npz["min_range_m"]), float(npz["max_range_m"]))
     updates = {}
     if false_fraction is not None:
         updates["fraction"] = false_fraction
