@@ -14,9 +14,10 @@ so when the outlier module revises an admitted closure to REJECTED the back-end 
 from the admitted constraints (counted in `metrics.json` as `backend_rebuilds`).
 
 **GPS.** Fixes are attached to the keyframe nearest in time (within `GPS_MAX_DT_S`) as they
-arrive and handed to `OnlineBackEnd.add_gps`; its linear stages do not use them yet, so the
-final linslam answer with GPS is `linslam.solve(graph, refine, gps=...)` on the graph the
-back-end holds after the last keyframe (without GPS it is the online estimate itself).
+arrive and handed to `OnlineBackEnd.add_gps`; from the second fixed keyframe on, the
+back-end's estimate (what the loop-closure search sees) is the GPS solve in ENU. The final
+linslam answer with GPS is `linslam.solve(graph, refine, gps=...)` on the graph the back-end
+holds after the last keyframe, the same computation (without GPS it is the online estimate).
 
 **Baselines** run on the same final graph: the constraints the solver used (without the
 flagged closures when the outlier module is on; with every closure sent when it is off).
