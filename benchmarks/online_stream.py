@@ -28,16 +28,7 @@ REFERENCE_CHI2 = {"intel": 45.0047, "manhattan": 3549.04, "city10000": 511.985, 
 
 def first_keyframes(graph, limit: int | None):
     """The subgraph of the first `limit` keyframes (all of it when None)."""
-    if limit is None or limit >= graph.num_nodes:
-        return graph
-    from linslam.graph import PoseGraph
-
-    keep = (graph.edge_i < limit) & (graph.edge_k < limit)
-    ids = graph.node_ids
-    return PoseGraph.from_edges(
-        ids[:limit], ids[graph.edge_i[keep]], ids[graph.edge_k[keep]], graph.T_ik[keep],
-        information=graph.information[keep], kind=graph.kind[keep],
-    )  # fmt: skip
+    return graph if limit is None else graph.first_keyframes(limit)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -265,5 +265,17 @@ class PoseGraph:
             edge_lines=None if self.edge_lines is None else self.edge_lines[keep],
         )
 
+    def first_keyframes(self, limit: int) -> PoseGraph:
+        """The subgraph of the first `limit` keyframes and the constraints among them."""
+        if limit >= self.num_nodes:
+            return self
+        keep = (self.edge_i < limit) & (self.edge_k < limit)
+        ids = self.node_ids
+        return PoseGraph.from_edges(
+            ids[:limit], ids[self.edge_i[keep]], ids[self.edge_k[keep]], self.T_ik[keep],
+            information=self.information[keep], kind=self.kind[keep],
+            initial_poses=None if self.initial_poses is None else self.initial_poses[:limit],
+        )  # fmt: skip
+
     def with_initial_poses(self, poses: NDArray[np.float64]) -> PoseGraph:
         return replace(self, initial_poses=np.asarray(poses, dtype=np.float64).reshape(-1, 3))

@@ -190,12 +190,7 @@ def test_seed_and_gauss_newton_stages_equal_the_batch():
 
 
 def first_keyframes(graph: PoseGraph, limit: int) -> PoseGraph:
-    keep = (graph.edge_i < limit) & (graph.edge_k < limit)
-    ids = graph.node_ids
-    return PoseGraph.from_edges(
-        ids[:limit], ids[graph.edge_i[keep]], ids[graph.edge_k[keep]], graph.T_ik[keep],
-        information=graph.information[keep], kind=graph.kind[keep],
-    )  # fmt: skip
+    return graph.first_keyframes(limit)
 
 
 @pytest.mark.parametrize("name, limit", [("intel", None), ("manhattan", 1500)])
