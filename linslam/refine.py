@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 from linslam.cost import chi2, edge_errors
 from linslam.gps import GpsMeasurements
 from linslam.graph import PoseGraph
-from linslam.se2 import compose_batch, rotate_batch, wrap_angle
+from linslam.se2 import compose_batch, inverse_batch, rotate_batch, wrap_angle
 from linslam.sparse import SparseCholesky, solve_normal
 
 logger = logging.getLogger(__name__)
@@ -325,6 +325,4 @@ def poses_from(theta: NDArray[np.float64], xy: NDArray[np.float64]) -> NDArray[n
 
 def express_in_frame_of(poses: NDArray[np.float64], anchor: int = 0) -> NDArray[np.float64]:
     """Re-express poses in the frame of keyframe `anchor` (identity there)."""
-    from linslam.se2 import inverse_batch
-
     return compose_batch(inverse_batch(poses[anchor]), poses)
