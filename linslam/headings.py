@@ -57,14 +57,15 @@ def registration_sums(
     return _sum_by(ends, weight * offsets_global * np.conj(offsets_local), size)
 
 
-def _both_ends(graph_i, graph_k, T, p_i, p_k):
-    """Offsets seen from each end of every constraint: (ends, global, local)."""
-    t_ik = T[:, 0] + 1j * T[:, 1]
-    t_ki = -t_ik * np.exp(-1j * T[:, 2])
-    ends = np.concatenate([graph_i, graph_k])
-    glob = np.concatenate([p_k - p_i, p_i - p_k])
-    loc = np.concatenate([t_ik, t_ki])
-    return ends, glob, loc
+def _registration_at_both_ends(i, k, T_ik, p, weight, size) -> NDArray[np.complex128]:
+    """`registration_sums` over constraints `i -> k` (poses `T_ik`), each seen from both ends,
+    with complex positions `p` of the frames indexed by `i` and `k`."""
+    t_ik = T_ik[:, 0] + 1j * T_ik[:, 1]
+    t_ki = -t_ik * np.exp(-1j * T_ik[:, 2])
+    ends = np.concatenate([i, k])
+    offsets_global = np.concatenate([p[k] - p[i], p[i] - p[k]])
+    offsets_local = np.concatenate([t_ik, t_ki])
+    return registration_sums(ends, offsets_global, offsets_local, np.tile(weight, 2), size)
 
 
 def seed_headings(
@@ -88,31 +89,19 @@ def seed_headings(
     weight = 1.0 / graph.translation_variance()
 
     # Keyframe-level registration over constraints that leave the keyframe's set (§6.1, §6.2).
-    p_node = set_positions[group]
     outside = group[graph.edge_i] != group[graph.edge_k]
-    ends, glob, loc = _both_ends(
-        graph.edge_i[outside],
-        graph.edge_k[outside],
-        graph.T_ik[outside],
-        p_node[graph.edge_i[outside]],
-        p_node[graph.edge_k[outside]],
-    )
-    w2 = np.concatenate([weight[outside]] * 2)
-    node_sum = registration_sums(ends, glob, loc, w2, n)
+    node_sum = _registration_at_both_ends(
+        graph.edge_i[outside], graph.edge_k[outside], graph.T_ik[outside],
+        set_positions[group], weight[outside], n,
+    )  # fmt: skip
     theta = np.angle(node_sum)
 
     # Set-level registration in the reference frames, for sets whose ends see nothing outside.
     inter = reduced.inter
-    ends, glob, loc = _both_ends(
-        reduced.edge_a[inter],
-        reduced.edge_b[inter],
-        reduced.T_ab[inter],
-        set_positions[reduced.edge_a[inter]],
-        set_positions[reduced.edge_b[inter]],
-    )
-    set_sum = registration_sums(
-        ends, glob, loc, np.concatenate([1.0 / reduced.variance[inter]] * 2), G
-    )
+    set_sum = _registration_at_both_ends(
+        reduced.edge_a[inter], reduced.edge_b[inter], reduced.T_ab[inter],
+        set_positions, 1.0 / reduced.variance[inter], G,
+    )  # fmt: skip
     set_theta = np.angle(set_sum)
 
     sizes = np.bincount(group, minlength=G)

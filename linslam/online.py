@@ -346,6 +346,25 @@ class GpsFix:
     sigma_m: float
 
 
+class UpdateTimes:
+    """Median, p99 and max of a stream's per-keyframe `update_ms` (shared by every stream
+    result, linslam's and iSAM2's)."""
+
+    update_ms: NDArray[np.float64]
+
+    @property
+    def median_ms(self) -> float:
+        return float(np.median(self.update_ms))
+
+    @property
+    def p99_ms(self) -> float:
+        return float(np.percentile(self.update_ms, 99))
+
+    @property
+    def max_ms(self) -> float:
+        return float(np.max(self.update_ms))
+
+
 @dataclass
 class OnlineStats:
     """Counters of the work done: solves, factor rebuilds, PCG iterations."""
@@ -1045,7 +1064,7 @@ def _scatter(ei: NDArray, ek: NDArray, v: NDArray, n: int) -> NDArray:
 
 
 @dataclass(frozen=True)
-class StreamResult:
+class StreamResult(UpdateTimes):
     """A graph streamed keyframe by keyframe through `OnlineBackEnd`.
 
     Attributes:
@@ -1060,18 +1079,6 @@ class StreamResult:
     seconds: float
     chi2: float
     stats: OnlineStats = field(default_factory=OnlineStats)
-
-    @property
-    def median_ms(self) -> float:
-        return float(np.median(self.update_ms))
-
-    @property
-    def p99_ms(self) -> float:
-        return float(np.percentile(self.update_ms, 99))
-
-    @property
-    def max_ms(self) -> float:
-        return float(np.max(self.update_ms))
 
 
 def stream_order(graph: PoseGraph) -> tuple[NDArray[np.intp], list[NDArray[np.intp]]]:

@@ -32,6 +32,7 @@ from numpy.typing import NDArray
 from linslam.cost import chi2
 from linslam.errors import GraphError, format_node_list
 from linslam.graph import PoseGraph
+from linslam.online import UpdateTimes
 from linslam.se2 import SE2, align_batch, compose_batch, inverse_batch, rotate_batch, wrap_angle
 
 logger = logging.getLogger(__name__)
@@ -87,7 +88,7 @@ class BaselineResult:
 
 
 @dataclass(frozen=True)
-class StreamResult:
+class StreamResult(UpdateTimes):
     """iSAM2 fed keyframe by keyframe.
 
     Attributes:
@@ -108,18 +109,6 @@ class StreamResult:
     restarted: bool = False
     gtsam_error: float | None = None
     name: str = "gtsam-isam2"
-
-    @property
-    def median_ms(self) -> float:
-        return float(np.median(self.update_ms))
-
-    @property
-    def p99_ms(self) -> float:
-        return float(np.percentile(self.update_ms, 99))
-
-    @property
-    def max_ms(self) -> float:
-        return float(np.max(self.update_ms))
 
 
 @dataclass(frozen=True)
