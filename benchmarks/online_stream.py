@@ -1,17 +1,29 @@
 """Online back-end against GTSAM iSAM2, keyframe by keyframe, same run, with the issue's targets.
 
     .venv/bin/python -m benchmarks.online_stream [--files city10000 manhattan] [--limit N]
-        [--max-extra 48 ...] [--no-isam2]
+        [--max-extra 48 ...] [--weight-drift 0.05 ...] [--checkpoints K] [--no-isam2]
 
 Both get the same stream (keyframes in order, each constraint as soon as both of its ends
-exist). iSAM2: one `update` per keyframe with its new factors, newest pose read back
+exist). iSAM2 (GTSAM's default parameters: relinearisation threshold 0.1, skip 10): one
+`update` per keyframe with its new factors, newest pose read back
 (`sim.baselines.gtsam_isam2_stream`). linslam: `linslam.online.stream_graph`, the whole
 trajectory's estimate read back after every keyframe, refine "linear".
 
 Targets (issue 3): total time <= 1/3 of iSAM2's, p99 <= iSAM2's, final χ² <= 1.6x the
-reference optimum. Several `--max-extra` values compare the low-rank budget between factor
-rebuilds (small: rebuild often; large: bigger Woodbury products). The linslam rows also show
-the final estimate's largest difference to the batch solve (relative to the extent).
+reference optimum.
+
+**Intermediate accuracy** (`--checkpoints K`, default 250): neither method's estimate after
+keyframe k is the optimum of the graph so far. iSAM2 relinearises only variables that moved
+more than its threshold; linslam's anisotropic position weights lag the headings by up to
+`weight_drift_rad`. After every K-th keyframe both whole estimates are scored by g2o χ² on
+the graph so far, against that graph's optimum (linslam's Gauss-Newton batch solve, which
+reaches the reference optima); "worst χ²/opt" is the largest ratio over the checkpoints, and
+the row "batch linear" is the floor of the linear method itself (the exact linear solve of
+each graph so far). Checkpoint work is left out of every time.
+
+Several `--max-extra` values compare the low-rank budget between factor rebuilds, several
+`--weight-drift` values the lag of the anisotropic weights. The linslam rows also show the
+final estimate's largest difference to the batch solve (relative to the extent).
 """
 
 from __future__ import annotations
@@ -31,11 +43,53 @@ def first_keyframes(graph, limit: int | None):
     return graph if limit is None else graph.first_keyframes(limit)
 
 
+class Checkpoints:
+    """χ² of whole intermediate estimates against the optimum of the graph so far."""
+
+    def __init__(self, graph, every: int) -> None:
+        self.graph = graph
+        self.every = every
+        self._optimum: dict[int, float] = {}
+        self._linear: dict[int, float] = {}
+
+    def subgraph(self, k: int):
+        return self.graph.first_keyframes(k + 1)
+
+    def optimum(self, k: int) -> float:
+        from linslam import chi2, solve
+
+        if k not in self._optimum:
+            sub = self.subgraph(k)
+            self._optimum[k] = chi2(sub, solve(sub, refine="gauss-newton").poses)
+        return self._optimum[k]
+
+    def ratio(self, k: int, poses) -> float:
+        from linslam import chi2
+
+        return chi2(self.subgraph(k), poses) / self.optimum(k)
+
+    def recorder(self):
+        """A `checkpoint` callback and the list of ratios it fills."""
+        ratios: list[float] = []
+        return (lambda k, poses: ratios.append(self.ratio(k, poses))), ratios
+
+    def batch_linear_ratios(self) -> list[float]:
+        from linslam import solve
+
+        n = self.graph.num_nodes
+        ks = range(self.every - 1, n, self.every)
+        return [self.ratio(k, solve(self.subgraph(k), refine="linear").poses) for k in ks]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--files", nargs="+", default=["city10000", "manhattan"])
     parser.add_argument("--limit", type=int, default=None, help="stream only N keyframes")
     parser.add_argument("--max-extra", type=int, nargs="+", default=[48])
+    parser.add_argument("--weight-drift", type=float, nargs="+", default=[None],
+                        help="weight_drift_rad values (default: the back-end's)")  # fmt: skip
+    parser.add_argument("--checkpoints", type=int, default=250,
+                        help="score whole estimates every K keyframes (0: off)")  # fmt: skip
     parser.add_argument("--no-isam2", action="store_true", help="skip iSAM2 (no ratios)")
     args = parser.parse_args(argv)
 
@@ -45,13 +99,18 @@ def main(argv: list[str] | None = None) -> int:
     from linslam import chi2, read_g2o, solve
     from linslam.online import stream_graph
 
-    console = Console(width=200)
+    console = Console(width=220)
     table = Table(title="keyframe-by-keyframe stream: linslam online vs GTSAM iSAM2 (same run)")
     columns = ("file", "method", "N", "median ms", "p99 ms", "max ms", "total s", "χ²",
-               "χ²/opt", "total/iSAM2", "p99/iSAM2", "vs batch", "work")  # fmt: skip
+               "χ²/opt", "worst χ²/opt so far", "total/iSAM2", "p99/iSAM2", "vs batch",
+               "work")  # fmt: skip
     for column in columns:
         left = column in ("file", "method", "work")
         table.add_column(column, justify="left" if left else "right")
+
+    def worst(ratios: list[float]) -> str:
+        return f"{max(ratios):.3f}" if ratios else ""
+
     for stem in args.files:
         path = DATA / f"{stem}.g2o"
         if not path.exists():
@@ -59,42 +118,66 @@ def main(argv: list[str] | None = None) -> int:
             continue
         graph = first_keyframes(read_g2o(path), args.limit)
         optimum = REFERENCE_CHI2.get(stem) if args.limit is None else None
+        checkpoints = Checkpoints(graph, args.checkpoints)
+        every = args.checkpoints
         isam = None
         if not args.no_isam2:
             from sim.baselines import gtsam_isam2_stream
 
             factorization = FACTORIZATION.get(stem, "auto")
             console.print(f"{stem}: iSAM2 ({factorization}), {graph.num_nodes} keyframes …")
-            isam = gtsam_isam2_stream(graph, factorization=factorization)
+            record, ratios = checkpoints.recorder()
+            isam = gtsam_isam2_stream(
+                graph, factorization=factorization, checkpoint=record, checkpoint_every=every
+            )
             value = chi2(graph, isam.poses)
             table.add_row(
                 stem, f"GTSAM iSAM2 ({isam.factorization})", str(graph.num_nodes),
                 f"{isam.median_ms:.3f}", f"{isam.p99_ms:.2f}", f"{isam.max_ms:.1f}",
                 f"{isam.seconds:.2f}", f"{value:.6g}",
-                f"{value / optimum:.3f}" if optimum else "", "1", "1", "", "",
+                f"{value / optimum:.3f}" if optimum else "", worst(ratios), "1", "1", "", "",
             )  # fmt: skip
         batch = solve(graph, refine="linear").poses
+        if every > 0:
+            table.add_row(
+                stem, "batch linear (each graph so far)", str(graph.num_nodes), "", "", "", "",
+                f"{chi2(graph, batch):.6g}",
+                f"{chi2(graph, batch) / optimum:.3f}" if optimum else "",
+                worst(checkpoints.batch_linear_ratios()), "", "", "", "",
+            )  # fmt: skip
         extent = np.ptp(batch[:, :2], axis=0).max()
         for max_extra in args.max_extra:
-            console.print(f"{stem}: linslam online (max_extra {max_extra}) …")
-            result = stream_graph(graph, refine="linear", max_extra=max_extra)
-            difference = np.abs(result.poses[:, :2] - batch[:, :2]).max() / extent
-            s = result.stats
-            work = (
-                f"{s.solves} solves, {s.propagations} propagations, rebuilds "
-                f"{s.heading_rebuilds}+{s.position_rebuilds}, PCG {s.pcg_iterations}"
-            )
-            table.add_row(
-                stem, f"linslam online ({max_extra})", str(graph.num_nodes),
-                f"{result.median_ms:.3f}", f"{result.p99_ms:.2f}", f"{result.max_ms:.1f}",
-                f"{result.seconds:.2f}", f"{result.chi2:.6g}",
-                f"{result.chi2 / optimum:.3f}" if optimum else "",
-                f"{result.seconds / isam.seconds:.3f}" if isam else "",
-                f"{result.p99_ms / isam.p99_ms:.3f}" if isam else "",
-                f"{difference:.1e}", work,
-            )  # fmt: skip
+            for drift in args.weight_drift:
+                options = {} if drift is None else {"weight_drift_rad": drift}
+                label = f"{max_extra}" + ("" if drift is None else f", drift {drift:g}")
+                console.print(f"{stem}: linslam online ({label}) …")
+                record, ratios = checkpoints.recorder()
+                result = stream_graph(
+                    graph, refine="linear", max_extra=max_extra, checkpoint=record,
+                    checkpoint_every=every, **options,
+                )  # fmt: skip
+                difference = np.abs(result.poses[:, :2] - batch[:, :2]).max() / extent
+                s = result.stats
+                work = (
+                    f"{s.solves} solves, {s.propagations} propagations, rebuilds "
+                    f"{s.heading_rebuilds}+{s.position_rebuilds}, reweights "
+                    f"{s.position_reweights}, PCG {s.pcg_iterations}"
+                )
+                table.add_row(
+                    stem, f"linslam online ({label})", str(graph.num_nodes),
+                    f"{result.median_ms:.3f}", f"{result.p99_ms:.2f}", f"{result.max_ms:.1f}",
+                    f"{result.seconds:.2f}", f"{result.chi2:.6g}",
+                    f"{result.chi2 / optimum:.3f}" if optimum else "", worst(ratios),
+                    f"{result.seconds / isam.seconds:.3f}" if isam else "",
+                    f"{result.p99_ms / isam.p99_ms:.3f}" if isam else "",
+                    f"{difference:.1e}", work,
+                )  # fmt: skip
     console.print(table)
-    console.print("targets: total/iSAM2 <= 0.333, p99/iSAM2 <= 1, χ²/opt <= 1.6")
+    console.print(
+        "targets: total/iSAM2 <= 0.333, p99/iSAM2 <= 1, χ²/opt <= 1.6; "
+        "intermediate estimates scored every "
+        + (f"{args.checkpoints} keyframes" if args.checkpoints else "- (off)")
+    )
     return 0
 
 

@@ -32,15 +32,16 @@ This is exact for the heading system and, when every translation information is 
 multiple of the heading weights, the two Laplacians are proportional and the heading factor
 serves both. With anisotropic translation information (manhattan, intel, kitti_00) the
 position matrix rotates with the headings. Each constraint's information is then taken
-rotated by the headings at its arrival (or at the last rebuild): with these *lagged* weights
+rotated by the headings at its arrival (or at the last refresh): with these *lagged* weights
 the grown factor is exact again (for the lagged weights), and the position factor's weights
 are refreshed as soon as any constraint's rotation has drifted by more than
-`weight_drift_rad` (cf. iSAM2's relinearisation threshold), so these intermediate
-estimates are the batch's up to a measured χ² excess of ~10⁻⁶. `estimate(exact=True)`
-(and the last estimate of `stream_graph`) polishes with conjugate gradients on the current
-weights, preconditioned by the grown factor, to round-off.
+`weight_drift_rad`. This is the counterpart of iSAM2's relinearisation threshold (GTSAM's
+default: 0.1), and like iSAM2's, the intermediate estimates are close to, not equal to, the
+least-squares solution of the graph so far. `estimate(exact=True)` (and the last estimate of
+`stream_graph`) polishes with conjugate gradients on the current weights, preconditioned by
+the grown factor, to round-off.
 
-**Decisions (measured; the machine was shared, so times are inflated and noisy).**
+**Decisions (measured; the machine was shared, so times are noisy).**
 
 - Woodbury on a grown factor, not PCG on a stale one. On city10000's heading system a
   simplicial CHOLMOD solve costs 0.46 ms (the supernodal one 1.7 ms: `simplicial=True`), a
@@ -50,17 +51,22 @@ weights, preconditioned by the grown factor, to round-off.
   stale 2x2-block factor took 13 iterations per update on average (the information is
   anisotropic up to 2·10⁴:1, so a small heading change rotates it a lot): 30-40 s for the
   stream, against 9.5 s for lagged weights.
-- The lagged-weight threshold, manhattan, estimate checked against the batch solve of the
-  graph so far every 100 keyframes: per-constraint drift 0.01 rad: worst χ² excess 5·10⁻⁴;
-  0.005 rad: 2·10⁻⁴; 0.003 rad (default): 1·10⁻⁶ (a per-keyframe drift of 0.02 rad gave 15%).
-  At 0.003 rad most loop closures on manhattan trigger a refresh: with at most
-  `REWEIGHT_MAX_EXTRA` low-rank terms a numeric refactorisation on the kept symbolic
-  analysis (~1.4 ms), else a full rebuild. Stream time (same machine load): rebuild only
-  8.5 s, refresh with up to 6 terms 5.2 s, up to 16 terms 5.7-6.9 s.
-- Rejected: refreshing only past 0.03 rad and polishing by 3 PCG steps on the current
-  weights in between: worst χ² excess 4·10⁻³ at the same stream time (5.0 s).
-- `max_extra` (low-rank budget between rebuilds): 24 / 48 / 96 on manhattan gave 12.0 / 9.5
-  / 33.6 s (one loaded run, before the refresh above); 48 is the default.
+- `weight_drift_rad` = 0.05 (default). manhattan, `python -m benchmarks.online_stream
+  --files manhattan --weight-drift 0.003 0.01 0.03 0.05 0.1`: every 250 keyframes both
+  whole estimates are scored by χ² on the graph so far against its optimum. Worst ratio
+  (stream time, fraction of iSAM2's in the same run): 0.003 rad 1.011 (6.2 s, 0.80), 0.01
+  1.011 (5.4 s, 0.69), 0.03 1.056 (3.7 s, 0.48), 0.05 1.052 (2.8 s, 0.36), 0.1 1.141 (2.7 s,
+  0.34); the exact linear solve of each graph so far: 1.011; iSAM2: 1.305 (final 1.151).
+  0.05 rad keeps the intermediate estimates within 4% of the exact linear solve; the final
+  estimate is exact whatever the setting.
+- A refresh with at most `REWEIGHT_MAX_EXTRA` (16) low-rank terms is a numeric
+  refactorisation on the kept symbolic analysis plus their columns; with more, a rebuild
+  (fresh analysis, low-rank terms absorbed) is cheaper: 6 / 16 / 48 gave 2.4-2.7 / 2.4 /
+  2.4-3.6 s at 0.05 rad.
+- `max_extra` (low-rank budget between rebuilds): 32 / 48 / 64 / 96 gave 3.2 / 2.4 / 2.4 /
+  2.4 s on manhattan at 0.05 rad (best of three); 48 is the default.
+- The small dense Woodbury matrix is factored once per new constraint by bordering the
+  previous factor (O(r²) instead of O(r³)), through cvxopt's single-threaded LAPACK.
 - Unwrapping on arrival agreed with the batch's seed-based unwrapping on all four data
   sets (no re-unwrapping was needed; `stats.rewraps` counts them).
 
@@ -75,13 +81,14 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
 from linslam.cost import chi2
-from linslam.errors import GraphError, InputError
+from linslam.errors import GraphError, InputError, SolverError
 from linslam.gps import GeodeticOrigin, GpsMeasurements, GpsOptions
 from linslam.graph import EdgeKind, PoseGraph
 from linslam.se2 import SE2, inverse_batch, wrap_angle
@@ -93,7 +100,7 @@ logger = logging.getLogger(__name__)
 ONLINE_REFINE_CHOICES = ("none", "linear", "gauss-newton")
 #: Anisotropic drift with at most this many low-rank terms: numeric refactorisation on the
 #: old symbolic analysis and recomputed columns; with more, a full rebuild is cheaper.
-REWEIGHT_MAX_EXTRA = 6
+REWEIGHT_MAX_EXTRA = 16
 #: PCG tolerance of an `exact` estimate: relative preconditioned residual at round-off.
 EXACT_TOLERANCE = 1e-13
 TWO_PI = 2.0 * math.pi
@@ -118,6 +125,10 @@ class _Rows:
     @property
     def view(self) -> NDArray:
         return self.data[: self.n]
+
+
+#: Signs of a constraint's four Laplacian blocks, in `_triplets`' order (ii, kk, ki, ik).
+_BLOCK_SIGNS = np.array([1.0, 1.0, -1.0, -1.0])
 
 
 class _GrowingLaplacian:
@@ -146,6 +157,9 @@ class _GrowingLaplacian:
         self.z_rows = 0
         self.z_cols = 0
         self.S_factor: NDArray | None = None
+        self._tri_rows = np.zeros((0, 4 * d * d), dtype=np.intp)
+        self._tri_cols = np.zeros((0, 4 * d * d), dtype=np.intp)
+        self._tri_keep = np.zeros((0, 4 * d * d), dtype=bool)
 
     @property
     def num_extra(self) -> int:
@@ -182,22 +196,34 @@ class _GrowingLaplacian:
         if n <= 1:
             self.factor = None
             return
-        # Lower-triangle triplets of the block Laplacian over nodes 1..n-1 (node 0 removed).
-        a, b = np.meshgrid(np.arange(d), np.arange(d), indexing="ij")
-        a, b = a.ravel(), b.ravel()
-        rows, cols, vals = [], [], []
-        w = W.reshape(len(W), d * d)
-        for r_end, c_end, sign in ((i, i, 1.0), (k, k, 1.0), (k, i, -1.0), (i, k, -1.0)):
-            rows.append((d * (r_end[:, None] - 1) + a[None]).ravel())
-            cols.append((d * (c_end[:, None] - 1) + b[None]).ravel())
-            vals.append(sign * w.ravel())
-        rows, cols, vals = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
-        keep = (rows >= cols) & (cols >= 0)
+        rows, cols, keep = self._triplets(i, k)
         self._factor_edges = len(W)
-        self._factor_keep = keep
         self.factor = SparseCholesky(
-            rows[keep], cols[keep], vals[keep], d * (n - 1), self.what, simplicial=True
+            rows[keep], cols[keep], self._values(W)[keep], d * (n - 1), self.what, simplicial=True
         )
+
+    def _triplets(self, i: NDArray, k: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+        """Per constraint, row and column of the `4 d²` entries of its block `[W -W; -W W]`
+        over nodes 1..n-1 (node 0 removed) and which lie in the lower triangle: `(m, 4d²)`.
+
+        Constraints only ever append, so the rows of earlier ones are kept between rebuilds.
+        """
+        m, d, done = len(i), self.d, len(self._tri_rows)
+        if done < m:
+            a, b = np.meshgrid(np.arange(d), np.arange(d), indexing="ij")
+            ends = ((i[done:], i[done:]), (k[done:], k[done:]), (k[done:], i[done:]),
+                    (i[done:], k[done:]))  # fmt: skip
+            rows = np.concatenate([d * (r[:, None] - 1) + a.ravel() for r, _ in ends], axis=1)
+            cols = np.concatenate([d * (c[:, None] - 1) + b.ravel() for _, c in ends], axis=1)
+            self._tri_rows = np.concatenate([self._tri_rows, rows])
+            self._tri_cols = np.concatenate([self._tri_cols, cols])
+            self._tri_keep = np.concatenate([self._tri_keep, (rows >= cols) & (cols >= 0)])
+        return self._tri_rows[:m], self._tri_cols[:m], self._tri_keep[:m]
+
+    def _values(self, W: NDArray) -> NDArray:
+        """`(m, 4d²)` values of each constraint's block, in the layout of `_triplets`."""
+        w = W.reshape(len(W), 1, self.d * self.d)
+        return (w * _BLOCK_SIGNS[:, None]).reshape(len(W), -1)
 
     def reweight(self, W: NDArray, chain_winv: NDArray, extra_winv: NDArray) -> None:
         """New weights for the same constraints: numeric refactorisation on the symbolic
@@ -209,7 +235,6 @@ class _GrowingLaplacian:
             chain_winv: `(n, d, d)` inverse weights of every keyframe's odometry constraint.
             extra_winv: `(r, d, d)` inverse weights of the low-rank constraints, in order.
         """
-        d = self.d
         n = self.chain_winv.n
         self.chain_winv.data[:n] = chain_winv[:n]
         self.extra_winv = list(extra_winv)
@@ -217,9 +242,8 @@ class _GrowingLaplacian:
         self.z_cols = 0
         self.S_factor = None
         if self.factor is not None:
-            w = W[: self._factor_edges].reshape(-1, d * d)
-            vals = np.concatenate([w.ravel(), w.ravel(), -w.ravel(), -w.ravel()])
-            self.factor.update_values(vals[self._factor_keep])
+            m = self._factor_edges
+            self.factor.update_values(self._values(W[:m])[self._tri_keep[:m]])
 
     def _solve_m(self, R: NDArray) -> NDArray:
         """`M⁻¹ R` for `(n, d, q)` right-hand sides (row 0, the anchor, is ignored)."""
@@ -278,17 +302,20 @@ class _GrowingLaplacian:
             rhs = np.concatenate([self._columns(first, n), b], axis=2)
         y = self._solve_m(rhs)
         if self.pending:
-            cols = d * self.num_extra
-            ZT[self.z_cols : cols, :n] = y[:, :, :-c].transpose(2, 0, 1)
+            old, cols = self.z_cols, d * self.num_extra
+            ZT[old:cols, :n] = y[:, :, :-c].transpose(2, 0, 1)
             y = y[:, :, -c:]
             self.z_cols = cols
             self.pending = 0
-            # S = C⁻¹ + Uᵀ Z, small and dense; its Cholesky serves every solve until it grows.
             ei, ek = np.asarray(self.extra_i), np.asarray(self.extra_k)
-            UtZ = (ZT[:cols, ek] - ZT[:cols, ei]).transpose(1, 2, 0).reshape(cols, cols)
-            S = UtZ + _block_diagonal(np.asarray(self.extra_winv))
-            self.S_factor = np.linalg.cholesky(0.5 * (S + S.T))
             self._ei_arr, self._ek_arr = ei, ek
+            # S = C⁻¹ + Uᵀ Z, small and dense; its Cholesky serves every solve until it grows.
+            # Only the new columns' part is computed: the factor of the old block is bordered.
+            X = (ZT[old:cols, ek] - ZT[old:cols, ei]).transpose(1, 2, 0).reshape(cols, -1)
+            S22 = X[old:] + _block_diagonal(np.asarray(self.extra_winv[old // d :]))
+            self.S_factor = _border_cholesky(
+                self.S_factor if old else None, X[:old], 0.5 * (S22 + S22.T), self.what
+            )
         if self.num_extra == 0:
             return y
         t = (y[self._ek_arr] - y[self._ei_arr]).reshape(-1, c)
@@ -307,10 +334,46 @@ def _block_diagonal(blocks: NDArray) -> NDArray:
     return out
 
 
-def _cho_solve(L: NDArray, t: NDArray) -> NDArray:
-    import scipy.linalg
+# The small dense Woodbury matrices go through cvxopt's LAPACK, which is single-threaded:
+# scipy's OpenBLAS threads potrf/trtrs even at 96x96, and its idle worker then spins,
+# holding a second core for the whole stream (measured: CPU time 2x wall time).
 
-    return scipy.linalg.cho_solve((L, True), t, check_finite=False)
+
+def _cholesky(S: NDArray, what: str):
+    """Lower Cholesky factor (a cvxopt matrix; its upper triangle is never read)."""
+    from cvxopt import lapack, matrix
+
+    L = matrix(np.ascontiguousarray(S))
+    try:
+        lapack.potrf(L)
+    except ArithmeticError:
+        raise SolverError(f"the {what} system's low-rank update is not positive definite") from None
+    return L
+
+
+def _border_cholesky(L11, S12: NDArray, S22: NDArray, what: str):
+    """Lower Cholesky factor of `[[S11, S12], [S12ᵀ, S22]]` from `L11` (that of `S11`)."""
+    if L11 is None:
+        return _cholesky(S22, what)
+    from cvxopt import lapack, matrix
+
+    Y = matrix(np.ascontiguousarray(S12))
+    lapack.trtrs(L11, Y)  # L21ᵀ = L11⁻¹ S12
+    Y = np.array(Y)
+    r, q = S12.shape
+    L = np.zeros((r + q, r + q))
+    L[:r, :r] = np.array(L11)
+    L[r:, :r] = Y.T
+    L[r:, r:] = np.array(_cholesky(S22 - Y.T @ Y, what))
+    return matrix(L)
+
+
+def _cho_solve(L, t: NDArray) -> NDArray:
+    from cvxopt import lapack, matrix
+
+    b = matrix(np.ascontiguousarray(t))
+    lapack.potrs(L, b)
+    return np.array(b)
 
 
 def _rotations(angle: NDArray) -> NDArray:
@@ -389,7 +452,8 @@ class OnlineBackEnd:
             are rebuilt.
         weight_drift_rad: anisotropic translation information only: refresh the position
             factor's weights when a constraint's information has rotated by more than this
-            since its weight was taken (module docstring).
+            since its weight was taken (module docstring; smaller: intermediate estimates
+            nearer the exact solve, slower; the final `exact` estimate is exact regardless).
         gps_origin: origin of the local ENU frame of GPS fixes; None: the first fix.
         gps_options: settings of the GPS triangles and gate (`linslam.gps.GpsOptions`).
     """
@@ -399,7 +463,7 @@ class OnlineBackEnd:
         refine: str = "linear",
         eps: float | None = None,
         max_extra: int = 48,
-        weight_drift_rad: float = 0.003,
+        weight_drift_rad: float = 0.05,
         gps_origin: GeodeticOrigin | None = None,
         gps_options: GpsOptions | None = None,
     ) -> None:
@@ -460,6 +524,8 @@ class OnlineBackEnd:
         self._exact = True  # the estimate is the least-squares solution to round-off
         self._W_lag = _Rows((2, 2))  # anisotropic: information rotated by lagged headings
         self._phi_lag = _Rows()  # per constraint: the rotation its lagged W was taken at
+        self._poses = np.zeros((64, 3))  # the last estimate, wrapped, first rows valid
+        self._poses_valid = 0
         self._graph: PoseGraph | None = None
         self._other_estimate: tuple[int, int, NDArray] | None = None
 
@@ -695,8 +761,9 @@ class OnlineBackEnd:
         """`(N, 3)` poses of every keyframe so far, keyframe order, keyframe 0 at identity.
 
         Headings, and positions with isotropic translation information, are always the exact
-        least-squares solution of the graph so far. Anisotropic positions are iterated to
-        `pcg_tolerance` (relative), or to round-off when `exact`.
+        least-squares solution of the graph so far. With anisotropic information the
+        positions are exact for weights lagging the headings by at most `weight_drift_rad`
+        (module docstring), and polished to round-off on the current weights when `exact`.
         """
         n = self.num_keyframes
         if n == 0:
@@ -707,9 +774,19 @@ class OnlineBackEnd:
             return self._batch_stage_estimate()
         if self._dirty or self._positions_stale or (exact and not self._exact):
             self._solve(exact)
+            self._poses_valid = 0
         else:
             self.stats.propagations += 1
-        return np.column_stack([self._xy.view, wrap_angle(self._theta.view)])
+        # Rows of unchanged keyframes are kept: after a propagation only the new one is new.
+        poses, first = self._poses, self._poses_valid
+        if len(poses) < n:
+            poses = np.zeros((2 * n, 3))
+            poses[:first] = self._poses[:first]
+            self._poses = poses
+        poses[first:n, :2] = self._xy.data[first:n]
+        poses[first:n, 2] = wrap_angle(self._theta.data[first:n])
+        self._poses_valid = n
+        return poses[:n].copy()
 
     def _solve(self, exact: bool = False) -> None:
         n, m = self.num_keyframes, self.num_constraints
@@ -1121,11 +1198,18 @@ def stream_order(graph: PoseGraph) -> tuple[NDArray[np.intp], list[NDArray[np.in
 
 
 def stream_graph(
-    graph: PoseGraph, refine: str = "linear", eps: float | None = None, **options
+    graph: PoseGraph,
+    refine: str = "linear",
+    eps: float | None = None,
+    checkpoint: Callable[[int, NDArray[np.float64]], None] | None = None,
+    checkpoint_every: int = 0,
+    **options,
 ) -> StreamResult:
     """Stream a graph keyframe by keyframe (each constraint as soon as both ends exist),
     reading the whole estimate back after every keyframe; the last one is `exact`.
 
+    With `checkpoint_every = K > 0`, `checkpoint(k, poses)` is called after every K-th
+    keyframe `k` with that keyframe's estimate (its time is left out of `seconds`).
     `options` go to `OnlineBackEnd`.
     """
     odometry, arrivals = stream_order(graph)
@@ -1137,6 +1221,7 @@ def stream_graph(
     T_inv = inverse_batch(T_all)
     kinds = graph.kind
     update_ms = np.zeros(n)
+    paused = 0.0
     start = time.perf_counter()
     for j in range(n):
         tic = time.perf_counter()
@@ -1153,8 +1238,12 @@ def stream_graph(
                 int(graph.edge_i[e]), int(graph.edge_k[e]), T_all[e], info[e], cov[e],
                 EdgeKind(int(kinds[e])),
             )  # fmt: skip
-        backend.estimate(exact=j == n - 1)
+        poses = backend.estimate(exact=j == n - 1)
         update_ms[j] = 1e3 * (time.perf_counter() - tic)
+        if checkpoint is not None and checkpoint_every > 0 and (j + 1) % checkpoint_every == 0:
+            tic = time.perf_counter()
+            checkpoint(j, poses)
+            paused += time.perf_counter() - tic
     poses = backend.estimate(exact=True)
-    seconds = time.perf_counter() - start
+    seconds = time.perf_counter() - start - paused
     return StreamResult(poses, update_ms, seconds, chi2(graph, poses), backend.stats)

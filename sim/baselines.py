@@ -23,6 +23,7 @@ from __future__ import annotations
 import heapq
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
@@ -406,7 +407,17 @@ class _IndeterminateSystemError(Exception):
     pass
 
 
-def gtsam_isam2_stream(graph: PoseGraph, *, factorization: Factorization = "auto") -> StreamResult:
+#: `checkpoint(k, poses)`: called after keyframe `k` with the `(k+1, 3)` whole estimate.
+Checkpoint = Callable[[int, NDArray[np.float64]], None]
+
+
+def gtsam_isam2_stream(
+    graph: PoseGraph,
+    *,
+    factorization: Factorization = "auto",
+    checkpoint: Checkpoint | None = None,
+    checkpoint_every: int = 0,
+) -> StreamResult:
     """Feed keyframes to GTSAM iSAM2 one by one, one `update` per keyframe.
 
     Each constraint enters with the later of its two keyframes. The new keyframe's initial
@@ -417,6 +428,9 @@ def gtsam_isam2_stream(graph: PoseGraph, *, factorization: Factorization = "auto
         factorization: "cholesky", "qr", or "auto": Cholesky, and when GTSAM reports an
             indeterminate linear system (manhattan does) the whole stream is rerun with QR
             (`restarted=True`; the failed attempt's time is not counted).
+        checkpoint: with `checkpoint_every = K > 0`, called after every K-th keyframe with
+            iSAM2's whole estimate so far (`calculateEstimate`, first keyframe at identity);
+            the time this takes is left out of `seconds` and `update_ms`.
 
     Raises:
         GraphError: a keyframe has no constraint to any earlier keyframe (it could not be
@@ -424,13 +438,14 @@ def gtsam_isam2_stream(graph: PoseGraph, *, factorization: Factorization = "auto
     """
     if factorization not in ("cholesky", "qr", "auto"):
         raise ValueError(f"factorization must be cholesky, qr or auto, not {factorization!r}")
+    checkpoints = (checkpoint, checkpoint_every)
     if factorization != "auto":
-        return _stream(graph, factorization)
+        return _stream(graph, factorization, *checkpoints)
     try:
-        return _stream(graph, "cholesky")
+        return _stream(graph, "cholesky", *checkpoints)
     except _IndeterminateSystemError as error:
         logger.warning("iSAM2 with Cholesky failed (%s); rerunning the stream with QR", error)
-        result = _stream(graph, "qr")
+        result = _stream(graph, "qr", *checkpoints)
         return replace(result, restarted=True)
 
 
@@ -467,7 +482,9 @@ def _arrivals(graph: PoseGraph) -> _Arrivals:
     return _Arrivals(edges_at, anchor)
 
 
-def _stream(graph: PoseGraph, factorization: str) -> StreamResult:
+def _stream(
+    graph: PoseGraph, factorization: str, checkpoint: Checkpoint | None, every: int
+) -> StreamResult:
     import gtsam
 
     n = graph.num_nodes
@@ -480,6 +497,7 @@ def _stream(graph: PoseGraph, factorization: str) -> StreamResult:
     update_ms = np.zeros(n)
     newest = np.zeros((n, 3))
     estimate = np.zeros((n, 3))  # read-backs, for initial guesses
+    paused = 0.0  # checkpoint time, not the stream's
     start = time.perf_counter()
     for k in range(n):
         factors = gtsam.NonlinearFactorGraph()
@@ -512,8 +530,12 @@ def _stream(graph: PoseGraph, factorization: str) -> StreamResult:
             raise
         update_ms[k] = 1e3 * (time.perf_counter() - tic)
         newest[k] = estimate[k] = (pose.x(), pose.y(), pose.theta())
+        if checkpoint is not None and every > 0 and (k + 1) % every == 0:
+            tic = time.perf_counter()
+            checkpoint(k, _in_first_frame(_poses_of(isam.calculateEstimate(), k + 1)))
+            paused += time.perf_counter() - tic
     final = _poses_of(isam.calculateEstimate(), n)
-    seconds = time.perf_counter() - start
+    seconds = time.perf_counter() - start - paused
     poses = _in_first_frame(final)
     return StreamResult(
         poses=poses,

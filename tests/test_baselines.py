@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -222,6 +223,22 @@ def test_isam2_stream_reads_back_each_newest_pose_as_it_arrives(noise_free):
     # Noise-free: every intermediate estimate already is the truth.
     assert _pose_error(stream.newest_poses, truth) < 1e-6
     assert _pose_error(stream.poses, truth) < 1e-6
+
+
+def test_isam2_checkpoints_see_the_whole_estimate_and_leave_the_timing(noise_free):
+    graph, truth = noise_free
+    seen = []
+
+    def slow_checkpoint(k, poses):
+        assert _pose_error(poses, truth[: k + 1]) < 1e-6  # noise-free: already the truth
+        seen.append(k)
+        time.sleep(0.1)
+
+    start = time.perf_counter()
+    stream = baselines.gtsam_isam2_stream(graph, checkpoint=slow_checkpoint, checkpoint_every=10)
+    wall = time.perf_counter() - start
+    assert seen == [9, 19, 29, 39]
+    assert stream.seconds <= wall - 0.4  # the checkpoints' time is not the stream's
 
 
 def test_isam2_stream_refuses_a_keyframe_with_no_earlier_neighbour():

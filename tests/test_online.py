@@ -1,12 +1,13 @@
 """The online back-end: equal to the batch solve, incremental, and Processes 1-2 on arrival."""
 
 import json
+import time
 
 import numpy as np
 import pytest
 from shared_data import data_file
 
-from linslam import SE2, GraphError, InputError, PoseGraph, read_g2o, solve
+from linslam import SE2, GraphError, InputError, PoseGraph, chi2, read_g2o, solve
 from linslam.graph import EdgeKind
 from linslam.online import OnlineBackEnd, stream_graph, stream_order
 from linslam.refine import express_in_frame_of
@@ -204,6 +205,48 @@ def test_real_data_stream_equals_the_batch(name, limit):
     assert position < 1e-6 and heading < 1e-6
     assert result.chi2 == pytest.approx(batch.chi2, rel=1e-6)
     assert result.stats.rewraps == 0  # arrival unwrapping agreed with the seed's
+
+
+def test_lagged_anisotropic_weights_keep_intermediate_estimates_near_the_exact_solve():
+    # manhattan: translation information anisotropic up to 2e4:1, so the position weights
+    # rotate with every heading correction. Every 100 keyframes the whole estimate is scored
+    # against the exact linear solve of the graph so far (measured worst ratio: 1.0000 at
+    # 0.003 rad, 1.030 at the default 0.05 rad, 1.17 at 0.3 rad).
+    graph = first_keyframes(read_g2o(data_file("manhattan")), 1000)
+
+    def worst_ratio(**options) -> float:
+        ratios = []
+
+        def score(k, poses):
+            assert poses.shape == (k + 1, 3)
+            sub = graph.first_keyframes(k + 1)
+            ratios.append(chi2(sub, poses) / solve(sub, refine="linear").chi2)
+
+        stream_graph(graph, checkpoint=score, checkpoint_every=100, **options)
+        assert len(ratios) == 10
+        return max(ratios)
+
+    assert worst_ratio(weight_drift_rad=0.003) < 1.001
+    assert worst_ratio() < 1.05
+    assert worst_ratio(weight_drift_rad=0.3) > 1.1  # the threshold is what bounds the lag
+
+
+def test_noise_free_checkpoints_are_the_truth_and_leave_the_timing():
+    sample = synthetic_graph(120, seed=6, noise=False)
+    truth = express_in_frame_of(sample.true_poses, 0)
+    seen = []
+
+    def slow_checkpoint(k, poses):
+        position, heading = relative_difference(poses, truth[: k + 1])
+        assert position < 1e-9 and heading < 1e-9
+        seen.append(k)
+        time.sleep(0.1)
+
+    start = time.perf_counter()
+    result = stream_graph(sample.graph, checkpoint=slow_checkpoint, checkpoint_every=30)
+    wall = time.perf_counter() - start
+    assert seen == [29, 59, 89, 119]
+    assert result.seconds <= wall - 0.4  # the checkpoints' time is not the stream's
 
 
 # --- bad input, hooks, CLI ---------------------------------------------------------------------
