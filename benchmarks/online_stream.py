@@ -1,7 +1,8 @@
 """Online back-end against GTSAM iSAM2, keyframe by keyframe, same run, with the issue's targets.
 
     .venv/bin/python -m benchmarks.online_stream [--files city10000 manhattan] [--limit N]
-        [--max-extra 48 ...] [--weight-drift 0.05 ...] [--checkpoints K] [--no-isam2]
+        [--max-extra 48 ...] [--lag-tolerance 0.05 ...] [--checkpoints K] [--repeat R]
+        [--no-isam2]
 
 Both get the same stream (keyframes in order, each constraint as soon as both of its ends
 exist). iSAM2 (GTSAM's default parameters: relinearisation threshold 0.1, skip 10): one
@@ -14,21 +15,28 @@ reference optimum.
 
 **Intermediate accuracy** (`--checkpoints K`, default 250): neither method's estimate after
 keyframe k is the optimum of the graph so far. iSAM2 relinearises only variables that moved
-more than its threshold; linslam's anisotropic position weights lag the headings by up to
-`weight_drift_rad`. After every K-th keyframe both whole estimates are scored by g2o χ² on
+more than its threshold; linslam's anisotropic position weights lag the headings, by as
+much as raises the position objective by at most `lag_tolerance` (a bound the back-end
+checks at every solve). After every K-th keyframe both whole estimates are scored by g2o χ² on
 the graph so far, against that graph's optimum (linslam's Gauss-Newton batch solve, which
 reaches the reference optima); "worst χ²/opt" is the largest ratio over the checkpoints, and
 the row "batch linear" is the floor of the linear method itself (the exact linear solve of
 each graph so far). Checkpoint work is left out of every time.
 
+**Timing** (`--repeat R`, default 3): the first pass of every method is the checkpointed
+one (checkpoint time excluded); further passes run without checkpoints. Passes of all
+methods are interleaved, since the load of a shared machine drifts over minutes, and each
+method is reported by its median pass; "work" shows the range over its passes.
+
 Several `--max-extra` values compare the low-rank budget between factor rebuilds, several
-`--weight-drift` values the lag of the anisotropic weights. The linslam rows also show the
+`--lag-tolerance` values the allowed lag of the anisotropic weights. The linslam rows also show the
 final estimate's largest difference to the batch solve (relative to the extent).
 """
 
 from __future__ import annotations
 
 import argparse
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -81,15 +89,22 @@ class Checkpoints:
         return [self.ratio(k, solve(self.subgraph(k), refine="linear").poses) for k in ks]
 
 
+def median_pass(results):
+    """The pass of median total time (its per-keyframe figures go with it)."""
+    return sorted(results, key=lambda r: r.seconds)[len(results) // 2]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--files", nargs="+", default=["city10000", "manhattan"])
     parser.add_argument("--limit", type=int, default=None, help="stream only N keyframes")
     parser.add_argument("--max-extra", type=int, nargs="+", default=[48])
-    parser.add_argument("--weight-drift", type=float, nargs="+", default=[None],
-                        help="weight_drift_rad values (default: the back-end's)")  # fmt: skip
+    parser.add_argument("--lag-tolerance", type=float, nargs="+", default=[None],
+                        help="lag_tolerance values (default: the back-end's)")  # fmt: skip
     parser.add_argument("--checkpoints", type=int, default=250,
                         help="score whole estimates every K keyframes (0: off)")  # fmt: skip
+    parser.add_argument("--repeat", type=int, default=3,
+                        help="timing passes per method, interleaved; median reported")  # fmt: skip
     parser.add_argument("--no-isam2", action="store_true", help="skip iSAM2 (no ratios)")
     args = parser.parse_args(argv)
 
@@ -111,6 +126,10 @@ def main(argv: list[str] | None = None) -> int:
     def worst(ratios: list[float]) -> str:
         return f"{max(ratios):.3f}" if ratios else ""
 
+    def spread(results) -> str:
+        seconds = sorted(r.seconds for r in results)
+        return f"passes {seconds[0]:.2f}-{seconds[-1]:.2f} s" if len(seconds) > 1 else ""
+
     for stem in args.files:
         path = DATA / f"{stem}.g2o"
         if not path.exists():
@@ -120,22 +139,45 @@ def main(argv: list[str] | None = None) -> int:
         optimum = REFERENCE_CHI2.get(stem) if args.limit is None else None
         checkpoints = Checkpoints(graph, args.checkpoints)
         every = args.checkpoints
-        isam = None
+
+        # name -> run(checkpoint=..., checkpoint_every=...) -> a stream result
+        methods = {}
         if not args.no_isam2:
             from sim.baselines import gtsam_isam2_stream
 
             factorization = FACTORIZATION.get(stem, "auto")
-            console.print(f"{stem}: iSAM2 ({factorization}), {graph.num_nodes} keyframes …")
+            methods["iSAM2"] = partial(gtsam_isam2_stream, graph, factorization=factorization)
+        for max_extra in args.max_extra:
+            for tolerance in args.lag_tolerance:
+                options = {} if tolerance is None else {"lag_tolerance": tolerance}
+                label = f"{max_extra}" + ("" if tolerance is None else f", lag {tolerance:g}")
+                methods[label] = partial(
+                    stream_graph, graph, refine="linear", max_extra=max_extra, **options
+                )
+
+        # Accuracy: one pass with checkpoints. Timing: `--repeat` passes, methods interleaved
+        # (the machine's load drifts over minutes), each reported by its median-time pass.
+        worst_ratio, passes = {}, {name: [] for name in methods}
+        for name, run in methods.items():
+            console.print(f"{stem}: {name}, {graph.num_nodes} keyframes, checkpoints …")
             record, ratios = checkpoints.recorder()
-            isam = gtsam_isam2_stream(
-                graph, factorization=factorization, checkpoint=record, checkpoint_every=every
-            )
+            passes[name].append(run(checkpoint=record, checkpoint_every=every))
+            worst_ratio[name] = worst(ratios)
+        for round_ in range(1, args.repeat):
+            for name, run in methods.items():
+                console.print(f"{stem}: {name}, timing pass {round_ + 1}/{args.repeat} …")
+                passes[name].append(run())
+        timed = {name: median_pass(p) for name, p in passes.items()}
+
+        isam = timed.get("iSAM2")
+        if isam is not None:
             value = chi2(graph, isam.poses)
             table.add_row(
                 stem, f"GTSAM iSAM2 ({isam.factorization})", str(graph.num_nodes),
                 f"{isam.median_ms:.3f}", f"{isam.p99_ms:.2f}", f"{isam.max_ms:.1f}",
                 f"{isam.seconds:.2f}", f"{value:.6g}",
-                f"{value / optimum:.3f}" if optimum else "", worst(ratios), "1", "1", "", "",
+                f"{value / optimum:.3f}" if optimum else "", worst_ratio["iSAM2"], "1", "1",
+                "", spread(passes["iSAM2"]),
             )  # fmt: skip
         batch = solve(graph, refine="linear").poses
         if every > 0:
@@ -146,32 +188,25 @@ def main(argv: list[str] | None = None) -> int:
                 worst(checkpoints.batch_linear_ratios()), "", "", "", "",
             )  # fmt: skip
         extent = np.ptp(batch[:, :2], axis=0).max()
-        for max_extra in args.max_extra:
-            for drift in args.weight_drift:
-                options = {} if drift is None else {"weight_drift_rad": drift}
-                label = f"{max_extra}" + ("" if drift is None else f", drift {drift:g}")
-                console.print(f"{stem}: linslam online ({label}) …")
-                record, ratios = checkpoints.recorder()
-                result = stream_graph(
-                    graph, refine="linear", max_extra=max_extra, checkpoint=record,
-                    checkpoint_every=every, **options,
-                )  # fmt: skip
-                difference = np.abs(result.poses[:, :2] - batch[:, :2]).max() / extent
-                s = result.stats
-                work = (
-                    f"{s.solves} solves, {s.propagations} propagations, rebuilds "
-                    f"{s.heading_rebuilds}+{s.position_rebuilds}, reweights "
-                    f"{s.position_reweights}, PCG {s.pcg_iterations}"
-                )
-                table.add_row(
-                    stem, f"linslam online ({label})", str(graph.num_nodes),
-                    f"{result.median_ms:.3f}", f"{result.p99_ms:.2f}", f"{result.max_ms:.1f}",
-                    f"{result.seconds:.2f}", f"{result.chi2:.6g}",
-                    f"{result.chi2 / optimum:.3f}" if optimum else "", worst(ratios),
-                    f"{result.seconds / isam.seconds:.3f}" if isam else "",
-                    f"{result.p99_ms / isam.p99_ms:.3f}" if isam else "",
-                    f"{difference:.1e}", work,
-                )  # fmt: skip
+        for name, result in timed.items():
+            if name == "iSAM2":
+                continue
+            difference = np.abs(result.poses[:, :2] - batch[:, :2]).max() / extent
+            s = result.stats
+            work = (
+                f"{spread(passes[name])}; {s.solves} solves, {s.propagations} propagations, "
+                f"rebuilds {s.heading_rebuilds}+{s.position_rebuilds}, reweights "
+                f"{s.position_reweights}, PCG {s.pcg_iterations}"
+            )
+            table.add_row(
+                stem, f"linslam online ({name})", str(graph.num_nodes),
+                f"{result.median_ms:.3f}", f"{result.p99_ms:.2f}", f"{result.max_ms:.1f}",
+                f"{result.seconds:.2f}", f"{result.chi2:.6g}",
+                f"{result.chi2 / optimum:.3f}" if optimum else "", worst_ratio[name],
+                f"{result.seconds / isam.seconds:.3f}" if isam else "",
+                f"{result.p99_ms / isam.p99_ms:.3f}" if isam else "",
+                f"{difference:.1e}", work,
+            )  # fmt: skip
     console.print(table)
     console.print(
         "targets: total/iSAM2 <= 0.333, p99/iSAM2 <= 1, χ²/opt <= 1.6; "

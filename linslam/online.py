@@ -98,9 +98,15 @@ from linslam.structure import EPS_FLOOR_M, EPS_SIGMAS, ReducedGraph, SpanningTre
 logger = logging.getLogger(__name__)
 
 ONLINE_REFINE_CHOICES = ("none", "linear", "gauss-newton")
-#: Anisotropic drift with at most this many low-rank terms: numeric refactorisation on the
-#: old symbolic analysis and recomputed columns; with more, a full rebuild is cheaper.
+#: A refresh of every anisotropic weight with at most this many low-rank terms: numeric
+#: refactorisation on the old symbolic analysis and recomputed columns; with more, a full
+#: rebuild is cheaper.
 REWEIGHT_MAX_EXTRA = 16
+#: At most this many lagging constraints are corrected one by one (low-rank terms on the
+#: kept factor); with more, every weight is refreshed.
+CORRECTION_MAX = 8
+#: Absolute slack of the lag test (χ² units): noise-free graphs have f ≈ 0 at any lag.
+LAG_FLOOR = 1e-12
 #: PCG tolerance of an `exact` estimate: relative preconditioned residual at round-off.
 EXACT_TOLERANCE = 1e-13
 TWO_PI = 2.0 * math.pi
@@ -137,7 +143,9 @@ class _GrowingLaplacian:
     `A = Σ_e B_eᵀ W_e B_e` with `B_e x = x_k - x_i`, `d x d` weights (d = 1 or 2), right-hand
     sides of `c` columns, arrays shaped `(n, d, c)`. `A` is held as `M + U C Uᵀ`: `M` is the
     factor of the system at the last rebuild plus a pendant chain of the keyframes added
-    since (eliminated exactly), `U C Uᵀ` the other constraints added since (Woodbury).
+    since (eliminated exactly), `U C Uᵀ` low-rank terms (Woodbury): the other constraints
+    added since, and *corrections* `ΔW` to the weight of a constraint inside `M` (symmetric,
+    possibly indefinite, so the small Woodbury matrix is factored as `L D Lᵀ`).
     """
 
     def __init__(self, d: int, what: str, max_extra: int):
@@ -150,13 +158,15 @@ class _GrowingLaplacian:
         self.extra_i: list[int] = []
         self.extra_k: list[int] = []
         self.extra_edge: list[int] = []  # constraint index of each low-rank term
-        self.extra_winv: list[NDArray] = []
-        self.pending = 0  # extra constraints whose Z columns are not computed yet
-        # (M⁻¹U)ᵀ, columns extended as the chain grows.
+        self.extra_winv: list[NDArray] = []  # C⁻¹ blocks
+        self.extra_correction: list[bool] = []  # a correction to a weight inside M
+        self.pending = 0  # terms whose Z columns are not computed yet
+        # (M⁻¹U)ᵀ, columns extended as the chain grows, and Uᵀ M⁻¹ U of the computed columns.
         self.ZT = np.zeros((d * max_extra + 8 * d, 64, d))
+        self.UtZ = np.zeros((len(self.ZT), len(self.ZT)))
         self.z_rows = 0
         self.z_cols = 0
-        self.S_factor: NDArray | None = None
+        self.S_factor = None  # L D Lᵀ of S = C⁻¹ + UᵀZ; None: to be factored
         self._tri_rows = np.zeros((0, 4 * d * d), dtype=np.intp)
         self._tri_cols = np.zeros((0, 4 * d * d), dtype=np.intp)
         self._tri_keep = np.zeros((0, 4 * d * d), dtype=bool)
@@ -168,12 +178,22 @@ class _GrowingLaplacian:
     def add_node(self, winv: NDArray) -> None:
         self.chain_winv.append(winv)
 
-    def add_extra(self, i: int, k: int, winv: NDArray, edge: int = -1) -> None:
+    def add_extra(
+        self, i: int, k: int, winv: NDArray, edge: int = -1, correction: bool = False
+    ) -> int:
+        """A low-rank term on `x_k - x_i` with `C⁻¹ = winv`; returns its index."""
         self.extra_edge.append(edge)
         self.extra_i.append(i)
         self.extra_k.append(k)
         self.extra_winv.append(np.asarray(winv, dtype=np.float64).reshape(self.d, self.d))
+        self.extra_correction.append(correction)
         self.pending += 1
+        return self.num_extra - 1
+
+    def set_winv(self, term: int, winv: NDArray) -> None:
+        """A new `C⁻¹` for an existing term: only the small Woodbury matrix changes."""
+        self.extra_winv[term] = np.asarray(winv, dtype=np.float64).reshape(self.d, self.d)
+        self.S_factor = None
 
     def needs_rebuild(self) -> bool:
         return self.num_extra > self.max_extra
@@ -187,7 +207,7 @@ class _GrowingLaplacian:
         rows.data[:n] = chain_winv
         rows.n = n
         self.extra_i, self.extra_k, self.extra_winv = [], [], []
-        self.extra_edge: list[int] = []
+        self.extra_edge, self.extra_correction = [], []
         self.pending = 0
         self.z_rows = 0
         self.z_cols = 0
@@ -225,19 +245,25 @@ class _GrowingLaplacian:
         w = W.reshape(len(W), 1, self.d * self.d)
         return (w * _BLOCK_SIGNS[:, None]).reshape(len(W), -1)
 
-    def reweight(self, W: NDArray, chain_winv: NDArray, extra_winv: NDArray) -> None:
+    def reweight(self, W: NDArray, chain_winv: NDArray, W_inv: NDArray) -> None:
         """New weights for the same constraints: numeric refactorisation on the symbolic
-        analysis of the last rebuild, low-rank columns recomputed at the next solve.
+        analysis of the last rebuild, corrections dropped (the new weights include them),
+        low-rank columns recomputed at the next solve.
 
         Args:
             W: `(M, d, d)` weights of every constraint so far, arrival order (the factor holds
                 the first ones, as at the rebuild).
             chain_winv: `(n, d, d)` inverse weights of every keyframe's odometry constraint.
-            extra_winv: `(r, d, d)` inverse weights of the low-rank constraints, in order.
+            W_inv: `(M, d, d)` inverse weights of every constraint.
         """
         n = self.chain_winv.n
         self.chain_winv.data[:n] = chain_winv[:n]
-        self.extra_winv = list(extra_winv)
+        keep = [t for t, fix in enumerate(self.extra_correction) if not fix]
+        self.extra_i = [self.extra_i[t] for t in keep]
+        self.extra_k = [self.extra_k[t] for t in keep]
+        self.extra_edge = [self.extra_edge[t] for t in keep]
+        self.extra_correction = [False] * len(keep)
+        self.extra_winv = list(W_inv[np.asarray(self.extra_edge, dtype=np.intp)])
         self.pending = self.num_extra
         self.z_cols = 0
         self.S_factor = None
@@ -282,9 +308,14 @@ class _GrowingLaplacian:
         cap_cols, cap_rows, d = self.ZT.shape
         if rows <= cap_rows and cols <= cap_cols:
             return
-        grown = np.zeros((max(cols, cap_cols), max(rows, 2 * cap_rows), d))
+        cap = max(cols, cap_cols)
+        grown = np.zeros((cap, max(rows, 2 * cap_rows), d))
         grown[: self.z_cols, : self.z_rows] = self.ZT[: self.z_cols, : self.z_rows]
         self.ZT = grown
+        if cap > cap_cols:
+            UtZ = np.zeros((cap, cap))
+            UtZ[: self.z_cols, : self.z_cols] = self.UtZ[: self.z_cols, : self.z_cols]
+            self.UtZ = UtZ
 
     def solve(self, b: NDArray) -> NDArray:
         """`A⁻¹ b` for `(n, d, c)` right-hand sides, the anchor row of the answer zero."""
@@ -309,17 +340,21 @@ class _GrowingLaplacian:
             self.pending = 0
             ei, ek = np.asarray(self.extra_i), np.asarray(self.extra_k)
             self._ei_arr, self._ek_arr = ei, ek
-            # S = C⁻¹ + Uᵀ Z, small and dense; its Cholesky serves every solve until it grows.
-            # Only the new columns' part is computed: the factor of the old block is bordered.
+            # Uᵀ Z of the new columns only (the old block is kept), symmetric.
             X = (ZT[old:cols, ek] - ZT[old:cols, ei]).transpose(1, 2, 0).reshape(cols, -1)
-            S22 = X[old:] + _block_diagonal(np.asarray(self.extra_winv[old // d :]))
-            self.S_factor = _border_cholesky(
-                self.S_factor if old else None, X[:old], 0.5 * (S22 + S22.T), self.what
-            )
+            self.UtZ[:cols, old:cols] = X
+            self.UtZ[old:cols, :old] = X[:old].T
+            self.UtZ[old:cols, old:cols] = 0.5 * (X[old:] + X[old:].T)
+            self.S_factor = None
         if self.num_extra == 0:
             return y
+        if self.S_factor is None:
+            # S = C⁻¹ + Uᵀ Z, small and dense; its factor serves every solve until it changes.
+            cols = self.z_cols
+            S = self.UtZ[:cols, :cols] + _block_diagonal(np.asarray(self.extra_winv))
+            self.S_factor = _ldl(S, self.what)
         t = (y[self._ek_arr] - y[self._ei_arr]).reshape(-1, c)
-        s = _cho_solve(self.S_factor, t)
+        s = _ldl_solve(self.S_factor, t)
         # einsum, not BLAS: on a shared 2-core machine multithreaded OpenBLAS made this
         # product 15x slower (15.7 ms against 1.05 ms for 98 columns of 9082 rows).
         return y - np.einsum("cq,cnd->ndq", s, ZT[: self.z_cols, :n])
@@ -334,45 +369,33 @@ def _block_diagonal(blocks: NDArray) -> NDArray:
     return out
 
 
-# The small dense Woodbury matrices go through cvxopt's LAPACK, which is single-threaded:
-# scipy's OpenBLAS threads potrf/trtrs even at 96x96, and its idle worker then spins,
+# The small dense Woodbury matrix goes through cvxopt's LAPACK, which is single-threaded:
+# scipy's OpenBLAS threads its factorisations even at 96x96, and its idle worker then spins,
 # holding a second core for the whole stream (measured: CPU time 2x wall time).
 
 
-def _cholesky(S: NDArray, what: str):
-    """Lower Cholesky factor (a cvxopt matrix; its upper triangle is never read)."""
+def _ldl(S: NDArray, what: str):
+    """`L D Lᵀ` (Bunch-Kaufman) of the symmetric, possibly indefinite Woodbury matrix."""
     from cvxopt import lapack, matrix
 
-    L = matrix(np.ascontiguousarray(S))
+    F = matrix(np.ascontiguousarray(S))
+    pivots = matrix(0, (len(S), 1))
     try:
-        lapack.potrf(L)
+        lapack.sytrf(F, pivots)
     except ArithmeticError:
-        raise SolverError(f"the {what} system's low-rank update is not positive definite") from None
-    return L
+        raise SolverError(
+            f"the {what} system became singular after its low-rank update; is the graph "
+            "localizable?"
+        ) from None
+    return F, pivots
 
 
-def _border_cholesky(L11, S12: NDArray, S22: NDArray, what: str):
-    """Lower Cholesky factor of `[[S11, S12], [S12ᵀ, S22]]` from `L11` (that of `S11`)."""
-    if L11 is None:
-        return _cholesky(S22, what)
+def _ldl_solve(factor, t: NDArray) -> NDArray:
     from cvxopt import lapack, matrix
 
-    Y = matrix(np.ascontiguousarray(S12))
-    lapack.trtrs(L11, Y)  # L21ᵀ = L11⁻¹ S12
-    Y = np.array(Y)
-    r, q = S12.shape
-    L = np.zeros((r + q, r + q))
-    L[:r, :r] = np.array(L11)
-    L[r:, :r] = Y.T
-    L[r:, r:] = np.array(_cholesky(S22 - Y.T @ Y, what))
-    return matrix(L)
-
-
-def _cho_solve(L, t: NDArray) -> NDArray:
-    from cvxopt import lapack, matrix
-
+    F, pivots = factor
     b = matrix(np.ascontiguousarray(t))
-    lapack.potrs(L, b)
+    lapack.sytrs(F, pivots, b)
     return np.array(b)
 
 
@@ -439,6 +462,10 @@ class OnlineStats:
     pcg_iterations: int = 0
     rewraps: int = 0
     position_reweights: int = 0
+    position_corrections: int = 0
+    #: The lag's bound on the position objective's excess (fraction): last solve, and worst.
+    last_lag_bound: float = 0.0
+    max_lag_bound: float = 0.0
 
 
 class OnlineBackEnd:
@@ -450,10 +477,10 @@ class OnlineBackEnd:
             translation (floor 1e-9 m), as the batch.
         max_extra: constraints beyond the chain kept as a low-rank term before the factors
             are rebuilt.
-        weight_drift_rad: anisotropic translation information only: refresh the position
-            factor's weights when a constraint's information has rotated by more than this
-            since its weight was taken (module docstring; smaller: intermediate estimates
-            nearer the exact solve, slower; the final `exact` estimate is exact regardless).
+        lag_tolerance: anisotropic translation information only: the lagged weights may
+            raise the position stage's objective by at most this fraction over its exact
+            minimum (a first-order bound checked at every solve; module docstring). The final
+            `exact` estimate is exact regardless.
         gps_origin: origin of the local ENU frame of GPS fixes; None: the first fix.
         gps_options: settings of the GPS triangles and gate (`linslam.gps.GpsOptions`).
     """
@@ -463,7 +490,7 @@ class OnlineBackEnd:
         refine: str = "linear",
         eps: float | None = None,
         max_extra: int = 48,
-        weight_drift_rad: float = 0.05,
+        lag_tolerance: float = 0.1,
         gps_origin: GeodeticOrigin | None = None,
         gps_options: GpsOptions | None = None,
     ) -> None:
@@ -475,7 +502,9 @@ class OnlineBackEnd:
             raise InputError(f"eps must be a non-negative number of metres, not {eps!r}")
         self.refine = refine
         self.eps = eps
-        self.weight_drift_rad = weight_drift_rad
+        if not (np.isfinite(lag_tolerance) and lag_tolerance >= 0.0):
+            raise InputError(f"lag_tolerance must be a fraction >= 0, not {lag_tolerance!r}")
+        self.lag_tolerance = lag_tolerance
         self.stats = OnlineStats()
         self.gps_fixes: list[GpsFix] = []
         self.gps_origin = gps_origin
@@ -519,11 +548,17 @@ class OnlineBackEnd:
         self._positions = _GrowingLaplacian(1, "online position", max_extra)
         self._max_extra = max_extra
         self._solved_edges = 0  # constraints included in the current estimate
+        self._solved_nodes = 0  # keyframes at the last solve
         self._dirty = False  # a constraint beyond the chain is not in the estimate yet
         self._positions_stale = False  # the position factor needs rebuilding
         self._exact = True  # the estimate is the least-squares solution to round-off
-        self._W_lag = _Rows((2, 2))  # anisotropic: information rotated by lagged headings
-        self._phi_lag = _Rows()  # per constraint: the rotation its lagged W was taken at
+        # Anisotropic translation weights as (μ, z), see `_append_edge`: μ never changes.
+        self._mu = _Rows()
+        self._kappa = _Rows(dtype=np.complex128)
+        self._z_lag = _Rows(dtype=np.complex128)  # the weight the solver uses
+        self._z_base = _Rows(dtype=np.complex128)  # the weight inside M (if it is there)
+        self._in_factor = _Rows(dtype=bool)  # in M (factor or pendant chain), not a term
+        self._term = _Rows(dtype=np.intp)  # its low-rank term (or correction), else -1
         self._poses = np.zeros((64, 3))  # the last estimate, wrapped, first rows valid
         self._poses_valid = 0
         self._graph: PoseGraph | None = None
@@ -588,7 +623,7 @@ class OnlineBackEnd:
         self._b_theta.append(0.0)
         self._add_heading_rows(e)
         self._headings.add_node(1.0 / self._w_theta.data[e])
-        self._positions.add_node(self._position_winv(e))
+        self._positions.add_node(self._position_winv(e, in_factor=True))
 
         # Process 1 (§2.3): join the predecessor's coincident set, or open a new set.
         # ε: EPS_SIGMAS σ of the translation, σ² the largest eigenvalue of its 2x2 covariance.
@@ -657,7 +692,8 @@ class OnlineBackEnd:
         e = self._append_edge(i, k, T, info, cov, kind, turns=float(turns))
         self._add_heading_rows(e)
         self._headings.add_extra(i, k, 1.0 / self._w_theta.data[e])
-        self._positions.add_extra(i, k, self._position_winv(e), e)
+        term = self._positions.add_extra(i, k, self._position_winv(e, in_factor=False), e)
+        self._term.data[e] = term
         self._reduce_edge(e)
         self._similarity_rows(e)
         self._dirty = True
@@ -687,6 +723,13 @@ class OnlineBackEnd:
         det = a * d - b * b
         lam = np.array([[d / det, -b / det], [-b / det, a / det]])
         self._lam.append(lam)
+        # R(φ) Λ R(φ)ᵀ = μ I + [[Re z, Im z], [Im z, -Re z]] with z = e^{2iφ}(α + iβ): with
+        # φ = θ_i + θ_ik, z = e^{2iθ_i} κ (module docstring, "complex weights").
+        self._mu.append(0.5 * (lam[0, 0] + lam[1, 1]))
+        self._kappa.append(
+            complex(0.5 * (lam[0, 0] - lam[1, 1]), lam[0, 1]) * complex(math.cos(2 * T[2]),
+            math.sin(2 * T[2]))
+        )  # fmt: skip
         self._var.append(0.5 * (cov[0, 0] + cov[1, 1]))
         self._turns.append(turns)
         self._t_c.append(complex(T[0], T[1]))
@@ -710,22 +753,22 @@ class OnlineBackEnd:
         self._b_theta.data[k] += value
         self._b_theta.data[i] -= value
 
-    def _position_winv(self, e: int) -> NDArray:
-        """Inverse weight of constraint `e` for the position solver (records the lagged W)."""
-        lam = self._lam.data[e]
-        phi = self._theta.data[self._ei.data[e]] + self._T.data[e, 2]
-        self._phi_lag.append(phi)
+    def _position_winv(self, e: int, in_factor: bool) -> NDArray:
+        """Inverse weight of constraint `e` for the position solver (records the lagged W).
+
+        `in_factor`: the weight enters `M` (an odometry edge of the pendant chain), not a
+        low-rank term of its own.
+        """
+        theta_i = self._theta.data[self._ei.data[e]]
+        z = complex(math.cos(2 * theta_i), math.sin(2 * theta_i)) * self._kappa.data[e]
+        self._in_factor.append(in_factor)
+        self._term.append(-1)
+        self._z_lag.append(z)
+        self._z_base.append(z)
+        mu = self._mu.data[e]
         if self._isotropic or self._positions.d == 1:
-            self._W_lag.append(lam)  # rotation-invariant; reset by the d = 2 rebuild if needed
-            return 1.0 / lam[0, 0]
-        c, s = math.cos(phi), math.sin(phi)
-        R = np.array([[c, -s], [s, c]])
-        W = R @ lam @ R.T
-        self._W_lag.append(W)
-        # inverse of R Λ Rᵀ is R Λ⁻¹ Rᵀ, Λ⁻¹ the translation covariance
-        a, b, d = lam[0, 0], lam[0, 1], lam[1, 1]
-        det = a * d - b * b
-        return R @ np.array([[d / det, -b / det], [-b / det, a / det]]) @ R.T
+            return 1.0 / mu  # z = 0 (reset by the d = 2 rebuild if that comes)
+        return _weight_blocks(mu, -z) / (mu * mu - abs(z) ** 2)
 
     def _reduce_edge(self, e: int) -> None:
         """Re-express constraint `e` between its ends' sets' reference frames (§2.3)."""
@@ -762,8 +805,8 @@ class OnlineBackEnd:
 
         Headings, and positions with isotropic translation information, are always the exact
         least-squares solution of the graph so far. With anisotropic information the
-        positions are exact for weights lagging the headings by at most `weight_drift_rad`
-        (module docstring), and polished to round-off on the current weights when `exact`.
+        positions are exact for lagged weights whose effect on the objective is bounded by
+        `lag_tolerance` (module docstring), and polished to round-off when `exact`.
         """
         n = self.num_keyframes
         if n == 0:
@@ -814,47 +857,76 @@ class OnlineBackEnd:
         self._theta.data[:n] = theta
 
         # Positions given the headings: expected offsets R(θ_i) t_ik, one rotation per keyframe.
-        th_i = theta[ei]
-        d_complex = np.exp(1j * theta)[ei] * self._t_c.view
-        d_global = np.column_stack([d_complex.real, d_complex.imag])
+        rotation = np.exp(1j * theta)  # e^{iθ} per keyframe
+        d_complex = rotation[ei] * self._t_c.view
         if self._isotropic and self._ratio is not None:
             # Position weights proportional to heading weights (city10000: Σθθ = Σxx / 2):
             # the same Laplacian up to the ratio, so the heading factor serves both.
             s = self._lam.data[:m, 0, 0]
-            g = _scatter(ei, ek, s[:, None] * d_global, n) / self._ratio
+            g = _scatter_complex(ei, ek, s * d_complex, n) / self._ratio
             xy = self._headings.solve(g.reshape(n, 1, 2))[:, 0, :]
         elif self._isotropic:
             if self._positions_stale or self._positions.needs_rebuild():
                 self._rebuild_positions(chain)
             s = self._lam.data[:m, 0, 0]
-            g = _scatter(ei, ek, s[:, None] * d_global, n)
+            g = _scatter_complex(ei, ek, s * d_complex, n)
             xy = self._positions.solve(g.reshape(n, 1, 2))[:, 0, :]
         else:
-            # How far each constraint's information has rotated since its weight was taken.
-            drift = float(np.abs(th_i + self._T.data[:m, 2] - self._phi_lag.view).max())
-            W = None
-            if self._positions_stale or self._positions.needs_rebuild():
-                W = self._global_information(th_i)
-                self._rebuild_positions(chain, W)
-            elif drift > self.weight_drift_rad:
-                W = self._global_information(th_i)
-                if self._positions.num_extra <= REWEIGHT_MAX_EXTRA:
-                    self._reweight_positions(chain, W)
-                else:
-                    self._rebuild_positions(chain, W)
-            # Lagged weights: each constraint's information rotated by the headings of the last
-            # rebuild (or of its arrival), so the grown factor is exact for them (Woodbury).
-            W_lag = self._W_lag.view
-            g = _scatter(ei, ek, np.einsum("mab,mb->ma", W_lag, d_global), n)
-            xy = self._positions.solve(g.reshape(n, 2, 1))[:, :, 0]
-            if exact:
-                W = self._global_information(th_i) if W is None else W
-                g = _scatter(ei, ek, np.einsum("mab,mb->ma", W, d_global), n)
-                xy = self._pcg_positions(n, W, g, xy, EXACT_TOLERANCE)
+            xy = self._lagged_positions(n, chain, rotation, d_complex, exact)
         self._exact = self._isotropic or exact
         self._xy.data[:n] = xy
         self._solved_edges = m
+        self._solved_nodes = n
         self._dirty = False
+
+    def _lagged_positions(
+        self, n: int, chain: NDArray, rotation: NDArray, d: NDArray, exact: bool
+    ) -> NDArray:
+        """Positions with anisotropic information: solved with the lagged weights, whose
+        effect on the objective is then bounded and, past `lag_tolerance`, corrected.
+
+        With `r_e` the residuals at the lagged solution `x̃`, `W_e` the current weights and
+        `ΔW_e = W_e - W̃_e` their lag, the objectives differ by at most
+        `δ(x) = Σ |r_eᵀ ΔW_e r_e|`, so `f(x̃) - min f ≤ δ(x̃) + δ(x*) ≈ 2 δ(x̃)`. While
+        `2 δ(x̃)` exceeds `lag_tolerance · f(x̃)`, the constraints contributing most to `δ`
+        are corrected (at most `CORRECTION_MAX` low-rank corrections, else every weight is
+        refreshed) until `δ` is under a quarter of the tolerance, and the system re-solved.
+        """
+        ei, ek = self._ei.view, self._ek.view
+        mu = self._mu.view
+        z = self._current_z(rotation)  # the headings are fixed from here on
+        if self._positions_stale or self._positions.needs_rebuild():
+            self._rebuild_positions(chain, z)
+        else:
+            self._refresh_new_weights(z)
+        for _ in range(3):
+            z_lag = self._z_lag.view
+            g = _scatter_complex(ei, ek, mu * d + z_lag * np.conj(d), n)
+            xy = self._positions.solve(g.reshape(n, 2, 1))[:, :, 0]
+            x = xy[:, 0] + 1j * xy[:, 1]
+            r = x[ek] - x[ei] - d
+            r2 = r * r
+            lag = np.abs((np.conj(z - z_lag) * r2).real)
+            f = float((mu * (r.real**2 + r.imag**2) + (np.conj(z) * r2).real).sum())
+            bound = float(lag.sum())
+            self.stats.last_lag_bound = 2.0 * bound / f if f > 0.0 else 0.0
+            if 2.0 * bound <= self.lag_tolerance * f + LAG_FLOOR:
+                break
+            # The fewest constraints whose correction leaves δ under a quarter of the budget.
+            order = np.argsort(-lag, kind="stable")
+            remaining = bound - np.cumsum(lag[order])
+            count = int(np.searchsorted(-remaining, -0.125 * self.lag_tolerance * f)) + 1
+            if count <= CORRECTION_MAX and self._positions.num_extra + count <= self._max_extra:
+                self._correct_positions(order[:count], z[order[:count]])
+            elif self._positions.num_extra <= REWEIGHT_MAX_EXTRA:
+                self._reweight_positions(chain, z)
+            else:
+                self._rebuild_positions(chain, z)
+        self.stats.max_lag_bound = max(self.stats.max_lag_bound, self.stats.last_lag_bound)
+        if exact:
+            g = _scatter_complex(ei, ek, mu * d + z * np.conj(d), n)
+            xy = self._pcg_positions(n, z, g, xy, EXACT_TOLERANCE)
+        return xy
 
     def _add_heading_rows_delta(self, e: int, sign: float) -> None:
         i, k = self._ei.data[e], self._ek.data[e]
@@ -879,24 +951,12 @@ class OnlineBackEnd:
             np.concatenate([[[[1.0]]], (1.0 / w[chain]).reshape(-1, 1, 1)]),
         )
 
-    def _global_information(self, th_i: NDArray) -> NDArray:
-        """Translation information of every constraint rotated into the global frame.
+    def _current_z(self, rotation: NDArray) -> NDArray:
+        """`z` of every constraint's translation information rotated into the global frame
+        (g2o's error lives in the frame rotated by θ_i + θ_ik), from `rotation = e^{iθ}`."""
+        return (rotation * rotation)[self._ei.view] * self._kappa.view
 
-        `R Λ Rᵀ` in closed form (g2o's error lives in the frame rotated by θ_i + θ_ik).
-        """
-        m = len(th_i)
-        phi = th_i + self._T.data[:m, 2]
-        c, s = np.cos(phi), np.sin(phi)
-        lam = self._lam.data[:m]
-        a, b, d = lam[:, 0, 0], lam[:, 0, 1], lam[:, 1, 1]
-        cc, ss, cs = c * c, s * s, c * s
-        W = np.empty((m, 2, 2))
-        W[:, 0, 0] = cc * a - 2.0 * cs * b + ss * d
-        W[:, 1, 1] = ss * a + 2.0 * cs * b + cc * d
-        W[:, 0, 1] = W[:, 1, 0] = cs * (a - d) + (cc - ss) * b
-        return W
-
-    def _rebuild_positions(self, chain: NDArray, W: NDArray | None = None) -> None:
+    def _rebuild_positions(self, chain: NDArray, z: NDArray | None = None) -> None:
         n, m = self.num_keyframes, self.num_constraints
         self.stats.position_rebuilds += 1
         d = 1 if self._isotropic else 2
@@ -907,35 +967,95 @@ class OnlineBackEnd:
             weights = s.reshape(m, 1, 1)
             winv = np.concatenate([[[[1.0]]], (1.0 / s[chain]).reshape(-1, 1, 1)])
         else:
-            weights = W
-            winv = np.concatenate([np.eye(2)[None], _inverse_2x2(W[chain])])
-            self._W_lag.data[:m] = W
-            self._phi_lag.data[:m] = self._theta.data[self._ei.view] + self._T.data[:m, 2]
+            mu = self._mu.view
+            weights = _weight_blocks(mu, z)
+            winv = np.concatenate([np.eye(2)[None], _inverse_weight_blocks(mu[chain], z[chain])])
+            self._z_lag.data[:m] = self._z_base.data[:m] = z
+        self._in_factor.data[:m] = True
+        self._term.data[:m] = -1
         self._positions.rebuild(n, self._ei.view, self._ek.view, weights, winv)
         self._positions_stale = False
 
-    def _reweight_positions(self, chain: NDArray, W: NDArray) -> None:
+    def _reweight_positions(self, chain: NDArray, z: NDArray) -> None:
         """Anisotropic weights rotated to the current headings, same symbolic analysis."""
         m = self.num_constraints
         self.stats.position_reweights += 1
-        W_inv = _inverse_2x2(W)
+        W, W_inv = _weight_blocks(self._mu.view, z), _inverse_weight_blocks(self._mu.view, z)
         chain_winv = np.concatenate([np.eye(2)[None], W_inv[chain]])
-        self._positions.reweight(W, chain_winv, W_inv[np.asarray(self._positions.extra_edge, int)])
-        self._W_lag.data[:m] = W
-        self._phi_lag.data[:m] = self._theta.data[self._ei.view] + self._T.data[:m, 2]
+        self._positions.reweight(W, chain_winv, W_inv)  # drops the corrections
+        self._z_lag.data[:m] = self._z_base.data[:m] = z
+        self._term.data[:m] = -1
+        self._term.data[np.asarray(self._positions.extra_edge, dtype=np.intp)] = np.arange(
+            self._positions.num_extra
+        )
+
+    def _refresh_new_weights(self, z: NDArray) -> None:
+        """Constraints that arrived since the last solve take the current headings' weights,
+        for free: no low-rank column has been computed with them yet (a new keyframe's
+        odometry weight only enters columns computed from now on, and a new low-rank
+        constraint's weight only the small Woodbury matrix)."""
+        positions = self._positions
+        new = np.arange(self._solved_edges, len(z))
+        if not len(new):
+            return
+        inverse = _inverse_weight_blocks(self._mu.data[new], z[new])
+        for j, e in enumerate(new):
+            if self._in_factor.data[e]:
+                node = max(int(self._ei.data[e]), int(self._ek.data[e]))
+                if node < positions.n0 or node < self._solved_nodes:
+                    continue  # in the factor, or columns were computed through it
+                positions.chain_winv.data[node] = inverse[j]
+                self._z_base.data[e] = z[e]
+            else:
+                positions.set_winv(int(self._term.data[e]), inverse[j])
+            self._z_lag.data[e] = z[e]
+
+    def _correct_positions(self, edges: NDArray, z: NDArray) -> None:
+        """The weights of the few constraints that lag most, brought to the current headings
+        without touching the factor: a low-rank term's own `C` changes; a constraint inside
+        `M` gets (or updates) a correction term `ΔW = W_now - W_in_M` (Woodbury, no new
+        factorisation; a new term costs one solve for its columns)."""
+        self.stats.position_corrections += len(edges)
+        mu = self._mu.data[edges]
+        W_inv = _inverse_weight_blocks(mu, z)
+        # ΔW = [[Re Δz, Im Δz], [Im Δz, -Re Δz]] (μ cancels), whose inverse is ΔW / |Δz|².
+        # |Δz| is tiny only if the constraint came back to where M has it; its correction
+        # is then switched off (C⁻¹ huge).
+        dz = z - self._z_base.data[edges]
+        tiny = np.abs(dz) <= 1e-9 * mu
+        dz_inv = np.where(tiny, 0.0, dz / np.where(tiny, 1.0, np.abs(dz) ** 2))
+        delta_inv = _weight_blocks(np.where(tiny, 1e12 / mu, 0.0), dz_inv)
+        for j, e in enumerate(edges):
+            term = int(self._term.data[e])
+            if not self._in_factor.data[e]:
+                self._positions.set_winv(term, W_inv[j])
+            elif tiny[j] and term < 0:
+                pass  # M already has this weight
+            elif term >= 0:
+                self._positions.set_winv(term, delta_inv[j])
+            else:
+                i, k = int(self._ei.data[e]), int(self._ek.data[e])
+                self._term.data[e] = self._positions.add_extra(
+                    i, k, delta_inv[j], int(e), correction=True
+                )
+            self._z_lag.data[e] = z[j]
 
     def _pcg_positions(
-        self, n: int, W: NDArray, g: NDArray, x: NDArray, tolerance: float
+        self, n: int, z_now: NDArray, g: NDArray, x: NDArray, tolerance: float
     ) -> NDArray:
-        """Conjugate gradients on the position system with the current headings' weights,
-        warm-started at `x` (the lagged-weight solution), preconditioned by the grown factor."""
+        """Conjugate gradients on the position system with the current headings' weights
+        (`z_now`), warm-started at `x` (the lagged-weight solution), preconditioned by the
+        grown factor."""
         ei, ek = self._ei.view, self._ek.view
         x = x.copy()
         x[0] = 0.0
 
+        mu = self._mu.view
+
         def apply(v: NDArray) -> NDArray:
-            diff = v[ek] - v[ei]
-            out = _scatter(ei, ek, np.einsum("mab,mb->ma", W, diff), n)
+            c = v[:, 0] + 1j * v[:, 1]
+            diff = c[ek] - c[ei]
+            out = _scatter_complex(ei, ek, mu * diff + z_now * np.conj(diff), n)
             out[0] = 0.0
             return out
 
@@ -1103,11 +1223,28 @@ class OnlineBackEnd:
         return self._graph
 
 
-def _inverse_2x2(W: NDArray) -> NDArray:
-    """Row-wise inverse of `(M, 2, 2)` symmetric matrices."""
-    a, b, d = W[:, 0, 0], W[:, 0, 1], W[:, 1, 1]
-    det = a * d - b * b
-    return np.stack([np.stack([d, -b], -1), np.stack([-b, a], -1)], -2) / det[:, None, None]
+def _weight_blocks(mu, z) -> NDArray:
+    """`(..., 2, 2)` blocks `μ I + [[Re z, Im z], [Im z, -Re z]]`."""
+    mu, z = np.asarray(mu, dtype=np.float64), np.asarray(z, dtype=np.complex128)
+    W = np.empty((*np.broadcast_shapes(mu.shape, z.shape), 2, 2))
+    W[..., 0, 0] = mu + z.real
+    W[..., 1, 1] = mu - z.real
+    W[..., 0, 1] = W[..., 1, 0] = z.imag
+    return W
+
+
+def _inverse_weight_blocks(mu, z) -> NDArray:
+    """Inverses of `_weight_blocks(μ, z)`: `(μ I - Z) / (μ² - |z|²)`."""
+    mu = np.asarray(mu, dtype=np.float64)
+    return _weight_blocks(mu, -np.asarray(z)) / (mu * mu - np.abs(z) ** 2)[..., None, None]
+
+
+def _scatter_complex(ei: NDArray, ek: NDArray, v: NDArray, n: int) -> NDArray:
+    """`Σ_e B_eᵀ v_e` for complex `v` (x + iy), as `(n, 2)` real."""
+    out = np.empty((n, 2))
+    for c, part in enumerate((v.real, v.imag)):
+        out[:, c] = np.bincount(ek, part, n) - np.bincount(ei, part, n)
+    return out
 
 
 def _wrap(theta: float) -> float:
@@ -1127,14 +1264,6 @@ def _compose(T_ab, T_bc) -> tuple[float, float, float]:
 def _inverse(T) -> tuple[float, float, float]:
     c, s = math.cos(T[2]), math.sin(T[2])
     return (-(c * T[0] + s * T[1]), s * T[0] - c * T[1], _wrap(-T[2]))
-
-
-def _scatter(ei: NDArray, ek: NDArray, v: NDArray, n: int) -> NDArray:
-    """`Σ_e B_eᵀ v_e`: +v at k, -v at i, per component."""
-    out = np.empty((n, v.shape[1]))
-    for c in range(v.shape[1]):
-        out[:, c] = np.bincount(ek, v[:, c], n) - np.bincount(ei, v[:, c], n)
-    return out
 
 
 # --- streaming a whole graph ------------------------------------------------------------------

@@ -9,7 +9,7 @@ from shared_data import data_file
 
 from linslam import SE2, GraphError, InputError, PoseGraph, chi2, read_g2o, solve
 from linslam.graph import EdgeKind
-from linslam.online import OnlineBackEnd, stream_graph, stream_order
+from linslam.online import OnlineBackEnd, OnlineStats, stream_graph, stream_order
 from linslam.refine import express_in_frame_of
 from linslam.se2 import between_batch, wrap_angle
 from linslam.similarity import build_similarity_system
@@ -68,7 +68,7 @@ def test_final_estimate_equals_the_batch_solve(noise, tolerance):
 def test_anisotropic_information_equals_the_batch_solve():
     graph = anisotropic(synthetic_graph(200, seed=4, noise=True).graph)
     # Lagged weights (rebuilt only after 0.5 rad of drift): the exact polish must iterate.
-    streamed = stream_graph(graph, weight_drift_rad=0.5)
+    streamed = stream_graph(graph, lag_tolerance=0.5)
     batch = solve(graph, refine="linear")
     position, heading = relative_difference(streamed.poses, batch.poses)
     assert position < 1e-6 and heading < 1e-6
@@ -207,14 +207,14 @@ def test_real_data_stream_equals_the_batch(name, limit):
     assert result.stats.rewraps == 0  # arrival unwrapping agreed with the seed's
 
 
-def test_lagged_anisotropic_weights_keep_intermediate_estimates_near_the_exact_solve():
+def test_lagged_anisotropic_weights_keep_intermediate_estimates_within_the_tolerance():
     # manhattan: translation information anisotropic up to 2e4:1, so the position weights
-    # rotate with every heading correction. Every 100 keyframes the whole estimate is scored
-    # against the exact linear solve of the graph so far (measured worst ratio: 1.0000 at
-    # 0.003 rad, 1.030 at the default 0.05 rad, 1.17 at 0.3 rad).
+    # rotate with every heading correction and the solver lags them. Every 100 keyframes the
+    # whole estimate is scored against the exact linear solve of the graph so far: the lag's
+    # bound (a fraction of the position objective) must hold for the whole χ².
     graph = first_keyframes(read_g2o(data_file("manhattan")), 1000)
 
-    def worst_ratio(**options) -> float:
+    def worst_ratio(tolerance: float) -> tuple[float, OnlineStats]:
         ratios = []
 
         def score(k, poses):
@@ -222,13 +222,21 @@ def test_lagged_anisotropic_weights_keep_intermediate_estimates_near_the_exact_s
             sub = graph.first_keyframes(k + 1)
             ratios.append(chi2(sub, poses) / solve(sub, refine="linear").chi2)
 
-        stream_graph(graph, checkpoint=score, checkpoint_every=100, **options)
+        result = stream_graph(
+            graph, checkpoint=score, checkpoint_every=100, lag_tolerance=tolerance
+        )
         assert len(ratios) == 10
-        return max(ratios)
+        assert result.stats.max_lag_bound <= tolerance + 1e-12
+        return max(ratios), result.stats
 
-    assert worst_ratio(weight_drift_rad=0.003) < 1.001
-    assert worst_ratio() < 1.05
-    assert worst_ratio(weight_drift_rad=0.3) > 1.1  # the threshold is what bounds the lag
+    # Measured worst ratios: 1.0000, 1.0008, 1.0144; without the bound 1.171.
+    for tolerance in (0.001, 0.05, 0.3):
+        ratio, stats = worst_ratio(tolerance)
+        assert ratio <= 1.0 + tolerance, tolerance
+        if tolerance == 0.05:  # the cheap corrections did most of the work, not refreshes
+            assert stats.position_corrections > 2 * stats.position_reweights
+    unbounded, _ = worst_ratio(1e6)
+    assert unbounded > 1.1
 
 
 def test_noise_free_checkpoints_are_the_truth_and_leave_the_timing():
