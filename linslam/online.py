@@ -16,32 +16,35 @@ current estimate when the constraint arrives and checked after the solve that in
 (a residual beyond π is re-unwrapped and solved again); on intel, manhattan, city10000 and
 kitti_00 the final estimate equals the batch's (tests/test_online.py).
 
-Each Laplacian is solved with a factor that is *grown*, never rebuilt per keyframe:
-
-- a sparse Cholesky factor of the system as it was at the last refactorisation;
-- keyframes since then hang off it as a pendant chain (their odometry edges). A pendant
-  chain's Schur complement onto the factor is zero, so the chain is eliminated exactly in
-  O(length): a keyframe attached only by its odometry leaves every earlier solution exact,
-  and its own pose follows by propagation in O(1) without any solve;
-- every other constraint since then (loop closures) is a low-rank term handled by the
-  Woodbury identity, `Z = M⁻¹U` kept and extended row by row as the chain grows;
-- after `max_extra` such constraints the factor is rebuilt (amortised).
+Each Laplacian is solved on a factor that is *grown*, never rebuilt per keyframe
+(`linslam.growing`): a keyframe attached only by its odometry hangs off the factor as a
+pendant chain, which leaves every earlier solution exact, so its pose follows by
+propagation in O(1) without any solve; every other constraint is a low-rank (Woodbury)
+term; after `max_extra` of them the factor is rebuilt (amortised).
 
 This is exact for the heading system and, when every translation information is isotropic
 (city10000), for the positions too; when, as on city10000, the position weights are one
 multiple of the heading weights, the two Laplacians are proportional and the heading factor
 serves both. With anisotropic translation information (manhattan, intel, kitti_00) the
-position matrix rotates with the headings. Each constraint's information is then taken
-rotated by the headings at its arrival (or at the last refresh): with these *lagged* weights
-the grown factor is exact again (for the lagged weights), and the position factor's weights
-are refreshed as soon as any constraint's rotation has drifted by more than
-`weight_drift_rad`. This is the counterpart of iSAM2's relinearisation threshold (GTSAM's
-default: 0.1), and like iSAM2's, the intermediate estimates are close to, not equal to, the
-least-squares solution of the graph so far. `estimate(exact=True)` (and the last estimate of
-`stream_graph`) polishes with conjugate gradients on the current weights, preconditioned by
-the grown factor, to round-off.
+position weights `W_e = R Λ_e Rᵀ` rotate with the headings (R by θ_i + θ_ik, where g2o's
+error lives). *Complex weights*: `W_e = μ_e I + [[Re z_e, Im z_e], [Im z_e, -Re z_e]]` with
+`μ_e` fixed and `z_e = e^{2iθ_i} κ_e`, so rotating every weight is one complex product.
 
-**Decisions (measured; the machine was shared, so times are noisy).**
+The solver keeps *lagged* weights `W̃_e` (those at arrival, at the last refresh, or as last
+corrected), for which the grown factor is exact. At the lagged solution `x̃`, with
+residuals `r_e`, the position objective `f` exceeds its exact minimum by at most
+`δ(x̃) + δ(x*) ≈ 2 δ(x̃)`, `δ(x) = Σ_e |r_eᵀ (W_e - W̃_e) r_e|` (the two objectives differ by
+at most δ). This bound is computed at every solve (O(m)); when it exceeds
+`lag_tolerance · f`, the constraints contributing most are brought to the current weights
+(at most `CORRECTION_MAX` low-rank corrections on the kept factor, else every weight is
+refreshed) and the positions re-solved. So every intermediate estimate's position stage is
+within `lag_tolerance` of the exact least-squares solution of the graph so far (iSAM2's
+relinearisation threshold plays the same part there, without a bound). `estimate(exact=True)`
+(and the last estimate of `stream_graph`) polishes with conjugate gradients on the current
+weights, preconditioned by the grown factor, to round-off.
+
+**Decisions (measured; the machine was shared, so times are noisy: `python -m
+benchmarks.online_stream` interleaves repeated passes and reports medians).**
 
 - Woodbury on a grown factor, not PCG on a stale one. On city10000's heading system a
   simplicial CHOLMOD solve costs 0.46 ms (the supernodal one 1.7 ms: `simplicial=True`), a
@@ -51,22 +54,28 @@ the grown factor, to round-off.
   stale 2x2-block factor took 13 iterations per update on average (the information is
   anisotropic up to 2·10⁴:1, so a small heading change rotates it a lot): 30-40 s for the
   stream, against 9.5 s for lagged weights.
-- `weight_drift_rad` = 0.05 (default). manhattan, `python -m benchmarks.online_stream
-  --files manhattan --weight-drift 0.003 0.01 0.03 0.05 0.1`: every 250 keyframes both
-  whole estimates are scored by χ² on the graph so far against its optimum. Worst ratio
-  (stream time, fraction of iSAM2's in the same run): 0.003 rad 1.011 (6.2 s, 0.80), 0.01
-  1.011 (5.4 s, 0.69), 0.03 1.056 (3.7 s, 0.48), 0.05 1.052 (2.8 s, 0.36), 0.1 1.141 (2.7 s,
-  0.34); the exact linear solve of each graph so far: 1.011; iSAM2: 1.305 (final 1.151).
-  0.05 rad keeps the intermediate estimates within 4% of the exact linear solve; the final
-  estimate is exact whatever the setting.
-- A refresh with at most `REWEIGHT_MAX_EXTRA` (16) low-rank terms is a numeric
-  refactorisation on the kept symbolic analysis plus their columns; with more, a rebuild
-  (fresh analysis, low-rank terms absorbed) is cheaper: 6 / 16 / 48 gave 2.4-2.7 / 2.4 /
-  2.4-3.6 s at 0.05 rad.
-- `max_extra` (low-rank budget between rebuilds): 32 / 48 / 64 / 96 gave 3.2 / 2.4 / 2.4 /
-  2.4 s on manhattan at 0.05 rad (best of three); 48 is the default.
-- The small dense Woodbury matrix is factored once per new constraint by bordering the
-  previous factor (O(r²) instead of O(r³)), through cvxopt's single-threaded LAPACK.
+- The lag bound, not a threshold on the weights' rotation. With a rotation threshold
+  (every weight refreshed once any constraint had turned by more than it), manhattan's
+  worst intermediate χ² over the exact linear solve was 1.042 at 0.05 rad (2.8 s) and
+  1.0072 at 0.02 rad (4.2 s); with the bound, 1.003 at `lag_tolerance` 0.05 and 1.010 at
+  0.2 (3.4 / 2.9 s; best of two, checkpoints every 250 keyframes). The bound is close: at a
+  dozen solves sampled on manhattan the true excess was 0.43-0.72 of it.
+- `lag_tolerance` = 0.1 (default). manhattan, every 250 keyframes, worst χ² of the whole
+  estimate over the optimum of the graph so far (median stream time, fraction of iSAM2's
+  in the same run): 0.05: 1.014 (3.19 s, 0.40); 0.1: 1.013 (3.03 s, 0.38); 0.2: 1.020
+  (2.80 s, 0.35); 0.5: 1.039 (2.73 s, 0.34); the exact linear solve of each graph so far:
+  1.011; iSAM2: 1.305 (final 1.151).
+- `CORRECTION_MAX` = 8: a new correction costs one solve column, a refresh a numeric
+  refactorisation plus the columns of every low-rank term. A refresh with at most
+  `REWEIGHT_MAX_EXTRA` (16) low-rank terms keeps the symbolic analysis; with more, a
+  rebuild (fresh analysis, terms absorbed) is cheaper.
+- `max_extra` (low-rank budget between rebuilds): 24 / 32 / 48 / 64 / 96 gave 3.1 / 2.8 /
+  2.7 / 3.0 / 3.4 s on manhattan at `lag_tolerance` 0.2 (best of two); 48 is the default.
+- The small dense Woodbury matrix goes through cvxopt's single-threaded LAPACK: scipy's
+  OpenBLAS threaded its factorisations even at 96x96 and its idle worker spun a second
+  core for the whole stream (CPU time 2x wall). A node-major `M⁻¹U` with a BLAS product
+  was 10% faster in wall time only by using the second core (CPU +25%); the single-threaded
+  einsum stays. Keeping only `Uᵀ M⁻¹ U` and correcting by a second solve was no faster.
 - Unwrapping on arrival agreed with the batch's seed-based unwrapping on all four data
   sets (no re-unwrapping was needed; `stats.rewraps` counts them).
 
@@ -88,11 +97,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from linslam.cost import chi2
-from linslam.errors import GraphError, InputError, SolverError
+from linslam.errors import GraphError, InputError
 from linslam.gps import GeodeticOrigin, GpsMeasurements, GpsOptions
 from linslam.graph import EdgeKind, PoseGraph
+from linslam.growing import GrowingLaplacian, Rows
 from linslam.se2 import SE2, inverse_batch, wrap_angle
-from linslam.sparse import SparseCholesky
 from linslam.structure import EPS_FLOOR_M, EPS_SIGMAS, ReducedGraph, SpanningTree
 
 logger = logging.getLogger(__name__)
@@ -110,298 +119,6 @@ LAG_FLOOR = 1e-12
 #: PCG tolerance of an `exact` estimate: relative preconditioned residual at round-off.
 EXACT_TOLERANCE = 1e-13
 TWO_PI = 2.0 * math.pi
-
-
-class _Rows:
-    """A growable numpy array (amortised O(1) append along the first axis)."""
-
-    def __init__(self, tail: tuple[int, ...] = (), dtype=np.float64, capacity: int = 64):
-        self.data = np.zeros((capacity, *tail), dtype=dtype)
-        self.n = 0
-
-    def append(self, value) -> int:
-        if self.n == len(self.data):
-            grown = np.zeros((2 * len(self.data), *self.data.shape[1:]), dtype=self.data.dtype)
-            grown[: self.n] = self.data[: self.n]
-            self.data = grown
-        self.data[self.n] = value
-        self.n += 1
-        return self.n - 1
-
-    @property
-    def view(self) -> NDArray:
-        return self.data[: self.n]
-
-
-#: Signs of a constraint's four Laplacian blocks, in `_triplets`' order (ii, kk, ki, ik).
-_BLOCK_SIGNS = np.array([1.0, 1.0, -1.0, -1.0])
-
-
-class _GrowingLaplacian:
-    """Solves `A x = b` for a weighted block graph Laplacian that grows, node 0 anchored at 0.
-
-    `A = Σ_e B_eᵀ W_e B_e` with `B_e x = x_k - x_i`, `d x d` weights (d = 1 or 2), right-hand
-    sides of `c` columns, arrays shaped `(n, d, c)`. `A` is held as `M + U C Uᵀ`: `M` is the
-    factor of the system at the last rebuild plus a pendant chain of the keyframes added
-    since (eliminated exactly), `U C Uᵀ` low-rank terms (Woodbury): the other constraints
-    added since, and *corrections* `ΔW` to the weight of a constraint inside `M` (symmetric,
-    possibly indefinite, so the small Woodbury matrix is factored as `L D Lᵀ`).
-    """
-
-    def __init__(self, d: int, what: str, max_extra: int):
-        self.d = d
-        self.what = what
-        self.max_extra = max_extra
-        self.factor: SparseCholesky | None = None
-        self.n0 = 1  # nodes covered by the factor (node 0 is the anchor)
-        self.chain_winv = _Rows((d, d))  # per node: inverse weight of its edge to node - 1
-        self.extra_i: list[int] = []
-        self.extra_k: list[int] = []
-        self.extra_edge: list[int] = []  # constraint index of each low-rank term
-        self.extra_winv: list[NDArray] = []  # C⁻¹ blocks
-        self.extra_correction: list[bool] = []  # a correction to a weight inside M
-        self.pending = 0  # terms whose Z columns are not computed yet
-        # (M⁻¹U)ᵀ, columns extended as the chain grows, and Uᵀ M⁻¹ U of the computed columns.
-        self.ZT = np.zeros((d * max_extra + 8 * d, 64, d))
-        self.UtZ = np.zeros((len(self.ZT), len(self.ZT)))
-        self.z_rows = 0
-        self.z_cols = 0
-        self.S_factor = None  # L D Lᵀ of S = C⁻¹ + UᵀZ; None: to be factored
-        self._tri_rows = np.zeros((0, 4 * d * d), dtype=np.intp)
-        self._tri_cols = np.zeros((0, 4 * d * d), dtype=np.intp)
-        self._tri_keep = np.zeros((0, 4 * d * d), dtype=bool)
-
-    @property
-    def num_extra(self) -> int:
-        return len(self.extra_i)
-
-    def add_node(self, winv: NDArray) -> None:
-        self.chain_winv.append(winv)
-
-    def add_extra(
-        self, i: int, k: int, winv: NDArray, edge: int = -1, correction: bool = False
-    ) -> int:
-        """A low-rank term on `x_k - x_i` with `C⁻¹ = winv`; returns its index."""
-        self.extra_edge.append(edge)
-        self.extra_i.append(i)
-        self.extra_k.append(k)
-        self.extra_winv.append(np.asarray(winv, dtype=np.float64).reshape(self.d, self.d))
-        self.extra_correction.append(correction)
-        self.pending += 1
-        return self.num_extra - 1
-
-    def set_winv(self, term: int, winv: NDArray) -> None:
-        """A new `C⁻¹` for an existing term: only the small Woodbury matrix changes."""
-        self.extra_winv[term] = np.asarray(winv, dtype=np.float64).reshape(self.d, self.d)
-        self.S_factor = None
-
-    def needs_rebuild(self) -> bool:
-        return self.num_extra > self.max_extra
-
-    def rebuild(self, n: int, i: NDArray, k: NDArray, W: NDArray, chain_winv: NDArray) -> None:
-        """Factor the whole system (all `n` nodes, every constraint `(i, k, W)`) afresh."""
-        d = self.d
-        rows = self.chain_winv
-        if len(rows.data) < n:
-            rows.data = np.zeros((2 * n, d, d))
-        rows.data[:n] = chain_winv
-        rows.n = n
-        self.extra_i, self.extra_k, self.extra_winv = [], [], []
-        self.extra_edge, self.extra_correction = [], []
-        self.pending = 0
-        self.z_rows = 0
-        self.z_cols = 0
-        self.S_factor = None
-        self.n0 = n
-        if n <= 1:
-            self.factor = None
-            return
-        rows, cols, keep = self._triplets(i, k)
-        self._factor_edges = len(W)
-        self.factor = SparseCholesky(
-            rows[keep], cols[keep], self._values(W)[keep], d * (n - 1), self.what, simplicial=True
-        )
-
-    def _triplets(self, i: NDArray, k: NDArray) -> tuple[NDArray, NDArray, NDArray]:
-        """Per constraint, row and column of the `4 d²` entries of its block `[W -W; -W W]`
-        over nodes 1..n-1 (node 0 removed) and which lie in the lower triangle: `(m, 4d²)`.
-
-        Constraints only ever append, so the rows of earlier ones are kept between rebuilds.
-        """
-        m, d, done = len(i), self.d, len(self._tri_rows)
-        if done < m:
-            a, b = np.meshgrid(np.arange(d), np.arange(d), indexing="ij")
-            ends = ((i[done:], i[done:]), (k[done:], k[done:]), (k[done:], i[done:]),
-                    (i[done:], k[done:]))  # fmt: skip
-            rows = np.concatenate([d * (r[:, None] - 1) + a.ravel() for r, _ in ends], axis=1)
-            cols = np.concatenate([d * (c[:, None] - 1) + b.ravel() for _, c in ends], axis=1)
-            self._tri_rows = np.concatenate([self._tri_rows, rows])
-            self._tri_cols = np.concatenate([self._tri_cols, cols])
-            self._tri_keep = np.concatenate([self._tri_keep, (rows >= cols) & (cols >= 0)])
-        return self._tri_rows[:m], self._tri_cols[:m], self._tri_keep[:m]
-
-    def _values(self, W: NDArray) -> NDArray:
-        """`(m, 4d²)` values of each constraint's block, in the layout of `_triplets`."""
-        w = W.reshape(len(W), 1, self.d * self.d)
-        return (w * _BLOCK_SIGNS[:, None]).reshape(len(W), -1)
-
-    def reweight(self, W: NDArray, chain_winv: NDArray, W_inv: NDArray) -> None:
-        """New weights for the same constraints: numeric refactorisation on the symbolic
-        analysis of the last rebuild, corrections dropped (the new weights include them),
-        low-rank columns recomputed at the next solve.
-
-        Args:
-            W: `(M, d, d)` weights of every constraint so far, arrival order (the factor holds
-                the first ones, as at the rebuild).
-            chain_winv: `(n, d, d)` inverse weights of every keyframe's odometry constraint.
-            W_inv: `(M, d, d)` inverse weights of every constraint.
-        """
-        n = self.chain_winv.n
-        self.chain_winv.data[:n] = chain_winv[:n]
-        keep = [t for t, fix in enumerate(self.extra_correction) if not fix]
-        self.extra_i = [self.extra_i[t] for t in keep]
-        self.extra_k = [self.extra_k[t] for t in keep]
-        self.extra_edge = [self.extra_edge[t] for t in keep]
-        self.extra_correction = [False] * len(keep)
-        self.extra_winv = list(W_inv[np.asarray(self.extra_edge, dtype=np.intp)])
-        self.pending = self.num_extra
-        self.z_cols = 0
-        self.S_factor = None
-        if self.factor is not None:
-            m = self._factor_edges
-            self.factor.update_values(self._values(W[:m])[self._tri_keep[:m]])
-
-    def _solve_m(self, R: NDArray) -> NDArray:
-        """`M⁻¹ R` for `(n, d, q)` right-hand sides (row 0, the anchor, is ignored)."""
-        n, d, q = R.shape
-        n0 = self.n0
-        out = np.zeros_like(R)
-        m = n - n0
-        old = R[1:n0].copy()
-        if m:
-            # Pendant chain: node j carries the sum of the right-hand sides at and after it.
-            tail = np.cumsum(R[n0:][::-1], axis=0)[::-1]
-            if n0 > 1:
-                old[-1] += tail[0]
-        if n0 > 1:
-            out[1:n0] = self.factor.solve(old.reshape((n0 - 1) * d, q)).reshape(n0 - 1, d, q)
-        if m:
-            winv = self.chain_winv.data[n0:n]
-            steps = np.einsum("mab,mbq->maq", winv, tail) if d > 1 else winv * tail
-            out[n0:] = out[n0 - 1] + np.cumsum(steps, axis=0)
-        return out
-
-    def _columns(self, first: int, n: int) -> NDArray:
-        """`U` columns `(n, d, d r)` of extra constraints `first..`: +I at k, -I at i."""
-        r = self.num_extra - first
-        d = self.d
-        U = np.zeros((n, d, d * r))
-        eye = np.eye(d)
-        for c in range(r):
-            i, k = self.extra_i[first + c], self.extra_k[first + c]
-            U[k, :, d * c : d * c + d] += eye
-            U[i, :, d * c : d * c + d] -= eye
-        return U
-
-    def _reserve(self, rows: int, cols: int) -> None:
-        """Room in `ZT` for `rows` nodes and `cols` columns (amortised doubling)."""
-        cap_cols, cap_rows, d = self.ZT.shape
-        if rows <= cap_rows and cols <= cap_cols:
-            return
-        cap = max(cols, cap_cols)
-        grown = np.zeros((cap, max(rows, 2 * cap_rows), d))
-        grown[: self.z_cols, : self.z_rows] = self.ZT[: self.z_cols, : self.z_rows]
-        self.ZT = grown
-        if cap > cap_cols:
-            UtZ = np.zeros((cap, cap))
-            UtZ[: self.z_cols, : self.z_cols] = self.UtZ[: self.z_cols, : self.z_cols]
-            self.UtZ = UtZ
-
-    def solve(self, b: NDArray) -> NDArray:
-        """`A⁻¹ b` for `(n, d, c)` right-hand sides, the anchor row of the answer zero."""
-        n, d, c = b.shape
-        self._reserve(n, d * self.num_extra)
-        ZT = self.ZT
-        if self.z_rows < n and self.z_cols:
-            # New chain nodes: the old columns have zero right-hand side there, so the pendant
-            # elimination gives them their parent's value.
-            ZT[: self.z_cols, self.z_rows : n] = ZT[: self.z_cols, self.z_rows - 1 : self.z_rows]
-        self.z_rows = n
-        rhs = b
-        first = self.num_extra - self.pending
-        if self.pending:
-            rhs = np.concatenate([self._columns(first, n), b], axis=2)
-        y = self._solve_m(rhs)
-        if self.pending:
-            old, cols = self.z_cols, d * self.num_extra
-            ZT[old:cols, :n] = y[:, :, :-c].transpose(2, 0, 1)
-            y = y[:, :, -c:]
-            self.z_cols = cols
-            self.pending = 0
-            ei, ek = np.asarray(self.extra_i), np.asarray(self.extra_k)
-            self._ei_arr, self._ek_arr = ei, ek
-            # Uᵀ Z of the new columns only (the old block is kept), symmetric.
-            X = (ZT[old:cols, ek] - ZT[old:cols, ei]).transpose(1, 2, 0).reshape(cols, -1)
-            self.UtZ[:cols, old:cols] = X
-            self.UtZ[old:cols, :old] = X[:old].T
-            self.UtZ[old:cols, old:cols] = 0.5 * (X[old:] + X[old:].T)
-            self.S_factor = None
-        if self.num_extra == 0:
-            return y
-        if self.S_factor is None:
-            # S = C⁻¹ + Uᵀ Z, small and dense; its factor serves every solve until it changes.
-            cols = self.z_cols
-            S = self.UtZ[:cols, :cols] + _block_diagonal(np.asarray(self.extra_winv))
-            self.S_factor = _ldl(S, self.what)
-        t = (y[self._ek_arr] - y[self._ei_arr]).reshape(-1, c)
-        s = _ldl_solve(self.S_factor, t)
-        # einsum, not BLAS: on a shared 2-core machine multithreaded OpenBLAS made this
-        # product 15x slower (15.7 ms against 1.05 ms for 98 columns of 9082 rows).
-        return y - np.einsum("cq,cnd->ndq", s, ZT[: self.z_cols, :n])
-
-
-def _block_diagonal(blocks: NDArray) -> NDArray:
-    r, d, _ = blocks.shape
-    out = np.zeros((r * d, r * d))
-    for a in range(d):
-        for b in range(d):
-            out[np.arange(r) * d + a, np.arange(r) * d + b] = blocks[:, a, b]
-    return out
-
-
-# The small dense Woodbury matrix goes through cvxopt's LAPACK, which is single-threaded:
-# scipy's OpenBLAS threads its factorisations even at 96x96, and its idle worker then spins,
-# holding a second core for the whole stream (measured: CPU time 2x wall time).
-
-
-def _ldl(S: NDArray, what: str):
-    """`L D Lᵀ` (Bunch-Kaufman) of the symmetric, possibly indefinite Woodbury matrix."""
-    from cvxopt import lapack, matrix
-
-    F = matrix(np.ascontiguousarray(S))
-    pivots = matrix(0, (len(S), 1))
-    try:
-        lapack.sytrf(F, pivots)
-    except ArithmeticError:
-        raise SolverError(
-            f"the {what} system became singular after its low-rank update; is the graph "
-            "localizable?"
-        ) from None
-    return F, pivots
-
-
-def _ldl_solve(factor, t: NDArray) -> NDArray:
-    from cvxopt import lapack, matrix
-
-    F, pivots = factor
-    b = matrix(np.ascontiguousarray(t))
-    lapack.sytrs(F, pivots, b)
-    return np.array(b)
-
-
-def _rotations(angle: NDArray) -> NDArray:
-    c, s = np.cos(angle), np.sin(angle)
-    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
 
 
 def _check_covariance(covariance, where: str) -> NDArray[np.float64]:
@@ -511,41 +228,41 @@ class OnlineBackEnd:
         self.gps_options = gps_options
         self._gps_estimate: tuple[tuple[int, int, int], NDArray] | None = None
         # Keyframes.
-        self._theta = _Rows()  # continuous headings of the current estimate
-        self._xy = _Rows((2,))
-        self._chain_edge = _Rows(dtype=np.intp)  # edge to the predecessor (-1 at keyframe 0)
-        self._group = _Rows(dtype=np.intp)  # coincident set (§2.3)
-        self._T_first = _Rows((3,))  # pose in the set's reference frame
-        self._var_first = _Rows()
-        self._b_theta = _Rows()  # heading right-hand side, kept up to date
+        self._theta = Rows()  # continuous headings of the current estimate
+        self._xy = Rows((2,))
+        self._chain_edge = Rows(dtype=np.intp)  # edge to the predecessor (-1 at keyframe 0)
+        self._group = Rows(dtype=np.intp)  # coincident set (§2.3)
+        self._T_first = Rows((3,))  # pose in the set's reference frame
+        self._var_first = Rows()
+        self._b_theta = Rows()  # heading right-hand side, kept up to date
         # Constraints.
-        self._ei = _Rows(dtype=np.intp)
-        self._ek = _Rows(dtype=np.intp)
-        self._T = _Rows((3,))
-        self._info = _Rows((3, 3))
-        self._kind = _Rows(dtype=np.int8)
-        self._w_theta = _Rows()  # heading precision 1/Σθθ
-        self._lam = _Rows((2, 2))  # translation information inv(Σ_tt)
-        self._var = _Rows()  # the seed's single variance (§4.3)
-        self._turns = _Rows()
+        self._ei = Rows(dtype=np.intp)
+        self._ek = Rows(dtype=np.intp)
+        self._T = Rows((3,))
+        self._info = Rows((3, 3))
+        self._kind = Rows(dtype=np.int8)
+        self._w_theta = Rows()  # heading precision 1/Σθθ
+        self._lam = Rows((2, 2))  # translation information inv(Σ_tt)
+        self._var = Rows()  # the seed's single variance (§4.3)
+        self._turns = Rows()
         # Coincident sets and the similarity rows (Processes 1 and 2).
-        self._first_member = _Rows(dtype=np.intp)
-        self._set_parent_edge = _Rows(dtype=np.intp)
-        self._u = _Rows(dtype=np.complex128)  # virtual-node direction in the set's frame
-        self._var_v = _Rows()
-        self._ea = _Rows(dtype=np.intp)
-        self._eb = _Rows(dtype=np.intp)
-        self._T_ab = _Rows((3,))
-        self._var_ab = _Rows()
-        self._row_cols = _Rows((3,), dtype=np.intp)
-        self._row_vals = _Rows((3,), dtype=np.complex128)
-        self._row_w = _Rows()
+        self._first_member = Rows(dtype=np.intp)
+        self._set_parent_edge = Rows(dtype=np.intp)
+        self._u = Rows(dtype=np.complex128)  # virtual-node direction in the set's frame
+        self._var_v = Rows()
+        self._ea = Rows(dtype=np.intp)
+        self._eb = Rows(dtype=np.intp)
+        self._T_ab = Rows((3,))
+        self._var_ab = Rows()
+        self._row_cols = Rows((3,), dtype=np.intp)
+        self._row_vals = Rows((3,), dtype=np.complex128)
+        self._row_w = Rows()
         # Solvers.
         self._isotropic = True
         self._ratio: float | None = 0.0  # position/heading weight ratio while it is one number
-        self._t_c = _Rows(dtype=np.complex128)  # translations as complex numbers
-        self._headings = _GrowingLaplacian(1, "online heading", max_extra)
-        self._positions = _GrowingLaplacian(1, "online position", max_extra)
+        self._t_c = Rows(dtype=np.complex128)  # translations as complex numbers
+        self._headings = GrowingLaplacian(1, "online heading", max_extra)
+        self._positions = GrowingLaplacian(1, "online position", max_extra)
         self._max_extra = max_extra
         self._solved_edges = 0  # constraints included in the current estimate
         self._solved_nodes = 0  # keyframes at the last solve
@@ -553,12 +270,12 @@ class OnlineBackEnd:
         self._positions_stale = False  # the position factor needs rebuilding
         self._exact = True  # the estimate is the least-squares solution to round-off
         # Anisotropic translation weights as (μ, z), see `_append_edge`: μ never changes.
-        self._mu = _Rows()
-        self._kappa = _Rows(dtype=np.complex128)
-        self._z_lag = _Rows(dtype=np.complex128)  # the weight the solver uses
-        self._z_base = _Rows(dtype=np.complex128)  # the weight inside M (if it is there)
-        self._in_factor = _Rows(dtype=bool)  # in M (factor or pendant chain), not a term
-        self._term = _Rows(dtype=np.intp)  # its low-rank term (or correction), else -1
+        self._mu = Rows()
+        self._kappa = Rows(dtype=np.complex128)
+        self._z_lag = Rows(dtype=np.complex128)  # the weight the solver uses
+        self._z_base = Rows(dtype=np.complex128)  # the weight inside M (if it is there)
+        self._in_factor = Rows(dtype=bool)  # in M (factor or pendant chain), not a term
+        self._term = Rows(dtype=np.intp)  # its low-rank term (or correction), else -1
         self._poses = np.zeros((64, 3))  # the last estimate, wrapped, first rows valid
         self._poses_valid = 0
         self._graph: PoseGraph | None = None
@@ -961,7 +678,7 @@ class OnlineBackEnd:
         self.stats.position_rebuilds += 1
         d = 1 if self._isotropic else 2
         if self._positions.d != d:
-            self._positions = _GrowingLaplacian(d, "online position", self._max_extra)
+            self._positions = GrowingLaplacian(d, "online position", self._max_extra)
         if d == 1:
             s = self._lam.data[:m, 0, 0]
             weights = s.reshape(m, 1, 1)

@@ -1,0 +1,313 @@
+"""A weighted block graph Laplacian that grows, solved without refactorising per addition.
+
+`GrowingLaplacian` holds `A = Σ_e B_eᵀ W_e B_e` (`B_e x = x_k - x_i`, `d x d` weights,
+node 0 anchored at 0) as `M + U C Uᵀ`:
+
+- `M`: a sparse Cholesky factor (CHOLMOD, simplicial) of the system at the last rebuild,
+  plus the nodes added since as a pendant chain (each attached by one edge to the previous
+  node). A pendant chain's Schur complement onto the factor is zero, so the chain is
+  eliminated exactly in O(length), and a node attached by its chain edge alone leaves
+  every earlier solution exact;
+- `U C Uᵀ`: low-rank terms, by the Woodbury identity, with `Z = M⁻¹U` kept and extended
+  row by row as the chain grows: the other edges added since the rebuild, and corrections
+  `ΔW` to the weight of an edge inside `M` (symmetric, possibly indefinite, hence an
+  `L D Lᵀ` of the small Woodbury matrix `S = C⁻¹ + UᵀZ`);
+- after `max_extra` low-rank terms the owner rebuilds (amortised).
+
+Used by `linslam.online` for its heading (d = 1) and position (d = 2) stages.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from linslam.errors import SolverError
+from linslam.sparse import SparseCholesky
+
+
+class Rows:
+    """A growable numpy array (amortised O(1) append along the first axis)."""
+
+    def __init__(self, tail: tuple[int, ...] = (), dtype=np.float64, capacity: int = 64):
+        self.data = np.zeros((capacity, *tail), dtype=dtype)
+        self.n = 0
+
+    def append(self, value) -> int:
+        if self.n == len(self.data):
+            grown = np.zeros((2 * len(self.data), *self.data.shape[1:]), dtype=self.data.dtype)
+            grown[: self.n] = self.data[: self.n]
+            self.data = grown
+        self.data[self.n] = value
+        self.n += 1
+        return self.n - 1
+
+    @property
+    def view(self) -> NDArray:
+        return self.data[: self.n]
+
+
+#: Signs of a constraint's four Laplacian blocks, in `_triplets`' order (ii, kk, ki, ik).
+_BLOCK_SIGNS = np.array([1.0, 1.0, -1.0, -1.0])
+
+
+class GrowingLaplacian:
+    """Solves `A x = b` for a weighted block graph Laplacian that grows, node 0 anchored at 0.
+
+    `A = Σ_e B_eᵀ W_e B_e` with `B_e x = x_k - x_i`, `d x d` weights (d = 1 or 2), right-hand
+    sides of `c` columns, arrays shaped `(n, d, c)`. `A` is held as `M + U C Uᵀ`: `M` is the
+    factor of the system at the last rebuild plus a pendant chain of the keyframes added
+    since (eliminated exactly), `U C Uᵀ` low-rank terms (Woodbury): the other constraints
+    added since, and *corrections* `ΔW` to the weight of a constraint inside `M` (symmetric,
+    possibly indefinite, so the small Woodbury matrix is factored as `L D Lᵀ`).
+    """
+
+    def __init__(self, d: int, what: str, max_extra: int):
+        self.d = d
+        self.what = what
+        self.max_extra = max_extra
+        self.factor: SparseCholesky | None = None
+        self.n0 = 1  # nodes covered by the factor (node 0 is the anchor)
+        self.chain_winv = Rows((d, d))  # per node: inverse weight of its edge to node - 1
+        self.extra_i: list[int] = []
+        self.extra_k: list[int] = []
+        self.extra_edge: list[int] = []  # constraint index of each low-rank term
+        self.extra_winv: list[NDArray] = []  # C⁻¹ blocks
+        self.extra_correction: list[bool] = []  # a correction to a weight inside M
+        self.pending = 0  # terms whose Z columns are not computed yet
+        # (M⁻¹U)ᵀ, columns extended as the chain grows, and Uᵀ M⁻¹ U of the computed columns.
+        self.ZT = np.zeros((d * max_extra + 8 * d, 64, d))
+        self.UtZ = np.zeros((len(self.ZT), len(self.ZT)))
+        self.z_rows = 0
+        self.z_cols = 0
+        self.S_factor = None  # L D Lᵀ of S = C⁻¹ + UᵀZ; None: to be factored
+        self._tri_rows = np.zeros((0, 4 * d * d), dtype=np.intp)
+        self._tri_cols = np.zeros((0, 4 * d * d), dtype=np.intp)
+        self._tri_keep = np.zeros((0, 4 * d * d), dtype=bool)
+
+    @property
+    def num_extra(self) -> int:
+        return len(self.extra_i)
+
+    def add_node(self, winv: NDArray) -> None:
+        self.chain_winv.append(winv)
+
+    def add_extra(
+        self, i: int, k: int, winv: NDArray, edge: int = -1, correction: bool = False
+    ) -> int:
+        """A low-rank term on `x_k - x_i` with `C⁻¹ = winv`; returns its index."""
+        self.extra_edge.append(edge)
+        self.extra_i.append(i)
+        self.extra_k.append(k)
+        self.extra_winv.append(np.asarray(winv, dtype=np.float64).reshape(self.d, self.d))
+        self.extra_correction.append(correction)
+        self.pending += 1
+        return self.num_extra - 1
+
+    def set_winv(self, term: int, winv: NDArray) -> None:
+        """A new `C⁻¹` for an existing term: only the small Woodbury matrix changes."""
+        self.extra_winv[term] = np.asarray(winv, dtype=np.float64).reshape(self.d, self.d)
+        self.S_factor = None
+
+    def needs_rebuild(self) -> bool:
+        return self.num_extra > self.max_extra
+
+    def rebuild(self, n: int, i: NDArray, k: NDArray, W: NDArray, chain_winv: NDArray) -> None:
+        """Factor the whole system (all `n` nodes, every constraint `(i, k, W)`) afresh."""
+        d = self.d
+        rows = self.chain_winv
+        if len(rows.data) < n:
+            rows.data = np.zeros((2 * n, d, d))
+        rows.data[:n] = chain_winv
+        rows.n = n
+        self.extra_i, self.extra_k, self.extra_winv = [], [], []
+        self.extra_edge, self.extra_correction = [], []
+        self.pending = 0
+        self.z_rows = 0
+        self.z_cols = 0
+        self.S_factor = None
+        self.n0 = n
+        if n <= 1:
+            self.factor = None
+            return
+        rows, cols, keep = self._triplets(i, k)
+        self._factor_edges = len(W)
+        self.factor = SparseCholesky(
+            rows[keep], cols[keep], self._values(W)[keep], d * (n - 1), self.what, simplicial=True
+        )
+
+    def _triplets(self, i: NDArray, k: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+        """Per constraint, row and column of the `4 d²` entries of its block `[W -W; -W W]`
+        over nodes 1..n-1 (node 0 removed) and which lie in the lower triangle: `(m, 4d²)`.
+
+        Constraints only ever append, so the rows of earlier ones are kept between rebuilds.
+        """
+        m, d, done = len(i), self.d, len(self._tri_rows)
+        if done < m:
+            a, b = np.meshgrid(np.arange(d), np.arange(d), indexing="ij")
+            ends = ((i[done:], i[done:]), (k[done:], k[done:]), (k[done:], i[done:]),
+                    (i[done:], k[done:]))  # fmt: skip
+            rows = np.concatenate([d * (r[:, None] - 1) + a.ravel() for r, _ in ends], axis=1)
+            cols = np.concatenate([d * (c[:, None] - 1) + b.ravel() for _, c in ends], axis=1)
+            self._tri_rows = np.concatenate([self._tri_rows, rows])
+            self._tri_cols = np.concatenate([self._tri_cols, cols])
+            self._tri_keep = np.concatenate([self._tri_keep, (rows >= cols) & (cols >= 0)])
+        return self._tri_rows[:m], self._tri_cols[:m], self._tri_keep[:m]
+
+    def _values(self, W: NDArray) -> NDArray:
+        """`(m, 4d²)` values of each constraint's block, in the layout of `_triplets`."""
+        w = W.reshape(len(W), 1, self.d * self.d)
+        return (w * _BLOCK_SIGNS[:, None]).reshape(len(W), -1)
+
+    def reweight(self, W: NDArray, chain_winv: NDArray, W_inv: NDArray) -> None:
+        """New weights for the same constraints: numeric refactorisation on the symbolic
+        analysis of the last rebuild, corrections dropped (the new weights include them),
+        low-rank columns recomputed at the next solve.
+
+        Args:
+            W: `(M, d, d)` weights of every constraint so far, arrival order (the factor holds
+                the first ones, as at the rebuild).
+            chain_winv: `(n, d, d)` inverse weights of every keyframe's odometry constraint.
+            W_inv: `(M, d, d)` inverse weights of every constraint.
+        """
+        n = self.chain_winv.n
+        self.chain_winv.data[:n] = chain_winv[:n]
+        keep = [t for t, fix in enumerate(self.extra_correction) if not fix]
+        self.extra_i = [self.extra_i[t] for t in keep]
+        self.extra_k = [self.extra_k[t] for t in keep]
+        self.extra_edge = [self.extra_edge[t] for t in keep]
+        self.extra_correction = [False] * len(keep)
+        self.extra_winv = list(W_inv[np.asarray(self.extra_edge, dtype=np.intp)])
+        self.pending = self.num_extra
+        self.z_cols = 0
+        self.S_factor = None
+        if self.factor is not None:
+            m = self._factor_edges
+            self.factor.update_values(self._values(W[:m])[self._tri_keep[:m]])
+
+    def _solve_m(self, R: NDArray) -> NDArray:
+        """`M⁻¹ R` for `(n, d, q)` right-hand sides (row 0, the anchor, is ignored)."""
+        n, d, q = R.shape
+        n0 = self.n0
+        out = np.zeros_like(R)
+        m = n - n0
+        old = R[1:n0].copy()
+        if m:
+            # Pendant chain: node j carries the sum of the right-hand sides at and after it.
+            tail = np.cumsum(R[n0:][::-1], axis=0)[::-1]
+            if n0 > 1:
+                old[-1] += tail[0]
+        if n0 > 1:
+            out[1:n0] = self.factor.solve(old.reshape((n0 - 1) * d, q)).reshape(n0 - 1, d, q)
+        if m:
+            winv = self.chain_winv.data[n0:n]
+            steps = np.einsum("mab,mbq->maq", winv, tail) if d > 1 else winv * tail
+            out[n0:] = out[n0 - 1] + np.cumsum(steps, axis=0)
+        return out
+
+    def _columns(self, first: int, n: int) -> NDArray:
+        """`U` columns `(n, d, d r)` of extra constraints `first..`: +I at k, -I at i."""
+        r = self.num_extra - first
+        d = self.d
+        U = np.zeros((n, d, d * r))
+        eye = np.eye(d)
+        for c in range(r):
+            i, k = self.extra_i[first + c], self.extra_k[first + c]
+            U[k, :, d * c : d * c + d] += eye
+            U[i, :, d * c : d * c + d] -= eye
+        return U
+
+    def _reserve(self, rows: int, cols: int) -> None:
+        """Room in `ZT` for `rows` nodes and `cols` columns (amortised doubling)."""
+        cap_cols, cap_rows, d = self.ZT.shape
+        if rows <= cap_rows and cols <= cap_cols:
+            return
+        cap = max(cols, cap_cols)
+        grown = np.zeros((cap, max(rows, 2 * cap_rows), d))
+        grown[: self.z_cols, : self.z_rows] = self.ZT[: self.z_cols, : self.z_rows]
+        self.ZT = grown
+        if cap > cap_cols:
+            UtZ = np.zeros((cap, cap))
+            UtZ[: self.z_cols, : self.z_cols] = self.UtZ[: self.z_cols, : self.z_cols]
+            self.UtZ = UtZ
+
+    def solve(self, b: NDArray) -> NDArray:
+        """`A⁻¹ b` for `(n, d, c)` right-hand sides, the anchor row of the answer zero."""
+        n, d, c = b.shape
+        self._reserve(n, d * self.num_extra)
+        ZT = self.ZT
+        if self.z_rows < n and self.z_cols:
+            # New chain nodes: the old columns have zero right-hand side there, so the pendant
+            # elimination gives them their parent's value.
+            ZT[: self.z_cols, self.z_rows : n] = ZT[: self.z_cols, self.z_rows - 1 : self.z_rows]
+        self.z_rows = n
+        rhs = b
+        first = self.num_extra - self.pending
+        if self.pending:
+            rhs = np.concatenate([self._columns(first, n), b], axis=2)
+        y = self._solve_m(rhs)
+        if self.pending:
+            old, cols = self.z_cols, d * self.num_extra
+            ZT[old:cols, :n] = y[:, :, :-c].transpose(2, 0, 1)
+            y = y[:, :, -c:]
+            self.z_cols = cols
+            self.pending = 0
+            ei, ek = np.asarray(self.extra_i), np.asarray(self.extra_k)
+            self._ei_arr, self._ek_arr = ei, ek
+            # Uᵀ Z of the new columns only (the old block is kept), symmetric.
+            X = (ZT[old:cols, ek] - ZT[old:cols, ei]).transpose(1, 2, 0).reshape(cols, -1)
+            self.UtZ[:cols, old:cols] = X
+            self.UtZ[old:cols, :old] = X[:old].T
+            self.UtZ[old:cols, old:cols] = 0.5 * (X[old:] + X[old:].T)
+            self.S_factor = None
+        if self.num_extra == 0:
+            return y
+        if self.S_factor is None:
+            # S = C⁻¹ + Uᵀ Z, small and dense; its factor serves every solve until it changes.
+            cols = self.z_cols
+            S = self.UtZ[:cols, :cols] + _block_diagonal(np.asarray(self.extra_winv))
+            self.S_factor = _ldl(S, self.what)
+        t = (y[self._ek_arr] - y[self._ei_arr]).reshape(-1, c)
+        s = _ldl_solve(self.S_factor, t)
+        # einsum, not BLAS: on a shared 2-core machine multithreaded OpenBLAS made this
+        # product 15x slower (15.7 ms against 1.05 ms for 98 columns of 9082 rows).
+        return y - np.einsum("cq,cnd->ndq", s, ZT[: self.z_cols, :n])
+
+
+def _block_diagonal(blocks: NDArray) -> NDArray:
+    r, d, _ = blocks.shape
+    out = np.zeros((r * d, r * d))
+    for a in range(d):
+        for b in range(d):
+            out[np.arange(r) * d + a, np.arange(r) * d + b] = blocks[:, a, b]
+    return out
+
+
+# The small dense Woodbury matrix goes through cvxopt's LAPACK, which is single-threaded:
+# scipy's OpenBLAS threads its factorisations even at 96x96, and its idle worker then spins,
+# holding a second core for the whole stream (measured: CPU time 2x wall time).
+
+
+def _ldl(S: NDArray, what: str):
+    """`L D Lᵀ` (Bunch-Kaufman) of the symmetric, possibly indefinite Woodbury matrix."""
+    from cvxopt import lapack, matrix
+
+    F = matrix(np.ascontiguousarray(S))
+    pivots = matrix(0, (len(S), 1))
+    try:
+        lapack.sytrf(F, pivots)
+    except ArithmeticError:
+        raise SolverError(
+            f"the {what} system became singular after its low-rank update; is the graph "
+            "localizable?"
+        ) from None
+    return F, pivots
+
+
+def _ldl_solve(factor, t: NDArray) -> NDArray:
+    from cvxopt import lapack, matrix
+
+    F, pivots = factor
+    b = matrix(np.ascontiguousarray(t))
+    lapack.sytrs(F, pivots, b)
+    return np.array(b)
