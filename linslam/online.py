@@ -81,6 +81,9 @@ benchmarks.online_stream` interleaves repeated passes and reports medians).**
 
 Figures: `benchmarks/online_stream.py`.
 
+**With GPS** (fixes at two or more keyframes) the estimate is in ENU: the batch's linear
+GPS stages and gate, incrementally (`linslam.online_gps`).
+
 `refine="none"` (the seed) and `"gauss-newton"` are computed from the accumulated buffers
 when `estimate()` is called, with the batch stages (not incrementally).
 """
@@ -101,6 +104,7 @@ from linslam.errors import GraphError, InputError
 from linslam.gps import GeodeticOrigin, GpsMeasurements, GpsOptions
 from linslam.graph import EdgeKind, PoseGraph
 from linslam.growing import GrowingLaplacian, Rows
+from linslam.online_gps import OnlineGps
 from linslam.se2 import SE2, inverse_batch, wrap_angle
 from linslam.structure import EPS_FLOOR_M, EPS_SIGMAS, ReducedGraph, SpanningTree
 
@@ -227,6 +231,10 @@ class OnlineBackEnd:
         self.gps_origin = gps_origin
         self.gps_options = gps_options
         self._gps_estimate: tuple[tuple[int, int, int], NDArray] | None = None
+        self._online_gps = OnlineGps(gps_options)
+        #: The fixes (`gps_measurements()` order) the GPS gate left out of the last estimate.
+        self.gps_rejected: NDArray[np.bool_] | None = None
+        self.gps_stats = self._online_gps.stats  # work of the incremental GPS stages
         # Keyframes.
         self._theta = Rows()  # continuous headings of the current estimate
         self._xy = Rows((2,))
@@ -816,23 +824,29 @@ class OnlineBackEnd:
         return gps
 
     def _estimate_with_gps(self) -> NDArray:
-        """With GPS the estimate is the batch solve with GPS on the graph so far (§4.2).
-
-        This is the one path that is not incremental: the chordal heading stage and the GPS
-        gate (linslam.solver) work on the whole graph. It is cached until something arrives.
-        """
+        """With GPS the estimate is in ENU: the batch's linear GPS stages and gate (§4.2),
+        incrementally (`linslam.online_gps`: warm-started PCG on factors refreshed only when
+        it slows down). `refine="none"` and `"gauss-newton"` solve the graph so far in batch.
+        Cached until something arrives."""
         key = (self.num_keyframes, self.num_constraints, len(self.gps_fixes))
         if self._gps_estimate is not None and self._gps_estimate[0] == key:
             return self._gps_estimate[1].copy()
-        from linslam.solver import solve
+        gps = self.gps_measurements()
+        if self.refine == "linear":
+            poses, self.gps_rejected = self._online_gps.estimate(
+                self._ei.view, self._ek.view, self._T.view, 1.0 / self._var.view,
+                self._w_theta.view, self._mu.view, self._kappa.view,
+                self._chain_edge.view, gps,
+            )  # fmt: skip
+            poses[:, 2] = wrap_angle(poses[:, 2])
+        else:
+            from linslam.solver import solve
 
-        poses = solve(
-            self.graph(),
-            refine=self.refine,
-            eps=self.eps,
-            gps=self.gps_measurements(),
-            gps_options=self.gps_options,
-        ).poses
+            solution = solve(
+                self.graph(), refine=self.refine, eps=self.eps, gps=gps,
+                gps_options=self.gps_options,
+            )  # fmt: skip
+            poses, self.gps_rejected = solution.poses, solution.gps_rejected
         self._gps_estimate = (key, poses)
         return poses.copy()
 

@@ -15,7 +15,8 @@ from the admitted constraints (counted in `metrics.json` as `backend_rebuilds`).
 
 **GPS.** Fixes are attached to the keyframe nearest in time (within `GPS_MAX_DT_S`) as they
 arrive and handed to `OnlineBackEnd.add_gps`; from the second fixed keyframe on, the
-back-end's estimate (what the loop-closure search sees) is the GPS solve in ENU. The final
+back-end's estimate (what the loop-closure search sees) is the GPS solve in ENU, computed
+incrementally (`linslam.online_gps`). The final
 linslam answer with GPS is `linslam.solve(graph, refine, gps=...)` on the graph the back-end
 holds after the last keyframe, the same computation (without GPS it is the online estimate).
 

@@ -378,3 +378,45 @@ def test_with_gps_the_online_estimate_is_the_batch_gps_solve_in_enu():
     batch = solve(backend.graph(), gps=gps).poses
     assert np.abs(online - batch).max() < 1e-9
     assert np.sqrt(np.mean(np.sum((online[:, :2] - truth[:, :2]) ** 2, axis=1))) < 1.0
+
+
+def test_with_gps_every_estimate_is_the_batch_gps_solve_without_refactorising_each_time():
+    import pymap3d
+
+    from linslam.gps import GeodeticOrigin
+
+    origin = GeodeticOrigin(47.3769, 8.5417, 408.0)
+    sample = synthetic_graph(200, seed=22, noise=True, max_loops=50)
+    g, truth = sample.graph, sample.true_poses
+    fix_keyframes = np.arange(0, g.num_nodes, 4)
+    rng = np.random.default_rng(1)
+    enu = truth[fix_keyframes, :2] + rng.normal(size=(len(fix_keyframes), 2)) * 0.5
+    spoiled = rng.choice(len(fix_keyframes), 4, replace=False)
+    enu[spoiled] += 30.0  # multipath, claimed 0.5 m: the gate must leave them out
+    lat, lon, _ = pymap3d.enu2geodetic(enu[:, 0], enu[:, 1], 0.0, *vars(origin).values())
+    odometry, arrivals = stream_order(g)
+    cov = g.covariance()
+    backend = OnlineBackEnd(gps_origin=origin)
+    checked = 0
+    for n in range(g.num_nodes):
+        if n == 0:
+            backend.add_keyframe(SE2(), np.eye(3))
+        else:
+            backend.add_keyframe(SE2.from_array(g.T_ik[odometry[n]]), cov[odometry[n]])
+        for e in arrivals[n]:
+            backend.add_constraint(
+                int(g.edge_i[e]), int(g.edge_k[e]), SE2.from_array(g.T_ik[e]), cov[e]
+            )
+        for f in np.flatnonzero(fix_keyframes == n):
+            backend.add_gps(n, lat[f], lon[f], 0.5)
+        online = backend.estimate()
+        if n % 40 == 39:
+            batch = solve(backend.graph(), gps=backend.gps_measurements())
+            assert np.abs(online - batch.poses).max() < 1e-8, n
+            assert np.array_equal(backend.gps_rejected, batch.gps_rejected), n
+            checked += 1
+    assert checked == 5
+    assert set(np.flatnonzero(backend.gps_rejected)) >= set(spoiled.tolist())
+    stats = backend.gps_stats
+    # Incremental: PCG warm-started on kept factors, refactorised a small fraction of times.
+    assert stats.solves >= 2 * (g.num_nodes - 4) and stats.refactorisations < stats.solves / 5
