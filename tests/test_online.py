@@ -298,6 +298,7 @@ def test_cli_online_json_reports_stream_timings(tmp_path, capsys):
     assert summary["nodes"] == 60 and summary["seconds"] > 0
     assert set(summary["update_ms"]) == {"median", "p99", "max"}
     assert summary["chi2"] == pytest.approx(solve(read_g2o(path)).chi2, rel=1e-6)
+    assert 0.0 <= summary["lag_bound_max"] <= 0.1  # isotropic: no lag at all
 
 
 def stream_graph_into(backend: OnlineBackEnd, graph: PoseGraph) -> None:

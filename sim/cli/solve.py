@@ -166,6 +166,9 @@ def _solve_online(graph, graph_path, output, refine, eps, as_json, read_seconds)
         "seconds": result.seconds,
         "read_seconds": read_seconds,
         "update_ms": {"median": result.median_ms, "p99": result.p99_ms, "max": result.max_ms},
+        # Anisotropic information: the largest bound, over the stream, on how much the lagged
+        # weights raised an intermediate estimate's position objective (fraction).
+        "lag_bound_max": result.stats.max_lag_bound,
     }
     if as_json:
         typer.echo(json.dumps(summary))
