@@ -198,7 +198,15 @@ class GrowingLaplacian:
             if n0 > 1:
                 old[-1] += tail[0]
         if n0 > 1:
-            out[1:n0] = self.factor.solve(old.reshape((n0 - 1) * d, q)).reshape(n0 - 1, d, q)
+            # A column that vanishes on the factor's nodes (a constraint within the chain:
+            # its right-hand side sums to zero there) needs no factor solve.
+            flat = old.reshape((n0 - 1) * d, q)
+            live = np.flatnonzero(np.any(flat != 0.0, axis=0))
+            if len(live) == q:
+                out[1:n0] = self.factor.solve(flat).reshape(n0 - 1, d, q)
+            elif len(live):
+                solved = self.factor.solve(np.ascontiguousarray(flat[:, live]))
+                out[1:n0, :, live] = solved.reshape(n0 - 1, d, len(live))
         if m:
             winv = self.chain_winv.data[n0:n]
             steps = np.einsum("mab,mbq->maq", winv, tail) if d > 1 else winv * tail
