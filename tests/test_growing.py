@@ -59,8 +59,9 @@ def test_chain_low_rank_terms_and_corrections_solve_exactly(d):
         solver.add_node(np.linalg.inv(W_j))
     n += 3
     check(n)
-    # Loop closures as low-rank terms, one touching the chain.
-    for i, k in ((2, n - 1), (5, 9)):
+    # Loop closures as low-rank terms: one within the chain (its columns vanish on the
+    # factor's nodes, no factor solve), one from the factor to the chain, one in the factor.
+    for i, k in ((n - 3, n - 1), (2, n - 1), (5, 9)):
         W_e = random_spd(rng, d)
         edges.append((i, k, W_e))
         term = solver.add_extra(i, k, np.linalg.inv(W_e))
