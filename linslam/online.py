@@ -614,8 +614,9 @@ class OnlineBackEnd:
         `ΔW_e = W_e - W̃_e` their lag, the objectives differ by at most
         `δ(x) = Σ |r_eᵀ ΔW_e r_e|`, so `f(x̃) - min f ≤ δ(x̃) + δ(x*) ≈ 2 δ(x̃)`. While
         `2 δ(x̃)` exceeds `lag_tolerance · f(x̃)`, the constraints contributing most to `δ`
-        are corrected (at most `CORRECTION_MAX` low-rank corrections, else every weight is
-        refreshed) until `δ` is under a quarter of the tolerance, and the system re-solved.
+        are corrected (at most `CORRECTION_MAX` low-rank corrections, twice at most, else
+        every weight is refreshed, which leaves no lag) until `δ` is under a quarter of the
+        tolerance, re-solving after each step.
         """
         ei, ek = self._ei.view, self._ek.view
         mu = self._mu.view
@@ -624,7 +625,8 @@ class OnlineBackEnd:
             self._rebuild_positions(chain, z)
         else:
             self._refresh_new_weights(z)
-        for _ in range(3):
+        corrections = 0
+        while True:
             z_lag = self._z_lag.view
             g = _scatter_complex(ei, ek, mu * d + z_lag * np.conj(d), n)
             xy = self._positions.solve(g.reshape(n, 2, 1))[:, :, 0]
@@ -641,9 +643,11 @@ class OnlineBackEnd:
             order = np.argsort(-lag, kind="stable")
             remaining = bound - np.cumsum(lag[order])
             count = int(np.searchsorted(-remaining, -0.125 * self.lag_tolerance * f)) + 1
-            if count <= CORRECTION_MAX and self._positions.num_extra + count <= self._max_extra:
+            room = self._positions.num_extra + count <= self._max_extra
+            if corrections < 2 and count <= CORRECTION_MAX and room:
+                corrections += 1
                 self._correct_positions(order[:count], z[order[:count]])
-            elif self._positions.num_extra <= REWEIGHT_MAX_EXTRA:
+            elif self._positions.num_extra <= REWEIGHT_MAX_EXTRA:  # no lag left after these
                 self._reweight_positions(chain, z)
             else:
                 self._rebuild_positions(chain, z)
