@@ -65,7 +65,6 @@ Readings (DESIGN.md "Outliers (§5)" and issue 3), each a deliberate choice:
 
 from __future__ import annotations
 
-import itertools
 import logging
 import math
 from dataclasses import dataclass
@@ -75,12 +74,11 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from pydantic import BaseModel, ConfigDict, Field, model_validator
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import dijkstra
 
 from linslam.errors import InputError
 from linslam.graph import EdgeKind, PoseGraph
-from linslam.se2 import between_batch, compose_batch, inverse_batch, rotate_batch, wrap_angle
+from linslam.se2 import between_batch, inverse_batch, rotate_batch, wrap_angle
+from linslam.support import Alternatives, Buffer, SupportGraph, adjoint, carry
 
 logger = logging.getLogger(__name__)
 
@@ -223,83 +221,12 @@ def prior_outlier_probability(
     return np.asarray(probabilities, dtype=np.float64)[band]
 
 
-# --- SE(2) helpers for covariances -----------------------------------------------------------
-
-
-def _adjoint(T: NDArray[np.float64]) -> NDArray[np.float64]:
-    """`(n, 3, 3)` adjoints of `(n, 3)` poses, for `[x, y, θ]` perturbations:
-    `T Exp(ξ) T⁻¹ = Exp(Ad(T) ξ)`."""
-    c, s = np.cos(T[:, 2]), np.sin(T[:, 2])
-    Ad = np.zeros((len(T), 3, 3))
-    Ad[:, 0, 0], Ad[:, 0, 1], Ad[:, 0, 2] = c, -s, T[:, 1]
-    Ad[:, 1, 0], Ad[:, 1, 1], Ad[:, 1, 2] = s, c, -T[:, 0]
-    Ad[:, 2, 2] = 1.0
-    return Ad
-
-
-def _carry(Ad: NDArray[np.float64], C: NDArray[np.float64]) -> NDArray[np.float64]:
-    """`Ad C Adᵀ` row-wise."""
-    return Ad @ C @ Ad.transpose(0, 2, 1)
-
-
-_NONE, _RUN, _CON = 0, 1, 2
-_FAR = 1 << 20  # hop count of nodes a run cannot join
-
-
-class _Buffer:
-    """A growable numpy array (amortised O(1) append)."""
-
-    def __init__(self, tail: tuple[int, ...], dtype: type, fill: float = 0) -> None:
-        self._a = np.full((64, *tail), fill, dtype=dtype)
-        self._fill = fill
-        self.n = 0
-
-    def append(self, row: ArrayLike) -> None:
-        if self.n == len(self._a):
-            grown = np.full((2 * len(self._a), *self._a.shape[1:]), self._fill, self._a.dtype)
-            grown[: self.n] = self._a
-            self._a = grown
-        self._a[self.n] = row
-        self.n += 1
-
-    def append_many(self, rows: NDArray) -> None:
-        rows = np.asarray(rows, dtype=self._a.dtype)
-        need = self.n + len(rows)
-        if need > len(self._a):
-            grown = np.full((max(2 * len(self._a), need), *self._a.shape[1:]), self._fill)
-            grown = grown.astype(self._a.dtype)
-            grown[: self.n] = self._a[: self.n]
-            self._a = grown
-        self._a[self.n : need] = rows
-        self.n = need
-
-    @property
-    def data(self) -> NDArray:
-        return self._a[: self.n]
-
-    def set_all(self, values: NDArray) -> None:
-        self._a = np.array(values, dtype=self._a.dtype, copy=True)
-        if len(self._a) == 0:
-            self._a = np.full((64, *self._a.shape[1:]), self._fill, self._a.dtype)
-        self.n = len(values)
-
-
 @dataclass
 class _Decision:
     verdict: Verdict
     reason: str
     num_alternatives: int
     by_iqr: bool
-
-
-@dataclass
-class _Alternatives:
-    edges: NDArray[np.int64]  # (E,) the constraints tested
-    owner: NDArray[np.int64]  # (n,) position in `edges` of each path, grouped
-    counts: NDArray[np.int64]  # (E,) paths per constraint
-    T: NDArray[np.float64]  # (n, 3) composed transforms
-    cov: NDArray[np.float64]  # (n, 3, 3) their covariances
-    chi2: NDArray[np.float64]  # (n,) raw χ² of the constraint against each path
 
 
 _CHI2_3DOF_MEDIAN = 2.365974  # scipy.stats.chi2(3).median()
@@ -320,542 +247,90 @@ def calibrate_noise_scale(chi2_values: ArrayLike, min_pairs: int = 50) -> float:
     return float(np.clip(np.median(values) / _CHI2_3DOF_MEDIAN, 1e-6, 1e6))
 
 
-class _SupportGraph:
-    """The constraint graph as the test sees it: the odometry chain as prefix products,
-    and the other constraints as adjacency lists. Nodes are indices in keyframe order."""
+# --- the §5 test -----------------------------------------------------------------------------
 
-    def __init__(self, options: OutlierOptions) -> None:
-        self.options = options
-        self.R = options.max_run_keyframes
-        self.run_cost = -math.log1p(-min(options.prior_probabilities))
-        # chain, per node: segment id, pose in the segment's first frame, prefix covariance
-        self.seg = _Buffer((), np.int64)
-        self.P = _Buffer((3,), np.float64)
-        self.S = _Buffer((3, 3), np.float64)
-        # constraints, per edge
-        self.ei = _Buffer((), np.int64)
-        self.ek = _Buffer((), np.int64)
-        self.T = _Buffer((3,), np.float64)
-        self.cov = _Buffer((3, 3), np.float64)
-        self.cost = _Buffer((), np.float64)  # -log(1 - p): path costs add
-        self.usable = _Buffer((), np.bool_, fill=False)
-        self.is_constraint = _Buffer((), np.bool_, fill=False)
-        self.adj: list[list[tuple[int, int, int]]] = []
-        self._csr: tuple[NDArray, ...] | None = None
-        # online: constraints added since the grid index was last built
-        self._recent: list[tuple[int, int, int, int]] = []
-        self.online = False
 
-    # -- building --
+def _decide(sg: SupportGraph, alt: Alternatives, noise_scale: float = 1.0) -> list[_Decision]:
+    """The §5 test of each constraint against its alternatives; every covariance is
+    multiplied by `noise_scale` (see `calibrate_noise_scale`)."""
+    opt = sg.options
+    edges, owner, counts = alt.edges, alt.owner, alt.counts
+    E = len(edges)
+    A, CA = alt.T, alt.cov * noise_scale
+    z, Cz = sg.T.data[edges], sg.cov.data[edges] * noise_scale
+    decisions: list[_Decision | None] = [None] * E
+    none_reason = f"no alternative path within {opt.max_hops} hops (runs of up to {sg.R} keyframes)"
+    for w in np.flatnonzero(counts == 0):
+        decisions[w] = _Decision(Verdict.UNVERIFIABLE, none_reason, 0, False)
 
-    def append_node(self, T_prev_new: NDArray[np.float64] | None, cov: NDArray | None) -> int:
-        """A keyframe; `T_prev_new` is the odometry from the previous one, None: a new segment."""
-        n = self.seg.n
-        if T_prev_new is None or n == 0:
-            self.seg.append(0 if n == 0 else self.seg.data[-1] + 1)
-            self.P.append(np.zeros(3))
-            self.S.append(self.S.data[-1] if n else np.zeros((3, 3)))
-        else:
-            self.seg.append(self.seg.data[-1])
-            P_new = compose_batch(self.P.data[-1], T_prev_new)
-            Ad = _adjoint(P_new[None])
-            self.S.append(self.S.data[-1] + _carry(Ad, cov[None])[0])
-            self.P.append(P_new)
-        self.adj.append([])
-        return n
-
-    def append_edge(self, i: int, k: int, T: NDArray, cov: NDArray, cost: float, constraint: bool):
-        e = self.ei.n
-        self.ei.append(i)
-        self.ek.append(k)
-        self.T.append(T)
-        self.cov.append(cov)
-        self.cost.append(cost)
-        self.usable.append(constraint)
-        self.is_constraint.append(constraint)
-        if constraint:
-            self.adj[i].append((k, e, 0))
-            self.adj[k].append((i, e, 1))
-            self._recent.append((i, k, e, 0))
-            self._recent.append((k, i, e, 1))
-        return e
-
-    def build_csr(self) -> None:
-        """Index the oriented constraints by the cells `(start // R, end // R)` of a grid over
-        node pairs, so a query for "leaving near i, arriving near k" reads only the cells it
-        needs. Online, constraints added later wait in a short list until the next build."""
-        ei, ek = self.ei.data, self.ek.data
-        con = np.flatnonzero(self.is_constraint.data)
-        start = np.concatenate([ei[con], ek[con]])
-        other = np.concatenate([ek[con], ei[con]])
-        eid = np.concatenate([con, con])
-        direction = np.concatenate([np.zeros(len(con), np.int64), np.ones(len(con), np.int64)])
-        n_cells = self.seg.n // self.R + 1
-        cell = (start // self.R) * n_cells + other // self.R
-        order = np.argsort(cell, kind="stable")
-        # only the occupied cells are stored (n_cells² can be huge when runs are short)
-        occupied, first = np.unique(cell[order], return_index=True)
-        last = np.append(first[1:], len(order))
-        self._csr = (
-            n_cells,
-            (occupied, first, last),
-            start[order],
-            other[order],
-            eid[order],
-            direction[order],
+    agree_all = np.bincount(owner, alt.chi2 / noise_scale <= opt.chi2_gate, E)
+    # the IQR test, vectorised over constraints with enough alternatives (padded by NaN)
+    by_iqr = counts >= opt.min_alternatives_for_iqr
+    sel = by_iqr[owner]
+    if np.any(sel):
+        o, a_, ca = owner[sel], A[sel], CA[sel]
+        rank = np.arange(len(o)) - np.searchsorted(o, o, side="left")
+        rows = np.flatnonzero(by_iqr)
+        slot = np.searchsorted(rows, o)
+        pad = np.full((len(rows), opt.max_alternatives, 6), np.nan)
+        ref = np.arctan2(
+            np.bincount(slot, np.sin(a_[:, 2]), len(rows)),
+            np.bincount(slot, np.cos(a_[:, 2]), len(rows)),
         )
-        self._recent = []
-
-    # -- queries --
-
-    def _gather_windows(
-        self, lo: NDArray[np.int64], hi: NDArray[np.int64], K: NDArray[np.int64], reach: int
-    ) -> tuple[NDArray[np.int64], ...]:
-        """Oriented constraints leaving nodes `lo[w]..hi[w]` and arriving within `reach` of
-        `K[w]` (a superset: the grid's cells), for every window `w`:
-        `(owner, start, other, eid, dir)`."""
-        if self.online and (self._csr is None or len(self._recent) > max(512, self.ei.n // 8)):
-            self.build_csr()
-        n_cells, (occupied, cell_first, cell_last), start, other, eid, direction = self._csr
-        R = self.R
-        span = reach // R + 1
-        s_cells = (lo // R)[:, None] + np.arange(2 * span + 1)[None, :]
-        o_cells = (K // R - span)[:, None] + np.arange(2 * span + 1)[None, :]
-        ok_s = (s_cells <= (hi // R)[:, None]) & (s_cells < n_cells)
-        ok_o = (o_cells >= 0) & (o_cells < n_cells)
-        cells = s_cells[:, :, None] * n_cells + o_cells[:, None, :]
-        valid = ok_s[:, :, None] & ok_o[:, None, :]
-        owner = np.broadcast_to(np.arange(len(lo))[:, None, None], cells.shape)[valid]
-        cells = cells[valid]
-        at = np.minimum(np.searchsorted(occupied, cells), max(len(occupied) - 1, 0))
-        hit = (occupied[at] == cells) if len(occupied) else np.zeros(len(cells), bool)
-        first = np.where(hit, cell_first[at] if len(occupied) else 0, 0)
-        last = np.where(hit, cell_last[at] if len(occupied) else 0, 0)
-        lengths = last - first
-        owner = np.repeat(owner, lengths)
-        offsets = np.cumsum(lengths) - lengths
-        pos = np.arange(int(lengths.sum())) - np.repeat(offsets - first, lengths)
-        found = [owner, start[pos], other[pos], eid[pos], direction[pos]]
-        if self._recent:
-            recent = np.asarray(self._recent, dtype=np.int64)
-            hit_w, hit_r = np.nonzero(
-                (recent[None, :, 0] >= lo[:, None])
-                & (recent[None, :, 0] <= hi[:, None])
-                & (np.abs(recent[None, :, 1] - K[:, None]) <= reach + R)
-            )
-            extra = [hit_w] + [recent[hit_r, c] for c in range(4)]
-            found = [np.concatenate([a, b]) for a, b in zip(found, extra, strict=True)]
-        return tuple(found)
-
-    def candidate_paths(self, edges: NDArray[np.int64]) -> tuple[NDArray, NDArray]:
-        """Alternative paths from `i` to `k` of each constraint in `edges`, best first.
-
-        Returns `(n, 3, 3)` paths and `(n,)` the position in `edges` each belongs to (grouped,
-        at most `max_alternatives` per constraint). A path is three hop slots `(kind, a, b)`:
-        a run of odometry from node `a` to node `b`, a constraint `a` traversed forwards
-        (`b = 0`) or backwards (`b = 1`), or nothing.
-        """
-        opt = self.options
-        H, R = opt.max_hops, self.R
-        seg, usable, cost = self.seg.data, self.usable.data, self.cost.data
-        edges = np.asarray(edges, dtype=np.int64)
-        Ie, Ke = self.ei.data[edges], self.ek.data[edges]
-
-        def hops(x: NDArray, y: NDArray) -> NDArray:
-            h = -(-np.abs(x - y) // R)
-            return np.where(seg[x] == seg[y], h, _FAR)
-
-        # the odometry chain itself
-        h0 = hops(Ie, Ke)
-        w0 = np.flatnonzero((h0 >= 1) & (h0 <= H))
-        chain = np.zeros((len(w0), 9), np.int64)
-        chain[:, 0], chain[:, 1], chain[:, 2] = _RUN, Ie[w0], Ke[w0]
-        chain_cost, chain_hops, chain_len = self.run_cost * h0[w0], h0[w0], np.abs(Ke - Ie)[w0]
-
-        # one constraint a -> b, runs i -> a and b -> k (parallel constraints when a=i, b=k)
-        reach = (H - 1) * R
-        lo = np.maximum(Ie - reach, 0)
-        hi = np.minimum(Ie + reach, len(seg) - 1)
-        # windows stop at the segment's ends (segments are contiguous in node order)
-        lo = np.where(seg[lo] == seg[Ie], lo, np.searchsorted(seg, seg[Ie], side="left"))
-        hi = np.where(seg[hi] == seg[Ie], hi, np.searchsorted(seg, seg[Ie], side="right") - 1)
-        w, a, b, eid, d = self._gather_windows(lo, hi, Ke, reach)
-        i, k = Ie[w], Ke[w]
-        keep = (eid != edges[w]) & usable[eid] & (a != k) & (b != i)
-        w, a, b, eid, d, i, k = w[keep], a[keep], b[keep], eid[keep], d[keep], i[keep], k[keep]
-        h1, h2 = np.where(a == i, 0, hops(i, a)), np.where(b == k, 0, hops(b, k))
-        keep = h1 + h2 + 1 <= H
-        w, a, b, eid, d, i, k, h1, h2 = (x[keep] for x in (w, a, b, eid, d, i, k, h1, h2))
-        one = np.zeros((len(w), 9), np.int64)
-        one[:, 0] = np.where(h1 > 0, _RUN, _NONE)
-        one[:, 1], one[:, 2] = i, a
-        one[:, 3], one[:, 4], one[:, 5] = _CON, eid, d
-        one[:, 6] = np.where(h2 > 0, _RUN, _NONE)
-        one[:, 7], one[:, 8] = b, k
-        one_cost = cost[eid] + self.run_cost * ((h1 > 0).astype(float) + (h2 > 0))
-        one_hops, one_len = 1 + h1 + h2, np.abs(a - i) + np.abs(k - b)
-
-        # two and three constraints: small loops over the neighbours of i and k
-        rows: list[tuple[int, ...]] = []
-        owners: list[int] = []
-        costs: list[float] = []
-        hop_counts: list[int] = []
-        run_lengths: list[int] = []
-        if H >= 2:
-            adj = self.adj
-            R_ = self.R
-
-            def hop(x: int, y: int) -> int:
-                if x == y:
-                    return 0
-                return -(-abs(x - y) // R_) if seg[x] == seg[y] else _FAR
-
-            for pos, (e, i_, k_) in enumerate(
-                zip(edges.tolist(), Ie.tolist(), Ke.tolist(), strict=True)
-            ):
-                at_i = [
-                    (o, e1, d1) for (o, e1, d1) in adj[i_] if e1 != e and usable[e1] and o != k_
-                ]
-                at_k = [
-                    (o, e3, d3) for (o, e3, d3) in adj[k_] if e3 != e and usable[e3] and o != i_
-                ]
-                if not at_i and not at_k:
-                    continue
-                # i -> b -> c (-> k by a run, or c = k)
-                for b_, e1, d1 in at_i:
-                    for c, e2, d2 in adj[b_]:
-                        if e2 in (e, e1) or c == i_ or not usable[e2]:
-                            continue
-                        hr = hop(c, k_)
-                        if hr <= H - 2:
-                            rows.append((_CON, e1, d1, _CON, e2, d2, _RUN if hr else _NONE, c, k_))
-                            owners.append(pos)
-                            costs.append(cost[e1] + cost[e2] + (self.run_cost if hr else 0.0))
-                            hop_counts.append(2 + hr)
-                            run_lengths.append(abs(k_ - c))
-                # i -> a by a run, a -> c -> k
-                for c, e3, d3 in at_k:
-                    for a_, e2, d2 in adj[c]:
-                        if e2 in (e, e3) or a_ in (i_, k_) or not usable[e2]:
-                            continue
-                        hr = hop(i_, a_)
-                        if hr <= H - 2:
-                            rows.append((_RUN, i_, a_, _CON, e2, 1 - d2, _CON, e3, 1 - d3))
-                            owners.append(pos)
-                            costs.append(cost[e2] + cost[e3] + self.run_cost)
-                            hop_counts.append(2 + hr)
-                            run_lengths.append(abs(a_ - i_))
-                if H < 3:
-                    continue
-                # i -> b, a run b -> c, c -> k
-                for b_, e1, d1 in at_i:
-                    for c, e3, d3 in at_k:
-                        if e3 != e1 and b_ != c and hop(b_, c) == 1:
-                            rows.append((_CON, e1, d1, _RUN, b_, c, _CON, e3, 1 - d3))
-                            owners.append(pos)
-                            costs.append(cost[e1] + cost[e3] + self.run_cost)
-                            hop_counts.append(3)
-                            run_lengths.append(abs(c - b_))
-                # i -> b -> c -> k, three constraints
-                into_k: dict[int, list[tuple[int, int]]] = {}
-                for c, e3, d3 in at_k:
-                    into_k.setdefault(c, []).append((e3, 1 - d3))
-                for b_, e1, d1 in at_i:
-                    for c, e2, d2 in adj[b_]:
-                        if c in (i_, k_) or e2 in (e, e1) or not usable[e2]:
-                            continue
-                        for e3, d3 in into_k.get(c, ()):
-                            if e3 != e1 and e3 != e2:
-                                rows.append((_CON, e1, d1, _CON, e2, d2, _CON, e3, d3))
-                                owners.append(pos)
-                                costs.append(cost[e1] + cost[e2] + cost[e3])
-                                hop_counts.append(3)
-                                run_lengths.append(0)
-
-        paths = np.concatenate([chain, one, np.asarray(rows, np.int64).reshape(-1, 9)])
-        owner = np.concatenate([w0, w, np.asarray(owners, np.int64)])
-        all_cost = np.concatenate([chain_cost, one_cost, np.asarray(costs, float)])
-        all_hops = np.concatenate([chain_hops, one_hops, np.asarray(hop_counts, np.int64)])
-        all_len = np.concatenate([chain_len, one_len, np.asarray(run_lengths, np.int64)])
-        # low prior outlier probability first (§5), then fewer hops, then shorter runs
-        order = np.lexsort((all_len, all_hops, np.round(all_cost, 9), owner))
-        owner = owner[order]
-        group_start = np.searchsorted(owner, owner, side="left")
-        rank = np.arange(len(owner)) - group_start
-        order = order[rank < opt.max_alternatives]
-        return paths[order].reshape(-1, 3, 3), owner[rank < opt.max_alternatives]
-
-    def compose_paths(self, paths: NDArray[np.int64]) -> tuple[NDArray, NDArray]:
-        """`(n, 3)` composed transforms and `(n, 3, 3)` covariances of `(n, 3, 3)` paths.
-
-        Covariances are of right perturbations (`T Exp(ξ)`, g2o's error convention), to first
-        order: `Σ = Ad(T₂T₃)⁻¹ Σ₁ Ad(T₂T₃)⁻ᵀ + Ad(T₃)⁻¹ Σ₂ Ad(T₃)⁻ᵀ + Σ₃`.
-        """
-        flat = paths.reshape(-1, 3)
-        T, C = self._hop_transforms(flat[:, 0], flat[:, 1], flat[:, 2])
-        T, C = T.reshape(-1, 3, 3), C.reshape(-1, 3, 3, 3)
-        T23 = compose_batch(T[:, 1], T[:, 2])
-        T_all = compose_batch(T[:, 0], T23)
-        C_all = (
-            _carry(_adjoint(inverse_batch(T23)), C[:, 0])
-            + _carry(_adjoint(inverse_batch(T[:, 2])), C[:, 1])
-            + C[:, 2]
-        )
-        return T_all, C_all
-
-    def _hop_transforms(self, kind: NDArray, a: NDArray, b: NDArray) -> tuple[NDArray, NDArray]:
-        n = len(kind)
-        T = np.zeros((n, 3))
-        C = np.zeros((n, 3, 3))
-        run = np.flatnonzero(kind == _RUN)
-        if len(run):
-            ra, rb = a[run], b[run]
-            lo, hi = np.minimum(ra, rb), np.maximum(ra, rb)
-            P, S = self.P.data, self.S.data
-            T_lo_hi = between_batch(P[lo], P[hi])
-            C_lo_hi = _carry(_adjoint(inverse_batch(P[hi])), S[hi] - S[lo])
-            back = ra > rb
-            T_run, C_run = T_lo_hi.copy(), C_lo_hi.copy()
-            if np.any(back):
-                T_run[back] = inverse_batch(T_lo_hi[back])
-                C_run[back] = _carry(_adjoint(T_lo_hi[back]), C_lo_hi[back])
-            T[run], C[run] = T_run, C_run
-        con = np.flatnonzero(kind == _CON)
-        if len(con):
-            eid, rev = a[con], b[con] == 1
-            T_con, C_con = self.T.data[eid].copy(), self.cov.data[eid].copy()
-            if np.any(rev):
-                C_con[rev] = _carry(_adjoint(T_con[rev]), C_con[rev])
-                T_con[rev] = inverse_batch(T_con[rev])
-            T[con], C[con] = T_con, C_con
-        return T, C
-
-    def alternatives(self, edges: ArrayLike) -> _Alternatives:
-        """The alternative paths of each constraint in `edges`, composed, with the raw χ² of
-        each constraint against each of its alternatives (file covariances, unscaled)."""
-        edges = np.asarray(edges, dtype=np.int64).reshape(-1)
-        paths, owner = self.candidate_paths(edges)
-        A, CA = self.compose_paths(paths)
-        z, Cz = self.T.data[edges], self.cov.data[edges]
-        err = between_batch(A, z[owner])
-        d2 = np.einsum("ni,nij,nj->n", err, np.linalg.inv(CA + Cz[owner]), err)
-        return _Alternatives(edges, owner, np.bincount(owner, minlength=len(edges)), A, CA, d2)
-
-    def extended_alternatives(
-        self, edges: ArrayLike, allowed: NDArray[np.bool_], noise_scale: float
-    ) -> _Alternatives:
-        """Longer alternative paths for constraints the 3-hop search left without any.
-
-        Shortest paths (scipy's Dijkstra) through the odometry chain and the `allowed`
-        constraints only, a run of `max_run_keyframes` weighing one hop and a constraint
-        one hop, up to `extended_max_hops`; up to `extended_paths` of them that share no
-        constraint, found one after the other with the constraints used so far removed. The
-        search stops as soon as the χ² majority is decided, or after a path of odometry only.
-        """
-        opt = self.options
-        edges = np.asarray(edges, dtype=np.int64).reshape(-1)
-        n, R = self.seg.n, self.R
-        seg, ei, ek, cost = self.seg.data, self.ei.data, self.ek.data, self.cost.data
-        steps = np.flatnonzero(seg[1:] == seg[:-1])
-        con = np.flatnonzero(allowed)
-        lo = np.concatenate([steps, np.minimum(ei[con], ek[con])])
-        hi = np.concatenate([steps + 1, np.maximum(ei[con], ek[con])])
-        weight = np.concatenate([np.full(len(steps), 1.0 / R), 1.0 + 0.01 * cost[con]])
-        which = np.concatenate([np.full(len(steps), -1), con])
-        # one graph edge per node pair: the lightest (the chain, else the likeliest constraint)
-        key = lo * n + hi
-        order = np.lexsort((weight, key))
-        first = order[np.r_[True, key[order][1:] != key[order][:-1]]] if len(order) else order
-        lo, hi, weight, which = lo[first], hi[first], weight[first], which[first]
-        pair_of = {int(k_): p for p, k_ in enumerate((lo * n + hi).tolist())}
-        G = csr_matrix(
-            (
-                np.concatenate([weight, weight]),
-                (np.concatenate([lo, hi]), np.concatenate([hi, lo])),
-            ),
-            shape=(n, n),
-        )
-        indptr, indices = G.indptr, G.indices
-        rows = np.repeat(np.arange(n), np.diff(indptr))
-
-        def positions(p: int) -> list[int]:
-            out = []
-            for r, c in ((lo[p], hi[p]), (hi[p], lo[p])):
-                row = indices[indptr[r] : indptr[r + 1]]
-                out.append(int(indptr[r] + np.searchsorted(row, c)))
-            return out
-
-        owners: list[int] = []
-        Ts: list[NDArray] = []
-        Cs: list[NDArray] = []
-        chi2s: list[float] = []
-        for pos, e in enumerate(edges.tolist()):
-            i, k = int(ei[e]), int(ek[e])
-            z, Cz = self.T.data[e], self.cov.data[e]
-            removed: list[tuple[int, float]] = []
-            agree = disagree = 0
-            for _ in range(opt.extended_paths):
-                # meet in the middle: search D/2 from both ends; the shortest path has an
-                # edge (u, v) with d_i(u) <= D/2 and d_k(v) <= D/2
-                dist, pred = dijkstra(
-                    G,
-                    directed=True,
-                    indices=[i, k],
-                    return_predecessors=True,
-                    limit=0.5 * opt.extended_max_hops,
+        pad[slot, rank, 0:2] = a_[:, :2]
+        pad[slot, rank, 2] = wrap_angle(a_[:, 2] - ref[slot])
+        pad[slot, rank, 3:6] = _frame_i_variances(a_[:, 2], ca)
+        n_rows = counts[rows]
+        ref = ref + _padded_quantile(np.sort(pad[:, :, 2:3], axis=1), n_rows, 0.5)[:, 0]
+        pad[slot, rank, 2] = wrap_angle(a_[:, 2] - ref[slot])
+        pad = np.sort(pad, axis=1)  # per column; NaN padding sorts last
+        zz, czz = z[rows], Cz[rows]
+        tested = np.column_stack([zz[:, 0], zz[:, 1], wrap_angle(zz[:, 2] - ref)])
+        var_z = _frame_i_variances(zz[:, 2], czz)
+        var_alt = _padded_quantile(pad[:, :, 3:6], n_rows, opt.fence_noise_quantile)
+        noise = opt.fence_noise_sigma * np.sqrt(var_z + var_alt)
+        q1 = _padded_quantile(pad[:, :, 0:3], n_rows, 0.25)
+        q3 = _padded_quantile(pad[:, :, 0:3], n_rows, 0.75)
+        spread = opt.iqr_k * (q3 - q1) + noise
+        low, high = q1 - spread, q3 + spread
+        excess = np.maximum(low - tested, tested - high) / np.maximum(spread, 1e-12)
+        worst = np.argmax(excess, axis=1)
+        for r, w in enumerate(rows):
+            n, c = int(counts[w]), int(worst[r])
+            if excess[r, c] > 0:
+                name, unit = ("x", "y", "θ")[c], ("m", "m", "rad")[c]
+                what = "relative to their median" if c == 2 else "in i's frame"
+                reason = (
+                    f"{name} = {tested[r, c]:.4g} {unit} ({what}) outside the IQR fences "
+                    f"[{low[r, c]:.4g}, {high[r, c]:.4g}] of {n} alternative paths"
                 )
-                through = dist[0][rows] + G.data + dist[1][indices]
-                best = int(np.argmin(through)) if len(through) else -1
-                if best < 0 or not through[best] <= opt.extended_max_hops:
-                    break
-                u, v = int(rows[best]), int(indices[best])
-                nodes = [u]
-                while nodes[-1] != i:
-                    nodes.append(int(pred[0][nodes[-1]]))
-                nodes.reverse()
-                nodes.append(v)
-                while nodes[-1] != k:
-                    nodes.append(int(pred[1][nodes[-1]]))
-                hops: list[tuple[int, int, int]] = []
-                used: list[int] = []
-                run_start = None
-                for u, v in itertools.pairwise(nodes):
-                    p = pair_of[min(u, v) * n + max(u, v)]
-                    if which[p] < 0:
-                        run_start = u if run_start is None else run_start
-                        continue
-                    if run_start is not None:
-                        hops.append((_RUN, run_start, u))
-                        run_start = None
-                    c = int(which[p])
-                    hops.append((_CON, c, 0 if ei[c] == u else 1))
-                    used.append(p)
-                if run_start is not None:
-                    hops.append((_RUN, run_start, k))
-                T, C = self._compose_sequence(hops)
-                err = between_batch(T[None], z[None])[0]
-                d2 = float(err @ np.linalg.solve(C + Cz, err))
-                owners.append(pos)
-                Ts.append(T)
-                Cs.append(C)
-                chi2s.append(d2)
-                if d2 / noise_scale <= opt.chi2_gate:
-                    agree += 1
-                else:
-                    disagree += 1
-                decided = 2 * agree >= opt.extended_paths or 2 * disagree > opt.extended_paths
-                if decided or not used:
-                    break
-                for p in used:
-                    for q in positions(p):
-                        removed.append((q, float(G.data[q])))
-                        G.data[q] = 1e9  # beyond any limit: the constraint is out
-            for q, w in removed:
-                G.data[q] = w
-        owner = np.asarray(owners, dtype=np.int64)
-        return _Alternatives(
-            edges,
-            owner,
-            np.bincount(owner, minlength=len(edges)),
-            np.asarray(Ts, dtype=np.float64).reshape(-1, 3),
-            np.asarray(Cs, dtype=np.float64).reshape(-1, 3, 3),
-            np.asarray(chi2s, dtype=np.float64),
-        )
+                decisions[w] = _Decision(Verdict.REJECTED, reason, n, True)
+            elif opt.iqr_with_chi2_majority and 2 * agree_all[w] < n:
+                reason = (
+                    f"inside the IQR fences of {n} alternative paths, but disagrees with "
+                    f"{n - int(agree_all[w])} of them (χ² gate {opt.chi2_gate:.4g})"
+                )
+                decisions[w] = _Decision(Verdict.REJECTED, reason, n, True)
+            else:
+                reason = f"x, y, θ inside the IQR fences of {n} alternative paths"
+                decisions[w] = _Decision(Verdict.ADMITTED, reason, n, True)
 
-    def _compose_sequence(self, hops: list[tuple[int, int, int]]) -> tuple[NDArray, NDArray]:
-        """Compose any number of hops, with the right-perturbation covariance."""
-        arr = np.asarray(hops, dtype=np.int64).reshape(-1, 3)
-        T_h, C_h = self._hop_transforms(arr[:, 0], arr[:, 1], arr[:, 2])
-        T, C = np.zeros(3), np.zeros((3, 3))
-        for t, c in zip(T_h, C_h, strict=True):
-            Ad = _adjoint(inverse_batch(t)[None])[0]
-            C = Ad @ C @ Ad.T + c
-            T = compose_batch(T, t)
-        return T, C
-
-    def decide(self, alt: _Alternatives, noise_scale: float = 1.0) -> list[_Decision]:
-        """The §5 test of each constraint against its alternatives; every covariance is
-        multiplied by `noise_scale` (see `calibrate_noise_scale`)."""
-        opt = self.options
-        edges, owner, counts = alt.edges, alt.owner, alt.counts
-        E = len(edges)
-        A, CA = alt.T, alt.cov * noise_scale
-        z, Cz = self.T.data[edges], self.cov.data[edges] * noise_scale
-        decisions: list[_Decision | None] = [None] * E
-        none_reason = (
-            f"no alternative path within {opt.max_hops} hops (runs of up to {self.R} keyframes)"
-        )
-        for w in np.flatnonzero(counts == 0):
-            decisions[w] = _Decision(Verdict.UNVERIFIABLE, none_reason, 0, False)
-
-        agree_all = np.bincount(owner, alt.chi2 / noise_scale <= opt.chi2_gate, E)
-        # the IQR test, vectorised over constraints with enough alternatives (padded by NaN)
-        by_iqr = counts >= opt.min_alternatives_for_iqr
-        sel = by_iqr[owner]
-        if np.any(sel):
-            o, a_, ca = owner[sel], A[sel], CA[sel]
-            rank = np.arange(len(o)) - np.searchsorted(o, o, side="left")
-            rows = np.flatnonzero(by_iqr)
-            slot = np.searchsorted(rows, o)
-            pad = np.full((len(rows), opt.max_alternatives, 6), np.nan)
-            ref = np.arctan2(
-                np.bincount(slot, np.sin(a_[:, 2]), len(rows)),
-                np.bincount(slot, np.cos(a_[:, 2]), len(rows)),
-            )
-            pad[slot, rank, 0:2] = a_[:, :2]
-            pad[slot, rank, 2] = wrap_angle(a_[:, 2] - ref[slot])
-            pad[slot, rank, 3:6] = _frame_i_variances(a_[:, 2], ca)
-            n_rows = counts[rows]
-            ref = ref + _padded_quantile(np.sort(pad[:, :, 2:3], axis=1), n_rows, 0.5)[:, 0]
-            pad[slot, rank, 2] = wrap_angle(a_[:, 2] - ref[slot])
-            pad = np.sort(pad, axis=1)  # per column; NaN padding sorts last
-            zz, czz = z[rows], Cz[rows]
-            tested = np.column_stack([zz[:, 0], zz[:, 1], wrap_angle(zz[:, 2] - ref)])
-            var_z = _frame_i_variances(zz[:, 2], czz)
-            var_alt = _padded_quantile(pad[:, :, 3:6], n_rows, opt.fence_noise_quantile)
-            noise = opt.fence_noise_sigma * np.sqrt(var_z + var_alt)
-            q1 = _padded_quantile(pad[:, :, 0:3], n_rows, 0.25)
-            q3 = _padded_quantile(pad[:, :, 0:3], n_rows, 0.75)
-            spread = opt.iqr_k * (q3 - q1) + noise
-            low, high = q1 - spread, q3 + spread
-            excess = np.maximum(low - tested, tested - high) / np.maximum(spread, 1e-12)
-            worst = np.argmax(excess, axis=1)
-            for r, w in enumerate(rows):
-                n, c = int(counts[w]), int(worst[r])
-                if excess[r, c] > 0:
-                    name, unit = ("x", "y", "θ")[c], ("m", "m", "rad")[c]
-                    what = "relative to their median" if c == 2 else "in i's frame"
-                    reason = (
-                        f"{name} = {tested[r, c]:.4g} {unit} ({what}) outside the IQR fences "
-                        f"[{low[r, c]:.4g}, {high[r, c]:.4g}] of {n} alternative paths"
-                    )
-                    decisions[w] = _Decision(Verdict.REJECTED, reason, n, True)
-                elif opt.iqr_with_chi2_majority and 2 * agree_all[w] < n:
-                    reason = (
-                        f"inside the IQR fences of {n} alternative paths, but disagrees with "
-                        f"{n - int(agree_all[w])} of them (χ² gate {opt.chi2_gate:.4g})"
-                    )
-                    decisions[w] = _Decision(Verdict.REJECTED, reason, n, True)
-                else:
-                    reason = f"x, y, θ inside the IQR fences of {n} alternative paths"
-                    decisions[w] = _Decision(Verdict.ADMITTED, reason, n, True)
-
-        # the χ² fallback for constraints with few alternatives
-        sel = ~by_iqr[owner]
-        if np.any(sel):
-            o, d2 = owner[sel], alt.chi2[sel] / noise_scale
-            agree = np.bincount(o, d2 <= opt.chi2_gate, E)
-            for w in np.flatnonzero((counts > 0) & ~by_iqr):
-                n, ok = int(counts[w]), int(agree[w])
-                shown = ", ".join(f"{x:.3g}" for x in d2[o == w][:4])
-                detail = f"χ² {shown} against the gate {opt.chi2_gate:.4g}"
-                if 2 * ok >= n:
-                    reason = f"agrees with {ok} of {n} alternative paths ({detail})"
-                    decisions[w] = _Decision(Verdict.ADMITTED, reason, n, False)
-                else:
-                    reason = f"disagrees with {n - ok} of {n} alternative paths ({detail})"
-                    decisions[w] = _Decision(Verdict.REJECTED, reason, n, False)
-        return decisions  # type: ignore[return-value]
+    # the χ² fallback for constraints with few alternatives
+    sel = ~by_iqr[owner]
+    if np.any(sel):
+        o, d2 = owner[sel], alt.chi2[sel] / noise_scale
+        agree = np.bincount(o, d2 <= opt.chi2_gate, E)
+        for w in np.flatnonzero((counts > 0) & ~by_iqr):
+            n, ok = int(counts[w]), int(agree[w])
+            shown = ", ".join(f"{x:.3g}" for x in d2[o == w][:4])
+            detail = f"χ² {shown} against the gate {opt.chi2_gate:.4g}"
+            if 2 * ok >= n:
+                reason = f"agrees with {ok} of {n} alternative paths ({detail})"
+                decisions[w] = _Decision(Verdict.ADMITTED, reason, n, False)
+            else:
+                reason = f"disagrees with {n - ok} of {n} alternative paths ({detail})"
+                decisions[w] = _Decision(Verdict.REJECTED, reason, n, False)
+    return decisions  # type: ignore[return-value]
 
 
 def _padded_quantile(sorted_rows: NDArray, counts: NDArray, q: float) -> NDArray:
@@ -897,8 +372,8 @@ def _chain_edges(graph: PoseGraph) -> NDArray[np.int64]:
 
 def _support_graph_of(
     graph: PoseGraph, options: OutlierOptions
-) -> tuple[_SupportGraph, NDArray[np.float64], NDArray[np.bool_]]:
-    sg = _SupportGraph(options)
+) -> tuple[SupportGraph, NDArray[np.float64], NDArray[np.bool_]]:
+    sg = SupportGraph(options)
     n, m = graph.num_nodes, graph.num_edges
     chain = _chain_edges(graph)
     cov = graph.covariance()
@@ -910,7 +385,7 @@ def _support_graph_of(
     backwards = graph.edge_i[ce] > graph.edge_k[ce]
     T_step, C_step = graph.T_ik[ce].copy(), cov[ce].copy()
     if np.any(backwards):
-        C_step[backwards] = _carry(_adjoint(T_step[backwards]), C_step[backwards])
+        C_step[backwards] = carry(adjoint(T_step[backwards]), C_step[backwards])
         T_step[backwards] = inverse_batch(T_step[backwards])
     step_T[has], step_C[has] = T_step, C_step
     seg = np.cumsum(~has) - 1
@@ -921,7 +396,7 @@ def _support_graph_of(
     G = np.column_stack([xy, wrap_angle(theta)])
     starts = np.flatnonzero(~has)
     P = between_batch(G[starts[seg]], G)
-    Q = _carry(_adjoint(P), step_C)
+    Q = carry(adjoint(P), step_C)
     Q[~has] = 0.0
     sg.seg.set_all(seg)
     sg.P.set_all(P)
@@ -974,7 +449,7 @@ def detect_outliers(graph: PoseGraph, options: OutlierOptions | None = None) -> 
         alt = sg.alternatives(tested)
         if p == 0 and options.calibrate_noise:
             noise_scale = calibrate_noise_scale(alt.chi2)
-        for e, d in zip(tested, sg.decide(alt, noise_scale), strict=True):
+        for e, d in zip(tested, _decide(sg, alt, noise_scale), strict=True):
             verdicts[e], reasons[e], counts[e] = d.verdict, d.reason, d.num_alternatives
         changed = int(np.sum(before != verdicts))
         logger.debug("outlier pass %d: %d verdicts changed", p + 1, changed)
@@ -985,7 +460,7 @@ def detect_outliers(graph: PoseGraph, options: OutlierOptions | None = None) -> 
         allowed = np.zeros(m, bool)
         allowed[tested] = verdicts[tested] == Verdict.ADMITTED
         alt = sg.extended_alternatives(unverified, allowed, noise_scale)
-        for e, d in zip(unverified, sg.decide(alt, noise_scale), strict=True):
+        for e, d in zip(unverified, _decide(sg, alt, noise_scale), strict=True):
             if d.verdict == Verdict.UNVERIFIABLE:
                 reasons[e] = (
                     f"{d.reason}, nor within {options.extended_max_hops:g} through admitted "
@@ -1083,7 +558,7 @@ class OnlineOutlierFilter:
 
     def __init__(self, options: OutlierOptions | None = None) -> None:
         self.options = options or OutlierOptions()
-        self._sg = _SupportGraph(self.options)
+        self._sg = SupportGraph(self.options)
         self._sg.online = True
         self._index: dict[int, int] = {}
         self._node_ids: list[int] = []
@@ -1096,10 +571,10 @@ class OnlineOutlierFilter:
         self._is_constraint: list[bool] = []  # false on the odometry chain
         self._provisional: set[int] = set()  # edges whose verdict may still change
         self._changes: list[VerdictChange] = []
-        self._variances = _Buffer((), np.float64)
+        self._variances = Buffer((), np.float64)
         self._thresholds = self.options.variance_thresholds_m2
         self._thresholds_at = 0
-        self._chi2 = _Buffer((), np.float64)
+        self._chi2 = Buffer((), np.float64)
         self._noise_scale = 1.0
         self._calibrated_at = 0
         self.arrival_order: NDArray[np.int64] | None = None  # set by `replay_online`
@@ -1127,7 +602,7 @@ class OnlineOutlierFilter:
         if i_id == last and k_id not in self._index:
             T_step, C_step, new = T, cov, k_id
         elif k_id == last and i_id not in self._index:
-            C_step = _carry(_adjoint(T[None]), cov[None])[0]
+            C_step = carry(adjoint(T[None]), cov[None])[0]
             T_step, new = inverse_batch(T), i_id
         else:
             raise InputError(
@@ -1230,9 +705,9 @@ class OnlineOutlierFilter:
         self._num_alternatives.append(0)
         self._final.append(final)
 
-    def _apply(self, alt: _Alternatives, extended: bool = False) -> None:
+    def _apply(self, alt: Alternatives, extended: bool = False) -> None:
         sg = self._sg
-        for e, d in zip(alt.edges.tolist(), sg.decide(alt, self._scale()), strict=True):
+        for e, d in zip(alt.edges.tolist(), _decide(sg, alt, self._scale()), strict=True):
             if d.verdict == Verdict.UNVERIFIABLE and (extended or self._extended[e]):
                 continue  # nothing new: keep the verdict (or pending state) it has
             verdict = Verdict.PENDING if d.verdict == Verdict.UNVERIFIABLE else d.verdict

@@ -228,7 +228,8 @@ def test_evaluate_rejection_counts_true_and_false_positives():
 def test_runs_compose_like_the_chained_odometry_with_first_order_covariance():
     """A run's prefix-product transform equals the chained odometry; its covariance matches
     Monte Carlo of the chained noise."""
-    from linslam.outliers import _RUN, _support_graph_of
+    from linslam.outliers import _support_graph_of
+    from linslam.support import RUN
 
     rng = np.random.default_rng(7)
     n = 30
@@ -239,7 +240,7 @@ def test_runs_compose_like_the_chained_odometry_with_first_order_covariance():
     info = np.broadcast_to(np.diag(1 / sigma**2), (n - 1, 3, 3))
     graph = PoseGraph.from_edges(None, np.arange(n - 1), np.arange(1, n), steps, information=info)
     sg, _, _ = _support_graph_of(graph, OutlierOptions())
-    T_run, C_run = sg._hop_transforms(np.array([_RUN, _RUN]), np.array([3, 27]), np.array([27, 3]))
+    T_run, C_run = sg._hop_transforms(np.array([RUN, RUN]), np.array([3, 27]), np.array([27, 3]))
     chained = np.zeros(3)
     for s in steps[3:27]:
         chained = compose_batch(chained, s)
