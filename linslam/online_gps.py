@@ -21,6 +21,7 @@ round-off, so the estimate is the batch GPS solve's (tests: 1e-9).
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,10 +31,15 @@ from numpy.typing import NDArray
 from linslam.gps import GpsMeasurements, GpsOptions
 from linslam.sparse import SparseCholesky
 
+logger = logging.getLogger(__name__)
+
 #: Relative preconditioned residual at which PCG stops (round-off).
 PCG_TOLERANCE = 1e-13
 #: PCG iterations beyond which a stage refactorises before its next solve.
 MAX_ITERATIONS = 25
+#: PCG iterations after which a solve gives up on the stale factor, refactorises and resumes
+#: (the fresh factor is of the very system, so PCG then ends in an iteration or two).
+STALL_ITERATIONS = 200
 
 
 @dataclass
@@ -70,13 +76,25 @@ class _Stage:
         return v[..., 0] + 1j * v[..., 1]
 
     def solve(self, apply, blocks, matrix, b: NDArray, x0: NDArray, stats: GpsStats) -> NDArray:
-        n = len(b)
-        if self.refactor_next or self.factor is None:
-            stats.refactorisations += 1
-            H = matrix()
-            self.factor = SparseCholesky.from_matrix(H, self.what)
-            self.n_factor = n
-            self.refactor_next = False
+        x = x0.copy()
+        for _ in range(2):  # a stale factor that stalls PCG is replaced, and PCG resumes
+            if self.refactor_next or self.factor is None:
+                stats.refactorisations += 1
+                self.factor = SparseCholesky.from_matrix(matrix(), self.what)
+                self.n_factor = len(b)
+                self.refactor_next = False
+            x, converged, iterations = self._pcg(apply, blocks, b, x)
+            stats.pcg_iterations += iterations
+            self.refactor_next = iterations > MAX_ITERATIONS or not converged
+            if converged:
+                break
+        else:
+            logger.warning("the %s system did not converge to round-off; the estimate is "
+                           "approximate (is the graph nearly degenerate?)", self.what)  # fmt: skip
+        stats.solves += 1
+        return x
+
+    def _pcg(self, apply, blocks, b: NDArray, x: NDArray) -> tuple[NDArray, bool, int]:
         nf = self.n_factor
         D = blocks()[nf:]
         D_inv = np.linalg.inv(D) if len(D) else D
@@ -84,11 +102,11 @@ class _Stage:
         def precondition(r: NDArray) -> NDArray:
             z = np.empty_like(r)
             if self.real_linear:
-                z[:nf] = self._from_real(
-                    self.factor.solve(self._to_real(r[:nf]).ravel()).reshape(nf, -1)
-                )
+                old = self.factor.solve(self._to_real(r[:nf]).ravel())
+                z[:nf] = self._from_real(old.reshape(nf, -1))
                 if len(D):
-                    z[nf:] = self._from_real(np.einsum("nab,nb->na", D_inv, self._to_real(r[nf:])))
+                    new = np.einsum("nab,nb->na", D_inv, self._to_real(r[nf:]))
+                    z[nf:] = self._from_real(new)
             else:
                 z[:nf] = self.factor.solve(r[:nf].ravel()).reshape(nf, -1)
                 if len(D):
@@ -98,14 +116,15 @@ class _Stage:
         def dot(a: NDArray, c: NDArray) -> float:
             return float(np.vdot(a, c).real)
 
-        x = x0.copy()
         r = b - apply(x)
         z = precondition(r)
         rz = dot(r, z)
         scale = max(dot(b, precondition(b)), 1e-300)
         p = z
         iterations = 0
-        while rz > PCG_TOLERANCE**2 * scale and iterations < 500:
+        while rz > PCG_TOLERANCE**2 * scale:
+            if iterations == STALL_ITERATIONS:
+                return x, False, iterations
             Ap = apply(p)
             alpha = rz / dot(p, Ap)
             x = x + alpha * p
@@ -115,10 +134,7 @@ class _Stage:
             p = z + (rz_new / rz) * p
             rz = rz_new
             iterations += 1
-        stats.solves += 1
-        stats.pcg_iterations += iterations
-        self.refactor_next = iterations > MAX_ITERATIONS
-        return x
+        return x, True, iterations
 
 
 class OnlineGps:

@@ -421,3 +421,31 @@ def test_with_gps_every_estimate_is_the_batch_gps_solve_without_refactorising_ea
     stats = backend.gps_stats
     # Incremental: PCG warm-started on kept factors, refactorised a small fraction of times.
     assert stats.solves >= 2 * (g.num_nodes - 4) and stats.refactorisations < stats.solves / 5
+
+
+def test_with_gps_a_stalling_stale_factor_is_replaced_and_the_estimate_stays_exact(monkeypatch):
+    import linslam.online_gps as online_gps
+
+    monkeypatch.setattr(online_gps, "MAX_ITERATIONS", 10**6)  # never refactor for slowness
+    monkeypatch.setattr(online_gps, "STALL_ITERATIONS", 2)  # but give up after 2 iterations
+    sample = synthetic_graph(80, seed=23, noise=True, max_loops=20)
+    g = sample.graph
+    backend = OnlineBackEnd(gps_origin=None)
+    odometry, arrivals = stream_order(g)
+    cov = g.covariance()
+    rng = np.random.default_rng(2)
+    for n in range(g.num_nodes):
+        e = odometry[n]
+        backend.add_keyframe(SE2() if n == 0 else SE2.from_array(g.T_ik[e]),
+                             np.eye(3) if n == 0 else cov[e])  # fmt: skip
+        for e in arrivals[n]:
+            backend.add_constraint(
+                int(g.edge_i[e]), int(g.edge_k[e]), SE2.from_array(g.T_ik[e]), cov[e]
+            )
+        if n % 5 == 0:  # fixes around a point near Zurich, 1e-4 deg ≈ 10 m of scatter
+            lat, lon = 47.3769 + 1e-4 * rng.normal(), 8.5417 + 1e-4 * rng.normal()
+            backend.add_gps(n, lat, lon, 5.0)
+        backend.estimate()
+    batch = solve(backend.graph(), gps=backend.gps_measurements())
+    assert np.abs(backend.estimate() - batch.poses).max() < 1e-8
+    assert backend.gps_stats.refactorisations > 3  # the stalls were caught
