@@ -185,8 +185,13 @@ class GrowingLaplacian:
             m = self._factor_edges
             self.factor.update_values(self._values(W[:m])[self._tri_keep[:m]])
 
-    def _solve_m(self, R: NDArray) -> NDArray:
-        """`M⁻¹ R` for `(n, d, q)` right-hand sides (row 0, the anchor, is ignored)."""
+    def _solve_m(self, R: NDArray, live: NDArray | None = None) -> NDArray:
+        """`M⁻¹ R` for `(n, d, q)` right-hand sides (row 0, the anchor, is ignored).
+
+        `live`: the columns that do not vanish on the factor's nodes (None: all). A column
+        that does (a constraint within the pendant chain: its right-hand side sums to zero
+        there) needs no factor solve.
+        """
         n, d, q = R.shape
         n0 = self.n0
         out = np.zeros_like(R)
@@ -198,11 +203,8 @@ class GrowingLaplacian:
             if n0 > 1:
                 old[-1] += tail[0]
         if n0 > 1:
-            # A column that vanishes on the factor's nodes (a constraint within the chain:
-            # its right-hand side sums to zero there) needs no factor solve.
             flat = old.reshape((n0 - 1) * d, q)
-            live = np.flatnonzero(np.any(flat != 0.0, axis=0))
-            if len(live) == q:
+            if live is None or len(live) == q:
                 out[1:n0] = self.factor.solve(flat).reshape(n0 - 1, d, q)
             elif len(live):
                 solved = self.factor.solve(np.ascontiguousarray(flat[:, live]))
@@ -249,11 +251,17 @@ class GrowingLaplacian:
             # elimination gives them their parent's value.
             ZT[: self.z_cols, self.z_rows : n] = ZT[: self.z_cols, self.z_rows - 1 : self.z_rows]
         self.z_rows = n
-        rhs = b
+        rhs, live = b, None
         first = self.num_extra - self.pending
         if self.pending:
             rhs = np.concatenate([self._columns(first, n), b], axis=2)
-        y = self._solve_m(rhs)
+            touches = [
+                min(self.extra_i[t], self.extra_k[t]) < self.n0
+                for t in range(first, self.num_extra)
+            ]
+            if not all(touches):
+                live = np.flatnonzero(np.concatenate([np.repeat(touches, d), np.ones(c, bool)]))
+        y = self._solve_m(rhs, live)
         if self.pending:
             old, cols = self.z_cols, d * self.num_extra
             ZT[old:cols, :n] = y[:, :, :-c].transpose(2, 0, 1)
