@@ -281,27 +281,16 @@ class GrowingLaplacian:
         if self.S_factor is None:
             # S = C⁻¹ + Uᵀ Z, small and dense; its factor serves every solve until it changes.
             cols = self.z_cols
-            S = self.UtZ[:cols, :cols] + _block_diagonal(np.asarray(self.extra_winv))
+            r = self.num_extra
+            S = self.UtZ[:cols, :cols].copy()
+            blocks = np.einsum("iaib->iab", S.reshape(r, d, r, d))  # writable view of S's
+            blocks += self.extra_winv  # d x d diagonal blocks
             self.S_factor = _ldl(S, self.what)
         t = (y[self._ek_arr] - y[self._ei_arr]).reshape(-1, c)
         s = _ldl_solve(self.S_factor, t)
         # einsum, not BLAS: on a shared 2-core machine multithreaded OpenBLAS made this
         # product 15x slower (15.7 ms against 1.05 ms for 98 columns of 9082 rows).
         return y - np.einsum("cq,cnd->ndq", s, ZT[: self.z_cols, :n])
-
-
-def _block_diagonal(blocks: NDArray) -> NDArray:
-    r, d, _ = blocks.shape
-    out = np.zeros((r * d, r * d))
-    for a in range(d):
-        for b in range(d):
-            out[np.arange(r) * d + a, np.arange(r) * d + b] = blocks[:, a, b]
-    return out
-
-
-# The small dense Woodbury matrix goes through cvxopt's LAPACK, which is single-threaded:
-# scipy's OpenBLAS threads its factorisations even at 96x96, and its idle worker then spins,
-# holding a second core for the whole stream (measured: CPU time 2x wall time).
 
 
 def _ldl(S: NDArray, what: str):
