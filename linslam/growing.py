@@ -215,17 +215,19 @@ class GrowingLaplacian:
             out[n0:] = out[n0 - 1] + np.cumsum(steps, axis=0)
         return out
 
-    def _columns(self, first: int, n: int) -> NDArray:
-        """`U` columns `(n, d, d r)` of extra constraints `first..`: +I at k, -I at i."""
+    def _columns(self, first: int, b: NDArray) -> NDArray:
+        """`[U, b]`: the `U` columns `(n, d, d r)` of the terms `first..` (+I at k, -I at i),
+        then the right-hand sides `b`."""
+        n, d, c = b.shape
         r = self.num_extra - first
-        d = self.d
-        U = np.zeros((n, d, d * r))
-        eye = np.eye(d)
-        for c in range(r):
-            i, k = self.extra_i[first + c], self.extra_k[first + c]
-            U[k, :, d * c : d * c + d] += eye
-            U[i, :, d * c : d * c + d] -= eye
-        return U
+        out = np.zeros((n, d, d * r + c))
+        out[:, :, d * r :] = b
+        axes = np.arange(d)
+        for j in range(r):
+            i, k = self.extra_i[first + j], self.extra_k[first + j]
+            out[k, axes, d * j + axes] += 1.0
+            out[i, axes, d * j + axes] -= 1.0
+        return out
 
     def _reserve(self, rows: int, cols: int) -> None:
         """Room in `ZT` for `rows` nodes and `cols` columns (amortised doubling)."""
@@ -254,7 +256,7 @@ class GrowingLaplacian:
         rhs, live = b, None
         first = self.num_extra - self.pending
         if self.pending:
-            rhs = np.concatenate([self._columns(first, n), b], axis=2)
+            rhs = self._columns(first, b)
             touches = [
                 min(self.extra_i[t], self.extra_k[t]) < self.n0
                 for t in range(first, self.num_extra)

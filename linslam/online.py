@@ -490,10 +490,13 @@ class OnlineBackEnd:
         self._term.append(-1)
         self._z_lag.append(z)
         self._z_base.append(z)
-        mu = self._mu.data[e]
+        mu = float(self._mu.data[e])
         if self._isotropic or self._positions.d == 1:
             return 1.0 / mu  # z = 0 (reset by the d = 2 rebuild if that comes)
-        return _weight_blocks(mu, -z) / (mu * mu - abs(z) ** 2)
+        # (μ I - Z) / (μ² - |z|²), the inverse of `_weight_blocks(μ, z)`, for one constraint
+        zr, zi = z.real, z.imag
+        det = mu * mu - zr * zr - zi * zi
+        return np.array([[(mu - zr) / det, -zi / det], [-zi / det, (mu + zr) / det]])
 
     def _reduce_edge(self, e: int) -> None:
         """Re-express constraint `e` between its ends' sets' reference frames (§2.3)."""
