@@ -65,10 +65,14 @@ benchmarks.online_stream` interleaves repeated passes and reports medians).**
   in the same run): 0.05: 1.014 (3.19 s, 0.40); 0.1: 1.013 (3.03 s, 0.38); 0.2: 1.020
   (2.80 s, 0.35); 0.5: 1.039 (2.73 s, 0.34); the exact linear solve of each graph so far:
   1.011; iSAM2: 1.305 (final 1.151).
-- `CORRECTION_MAX` = 8: a new correction costs one solve column, a refresh a numeric
-  refactorisation plus the columns of every low-rank term. A refresh with at most
-  `REWEIGHT_MAX_EXTRA` (16) low-rank terms keeps the symbolic analysis; with more, a
-  rebuild (fresh analysis, terms absorbed) is cheaper.
+- `CORRECTION_MAX` = 8, `REWEIGHT_MAX_EXTRA` = 3. A new correction costs two solve
+  columns; a refresh with at most `REWEIGHT_MAX_EXTRA` low-rank terms keeps the symbolic
+  analysis but recomputes every term's columns; with more, a rebuild (fresh analysis,
+  terms absorbed) is cheaper. Three interleaved scans of (CORRECTION_MAX,
+  REWEIGHT_MAX_EXTRA) on manhattan, min / median of 3 passes: (8, 16) 2.91 / 2.97, 2.55 /
+  2.84; (8, 6) 2.63 / 2.76, 2.28 / 2.41, 2.84 / 2.90; (8, 3) 2.28 / 2.32, 2.63 / 2.77;
+  (16, 16) 2.69 / 2.84; (32, 16) 2.79 / 2.86; (4, 6) 2.22 / 2.28, 2.87 / 3.04; (8, 48)
+  3.50 / 3.62 s (the machine's speed drifted between scans, not within one).
 - `max_extra` (low-rank budget between rebuilds): 24 / 32 / 48 / 64 / 96 gave 3.1 / 2.8 /
   2.7 / 3.0 / 3.4 s on manhattan at `lag_tolerance` 0.2 (best of two); 48 is the default.
 - The small dense Woodbury matrix goes through cvxopt's single-threaded LAPACK: scipy's
@@ -114,7 +118,7 @@ ONLINE_REFINE_CHOICES = ("none", "linear", "gauss-newton")
 #: A refresh of every anisotropic weight with at most this many low-rank terms: numeric
 #: refactorisation on the old symbolic analysis and recomputed columns; with more, a full
 #: rebuild is cheaper.
-REWEIGHT_MAX_EXTRA = 16
+REWEIGHT_MAX_EXTRA = 3
 #: At most this many lagging constraints are corrected one by one (low-rank terms on the
 #: kept factor); with more, every weight is refreshed.
 CORRECTION_MAX = 8
