@@ -215,7 +215,7 @@ class OnlineBackEnd:
         refine: str = "linear",
         eps: float | None = None,
         max_extra: int = 48,
-        lag_tolerance: float = 0.1,
+        lag_tolerance: float = 0.2,
         gps_origin: GeodeticOrigin | None = None,
         gps_options: GpsOptions | None = None,
     ) -> None:
