@@ -18,6 +18,7 @@ Each triangle's weight comes from the fixes' sigmas: the residual
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -168,6 +169,33 @@ class GpsOptions:
     seed: int = 0
     gate_chi2: float | None = 13.8
     gate_rounds: int = 3
+
+
+def gate_fixes(
+    gps: GpsMeasurements,
+    gate_chi2: float | None,
+    rounds: int,
+    solve_with: Callable[[GpsMeasurements], NDArray[np.float64]],
+) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """The GPS gate (multipath): solve with the fixes, leave out every fix whose χ² against
+    the answer exceeds `gate_chi2`, and solve again (a fix may come back), until the set
+    settles, fewer than two fixes would remain, or `rounds` solves are done.
+
+    `solve_with(used)` returns `(N, 3)` poses solved with the fixes `used`. Returns the last
+    poses and the mask of the fixes they were solved without. `gate_chi2=None`: one solve
+    with every fix.
+    """
+    rejected = np.zeros(len(gps), dtype=bool)
+    for _ in range(1 if gate_chi2 is None else max(1, rounds)):
+        used_rejected = rejected.copy()
+        poses = solve_with(gps.subset(~used_rejected))
+        if gate_chi2 is None:
+            break
+        outliers = gps.chi2_of(poses) > gate_chi2
+        if np.array_equal(outliers, rejected) or np.sum(~outliers) < 2:
+            break
+        rejected = outliers
+    return poses, used_rejected
 
 
 @dataclass(frozen=True)

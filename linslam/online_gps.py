@@ -28,7 +28,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from linslam.gps import GpsMeasurements, GpsOptions
+from linslam.gps import GpsMeasurements, GpsOptions, gate_fixes
 from linslam.sparse import SparseCholesky
 
 logger = logging.getLogger(__name__)
@@ -177,30 +177,23 @@ class OnlineGps:
         t = T[:, 0] + 1j * T[:, 1]
         rho = np.exp(1j * T[:, 2])
         pr0 = self._extend_chordal(n, ei, ek, t, rho, chain_edge)
-        gate = self.options.gate_chi2
-        rejected = np.zeros(len(gps), dtype=bool)
-        for _ in range(1 if gate is None else max(1, self.options.gate_rounds)):
-            used_rejected = rejected.copy()
-            used = gps.subset(~used_rejected)
+
+        def both_stages(used: GpsMeasurements) -> NDArray:
+            nonlocal pr0
             w_g = np.zeros(n)
             np.add.at(w_g, used.keyframe, used.sigma_m**-2)
             g = np.zeros(n, dtype=complex)
-            np.add.at(
-                g, used.keyframe, used.sigma_m**-2 * (used.enu_m[:, 0] + 1j * used.enu_m[:, 1])
-            )
+            enu = used.enu_m[:, 0] + 1j * used.enu_m[:, 1]
+            np.add.at(g, used.keyframe, used.sigma_m**-2 * enu)
             pr = self._solve_chordal(n, ei, ek, t, rho, w_t, w_th, w_g, g, pr0)
             theta = np.angle(pr[:, 1])
             p = self._solve_positions(n, ei, ek, t, mu, kappa, theta, w_g, g, pr[:, 0])
-            poses = np.column_stack([p.real, p.imag, theta])
-            if gate is None:
-                break
-            outliers = gps.chi2_of(poses) > gate
-            if np.array_equal(outliers, rejected) or np.sum(~outliers) < 2:
-                break
-            rejected = outliers
-            pr0 = pr
-        self._pr, self._p = pr, p
-        return poses, used_rejected
+            pr0 = self._pr = pr  # the next round and the next call start here
+            self._p = p
+            return np.column_stack([p.real, p.imag, theta])
+
+        options = self.options
+        return gate_fixes(gps, options.gate_chi2, options.gate_rounds, both_stages)
 
     # --- stage 1: chordal -------------------------------------------------------------------
 

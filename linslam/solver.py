@@ -21,7 +21,14 @@ from numpy.typing import NDArray
 
 from linslam.cost import chi2
 from linslam.errors import InputError
-from linslam.gps import GpsMeasurements, GpsOptions, GpsTriangles, align_to_fixes, gps_triangles
+from linslam.gps import (
+    GpsMeasurements,
+    GpsOptions,
+    GpsTriangles,
+    align_to_fixes,
+    gate_fixes,
+    gps_triangles,
+)
 from linslam.graph import PoseGraph
 from linslam.headings import seed_headings
 from linslam.refine import (
@@ -202,38 +209,40 @@ def solve(
                 f"a GPS fix refers to keyframe index {gps.keyframe.max()}, beyond the graph"
             )
     options = gps_options or GpsOptions()
-    gate = options.gate_chi2 if (gps is not None and refine != "none") else None
-    rejected = None if gps is None else np.zeros(len(gps), dtype=bool)
     stages: list[Stage] = []
 
     def in_output_frame(p: NDArray[np.float64]) -> NDArray[np.float64]:
         return p if gps is not None else express_in_frame_of(p, 0)
 
-    # With GPS, seed and linear stage repeat while the gate changes its mind about a fix.
     seed_seconds = linear_seconds = 0.0
-    for _ in range(1 if gate is None else max(1, options.gate_rounds)):
-        used_rejected = None if gps is None else rejected.copy()
-        used = None if gps is None else gps.subset(~used_rejected)
+    seed = seed_poses = triangles = None
+    used = None
+
+    def seed_and_linear(fixes: GpsMeasurements | None) -> NDArray[np.float64]:
+        """The seed and the linear stage with the GPS fixes `fixes` (or without GPS)."""
+        nonlocal seed_seconds, linear_seconds, seed, seed_poses, triangles, used
+        used = fixes
         start = time.perf_counter()
-        triangles = None if used is None else gps_triangles(used, options)
+        triangles = None if fixes is None else gps_triangles(fixes, options)
         seed = solve_seed(graph, eps, lambda_ratio, triangles, shape_solver)
         seed_poses = seed.poses
-        if used is not None:  # the output frame is ENU: rigid alignment to the fixes
-            theta, t = align_to_fixes(seed_poses[:, :2], used)
+        if fixes is not None:  # the output frame is ENU: rigid alignment to the fixes
+            theta, t = align_to_fixes(seed_poses[:, :2], fixes)
             seed_poses = align_batch(seed_poses, SE2.from_xy_theta(t[0], t[1], theta))
         seed_seconds += time.perf_counter() - start
-        poses = seed_poses
         if refine == "none":
-            break
+            return seed_poses
         start = time.perf_counter()
-        poses = in_output_frame(refine_linear(graph, seed_poses, used))
+        poses = in_output_frame(refine_linear(graph, seed_poses, fixes))
         linear_seconds += time.perf_counter() - start
-        if gate is None:
-            break
-        outliers = gps.chi2_of(poses) > gate
-        if np.array_equal(outliers, rejected) or np.sum(~outliers) < 2:
-            break
-        rejected = outliers
+        return poses
+
+    if gps is None:
+        poses, used_rejected = seed_and_linear(None), None
+    else:
+        # With GPS, seed and linear stage repeat while the gate changes its mind about a fix.
+        gate = options.gate_chi2 if refine != "none" else None
+        poses, used_rejected = gate_fixes(gps, gate, options.gate_rounds, seed_and_linear)
     stages.append(Stage("seed", seed_seconds, chi2(graph, seed_poses), seed_poses))
     if refine in ("linear", "gauss-newton"):
         stages.append(Stage("linear", linear_seconds, chi2(graph, poses), poses))
