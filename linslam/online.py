@@ -54,8 +54,10 @@ benchmarks.online_stream` interleaves repeated passes and reports medians).**
   stale 2x2-block factor took 13 iterations per update on average (the information is
   anisotropic up to 2·10⁴:1, so a small heading change rotates it a lot): 30-40 s for the
   stream, against 9.5 s for lagged weights.
-- The lag bound, not a threshold on the weights' rotation. With a rotation threshold
-  (every weight refreshed once any constraint had turned by more than it), manhattan's
+- The lag bound, not a threshold on the weights' rotation (the code this replaced; figures
+  from one session, stream checkpointed against the exact linear solve of each graph so
+  far). With a rotation threshold (every weight refreshed once any constraint had turned
+  by more than it), manhattan's
   worst intermediate χ² over the exact linear solve was 1.042 at 0.05 rad (2.8 s) and
   1.0072 at 0.02 rad (4.2 s); with the bound, 1.003 at `lag_tolerance` 0.05 and 1.010 at
   0.2 (3.4 / 2.9 s; best of two, checkpoints every 250 keyframes). The bound is close: at a
