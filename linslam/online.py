@@ -64,8 +64,8 @@ benchmarks.online_stream` interleaves repeated passes and reports medians).**
   dozen solves sampled on manhattan the true excess was 0.43-0.72 of it.
 - `lag_tolerance` = 0.2 (default). manhattan, every 250 keyframes, worst χ² of the whole
   estimate over the optimum of the graph so far (median stream time, fraction of iSAM2's
-  in the same run): 0.1: 1.013 (3.53 s, 0.37); 0.2: 1.025 (3.41 s, 0.35; 0.29-0.36 over
-  four runs); 0.5: 1.039 (3.06 s, 0.32); the exact linear solve of each graph so far:
+  in the same run): 0.1: 1.013 (3.53 s, 0.37); 0.2: 1.025 (3.41 s, 0.35; 0.29-0.39 over
+  five runs); 0.5: 1.039 (3.06 s, 0.32); the exact linear solve of each graph so far:
   1.011; iSAM2: 1.305 (final 1.151).
 - `CORRECTION_MAX` = 8, `REWEIGHT_MAX_EXTRA` = 3. A new correction costs two solve
   columns; a refresh with at most `REWEIGHT_MAX_EXTRA` low-rank terms keeps the symbolic
