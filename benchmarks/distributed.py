@@ -18,11 +18,11 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
-from pathlib import Path
 
 import numpy as np
 
-DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+from benchmarks.shared_data import shared_files
+
 DENSE_LIMIT = 800  # unknowns up to which κ is computed densely
 
 
@@ -64,11 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     from linslam.synthetic import synthetic_graph
 
     cases = [(f"synthetic n={n}", synthetic_graph(n, seed=0, noise=True).graph) for n in args.sizes]
-    for stem in args.files:
-        path = DATA / f"{stem}.g2o"
-        if not path.exists():
-            print(f"skip {stem}: {path} is absent")
-            continue
+    for stem, path in shared_files(args.files):
         cases.append((stem, read_g2o(path)))
 
     table = Table(

@@ -37,13 +37,13 @@ from __future__ import annotations
 
 import argparse
 from functools import partial
-from pathlib import Path
 
 import numpy as np
 
-DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+from benchmarks.shared_data import shared_files
+from sim.baselines import REFERENCE_CHI2_OPTIMA
+
 FACTORIZATION = {"city10000": "cholesky", "manhattan": "qr"}
-REFERENCE_CHI2 = {"intel": 45.0047, "manhattan": 3549.04, "city10000": 511.985, "kitti_00": 98.322}
 
 
 def first_keyframes(graph, limit: int | None):
@@ -130,13 +130,9 @@ def main(argv: list[str] | None = None) -> int:
         seconds = sorted(r.seconds for r in results)
         return f"passes {seconds[0]:.2f}-{seconds[-1]:.2f} s" if len(seconds) > 1 else ""
 
-    for stem in args.files:
-        path = DATA / f"{stem}.g2o"
-        if not path.exists():
-            console.print(f"skip {stem}: {path} is absent")
-            continue
+    for stem, path in shared_files(args.files, say=console.print):
         graph = first_keyframes(read_g2o(path), args.limit)
-        optimum = REFERENCE_CHI2.get(stem) if args.limit is None else None
+        optimum = REFERENCE_CHI2_OPTIMA.get(stem) if args.limit is None else None
         checkpoints = Checkpoints(graph, args.checkpoints)
         every = args.checkpoints
 

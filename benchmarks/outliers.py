@@ -21,9 +21,9 @@ from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
 
-DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+from benchmarks.shared_data import shared_files
+
 FILES = ("intel", "manhattan")
 TARGET_RECALL, TARGET_PRECISION, TARGET_CHI2_RATIO = 0.95, 0.9, 1.2
 
@@ -59,11 +59,7 @@ def main(argv: list[str] | None = None) -> int:
                    "detect / solve time"):  # fmt: skip
         table.add_column(column, justify="left" if column in ("file", "refine") else "right")
     failures: list[str] = []
-    for stem in args.files:
-        path = DATA / f"{stem}.g2o"
-        if not path.exists():
-            print(f"skip {stem}: {path} is absent")
-            continue
+    for stem, path in shared_files(args.files):
         graph = read_g2o(path)
         n_loops = int(np.sum(graph.kind == EdgeKind.LOOP))
         clean = {}
@@ -151,12 +147,10 @@ def _ablation_table(files: list[str], seeds: list[int], fraction: float, box: fl
     table = Table(title=f"ablations: recall / precision, mean (min) over seeds {seeds}")
     table.add_column("variant")
     graphs = {}
-    for stem in files:
-        path = DATA / f"{stem}.g2o"
-        if path.exists():
-            graphs[stem] = read_g2o(path)
-            table.add_column(f"{stem} recall", justify="right")
-            table.add_column(f"{stem} precision", justify="right")
+    for stem, path in shared_files(files, say=lambda _: None):
+        graphs[stem] = read_g2o(path)
+        table.add_column(f"{stem} recall", justify="right")
+        table.add_column(f"{stem} precision", justify="right")
     for name, update in ABLATIONS.items():
         options = OutlierOptions(**update)
         row = [name]

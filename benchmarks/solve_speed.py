@@ -14,9 +14,9 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
-from pathlib import Path
 
-DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+from benchmarks.shared_data import shared_files
+
 FILES = ("city10000", "intel", "manhattan", "kitti_00")
 TARGET_FILE, TARGET_RATIO = "city10000", 0.25
 
@@ -40,11 +40,7 @@ def main(argv: list[str] | None = None) -> int:
                    "χ²_opt", "linslam / LM time"):  # fmt: skip
         table.add_column(column, justify="left" if column == "file" else "right")
     verdict = None
-    for stem in args.files:
-        path = DATA / f"{stem}.g2o"
-        if not path.exists():
-            print(f"skip {stem}: {path} is absent")
-            continue
+    for stem, path in shared_files(args.files):
         graph = read_g2o(path)
         ours, lm, lm_build = [], [], []
         for _ in range(args.repeats):
