@@ -76,10 +76,14 @@ class GrowingLaplacian:
         self.extra_correction: list[bool] = []  # a correction to a weight inside M
         self.pending = 0  # terms whose Z columns are not computed yet
         # (M⁻¹U)ᵀ, columns extended as the chain grows, and Uᵀ M⁻¹ U of the computed columns.
-        self.ZT = np.zeros((d * max_extra + 8 * d, 64, d))
-        self.UtZ = np.zeros((len(self.ZT), len(self.ZT)))
+        # Z = M⁻¹U in a column-major cvxopt matrix (for its BLAS), `ZT` a numpy view of it.
+        self._Z = None
+        self.ZT = np.zeros((0, 0))
+        self._z_capacity = (0, 0)
+        self.UtZ = np.zeros((d * max_extra + 8 * d, d * max_extra + 8 * d))
         self.z_rows = 0
         self.z_cols = 0
+        self._ei_all = self._ek_all = np.zeros(0, dtype=np.intp)
         self.S_factor = None  # L D Lᵀ of S = C⁻¹ + UᵀZ; None: to be factored
         self._tri_rows = np.zeros((0, 4 * d * d), dtype=np.intp)
         self._tri_cols = np.zeros((0, 4 * d * d), dtype=np.intp)
@@ -186,100 +190,113 @@ class GrowingLaplacian:
             self.factor.update_values(self._values(W[:m])[self._tri_keep[:m]])
 
     def _solve_m(self, R: NDArray, live: NDArray | None = None) -> NDArray:
-        """`M⁻¹ R` for `(n, d, q)` right-hand sides (row 0, the anchor, is ignored).
+        """`M⁻¹ R` for `(q, n, d)` right-hand sides (node 0, the anchor, is ignored).
 
+        Column-major (`q` first) throughout: each column is one contiguous vector, which is
+        what CHOLMOD and the BLAS read, so no transposing copies are made on the way.
         `live`: the columns that do not vanish on the factor's nodes (None: all). A column
         that does (a constraint within the pendant chain: its right-hand side sums to zero
         there) needs no factor solve.
         """
-        n, d, q = R.shape
-        n0 = self.n0
-        out = np.zeros_like(R)
-        m = n - n0
-        old = R[1:n0].copy()
+        q, n, d = R.shape
+        n0, m = self.n0, n - self.n0
+        out = np.empty_like(R)
+        out[:, 0] = 0.0
         if m:
             # Pendant chain: node j carries the sum of the right-hand sides at and after it.
-            tail = np.cumsum(R[n0:][::-1], axis=0)[::-1]
-            if n0 > 1:
-                old[-1] += tail[0]
+            tail = np.cumsum(R[:, n0:][:, ::-1], axis=1)[:, ::-1]
         if n0 > 1:
-            flat = old.reshape((n0 - 1) * d, q)
             if live is None or len(live) == q:
-                out[1:n0] = self.factor.solve(flat).reshape(n0 - 1, d, q)
-            elif len(live):
-                solved = self.factor.solve(np.ascontiguousarray(flat[:, live]))
-                out[1:n0, :, live] = solved.reshape(n0 - 1, d, len(live))
+                old = R[:, 1:n0].copy()
+                if m:
+                    old[:, -1] += tail[:, 0]
+                out[:, 1:n0] = self.factor.solve_columns(old.reshape(q, -1)).reshape(q, -1, d)
+            else:
+                out[:, 1:n0] = 0.0
+                if len(live):
+                    old = R[live, 1:n0]
+                    if m:
+                        old[:, -1] += tail[live, 0]
+                    solved = self.factor.solve_columns(old.reshape(len(live), -1))
+                    out[live, 1:n0] = solved.reshape(len(live), -1, d)
         if m:
             winv = self.chain_winv.data[n0:n]
-            steps = np.einsum("mab,mbq->maq", winv, tail) if d > 1 else winv * tail
-            out[n0:] = out[n0 - 1] + np.cumsum(steps, axis=0)
+            steps = (winv @ tail[..., None])[..., 0] if d > 1 else winv[:, :, 0] * tail
+            out[:, n0:] = out[:, n0 - 1 : n0] + np.cumsum(steps, axis=1)
         return out
 
     def _columns(self, first: int, b: NDArray) -> NDArray:
-        """`[U, b]`: the `U` columns `(n, d, d r)` of the terms `first..` (+I at k, -I at i),
-        then the right-hand sides `b`."""
-        n, d, c = b.shape
+        """`[U, b]`: the `U` columns `(d r, n, d)` of the terms `first..` (+I at k, -I at i),
+        then the right-hand sides `b` `(c, n, d)`."""
+        c, n, d = b.shape
         r = self.num_extra - first
-        out = np.zeros((n, d, d * r + c))
-        out[:, :, d * r :] = b
-        axes = np.arange(d)
-        for j in range(r):
-            i, k = self.extra_i[first + j], self.extra_k[first + j]
-            out[k, axes, d * j + axes] += 1.0
-            out[i, axes, d * j + axes] -= 1.0
+        out = np.zeros((d * r + c, n, d))
+        out[d * r :] = b
+        column = np.arange(d * r)
+        component, term = column % d, first + column // d
+        out[column, self._ek_all[term], component] += 1.0
+        out[column, self._ei_all[term], component] -= 1.0
         return out
 
     def _reserve(self, rows: int, cols: int) -> None:
-        """Room in `ZT` for `rows` nodes and `cols` columns (amortised doubling)."""
-        cap_cols, cap_rows, d = self.ZT.shape
+        """Room in `Z` for `rows` nodes and `cols` columns (amortised doubling)."""
+        cap_rows, cap_cols = self._z_capacity
         if rows <= cap_rows and cols <= cap_cols:
             return
-        cap = max(cols, cap_cols)
-        grown = np.zeros((cap, max(rows, 2 * cap_rows), d))
-        grown[: self.z_cols, : self.z_rows] = self.ZT[: self.z_cols, : self.z_rows]
-        self.ZT = grown
-        if cap > cap_cols:
-            UtZ = np.zeros((cap, cap))
+        from cvxopt import matrix
+
+        cap_rows = max(rows, 2 * cap_rows) if rows > cap_rows else cap_rows
+        cap_cols = max(cols, 2 * cap_cols) if cols > cap_cols else cap_cols
+        cap_cols = max(cap_cols, len(self.UtZ))
+        Z = matrix(0.0, (self.d * cap_rows, cap_cols))
+        ZT = np.asarray(Z).T  # a view: (columns, d * rows), each column contiguous
+        ZT[: self.z_cols, : self.d * self.z_rows] = self.ZT[: self.z_cols, : self.d * self.z_rows]
+        self._Z, self.ZT, self._z_capacity = Z, ZT, (cap_rows, cap_cols)
+        if cap_cols > len(self.UtZ):
+            UtZ = np.zeros((cap_cols, cap_cols))
             UtZ[: self.z_cols, : self.z_cols] = self.UtZ[: self.z_cols, : self.z_cols]
             self.UtZ = UtZ
+
+    def _z(self, cols: int, rows: int) -> NDArray:
+        """The `(cols, rows, d)` block of `Z`'s columns (a view)."""
+        return self.ZT[:cols, : self.d * rows].reshape(cols, rows, self.d)
 
     def solve(self, b: NDArray) -> NDArray:
         """`A⁻¹ b` for `(n, d, c)` right-hand sides, the anchor row of the answer zero."""
         n, d, c = b.shape
         self._reserve(n, d * self.num_extra)
-        ZT = self.ZT
         if self.z_rows < n and self.z_cols:
             # New chain nodes: the old columns have zero right-hand side there, so the pendant
             # elimination gives them their parent's value.
-            ZT[: self.z_cols, self.z_rows : n] = ZT[: self.z_cols, self.z_rows - 1 : self.z_rows]
+            Z = self._z(self.z_cols, n)
+            Z[:, self.z_rows :] = Z[:, self.z_rows - 1 : self.z_rows]
         self.z_rows = n
-        rhs, live = b, None
+        rhs, live = np.ascontiguousarray(b.transpose(2, 0, 1)), None
         first = self.num_extra - self.pending
         if self.pending:
-            rhs = self._columns(first, b)
-            touches = [
-                min(self.extra_i[t], self.extra_k[t]) < self.n0
-                for t in range(first, self.num_extra)
-            ]
-            if not all(touches):
+            self._ei_all = np.asarray(self.extra_i, dtype=np.intp)
+            self._ek_all = np.asarray(self.extra_k, dtype=np.intp)
+            rhs = self._columns(first, rhs)
+            touches = np.minimum(self._ei_all[first:], self._ek_all[first:]) < self.n0
+            if not touches.all():
                 live = np.flatnonzero(np.concatenate([np.repeat(touches, d), np.ones(c, bool)]))
         y = self._solve_m(rhs, live)
+        ei, ek = self._ei_all, self._ek_all
         if self.pending:
             old, cols = self.z_cols, d * self.num_extra
-            ZT[old:cols, :n] = y[:, :, :-c].transpose(2, 0, 1)
-            y = y[:, :, -c:]
+            Z = self._z(cols, n)
+            Z[old:] = y[: cols - old]
+            y = y[cols - old :]
             self.z_cols = cols
             self.pending = 0
-            ei, ek = np.asarray(self.extra_i), np.asarray(self.extra_k)
-            self._ei_arr, self._ek_arr = ei, ek
             # Uᵀ Z of the new columns only (the old block is kept), symmetric.
-            X = (ZT[old:cols, ek] - ZT[old:cols, ei]).transpose(1, 2, 0).reshape(cols, -1)
-            self.UtZ[:cols, old:cols] = X
-            self.UtZ[old:cols, :old] = X[:old].T
-            self.UtZ[old:cols, old:cols] = 0.5 * (X[old:] + X[old:].T)
+            X = (Z[old:, ek] - Z[old:, ei]).reshape(cols - old, cols)
+            self.UtZ[:cols, old:cols] = X.T
+            self.UtZ[old:cols, :old] = X[:, :old]
+            self.UtZ[old:cols, old:cols] = 0.5 * (X[:, old:] + X[:, old:].T)
             self.S_factor = None
         if self.num_extra == 0:
-            return y
+            return y.transpose(1, 2, 0)
         if self.S_factor is None:
             # S = C⁻¹ + Uᵀ Z, small and dense; its factor serves every solve until it changes.
             cols = self.z_cols
@@ -288,11 +305,24 @@ class GrowingLaplacian:
             blocks = np.einsum("iaib->iab", S.reshape(r, d, r, d))  # writable view of S's
             blocks += self.extra_winv  # d x d diagonal blocks
             self.S_factor = _ldl(S, self.what)
-        t = (y[self._ek_arr] - y[self._ei_arr]).reshape(-1, c)
-        s = _ldl_solve(self.S_factor, t)
-        # einsum, not BLAS: on a shared 2-core machine multithreaded OpenBLAS made this
-        # product 15x slower (15.7 ms against 1.05 ms for 98 columns of 9082 rows).
-        return y - np.einsum("cq,cnd->ndq", s, ZT[: self.z_cols, :n])
+        t = (y[:, ek] - y[:, ei]).reshape(c, -1)
+        return self._woodbury(y, _ldl_solve(self.S_factor, t.T)).transpose(1, 2, 0)
+
+    def _woodbury(self, y: NDArray, s) -> NDArray:
+        """`y - Z s` for `(c, n, d)` `y` and the `(cols, c)` cvxopt matrix `s`, by cvxopt's
+        BLAS, which is single-threaded: on a shared 2-core machine multithreaded OpenBLAS made
+        this product 15x slower (15.7 ms against 1.05 ms for 98 columns of 9082 rows), and
+        numpy's einsum takes 1.6x as long (357 µs against 224 µs, 96 columns of 7000 rows)."""
+        from cvxopt import blas, matrix
+
+        c, n, d = y.shape
+        out = matrix(y.reshape(c, n * d).T)  # a copy, column-major
+        ld = d * self._z_capacity[0]
+        if c == 1:
+            blas.gemv(self._Z, s, out, m=n * d, n=self.z_cols, ldA=ld, alpha=-1.0, beta=1.0)
+        else:
+            blas.gemm(self._Z, s, out, m=n * d, n=c, k=self.z_cols, ldA=ld, alpha=-1.0, beta=1.0)
+        return np.asarray(out).T.reshape(c, n, d)
 
 
 def _ldl(S: NDArray, what: str):
@@ -315,6 +345,6 @@ def _ldl_solve(factor, t: NDArray) -> NDArray:
     from cvxopt import lapack, matrix
 
     F, pivots = factor
-    b = matrix(np.ascontiguousarray(t))
+    b = matrix(np.asfortranarray(t))
     lapack.sytrs(F, pivots, b)
-    return np.array(b)
+    return b  # a cvxopt matrix, as `GrowingLaplacian._woodbury` takes it

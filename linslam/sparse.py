@@ -129,6 +129,19 @@ class SparseCholesky:
             )
         return x
 
+    def solve_columns(self, columns: NDArray) -> NDArray:
+        """`A⁻¹` applied to each row of a `(k, n)` array (each right-hand side contiguous, as
+        CHOLMOD stores them: no transposing copies); returns `(k, n)`, checked finite."""
+        cvxopt = _cvxopt()
+        b = cvxopt.matrix(np.asarray(columns, dtype=complex if self.is_complex else float).T)
+        cvxopt.cholmod.solve(self._symbolic, b)
+        x = np.asarray(b).T  # a view of the solution, no copy
+        if not np.all(np.isfinite(x)):
+            raise SolverError(
+                f"the {self.what} system gave a non-finite solution; the graph is degenerate"
+            )
+        return x
+
 
 def solve_normal(normal: sp.spmatrix, rhs: NDArray, what: str) -> NDArray:
     """Solve `normal @ x = rhs` for a symmetric/Hermitian positive-definite `normal`."""
