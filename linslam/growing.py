@@ -72,7 +72,7 @@ class GrowingLaplacian:
         self.extra_i: list[int] = []
         self.extra_k: list[int] = []
         self.extra_edge: list[int] = []  # constraint index of each low-rank term
-        self.extra_winv: list[NDArray] = []  # C⁻¹ blocks
+        self.extra_winv = Rows((d, d))  # C⁻¹ blocks
         self.extra_correction: list[bool] = []  # a correction to a weight inside M
         self.pending = 0  # terms whose Z columns are not computed yet
         # (M⁻¹U)ᵀ, columns extended as the chain grows, and Uᵀ M⁻¹ U of the computed columns.
@@ -103,14 +103,14 @@ class GrowingLaplacian:
         self.extra_edge.append(edge)
         self.extra_i.append(i)
         self.extra_k.append(k)
-        self.extra_winv.append(np.asarray(winv, dtype=np.float64).reshape(self.d, self.d))
+        self.extra_winv.append(np.reshape(winv, (self.d, self.d)))
         self.extra_correction.append(correction)
         self.pending += 1
         return self.num_extra - 1
 
     def set_winv(self, term: int, winv: NDArray) -> None:
         """A new `C⁻¹` for an existing term: only the small Woodbury matrix changes."""
-        self.extra_winv[term] = np.asarray(winv, dtype=np.float64).reshape(self.d, self.d)
+        self.extra_winv.data[term] = np.reshape(winv, (self.d, self.d))
         self.S_factor = None
 
     def needs_rebuild(self) -> bool:
@@ -124,7 +124,7 @@ class GrowingLaplacian:
             rows.data = np.zeros((2 * n, d, d))
         rows.data[:n] = chain_winv
         rows.n = n
-        self.extra_i, self.extra_k, self.extra_winv = [], [], []
+        self.extra_i, self.extra_k, self.extra_winv.n = [], [], 0
         self.extra_edge, self.extra_correction = [], []
         self.pending = 0
         self.z_rows = 0
@@ -181,7 +181,9 @@ class GrowingLaplacian:
         self.extra_k = [self.extra_k[t] for t in keep]
         self.extra_edge = [self.extra_edge[t] for t in keep]
         self.extra_correction = [False] * len(keep)
-        self.extra_winv = list(W_inv[np.asarray(self.extra_edge, dtype=np.intp)])
+        self.extra_winv.n = 0
+        for winv in W_inv[np.asarray(self.extra_edge, dtype=np.intp)]:
+            self.extra_winv.append(winv)
         self.pending = self.num_extra
         self.z_cols = 0
         self.S_factor = None
@@ -303,7 +305,7 @@ class GrowingLaplacian:
             r = self.num_extra
             S = self.UtZ[:cols, :cols].copy()
             blocks = np.einsum("iaib->iab", S.reshape(r, d, r, d))  # writable view of S's
-            blocks += self.extra_winv  # d x d diagonal blocks
+            blocks += self.extra_winv.view  # d x d diagonal blocks
             self.S_factor = _ldl(S, self.what)
         t = (y[:, ek] - y[:, ei]).reshape(c, -1)
         return self._woodbury(y, _ldl_solve(self.S_factor, t.T)).transpose(1, 2, 0)

@@ -591,7 +591,8 @@ class OnlineBackEnd:
         self._theta.data[:n] = theta
 
         # Positions given the headings: expected offsets R(θ_i) t_ik, one rotation per keyframe.
-        rotation = np.exp(1j * theta)  # e^{iθ} per keyframe
+        rotation = np.empty(n, dtype=np.complex128)  # e^{iθ} per keyframe (cos and sin:
+        rotation.real, rotation.imag = np.cos(theta), np.sin(theta)  # 1.5x faster than exp)
         d_complex = rotation[ei] * self._t_c.view
         if self._isotropic and self._ratio is not None:
             # Position weights proportional to heading weights (city10000: Σθθ = Σxx / 2):
@@ -638,12 +639,12 @@ class OnlineBackEnd:
         while True:
             z_lag = self._z_lag.view
             g = _scatter_complex(ei, ek, mu * d + z_lag * np.conj(d), n)
-            xy = self._positions.solve(g.reshape(n, 2, 1))[:, :, 0]
-            x = xy[:, 0] + 1j * xy[:, 1]
+            xy = np.ascontiguousarray(self._positions.solve(g.reshape(n, 2, 1))[:, :, 0])
+            x = xy.view(np.complex128)[:, 0]
             r = x[ek] - x[ei] - d
             r2 = r * r
             lag = np.abs((np.conj(z - z_lag) * r2).real)
-            f = float((mu * (r.real**2 + r.imag**2) + (np.conj(z) * r2).real).sum())
+            f = float(np.dot(mu, r.real**2 + r.imag**2) + np.vdot(z, r2).real)
             bound = float(lag.sum())
             self.stats.last_lag_bound = 2.0 * bound / f if f > 0.0 else 0.0
             if 2.0 * bound <= self.lag_tolerance * f + LAG_FLOOR:
