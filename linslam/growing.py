@@ -191,54 +191,36 @@ class GrowingLaplacian:
             m = self._factor_edges
             self.factor.update_values(self._values(W[:m])[self._tri_keep[:m]])
 
-    def _solve_m(self, R: NDArray, live: NDArray | None = None) -> NDArray:
-        """`M⁻¹ R` for `(q, n, d)` right-hand sides (node 0, the anchor, is ignored).
+    def _solve_m(self, buffer, ld: int, col0: int, q: int, n: int, runs) -> NDArray:
+        """`M⁻¹ R` in place, `R` the `q` columns from `col0` of the column-major cvxopt matrix
+        `buffer` (leading dimension `ld`), each holding `n` nodes of `d` rows; returns the
+        `(q, n, d)` numpy view of the answer. Node 0, the anchor, is ignored.
 
-        Column-major (`q` first) throughout: each column is one contiguous vector, which is
-        what CHOLMOD and the BLAS read, so no transposing copies are made on the way.
-        `live`: the columns that do not vanish on the factor's nodes (None: all). A column
-        that does (a constraint within the pendant chain: its right-hand side sums to zero
-        there) needs no factor solve.
+        Working in place in one column-major buffer (CHOLMOD's and the BLAS's layout) saves
+        every copy and transpose on the way. `runs`: `(first, count)` of the columns that do
+        not vanish on the factor's nodes (the others, constraints within the pendant chain,
+        have a right-hand side that sums to zero there: no factor solve).
         """
-        q, n, d = R.shape
-        n0, m = self.n0, n - self.n0
-        out = np.empty_like(R)
-        out[:, 0] = 0.0
+        d, n0, m = self.d, self.n0, n - self.n0
+        R = np.asarray(buffer).T[col0 : col0 + q, : n * d].reshape(q, n, d)
+        R[:, 0] = 0.0
         if m:
             # Pendant chain: node j carries the sum of the right-hand sides at and after it.
             tail = np.cumsum(R[:, n0:][:, ::-1], axis=1)[:, ::-1]
+            if n0 > 1:
+                R[:, n0 - 1] += tail[:, 0]
         if n0 > 1:
-            if live is None or len(live) == q:
-                old = R[:, 1:n0].copy()
-                if m:
-                    old[:, -1] += tail[:, 0]
-                out[:, 1:n0] = self.factor.solve_columns(old.reshape(q, -1)).reshape(q, -1, d)
-            else:
-                out[:, 1:n0] = 0.0
-                if len(live):
-                    old = R[live, 1:n0]
-                    if m:
-                        old[:, -1] += tail[live, 0]
-                    solved = self.factor.solve_columns(old.reshape(len(live), -1))
-                    out[live, 1:n0] = solved.reshape(len(live), -1, d)
+            for first, count in runs:
+                self.factor.solve_in_place(buffer, count, ld, (col0 + first) * ld + d)
+            if not np.isfinite(R[:, 1:n0].sum()):
+                raise SolverError(
+                    f"the {self.what} system gave a non-finite solution; the graph is degenerate"
+                )
         if m:
             winv = self.chain_winv.data[n0:n]
             steps = (winv @ tail[..., None])[..., 0] if d > 1 else winv[:, :, 0] * tail
-            out[:, n0:] = out[:, n0 - 1 : n0] + np.cumsum(steps, axis=1)
-        return out
-
-    def _columns(self, first: int, b: NDArray) -> NDArray:
-        """`[U, b]`: the `U` columns `(d r, n, d)` of the terms `first..` (+I at k, -I at i),
-        then the right-hand sides `b` `(c, n, d)`."""
-        c, n, d = b.shape
-        r = self.num_extra - first
-        out = np.zeros((d * r + c, n, d))
-        out[d * r :] = b
-        column = np.arange(d * r)
-        component, term = column % d, first + column // d
-        out[column, self._ek_all[term], component] += 1.0
-        out[column, self._ei_all[term], component] -= 1.0
-        return out
+            R[:, n0:] = R[:, n0 - 1 : n0] + np.cumsum(steps, axis=1)
+        return R
 
     def _reserve(self, rows: int, cols: int) -> None:
         """Room in `Z` for `rows` nodes and `cols` columns (amortised doubling)."""
@@ -265,6 +247,8 @@ class GrowingLaplacian:
 
     def solve(self, b: NDArray) -> NDArray:
         """`A⁻¹ b` for `(n, d, c)` right-hand sides, the anchor row of the answer zero."""
+        from cvxopt import matrix
+
         n, d, c = b.shape
         self._reserve(n, d * self.num_extra)
         if self.z_rows < n and self.z_cols:
@@ -273,32 +257,13 @@ class GrowingLaplacian:
             Z = self._z(self.z_cols, n)
             Z[:, self.z_rows :] = Z[:, self.z_rows - 1 : self.z_rows]
         self.z_rows = n
-        rhs, live = np.ascontiguousarray(b.transpose(2, 0, 1)), None
-        first = self.num_extra - self.pending
         if self.pending:
-            self._ei_all = np.asarray(self.extra_i, dtype=np.intp)
-            self._ek_all = np.asarray(self.extra_k, dtype=np.intp)
-            rhs = self._columns(first, rhs)
-            touches = np.minimum(self._ei_all[first:], self._ek_all[first:]) < self.n0
-            if not touches.all():
-                live = np.flatnonzero(np.concatenate([np.repeat(touches, d), np.ones(c, bool)]))
-        y = self._solve_m(rhs, live)
-        ei, ek = self._ei_all, self._ek_all
-        if self.pending:
-            old, cols = self.z_cols, d * self.num_extra
-            Z = self._z(cols, n)
-            Z[old:] = y[: cols - old]
-            y = y[cols - old :]
-            self.z_cols = cols
-            self.pending = 0
-            # Uᵀ Z of the new columns only (the old block is kept), symmetric.
-            X = (Z[old:, ek] - Z[old:, ei]).reshape(cols - old, cols)
-            self.UtZ[:cols, old:cols] = X.T
-            self.UtZ[old:cols, :old] = X[:, :old]
-            self.UtZ[old:cols, old:cols] = 0.5 * (X[:, old:] + X[:, old:].T)
-            self.S_factor = None
+            self._add_columns(n)
+        # The right-hand sides in a column-major buffer of their own, solved in place.
+        y = matrix(np.ascontiguousarray(b.transpose(2, 0, 1)).reshape(c, n * d).T)
+        x = self._solve_m(y, n * d, 0, c, n, [(0, c)])
         if self.num_extra == 0:
-            return y.transpose(1, 2, 0)
+            return x.transpose(1, 2, 0)
         if self.S_factor is None:
             # S = C⁻¹ + Uᵀ Z, small and dense; its factor serves every solve until it changes.
             cols = self.z_cols
@@ -307,31 +272,60 @@ class GrowingLaplacian:
             blocks = np.einsum("iaib->iab", S.reshape(r, d, r, d))  # writable view of S's
             blocks += self.extra_winv.view  # d x d diagonal blocks
             self.S_factor = _ldl(S, self.what)
-        t = (y[:, ek] - y[:, ei]).reshape(c, -1)
-        return self._woodbury(y, _ldl_solve(self.S_factor, t.T)).transpose(1, 2, 0)
+        ei, ek = self._ei_all, self._ek_all
+        t = (x[:, ek] - x[:, ei]).reshape(c, -1)
+        self._subtract_z(y, _ldl_solve(self.S_factor, t.T), n, c)
+        return x.transpose(1, 2, 0)
 
-    def _woodbury(self, y: NDArray, s) -> NDArray:
-        """`y - Z s` for `(c, n, d)` `y` and the `(cols, c)` cvxopt matrix `s`, by cvxopt's
-        BLAS, which is single-threaded: on a shared 2-core machine multithreaded OpenBLAS made
-        this product 15x slower (15.7 ms against 1.05 ms for 98 columns of 9082 rows), and
-        numpy's einsum takes 1.6x as long (357 µs against 224 µs, 96 columns of 7000 rows)."""
-        from cvxopt import blas, matrix
+    def _add_columns(self, n: int) -> None:
+        """`Z = M⁻¹U` for the pending terms, solved in place in `Z`'s new columns (`U`: +I at
+        `k`, -I at `i`), and their rows and columns of `UᵀZ`."""
+        d = self.d
+        old, cols = self.z_cols, d * self.num_extra
+        first = self.num_extra - self.pending
+        self._ei_all = ei = np.asarray(self.extra_i, dtype=np.intp)
+        self._ek_all = ek = np.asarray(self.extra_k, dtype=np.intp)
+        Z = self._z(cols, n)
+        new = Z[old:]
+        new[...] = 0.0
+        column = np.arange(cols - old)
+        component, term = column % d, first + column // d
+        new[column, ek[term], component] += 1.0
+        new[column, ei[term], component] -= 1.0
+        # Runs of columns that touch the factor's nodes (the others need no factor solve).
+        live = np.repeat(np.minimum(ei[first:], ek[first:]) < self.n0, d)
+        edges = np.flatnonzero(np.diff(np.concatenate([[False], live, [False]])))
+        runs = list(zip(edges[0::2], edges[1::2] - edges[0::2], strict=True))
+        self._solve_m(self._Z, self.ZT.shape[1], old, cols - old, n, runs)
+        self.z_cols = cols
+        self.pending = 0
+        # Uᵀ Z of the new columns only (the old block is kept), symmetric.
+        X = (new[:, ek] - new[:, ei]).reshape(cols - old, cols)
+        self.UtZ[:cols, old:cols] = X.T
+        self.UtZ[old:cols, :old] = X[:, :old]
+        self.UtZ[old:cols, old:cols] = 0.5 * (X[:, old:] + X[:, old:].T)
+        self.S_factor = None
 
-        c, n, d = y.shape
-        out = matrix(y.reshape(c, n * d).T)  # a copy, column-major
-        ld = d * self._z_capacity[0]
+    def _subtract_z(self, y, s, n: int, c: int) -> None:
+        """`y -= Z s` in place, `y` the `(n d, c)` and `s` the `(cols, c)` cvxopt matrices,
+        by cvxopt's BLAS, which is single-threaded: on a shared 2-core machine multithreaded
+        OpenBLAS made this product 15x slower (15.7 ms against 1.05 ms for 98 columns of
+        9082 rows), and numpy's einsum takes 1.6x as long (357 µs against 224 µs, 96 columns
+        of 7000 rows)."""
+        from cvxopt import blas
+
+        m, ld = self.d * n, self.ZT.shape[1]
         if c == 1:
-            blas.gemv(self._Z, s, out, m=n * d, n=self.z_cols, ldA=ld, alpha=-1.0, beta=1.0)
+            blas.gemv(self._Z, s, y, m=m, n=self.z_cols, ldA=ld, alpha=-1.0, beta=1.0)
         else:
-            blas.gemm(self._Z, s, out, m=n * d, n=c, k=self.z_cols, ldA=ld, alpha=-1.0, beta=1.0)
-        return np.asarray(out).T.reshape(c, n, d)
+            blas.gemm(self._Z, s, y, m=m, n=c, k=self.z_cols, ldA=ld, alpha=-1.0, beta=1.0)
 
 
 def _ldl(S: NDArray, what: str):
     """`L D Lᵀ` (Bunch-Kaufman) of the symmetric, possibly indefinite Woodbury matrix."""
     from cvxopt import lapack, matrix
 
-    F = matrix(np.ascontiguousarray(S))
+    F = matrix(S.T)  # S is symmetric: its transpose is the column-major copy, made faster
     pivots = matrix(0, (len(S), 1))
     try:
         lapack.sytrf(F, pivots)
@@ -343,10 +337,10 @@ def _ldl(S: NDArray, what: str):
     return F, pivots
 
 
-def _ldl_solve(factor, t: NDArray) -> NDArray:
+def _ldl_solve(factor, t: NDArray):
     from cvxopt import lapack, matrix
 
     F, pivots = factor
     b = matrix(np.asfortranarray(t))
     lapack.sytrs(F, pivots, b)
-    return b  # a cvxopt matrix, as `GrowingLaplacian._woodbury` takes it
+    return b  # a cvxopt matrix, as `GrowingLaplacian._subtract_z` takes it

@@ -129,18 +129,11 @@ class SparseCholesky:
             )
         return x
 
-    def solve_columns(self, columns: NDArray) -> NDArray:
-        """`A⁻¹` applied to each row of a `(k, n)` array (each right-hand side contiguous, as
-        CHOLMOD stores them: no transposing copies); returns `(k, n)`, checked finite."""
-        cvxopt = _cvxopt()
-        b = cvxopt.matrix(np.asarray(columns, dtype=complex if self.is_complex else float).T)
-        cvxopt.cholmod.solve(self._symbolic, b)
-        x = np.asarray(b).T  # a view of the solution, no copy
-        if not np.all(np.isfinite(x)):
-            raise SolverError(
-                f"the {self.what} system gave a non-finite solution; the graph is degenerate"
-            )
-        return x
+    def solve_in_place(self, buffer, nrhs: int, ld: int, offset: int) -> None:
+        """`A⁻¹` applied in place to `nrhs` columns of the column-major cvxopt matrix `buffer`
+        (leading dimension `ld`, the first column's first row at `offset`). The caller
+        checks the answer is finite."""
+        _cvxopt().cholmod.solve(self._symbolic, buffer, nrhs=nrhs, ldB=ld, offsetB=offset)
 
 
 def solve_normal(normal: sp.spmatrix, rhs: NDArray, what: str) -> NDArray:
