@@ -85,9 +85,11 @@ class GrowingLaplacian:
         self.z_cols = 0
         self._ei_all = self._ek_all = np.zeros(0, dtype=np.intp)
         self.S_factor = None  # L D Lᵀ of S = C⁻¹ + UᵀZ; None: to be factored
-        self._tri_rows = np.zeros((0, 4 * d * d), dtype=np.intp)
-        self._tri_cols = np.zeros((0, 4 * d * d), dtype=np.intp)
-        self._tri_keep = np.zeros((0, 4 * d * d), dtype=bool)
+        # The factor's triplets (lower triangle, node 0 removed), constraint by constraint:
+        # row, column, the entry of the constraint's flattened weight and its sign.
+        self._tri_rows = self._tri_cols = self._tri_source = np.zeros(0, dtype=np.intp)
+        self._tri_sign = np.zeros(0)
+        self._tri_end = np.zeros(0, dtype=np.intp)  # per constraint: triplets up to its own
 
     @property
     def num_extra(self) -> int:
@@ -134,34 +136,43 @@ class GrowingLaplacian:
         if n <= 1:
             self.factor = None
             return
-        rows, cols, keep = self._triplets(i, k)
+        rows, cols = self._triplets(i, k)
         self._factor_edges = len(W)
         self.factor = SparseCholesky(
-            rows[keep], cols[keep], self._values(W)[keep], d * (n - 1), self.what, simplicial=True
+            rows, cols, self._values(W), d * (n - 1), self.what, simplicial=True
         )
 
-    def _triplets(self, i: NDArray, k: NDArray) -> tuple[NDArray, NDArray, NDArray]:
-        """Per constraint, row and column of the `4 d²` entries of its block `[W -W; -W W]`
-        over nodes 1..n-1 (node 0 removed) and which lie in the lower triangle: `(m, 4d²)`.
+    def _triplets(self, i: NDArray, k: NDArray) -> tuple[NDArray, NDArray]:
+        """Rows and columns of the factor's triplets for the constraints `(i, k)`: the
+        entries of each block `[W -W; -W W]` over nodes 1..n-1 (node 0 removed) that lie in
+        the lower triangle.
 
-        Constraints only ever append, so the rows of earlier ones are kept between rebuilds.
+        Constraints only ever append, so the triplets of earlier ones are kept between
+        rebuilds, with where each value comes from (`_values`).
         """
-        m, d, done = len(i), self.d, len(self._tri_rows)
+        m, d, done = len(i), self.d, len(self._tri_end)
         if done < m:
             a, b = np.meshgrid(np.arange(d), np.arange(d), indexing="ij")
             ends = ((i[done:], i[done:]), (k[done:], k[done:]), (k[done:], i[done:]),
                     (i[done:], k[done:]))  # fmt: skip
             rows = np.concatenate([d * (r[:, None] - 1) + a.ravel() for r, _ in ends], axis=1)
             cols = np.concatenate([d * (c[:, None] - 1) + b.ravel() for _, c in ends], axis=1)
-            self._tri_rows = np.concatenate([self._tri_rows, rows])
-            self._tri_cols = np.concatenate([self._tri_cols, cols])
-            self._tri_keep = np.concatenate([self._tri_keep, (rows >= cols) & (cols >= 0)])
-        return self._tri_rows[:m], self._tri_cols[:m], self._tri_keep[:m]
+            keep = (rows >= cols) & (cols >= 0)
+            entry = np.arange(done, m)[:, None] * d * d + np.tile(np.arange(d * d), 4)
+            sign = np.broadcast_to(np.repeat(_BLOCK_SIGNS, d * d), rows.shape)
+            total = self._tri_end[-1] if done else 0
+            self._tri_rows = np.concatenate([self._tri_rows, rows[keep]])
+            self._tri_cols = np.concatenate([self._tri_cols, cols[keep]])
+            self._tri_source = np.concatenate([self._tri_source, entry[keep]])
+            self._tri_sign = np.concatenate([self._tri_sign, sign[keep]])
+            self._tri_end = np.concatenate([self._tri_end, total + np.cumsum(keep.sum(axis=1))])
+        count = self._tri_end[m - 1] if m else 0
+        return self._tri_rows[:count], self._tri_cols[:count]
 
     def _values(self, W: NDArray) -> NDArray:
-        """`(m, 4d²)` values of each constraint's block, in the layout of `_triplets`."""
-        w = W.reshape(len(W), 1, self.d * self.d)
-        return (w * _BLOCK_SIGNS[:, None]).reshape(len(W), -1)
+        """The values of `_triplets` for the constraints' `(m, d, d)` weights `W`."""
+        count = self._tri_end[len(W) - 1] if len(W) else 0
+        return W.reshape(-1)[self._tri_source[:count]] * self._tri_sign[:count]
 
     def reweight(self, W: NDArray, chain_winv: NDArray, W_inv: NDArray) -> None:
         """New weights for the same constraints: numeric refactorisation on the symbolic
@@ -189,7 +200,7 @@ class GrowingLaplacian:
         self.S_factor = None
         if self.factor is not None:
             m = self._factor_edges
-            self.factor.update_values(self._values(W[:m])[self._tri_keep[:m]])
+            self.factor.update_values(self._values(W[:m]))
 
     def _solve_m(self, buffer, ld: int, col0: int, q: int, n: int, runs) -> NDArray:
         """`M⁻¹ R` in place, `R` the `q` columns from `col0` of the column-major cvxopt matrix
