@@ -1,8 +1,8 @@
 """Online back-end against GTSAM iSAM2, keyframe by keyframe, same run, with the issue's targets.
 
     .venv/bin/python -m benchmarks.online_stream [--files city10000 manhattan] [--limit N]
-        [--max-extra 48 ...] [--lag-tolerance 0.05 ...] [--checkpoints K] [--repeat R]
-        [--no-isam2]
+        [--max-extra 48 ...] [--lag-tolerance 0.05 ...] [--correction-max 8 ...]
+        [--reweight-max-extra 3 ...] [--checkpoints K] [--repeat R] [--no-isam2]
 
 Both get the same stream (keyframes in order, each constraint as soon as both of its ends
 exist). iSAM2 (GTSAM's default parameters: relinearisation threshold 0.1, skip 10): one
@@ -29,13 +29,16 @@ methods are interleaved, since the load of a shared machine drifts over minutes,
 method is reported by its median pass; "work" shows the range over its passes.
 
 Several `--max-extra` values compare the low-rank budget between factor rebuilds, several
-`--lag-tolerance` values the allowed lag of the anisotropic weights. The linslam rows also show the
-final estimate's largest difference to the batch solve (relative to the extent).
+`--lag-tolerance` values the allowed lag of the anisotropic weights, `--correction-max` and
+`--reweight-max-extra` how lag is removed (`OnlineBackEnd`'s options of the same names); every
+combination is one method. The linslam rows also show the final estimate's largest
+difference to the batch solve (relative to the extent).
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 from functools import partial
 
 import numpy as np
@@ -101,6 +104,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-extra", type=int, nargs="+", default=[48])
     parser.add_argument("--lag-tolerance", type=float, nargs="+", default=[None],
                         help="lag_tolerance values (default: the back-end's)")  # fmt: skip
+    parser.add_argument("--correction-max", type=int, nargs="+", default=[None],
+                        help="correction_max values (default: the back-end's)")  # fmt: skip
+    parser.add_argument("--reweight-max-extra", type=int, nargs="+", default=[None],
+                        help="reweight_max_extra values (default: the back-end's)")  # fmt: skip
     parser.add_argument("--checkpoints", type=int, default=250,
                         help="score whole estimates every K keyframes (0: off)")  # fmt: skip
     parser.add_argument("--repeat", type=int, default=3,
@@ -143,13 +150,21 @@ def main(argv: list[str] | None = None) -> int:
 
             factorization = FACTORIZATION.get(stem, "auto")
             methods["iSAM2"] = partial(gtsam_isam2_stream, graph, factorization=factorization)
-        for max_extra in args.max_extra:
-            for tolerance in args.lag_tolerance:
-                options = {} if tolerance is None else {"lag_tolerance": tolerance}
-                label = f"{max_extra}" + ("" if tolerance is None else f", lag {tolerance:g}")
-                methods[label] = partial(
-                    stream_graph, graph, refine="linear", max_extra=max_extra, **options
-                )
+        grid = itertools.product(
+            args.max_extra, args.lag_tolerance, args.correction_max, args.reweight_max_extra
+        )
+        for max_extra, tolerance, correction_max, reweight_max_extra in grid:
+            options, label = {"max_extra": max_extra}, [f"{max_extra}"]
+            chosen = (
+                ("lag_tolerance", tolerance, "lag"),
+                ("correction_max", correction_max, "corrections"),
+                ("reweight_max_extra", reweight_max_extra, "reweight"),
+            )
+            for key, value, name in chosen:
+                if value is not None:
+                    options[key] = value
+                    label.append(f"{name} {value:g}")
+            methods[", ".join(label)] = partial(stream_graph, graph, refine="linear", **options)
 
         # Accuracy: one pass with checkpoints. Timing: `--repeat` passes, methods interleaved
         # (the machine's load drifts over minutes), each reported by its median-time pass.

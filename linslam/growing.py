@@ -14,6 +14,10 @@ node 0 anchored at 0) as `M + U C Uᵀ`:
   `L D Lᵀ` of the small Woodbury matrix `S = C⁻¹ + UᵀZ`);
 - after `max_extra` low-rank terms the owner rebuilds (amortised).
 
+Every solve works column-major and in place: CHOLMOD solves the right-hand sides in their
+own buffer and the new low-rank columns inside `Z`'s storage (a cvxopt matrix), and the
+Woodbury product `y - Z s` is cvxopt's single-threaded BLAS on that storage.
+
 Used by `linslam.online` for its heading (d = 1) and position (d = 2) stages.
 """
 

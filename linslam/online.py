@@ -36,7 +36,7 @@ residuals `r_e`, the position objective `f` exceeds its exact minimum by at most
 `δ(x̃) + δ(x*) ≈ 2 δ(x̃)`, `δ(x) = Σ_e |r_eᵀ (W_e - W̃_e) r_e|` (the two objectives differ by
 at most δ). This bound is computed at every solve (O(m)); when it exceeds
 `lag_tolerance · f`, the constraints contributing most are brought to the current weights
-(at most `CORRECTION_MAX` low-rank corrections on the kept factor, else every weight is
+(at most `correction_max` low-rank corrections on the kept factor, else every weight is
 refreshed) and the positions re-solved. So every intermediate estimate's position stage is
 within `lag_tolerance` of the exact least-squares solution of the graph so far (iSAM2's
 relinearisation threshold plays the same part there, without a bound). `estimate(exact=True)`
@@ -208,6 +208,10 @@ class OnlineBackEnd:
             raise the position stage's objective by at most this fraction over its exact
             minimum (a first-order bound checked at every solve; module docstring). The final
             `exact` estimate is exact regardless.
+        correction_max: anisotropic information: at most this many lagging constraints are
+            corrected by low-rank terms in one step; with more, every weight is refreshed.
+        reweight_max_extra: a refresh of every weight with at most this many low-rank terms
+            refactorises on the kept symbolic analysis; with more, the factor is rebuilt.
         gps_origin: origin of the local ENU frame of GPS fixes; None: the first fix.
         gps_options: settings of the GPS triangles and gate (`linslam.gps.GpsOptions`).
     """
@@ -218,6 +222,8 @@ class OnlineBackEnd:
         eps: float | None = None,
         max_extra: int = 48,
         lag_tolerance: float = 0.2,
+        correction_max: int = CORRECTION_MAX,
+        reweight_max_extra: int = REWEIGHT_MAX_EXTRA,
         gps_origin: GeodeticOrigin | None = None,
         gps_options: GpsOptions | None = None,
     ) -> None:
@@ -232,6 +238,14 @@ class OnlineBackEnd:
         if not (np.isfinite(lag_tolerance) and lag_tolerance >= 0.0):
             raise InputError(f"lag_tolerance must be a fraction >= 0, not {lag_tolerance!r}")
         self.lag_tolerance = lag_tolerance
+        counts = {"max_extra": max_extra, "correction_max": correction_max,
+                  "reweight_max_extra": reweight_max_extra}  # fmt: skip
+        for name, value in counts.items():
+            least = 1 if name == "max_extra" else 0
+            if not (isinstance(value, (int, np.integer)) and value >= least):
+                raise InputError(f"{name} must be an integer >= {least}, not {value!r}")
+        self.correction_max = int(correction_max)
+        self.reweight_max_extra = int(reweight_max_extra)
         self.stats = OnlineStats()
         self.gps_fixes: list[GpsFix] = []
         self.gps_origin = gps_origin
@@ -624,7 +638,7 @@ class OnlineBackEnd:
         `ΔW_e = W_e - W̃_e` their lag, the objectives differ by at most
         `δ(x) = Σ |r_eᵀ ΔW_e r_e|`, so `f(x̃) - min f ≤ δ(x̃) + δ(x*) ≈ 2 δ(x̃)`. While
         `2 δ(x̃)` exceeds `lag_tolerance · f(x̃)`, the constraints contributing most to `δ`
-        are corrected (at most `CORRECTION_MAX` low-rank corrections, twice at most, else
+        are corrected (at most `correction_max` low-rank corrections, twice at most, else
         every weight is refreshed, which leaves no lag) until `δ` is under a quarter of the
         tolerance, re-solving after each step.
         """
@@ -654,10 +668,10 @@ class OnlineBackEnd:
             remaining = bound - np.cumsum(lag[order])
             count = int(np.searchsorted(-remaining, -0.125 * self.lag_tolerance * f)) + 1
             room = self._positions.num_extra + count <= self._max_extra
-            if corrections < 2 and count <= CORRECTION_MAX and room:
+            if corrections < 2 and count <= self.correction_max and room:
                 corrections += 1
                 self._correct_positions(order[:count], z[order[:count]])
-            elif self._positions.num_extra <= REWEIGHT_MAX_EXTRA:  # no lag left after these
+            elif self._positions.num_extra <= self.reweight_max_extra:  # no lag left after this
                 self._reweight_positions(chain, z)
             else:
                 self._rebuild_positions(chain, z)

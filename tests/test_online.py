@@ -76,6 +76,28 @@ def test_anisotropic_information_equals_the_batch_solve():
     assert streamed.stats.position_rebuilds >= 1 and streamed.stats.pcg_iterations > 0
 
 
+@pytest.mark.parametrize(
+    "options",
+    [{"correction_max": 0}, {"reweight_max_extra": 0}, {"correction_max": 64, "max_extra": 96}],
+)
+def test_every_way_of_removing_lag_keeps_the_bound_and_the_exact_answer(options):
+    # Refreshes only (no corrections), rebuilds only (no refactorisation on the kept
+    # analysis), corrections whenever they fit: the bound holds at every solve either way.
+    graph = first_keyframes(read_g2o(data_file("manhattan")), 600)
+    streamed = stream_graph(graph, lag_tolerance=0.05, **options)
+    stats = streamed.stats
+    assert stats.max_lag_bound <= 0.05 + 1e-12
+    if options.get("correction_max") == 0:
+        assert stats.position_corrections == 0 and stats.position_reweights > 0
+    else:
+        assert stats.position_corrections > 0
+    if options.get("reweight_max_extra") == 0:
+        assert stats.position_reweights == 0
+    batch = solve(graph, refine="linear")
+    position, heading = relative_difference(streamed.poses, batch.poses)
+    assert position < 1e-6 and heading < 1e-6
+
+
 def test_isotropic_weights_not_proportional_to_headings_equal_the_batch_solve():
     graph = synthetic_graph(150, seed=10, noise=True).graph
     scale = np.random.default_rng(1).uniform(0.2, 5.0, graph.num_edges)
@@ -274,6 +296,12 @@ def test_bad_input_is_refused_with_a_clear_error():
         backend.add_keyframe(SE2(), np.eye(2))
     with pytest.raises(InputError, match="refine"):
         OnlineBackEnd(refine="magic")
+    with pytest.raises(InputError, match="max_extra must be an integer >= 1"):
+        OnlineBackEnd(max_extra=0)
+    with pytest.raises(InputError, match="correction_max must be an integer >= 0"):
+        OnlineBackEnd(correction_max=-1)
+    with pytest.raises(InputError, match="reweight_max_extra must be an integer >= 0"):
+        OnlineBackEnd(reweight_max_extra=2.5)
     with pytest.raises(InputError, match="does not exist"):
         backend.add_gps(7, 45.0, 7.0, 2.0)
     backend.add_gps(1, 45.0, 7.0, 2.0)
