@@ -3,6 +3,7 @@
     .venv/bin/python -m benchmarks.online_stream [--files city10000 manhattan] [--limit N]
         [--max-extra 48 ...] [--lag-tolerance 0.05 ...] [--correction-max 8 ...]
         [--reweight-max-extra 3 ...] [--checkpoints K] [--repeat R] [--no-isam2]
+        [--isotropic]
 
 Both get the same stream (keyframes in order, each constraint as soon as both of its ends
 exist). iSAM2 (GTSAM's default parameters: relinearisation threshold 0.1, skip 10): one
@@ -31,8 +32,10 @@ method is reported by its median pass; "work" shows the range over its passes.
 Several `--max-extra` values compare the low-rank budget between factor rebuilds, several
 `--lag-tolerance` values the allowed lag of the anisotropic weights, `--correction-max` and
 `--reweight-max-extra` how lag is removed (`OnlineBackEnd`'s options of the same names); every
-combination is one method. The linslam rows also show the final estimate's largest
-difference to the batch solve (relative to the extent).
+combination is one method. `--isotropic` streams the same graph with every translation
+information made isotropic (what the anisotropic position stage costs). The linslam rows
+also show the final estimate's largest difference to the batch solve (relative to the
+extent).
 """
 
 from __future__ import annotations
@@ -52,6 +55,21 @@ FACTORIZATION = {"city10000": "cholesky", "manhattan": "qr"}
 def first_keyframes(graph, limit: int | None):
     """The subgraph of the first `limit` keyframes (all of it when None)."""
     return graph if limit is None else graph.first_keyframes(limit)
+
+
+def isotropic(graph):
+    """The same graph with every translation information replaced by the multiple of the
+    identity with its mean eigenvalue, and no translation-heading coupling: what the
+    anisotropic position stage costs, on the same stream."""
+    from linslam.graph import PoseGraph
+
+    info = graph.information.copy()
+    mean = 0.5 * (info[:, 0, 0] + info[:, 1, 1])
+    info[:, :2, :] = info[:, :, :2] = 0.0
+    info[:, 0, 0] = info[:, 1, 1] = mean
+    return PoseGraph.from_edges(
+        graph.node_ids, graph.edge_i, graph.edge_k, graph.T_ik, information=info, kind=graph.kind
+    )
 
 
 class Checkpoints:
@@ -113,6 +131,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeat", type=int, default=3,
                         help="timing passes per method, interleaved; median reported")  # fmt: skip
     parser.add_argument("--no-isam2", action="store_true", help="skip iSAM2 (no ratios)")
+    parser.add_argument("--isotropic", action="store_true",
+                        help="make every translation information isotropic first")  # fmt: skip
     args = parser.parse_args(argv)
 
     from rich.console import Console
@@ -139,7 +159,10 @@ def main(argv: list[str] | None = None) -> int:
 
     for stem, path in shared_files(args.files, say=console.print):
         graph = first_keyframes(read_g2o(path), args.limit)
-        optimum = REFERENCE_CHI2_OPTIMA.get(stem) if args.limit is None else None
+        if args.isotropic:
+            graph = isotropic(graph)
+        reference = args.limit is None and not args.isotropic
+        optimum = REFERENCE_CHI2_OPTIMA.get(stem) if reference else None
         checkpoints = Checkpoints(graph, args.checkpoints)
         every = args.checkpoints
 

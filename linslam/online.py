@@ -64,24 +64,35 @@ benchmarks.online_stream` interleaves repeated passes and reports medians).**
   dozen solves sampled on manhattan the true excess was 0.43-0.72 of it.
 - `lag_tolerance` = 0.2 (default). manhattan, every 250 keyframes, worst χ² of the whole
   estimate over the optimum of the graph so far (median stream time, fraction of iSAM2's
-  in the same run): 0.1: 1.013 (3.53 s, 0.37); 0.2: 1.025 (3.41 s, 0.35; 0.29-0.39 over
-  five runs); 0.5: 1.039 (3.06 s, 0.32); the exact linear solve of each graph so far:
-  1.011; iSAM2: 1.305 (final 1.151).
-- `CORRECTION_MAX` = 8, `REWEIGHT_MAX_EXTRA` = 3. A new correction costs two solve
-  columns; a refresh with at most `REWEIGHT_MAX_EXTRA` low-rank terms keeps the symbolic
+  in the same run, 2026-12-14): 0.1: 1.013 (2.24 s, 0.37); 0.2: 1.025 (2.15 s, 0.35);
+  0.5: 1.039 (2.11 s, 0.35); the exact linear solve of each graph so far: 1.011; iSAM2:
+  1.305 (final 1.151). Since the solves became cheaper (below) the tolerance hardly moves
+  the time.
+- `correction_max` = 8, `reweight_max_extra` = 3. A new correction costs two solve
+  columns; a refresh with at most `reweight_max_extra` low-rank terms keeps the symbolic
   analysis but recomputes every term's columns; with more, a rebuild (fresh analysis,
-  terms absorbed) is cheaper. Three interleaved scans of (CORRECTION_MAX,
-  REWEIGHT_MAX_EXTRA) on manhattan, min / median of 3 passes: (8, 16) 2.91 / 2.97, 2.55 /
-  2.84; (8, 6) 2.63 / 2.76, 2.28 / 2.41, 2.84 / 2.90; (8, 3) 2.28 / 2.32, 2.63 / 2.77;
-  (16, 16) 2.69 / 2.84; (32, 16) 2.79 / 2.86; (4, 6) 2.22 / 2.28, 2.87 / 3.04; (8, 48)
-  3.50 / 3.62 s (the machine's speed drifted between scans, not within one).
-- `max_extra` (low-rank budget between rebuilds): 24 / 32 / 48 / 64 / 96 gave 3.1 / 2.8 /
-  2.7 / 3.0 / 3.4 s on manhattan at `lag_tolerance` 0.2 (best of two); 48 is the default.
-- The small dense Woodbury matrix goes through cvxopt's single-threaded LAPACK: scipy's
-  OpenBLAS threaded its factorisations even at 96x96 and its idle worker spun a second
-  core for the whole stream (CPU time 2x wall). A node-major `M⁻¹U` with a BLAS product
-  was 10% faster in wall time only by using the second core (CPU +25%); the single-threaded
-  einsum stays. Keeping only `Uᵀ M⁻¹ U` and correcting by a second solve was no faster.
+  terms absorbed). manhattan, median of 3 interleaved passes (`--no-isam2 --checkpoints 0
+  --correction-max 0 8 --reweight-max-extra 3 16`): (0, 3) 2.46 s, (0, 16) 2.19, (8, 3)
+  2.30, (8, 16) 2.28: flat within the machine's drift (passes spanned 0.2-0.3 s).
+- `max_extra` (low-rank budget between rebuilds) = 48. `--max-extra 32 48 96`: 2.13 /
+  2.14 / 2.29 s.
+- Column-major buffers solved in place, and the Woodbury product by cvxopt's BLAS
+  (`linslam.growing`). CHOLMOD reads column-major data: converting C-ordered `(size, k)`
+  arrays cost 72 µs against 29 µs for 3 columns of 7000 rows, each way. cvxopt's gemv on
+  `Z` (single-threaded) takes 224 µs against numpy einsum's 357 µs for 96 columns of 7000
+  rows; multithreaded OpenBLAS had been 15x slower under contention on this 2-core
+  machine, and scipy's OpenBLAS, used for the small Woodbury matrix, spun a second core for
+  the whole stream (CPU time 2x wall), so that goes through cvxopt's LAPACK too. Keeping
+  only `Uᵀ M⁻¹ U` and correcting by a second solve instead of the product: 109 µs against
+  144 µs at 84 position columns, but 55 µs against 13 µs at 39 heading columns (there `Z`
+  fits in cache): no net gain. An in-process A/B of the manhattan stream against the code
+  before these changes (commit 39b52fa, a throwaway script): median 2.04 s against
+  2.14 s over 10 interleaved passes.
+- The anisotropic position stage is much of manhattan's time: the same graph with each
+  translation information made isotropic streamed in 1.42-1.64 s against 2.36-3.01 s
+  (three paired runs of a throwaway script); `--isotropic` (same run as iSAM2 on that
+  graph): median 1.75 s (passes 1.27-1.82) against iSAM2's 5.79 s. Its 2x2 blocks double
+  the factor and quadruple the Woodbury product, on top of the lag's refreshes.
 - Unwrapping on arrival agreed with the batch's seed-based unwrapping on all four data
   sets (no re-unwrapping was needed; `stats.rewraps` counts them).
 
