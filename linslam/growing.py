@@ -303,14 +303,19 @@ class GrowingLaplacian:
         Z = self._z(cols, n)
         new = Z[old:]
         new[...] = 0.0
-        column = np.arange(cols - old)
-        component, term = column % d, first + column // d
-        new[column, ek[term], component] += 1.0
-        new[column, ei[term], component] -= 1.0
-        # Runs of columns that touch the factor's nodes (the others need no factor solve).
-        live = np.repeat(np.minimum(ei[first:], ek[first:]) < self.n0, d)
-        edges = np.flatnonzero(np.diff(np.concatenate([[False], live, [False]])))
-        runs = list(zip(edges[0::2], edges[1::2] - edges[0::2], strict=True))
+        # Usually one or two terms: plain loops beat index arithmetic here. `runs`: the
+        # columns that touch the factor's nodes (the others need no factor solve).
+        runs: list[list[int]] = []
+        pending = zip(self.extra_i[first:], self.extra_k[first:], strict=True)
+        for j, (i, k) in enumerate(pending):
+            for a in range(d):
+                new[d * j + a, k, a] = 1.0
+                new[d * j + a, i, a] = -1.0
+            if min(i, k) < self.n0:
+                if runs and runs[-1][0] + runs[-1][1] == d * j:
+                    runs[-1][1] += d
+                else:
+                    runs.append([d * j, d])
         self._solve_m(self._Z, self.ZT.shape[1], old, cols - old, n, runs)
         self.z_cols = cols
         self.pending = 0

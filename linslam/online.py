@@ -524,10 +524,7 @@ class OnlineBackEnd:
         mu = float(self._mu.data[e])
         if self._isotropic or self._positions.d == 1:
             return 1.0 / mu  # z = 0 (reset by the d = 2 rebuild if that comes)
-        # (μ I - Z) / (μ² - |z|²), the inverse of `_weight_blocks(μ, z)`, for one constraint
-        zr, zi = z.real, z.imag
-        det = mu * mu - zr * zr - zi * zi
-        return np.array([[(mu - zr) / det, -zi / det], [-zi / det, (mu + zr) / det]])
+        return _inverse_weight_block(mu, z)
 
     def _reduce_edge(self, e: int) -> None:
         """Re-express constraint `e` between its ends' sets' reference frames (§2.3)."""
@@ -599,12 +596,14 @@ class OnlineBackEnd:
             self._rebuild_headings()
         theta = self._solve_headings(n)
         # Unwrapping check of the constraints that just entered (the rest were checked before).
+        T, turns = self._T.data, self._turns.data
         for _ in range(3):
-            new = np.arange(self._solved_edges, m)
-            T = self._T.data[new, 2]
-            residual = theta[ek[new]] - theta[ei[new]] - T - TWO_PI * self._turns.data[new]
-            bad = new[np.abs(residual) > math.pi]
-            if not len(bad):
+            bad = [
+                e
+                for e in range(self._solved_edges, m)  # a few: plain Python is quicker here
+                if abs(theta[ek[e]] - theta[ei[e]] - T[e, 2] - TWO_PI * turns[e]) > math.pi
+            ]
+            if not bad:
                 break
             self.stats.rewraps += len(bad)
             for e in bad:
@@ -759,19 +758,16 @@ class OnlineBackEnd:
         odometry weight only enters columns computed from now on, and a new low-rank
         constraint's weight only the small Woodbury matrix)."""
         positions = self._positions
-        new = np.arange(self._solved_edges, len(z))
-        if not len(new):
-            return
-        inverse = _inverse_weight_blocks(self._mu.data[new], z[new])
-        for j, e in enumerate(new):
+        for e in range(self._solved_edges, len(z)):  # a few: plain Python is quicker here
             if self._in_factor.data[e]:
                 node = max(int(self._ei.data[e]), int(self._ek.data[e]))
                 if node < positions.n0 or node < self._solved_nodes:
                     continue  # in the factor, or columns were computed through it
-                positions.chain_winv.data[node] = inverse[j]
+                positions.chain_winv.data[node] = _inverse_weight_block(self._mu.data[e], z[e])
                 self._z_base.data[e] = z[e]
             else:
-                positions.set_winv(int(self._term.data[e]), inverse[j])
+                inverse = _inverse_weight_block(self._mu.data[e], z[e])
+                positions.set_winv(int(self._term.data[e]), inverse)
             self._z_lag.data[e] = z[e]
 
     def _correct_positions(self, edges: NDArray, z: NDArray) -> None:
@@ -1007,6 +1003,13 @@ def _inverse_weight_blocks(mu, z) -> NDArray:
     """Inverses of `_weight_blocks(μ, z)`: `(μ I - Z) / (μ² - |z|²)`."""
     mu = np.asarray(mu, dtype=np.float64)
     return _weight_blocks(mu, -np.asarray(z)) / (mu * mu - np.abs(z) ** 2)[..., None, None]
+
+
+def _inverse_weight_block(mu: float, z: complex) -> NDArray:
+    """`_inverse_weight_blocks` of one constraint, by scalar arithmetic (no array overhead)."""
+    zr, zi = z.real, z.imag
+    det = mu * mu - zr * zr - zi * zi
+    return np.array([[(mu - zr) / det, -zi / det], [-zi / det, (mu + zr) / det]])
 
 
 def _scatter_complex(ei: NDArray, ek: NDArray, v: NDArray, n: int) -> NDArray:
