@@ -227,10 +227,6 @@ class GrowingLaplacian:
         if n0 > 1:
             for first, count in runs:
                 self.factor.solve_in_place(buffer, count, ld, (col0 + first) * ld + d)
-            if not np.isfinite(R[:, 1:n0].sum()):
-                raise SolverError(
-                    f"the {self.what} system gave a non-finite solution; the graph is degenerate"
-                )
         if m:
             winv = self.chain_winv.data[n0:n]
             steps = (winv @ tail[..., None])[..., 0] if d > 1 else winv[:, :, 0] * tail
@@ -278,7 +274,7 @@ class GrowingLaplacian:
         y = matrix(np.ascontiguousarray(b.transpose(2, 0, 1)).reshape(c, n * d).T)
         x = self._solve_m(y, n * d, 0, c, n, [(0, c)])
         if self.num_extra == 0:
-            return x.transpose(1, 2, 0)
+            return self._checked(x).transpose(1, 2, 0)
         if self.S_factor is None:
             # S = C⁻¹ + Uᵀ Z, small and dense; its factor serves every solve until it changes.
             cols = self.z_cols
@@ -290,7 +286,15 @@ class GrowingLaplacian:
         ei, ek = self._ei_all, self._ek_all
         t = (x[:, ek] - x[:, ei]).reshape(c, -1)
         self._subtract_z(y, _ldl_solve(self.S_factor, t.T), n, c)
-        return x.transpose(1, 2, 0)
+        return self._checked(x).transpose(1, 2, 0)
+
+    def _checked(self, x: NDArray) -> NDArray:
+        """`x`, once it is known to be finite (non-finite low-rank columns reach it too)."""
+        if not np.isfinite(x.sum()):
+            raise SolverError(
+                f"the {self.what} system gave a non-finite solution; the graph is degenerate"
+            )
+        return x
 
     def _add_columns(self, n: int) -> None:
         """`Z = M⁻¹U` for the pending terms, solved in place in `Z`'s new columns (`U`: +I at
@@ -345,6 +349,8 @@ def _ldl(S: NDArray, what: str):
     """`L D Lᵀ` (Bunch-Kaufman) of the symmetric, possibly indefinite Woodbury matrix."""
     from cvxopt import lapack, matrix
 
+    if not np.isfinite(S).all():
+        raise SolverError(f"the {what} system gave a non-finite solution; the graph is degenerate")
     F = matrix(S.T)  # S is symmetric: its transpose is the column-major copy, made faster
     pivots = matrix(0, (len(S), 1))
     try:

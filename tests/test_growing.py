@@ -117,3 +117,20 @@ def test_a_singular_update_is_a_clear_error():
     solver.add_extra(1, 2, -np.eye(1), correction=True)
     with pytest.raises(SolverError, match="heading system became singular"):
         solver.solve(np.ones((n, d, 1)))
+
+
+@pytest.mark.parametrize("where", ["chain", "term"])
+def test_a_non_finite_solution_is_a_clear_error(where):
+    d, n = 2, 5
+    edges = [(j - 1, j, np.eye(d)) for j in range(1, n)]
+    ei, ek = np.array([e[0] for e in edges]), np.array([e[1] for e in edges])
+    W = np.array([e[2] for e in edges])
+    solver = GrowingLaplacian(d, "position", max_extra=4)
+    solver.rebuild(n, ei, ek, W, np.concatenate([np.eye(d)[None], W]))
+    if where == "chain":  # a keyframe whose odometry weight is not finite
+        solver.add_node(np.full((d, d), np.inf))
+        n += 1
+    else:  # a low-rank term whose weight is not finite
+        solver.add_extra(0, 3, np.full((d, d), np.nan))
+    with pytest.raises(SolverError, match="position system gave a non-finite solution"):
+        solver.solve(np.ones((n, d, 1)))
