@@ -79,8 +79,9 @@ class GrowingLaplacian:
         self.extra_winv = Rows((d, d))  # C⁻¹ blocks
         self.extra_correction: list[bool] = []  # a correction to a weight inside M
         self.pending = 0  # terms whose Z columns are not computed yet
-        # (M⁻¹U)ᵀ, columns extended as the chain grows, and Uᵀ M⁻¹ U of the computed columns.
-        # Z = M⁻¹U in a column-major cvxopt matrix (for its BLAS), `ZT` a numpy view of it.
+        # Z = M⁻¹U, rows extended as the chain grows, in a column-major cvxopt matrix (for its
+        # BLAS) of leading dimension `_z_ld`; `ZT` a numpy view of it, one row per column of
+        # Z. UtZ: Uᵀ Z of the computed columns.
         self._Z = None
         self.ZT = np.zeros((0, 0))
         self._z_capacity = (0, 0)
@@ -252,32 +253,47 @@ class GrowingLaplacian:
             UtZ[: self.z_cols, : self.z_cols] = self.UtZ[: self.z_cols, : self.z_cols]
             self.UtZ = UtZ
 
+    @property
+    def _z_ld(self) -> int:
+        """Leading dimension of `Z`'s storage: `d` rows per node of its capacity."""
+        return self.d * self._z_capacity[0]
+
     def _z(self, cols: int, rows: int) -> NDArray:
         """The `(cols, rows, d)` block of `Z`'s columns (a view)."""
         return self.ZT[:cols, : self.d * rows].reshape(cols, rows, self.d)
 
     def solve(self, b: NDArray) -> NDArray:
-        """`A⁻¹ b` for `(n, d, c)` right-hand sides, the anchor row of the answer zero."""
-        from cvxopt import matrix
+        """`A⁻¹ b` for `(n, d, c)` right-hand sides, the anchor row of the answer zero.
 
+        The pending terms' columns of `Z = M⁻¹U` and the right-hand sides are solved by one
+        call, side by side in `Z`'s storage (the right-hand sides in scratch columns after
+        the terms'), then the Woodbury correction is subtracted there in place.
+        """
         n, d, c = b.shape
-        self._reserve(n, d * self.num_extra)
+        cols = d * self.num_extra
+        self._reserve(n, cols + c)
         if self.z_rows < n and self.z_cols:
             # New chain nodes: the old columns have zero right-hand side there, so the pendant
             # elimination gives them their parent's value.
             Z = self._z(self.z_cols, n)
             Z[:, self.z_rows :] = Z[:, self.z_rows - 1 : self.z_rows]
         self.z_rows = n
+        old = self.z_cols
+        Z = self._z(cols + c, n)
+        runs = self._pending_columns(Z[old:cols]) if self.pending else []
+        Z[cols:] = b.transpose(2, 0, 1)
+        if runs and runs[-1][0] + runs[-1][1] == cols - old:
+            runs[-1][1] += c
+        else:
+            runs.append([cols - old, c])
+        self._solve_m(self._Z, self._z_ld, old, cols + c - old, n, runs)
         if self.pending:
-            self._add_columns(n)
-        # The right-hand sides in a column-major buffer of their own, solved in place.
-        y = matrix(np.ascontiguousarray(b.transpose(2, 0, 1)).reshape(c, n * d).T)
-        x = self._solve_m(y, n * d, 0, c, n, [(0, c)])
+            self._add_utz(Z[old:cols], old, cols)
+        x = Z[cols:]
         if self.num_extra == 0:
             return self._checked(x).transpose(1, 2, 0)
         if self.S_factor is None:
             # S = C⁻¹ + Uᵀ Z, small and dense; its factor serves every solve until it changes.
-            cols = self.z_cols
             r = self.num_extra
             S = self.UtZ[:cols, :cols].copy()
             blocks = np.einsum("iaib->iab", S.reshape(r, d, r, d))  # writable view of S's
@@ -285,30 +301,28 @@ class GrowingLaplacian:
             self.S_factor = _ldl(S, self.what)
         ei, ek = self._ei_all, self._ek_all
         t = (x[:, ek] - x[:, ei]).reshape(c, -1)
-        self._subtract_z(y, _ldl_solve(self.S_factor, t.T), n, c)
+        self._subtract_z(_ldl_solve(self.S_factor, t.T), n, c)
         return self._checked(x).transpose(1, 2, 0)
 
     def _checked(self, x: NDArray) -> NDArray:
-        """`x`, once it is known to be finite (non-finite low-rank columns reach it too)."""
+        """A copy of the answer `x` (a view of scratch columns), checked finite (non-finite
+        low-rank columns reach it too)."""
         if not np.isfinite(x.sum()):
             raise SolverError(
                 f"the {self.what} system gave a non-finite solution; the graph is degenerate"
             )
-        return x
+        return x.copy()
 
-    def _add_columns(self, n: int) -> None:
-        """`Z = M⁻¹U` for the pending terms, solved in place in `Z`'s new columns (`U`: +I at
-        `k`, -I at `i`), and their rows and columns of `UᵀZ`."""
+    def _pending_columns(self, new: NDArray) -> list[list[int]]:
+        """The right-hand sides `U` (+I at `k`, -I at `i`) of the pending terms, written into
+        their `(d r, n, d)` columns `new` of `Z`; returns the runs `[first, count]` of those
+        columns that touch the factor's nodes (the others need no factor solve)."""
         d = self.d
-        old, cols = self.z_cols, d * self.num_extra
         first = self.num_extra - self.pending
-        self._ei_all = ei = np.asarray(self.extra_i, dtype=np.intp)
-        self._ek_all = ek = np.asarray(self.extra_k, dtype=np.intp)
-        Z = self._z(cols, n)
-        new = Z[old:]
+        self._ei_all = np.asarray(self.extra_i, dtype=np.intp)
+        self._ek_all = np.asarray(self.extra_k, dtype=np.intp)
         new[...] = 0.0
-        # Usually one or two terms: plain loops beat index arithmetic here. `runs`: the
-        # columns that touch the factor's nodes (the others need no factor solve).
+        # Usually one or two terms: plain loops beat index arithmetic here.
         runs: list[list[int]] = []
         pending = zip(self.extra_i[first:], self.extra_k[first:], strict=True)
         for j, (i, k) in enumerate(pending):
@@ -320,29 +334,36 @@ class GrowingLaplacian:
                     runs[-1][1] += d
                 else:
                     runs.append([d * j, d])
-        self._solve_m(self._Z, self.ZT.shape[1], old, cols - old, n, runs)
-        self.z_cols = cols
-        self.pending = 0
-        # Uᵀ Z of the new columns only (the old block is kept), symmetric.
-        X = (new[:, ek] - new[:, ei]).reshape(cols - old, cols)
+        return runs
+
+    def _add_utz(self, new: NDArray, old: int, cols: int) -> None:
+        """Rows and columns of `UᵀZ` for the just solved columns `old..cols` of `Z`."""
+        ei, ek = self._ei_all, self._ek_all
+        X = (new[:, ek] - new[:, ei]).reshape(cols - old, cols)  # Uᵀ Z, new columns only
         self.UtZ[:cols, old:cols] = X.T
         self.UtZ[old:cols, :old] = X[:, :old]
-        self.UtZ[old:cols, old:cols] = 0.5 * (X[:, old:] + X[:, old:].T)
+        self.UtZ[old:cols, old:cols] = 0.5 * (X[:, old:] + X[:, old:].T)  # symmetric
+        self.z_cols = cols
+        self.pending = 0
         self.S_factor = None
 
-    def _subtract_z(self, y, s, n: int, c: int) -> None:
-        """`y -= Z s` in place, `y` the `(n d, c)` and `s` the `(cols, c)` cvxopt matrices,
-        by cvxopt's BLAS, which is single-threaded: on a shared 2-core machine multithreaded
-        OpenBLAS made this product 15x slower (15.7 ms against 1.05 ms for 98 columns of
-        9082 rows), and numpy's einsum takes 1.6x as long (357 µs against 224 µs, 96 columns
-        of 7000 rows)."""
+    def _subtract_z(self, s, n: int, c: int) -> None:
+        """`y -= Z s` in place, `y` the `c` scratch columns after `Z`'s and `s` the
+        `(cols, c)` cvxopt matrix, by cvxopt's BLAS, which is single-threaded: on a shared
+        2-core machine multithreaded OpenBLAS made this product 15x slower (15.7 ms against
+        1.05 ms for 98 columns of 9082 rows), and numpy's einsum takes 1.6x as long (357 µs
+        against 224 µs, 96 columns of 7000 rows). `y` and `Z`'s columns share one matrix
+        but not one element."""
         from cvxopt import blas
 
-        m, ld = self.d * n, self.ZT.shape[1]
+        m, ld, cols, Z = self.d * n, self._z_ld, self.z_cols, self._Z
         if c == 1:
-            blas.gemv(self._Z, s, y, m=m, n=self.z_cols, ldA=ld, alpha=-1.0, beta=1.0)
+            blas.gemv(Z, s, Z, m=m, n=cols, ldA=ld, alpha=-1.0, beta=1.0, offsety=cols * ld)
         else:
-            blas.gemm(self._Z, s, y, m=m, n=c, k=self.z_cols, ldA=ld, alpha=-1.0, beta=1.0)
+            blas.gemm(
+                Z, s, Z, m=m, n=c, k=cols, ldA=ld, ldC=ld, alpha=-1.0, beta=1.0,
+                offsetC=cols * ld,
+            )  # fmt: skip
 
 
 def _ldl(S: NDArray, what: str):

@@ -615,8 +615,9 @@ class OnlineBackEnd:
         self._theta.data[:n] = theta
 
         # Positions given the headings: expected offsets R(θ_i) t_ik, one rotation per keyframe.
-        rotation = np.empty(n, dtype=np.complex128)  # e^{iθ} per keyframe (cos and sin:
-        rotation.real, rotation.imag = np.cos(theta), np.sin(theta)  # 1.5x faster than exp)
+        # e^{iθ} per keyframe, from cos and sin (1.5x faster than the complex exponential).
+        rotation = np.empty(n, dtype=np.complex128)
+        rotation.real, rotation.imag = np.cos(theta), np.sin(theta)
         d_complex = rotation[ei] * self._t_c.view
         if self._isotropic and self._ratio is not None:
             # Position weights proportional to heading weights (city10000: Σθθ = Σxx / 2):
