@@ -32,6 +32,18 @@ def test_wrap_angle_is_idempotent():
     assert np.array_equal(wrap_angle(wrap_angle(x)), wrap_angle(x))
 
 
+def test_wrap_angle_stays_in_range_where_round_off_bites():
+    # Within an ulp or two of ±π and of odd multiples of π the floor can land one turn off.
+    ulps = np.arange(-4, 5) * 4.5e-16
+    x = np.concatenate([k * math.pi + ulps for k in (-5, -3, -1, 1, 3, 5)])
+    w = wrap_angle(x)
+    assert np.all(w >= -math.pi) and np.all(w < math.pi)
+    assert np.array_equal(wrap_angle(w), w)
+    np.testing.assert_allclose(np.cos(w), np.cos(x), atol=1e-12)
+    np.testing.assert_allclose(np.sin(w), np.sin(x), atol=1e-12)
+    assert all(wrap_angle(float(v)) == w_j for v, w_j in zip(x, w, strict=True))
+
+
 @given(poses, poses, poses)
 def test_composition_is_associative(a, b, c):
     assert close((a @ b) @ c, a @ (b @ c), 1e-7)
