@@ -64,8 +64,8 @@ benchmarks.online_stream` interleaves repeated passes and reports medians).**
   dozen solves sampled on manhattan the true excess was 0.43-0.72 of it.
 - `lag_tolerance` = 0.2 (default). manhattan, every 250 keyframes, worst χ² of the whole
   estimate over the optimum of the graph so far (median stream time, fraction of iSAM2's
-  in the same run, 2026-12-14): 0.1: 1.013 (2.24 s, 0.37); 0.2: 1.025 (2.15 s, 0.35);
-  0.5: 1.039 (2.11 s, 0.35); the exact linear solve of each graph so far: 1.011; iSAM2:
+  in the same run, 2026-12-14): 0.1: 1.013 (2.01 s, 0.335); 0.2: 1.025 (1.94 s, 0.324);
+  0.5: 1.039 (1.95 s, 0.325); the exact linear solve of each graph so far: 1.011; iSAM2:
   1.305 (final 1.151). Since the solves became cheaper (below) the tolerance hardly moves
   the time.
 - `correction_max` = 8, `reweight_max_extra` = 3. A new correction costs two solve
@@ -85,13 +85,17 @@ benchmarks.online_stream` interleaves repeated passes and reports medians).**
   the whole stream (CPU time 2x wall), so that goes through cvxopt's LAPACK too. Keeping
   only `Uᵀ M⁻¹ U` and correcting by a second solve instead of the product: 109 µs against
   144 µs at 84 position columns, but 55 µs against 13 µs at 39 heading columns (there `Z`
-  fits in cache): no net gain. An in-process A/B of the manhattan stream against the code
-  before these changes (commit 39b52fa, a throwaway script): median 2.04 s against
-  2.14 s over 10 interleaved passes.
-- The anisotropic position stage is much of manhattan's time: the same graph with each
-  translation information made isotropic streamed in 1.42-1.64 s against 2.36-3.01 s
-  (three paired runs of a throwaway script); `--isotropic` (same run as iSAM2 on that
-  graph): median 1.75 s (passes 1.27-1.82) against iSAM2's 5.79 s. Its 2x2 blocks double
+  fits in cache): no net gain.
+- Small costs that add up, each measured by an in-process A/B of the manhattan stream
+  against the commit before it (a throwaway script; median pass ratio over 8 interleaved
+  passes): plain loops where arrays hold one to three elements (pending columns, the
+  unwrapping check, new weights), with the finiteness check once per solve, 0.92 against
+  979d65d; the pending columns and the right-hand side in one CHOLMOD call, with the
+  faster `wrap_angle`, 0.967 against ee6c980. All of this session's changes together
+  against commit 39b52fa: 0.858 (1.81 s against 2.12 s).
+- The anisotropic position stage is much of manhattan's time: with every translation
+  information made isotropic (`--isotropic`, same run as iSAM2 on that graph) the stream
+  takes 1.13 s (0.19 of iSAM2's 5.85 s), against 1.94 s anisotropic. Its 2x2 blocks double
   the factor and quadruple the Woodbury product, on top of the lag's refreshes.
 - Unwrapping on arrival agreed with the batch's seed-based unwrapping on all four data
   sets (no re-unwrapping was needed; `stats.rewraps` counts them).
