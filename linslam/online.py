@@ -111,6 +111,7 @@ when `estimate()` is called, with the batch stages (not incrementally).
 
 from __future__ import annotations
 
+import cmath
 import logging
 import math
 import time
@@ -420,7 +421,7 @@ class OnlineBackEnd:
         """Direction of set `g`'s virtual node in its frame, from its defining edge `e` (§2.2)."""
         T_ab = self._T_ab.data[e]
         t_ab = T_ab[0] + 1j * T_ab[1]
-        t = -t_ab * np.exp(-1j * T_ab[2]) if self._eb.data[e] == g else t_ab
+        t = -t_ab * cmath.exp(-1j * T_ab[2]) if self._eb.data[e] == g else t_ab
         if abs(t) == 0.0:
             raise GraphError(
                 f"keyframe {self._first_member.data[g]} coincides exactly with its predecessor, "
@@ -551,7 +552,7 @@ class OnlineBackEnd:
             return  # inside a set: headings only (§6.2)
         T = self._T_ab.data[e]
         t_ab = T[0] + 1j * T[1]
-        t_ba = -t_ab * np.exp(-1j * T[2])
+        t_ba = -t_ab * cmath.exp(-1j * T[2])
         for s, o, t in ((a, b, t_ab), (b, a, t_ba)):
             omega = t / self._u.data[s]
             self._row_cols.append((2 * o, 2 * s, 2 * s + 1))
@@ -587,7 +588,10 @@ class OnlineBackEnd:
             poses[:first] = self._poses[:first]
             self._poses = poses
         poses[first:n, :2] = self._xy.data[first:n]
-        poses[first:n, 2] = wrap_angle(self._theta.data[first:n])
+        if first == n - 1:  # a propagation: one heading, scalar arithmetic
+            poses[first, 2] = wrap_angle(float(self._theta.data[first]))
+        else:
+            poses[first:n, 2] = wrap_angle(self._theta.data[first:n])
         self._poses_valid = n
         return poses[:n].copy()
 
