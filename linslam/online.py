@@ -419,9 +419,9 @@ class OnlineBackEnd:
 
     def _define_virtual(self, g: int, e: int) -> None:
         """Direction of set `g`'s virtual node in its frame, from its defining edge `e` (§2.2)."""
-        T_ab = self._T_ab.data[e]
-        t_ab = T_ab[0] + 1j * T_ab[1]
-        t = -t_ab * cmath.exp(-1j * T_ab[2]) if self._eb.data[e] == g else t_ab
+        x, y, theta = self._T_ab.data[e].tolist()  # Python floats: scalar arithmetic is faster
+        t_ab = complex(x, y)
+        t = -t_ab * cmath.exp(-1j * theta) if self._eb.data[e] == g else t_ab
         if abs(t) == 0.0:
             raise GraphError(
                 f"keyframe {self._first_member.data[g]} coincides exactly with its predecessor, "
@@ -550,9 +550,9 @@ class OnlineBackEnd:
         a, b = int(self._ea.data[e]), int(self._eb.data[e])
         if a == b:
             return  # inside a set: headings only (§6.2)
-        T = self._T_ab.data[e]
-        t_ab = T[0] + 1j * T[1]
-        t_ba = -t_ab * cmath.exp(-1j * T[2])
+        x, y, theta = self._T_ab.data[e].tolist()  # Python floats: scalar arithmetic is faster
+        t_ab = complex(x, y)
+        t_ba = -t_ab * cmath.exp(-1j * theta)
         for s, o, t in ((a, b, t_ab), (b, a, t_ba)):
             omega = t / self._u.data[s]
             self._row_cols.append((2 * o, 2 * s, 2 * s + 1))

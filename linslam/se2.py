@@ -24,11 +24,13 @@ def wrap_angle(theta_rad: ArrayLike) -> NDArray[np.float64] | float:
     outside [-π, π) are folded back, so wrapping is idempotent. (4x faster than `np.mod`,
     which the online estimate paid after every solve.)
     """
+    if isinstance(theta_rad, (float, int)):  # one angle: plain arithmetic, same formula
+        w = theta_rad - _TWO_PI * math.floor((theta_rad + math.pi) * (1.0 / _TWO_PI))
+        return w - _TWO_PI if w >= math.pi else (w + _TWO_PI if w < -math.pi else float(w))
     theta = np.asarray(theta_rad, dtype=np.float64)
     wrapped = theta - _TWO_PI * np.floor((theta + np.pi) * (1.0 / _TWO_PI))
     if np.ndim(wrapped) == 0:
-        w = float(wrapped)
-        return w - _TWO_PI if w >= np.pi else (w + _TWO_PI if w < -np.pi else w)
+        return wrap_angle(float(wrapped))
     wrapped[wrapped >= np.pi] -= _TWO_PI
     wrapped[wrapped < -np.pi] += _TWO_PI
     return wrapped
