@@ -91,8 +91,11 @@ benchmarks.online_stream` interleaves repeated passes and reports medians).**
   passes): plain loops where arrays hold one to three elements (pending columns, the
   unwrapping check, new weights), with the finiteness check once per solve, 0.92 against
   979d65d; the pending columns and the right-hand side in one CHOLMOD call, with the
-  faster `wrap_angle`, 0.967 against ee6c980. All of this session's changes together
-  against commit 39b52fa: 0.858 (1.81 s against 2.12 s).
+  faster `wrap_angle`, 0.967 against ee6c980; scalar paths for the one new keyframe of a
+  propagation (its heading's wrap, cmath, Python floats): 0.78 on the odometry-only
+  stream (0.110 s against 0.142 s), within the noise on the full one. All of this
+  session's changes together against commit 39b52fa: 0.83-0.86 (four runs of 6-8 passes;
+  1.81 s against 2.12 s in one).
 - The anisotropic position stage is much of manhattan's time: with every translation
   information made isotropic (`--isotropic`, same run as iSAM2 on that graph) the stream
   takes 1.13 s (0.19 of iSAM2's 5.85 s), against 1.94 s anisotropic. Its 2x2 blocks double
