@@ -28,9 +28,9 @@ def wrap_angle(theta_rad: ArrayLike) -> NDArray[np.float64] | float:
         w = theta_rad - _TWO_PI * math.floor((theta_rad + math.pi) * (1.0 / _TWO_PI))
         return w - _TWO_PI if w >= math.pi else (w + _TWO_PI if w < -math.pi else float(w))
     theta = np.asarray(theta_rad, dtype=np.float64)
+    if theta.ndim == 0:
+        return wrap_angle(float(theta))
     wrapped = theta - _TWO_PI * np.floor((theta + np.pi) * (1.0 / _TWO_PI))
-    if np.ndim(wrapped) == 0:
-        return wrap_angle(float(wrapped))
     wrapped[wrapped >= np.pi] -= _TWO_PI
     wrapped[wrapped < -np.pi] += _TWO_PI
     return wrapped
