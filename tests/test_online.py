@@ -2,6 +2,7 @@
 
 import json
 import time
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -115,21 +116,9 @@ def test_isotropic_weights_not_proportional_to_headings_equal_the_batch_solve():
 
 def test_every_intermediate_estimate_equals_the_batch_of_the_graph_so_far():
     graph = synthetic_graph(120, seed=5, noise=True).graph
-    odometry, arrivals = stream_order(graph)
     backend = OnlineBackEnd(max_extra=5)  # several factor rebuilds on the way
-    cov = graph.covariance()
     checked = 0
-    for j in range(graph.num_nodes):
-        if j == 0:
-            backend.add_keyframe(SE2(), np.eye(3))
-        else:
-            e = odometry[j]
-            backend.add_keyframe(SE2.from_array(graph.T_ik[e]), cov[e])
-        for e in arrivals[j]:
-            backend.add_constraint(
-                int(graph.edge_i[e]), int(graph.edge_k[e]), SE2.from_array(graph.T_ik[e]),
-                cov[e], EdgeKind(int(graph.kind[e])),
-            )  # fmt: skip
+    for j in feed_keyframes(backend, graph):
         estimate = backend.estimate()
         assert estimate.shape == (j + 1, 3)
         if j % 15 == 14:
@@ -329,8 +318,9 @@ def test_cli_online_json_reports_stream_timings(tmp_path, capsys):
     assert 0.0 <= summary["lag_bound_max"] <= 0.1  # isotropic: no lag at all
 
 
-def stream_graph_into(backend: OnlineBackEnd, graph: PoseGraph) -> None:
-    """Feed a chain graph through the public API (covariances)."""
+def feed_keyframes(backend: OnlineBackEnd, graph: PoseGraph) -> Iterator[int]:
+    """Feed a chain graph through the public API (covariances), keyframe by keyframe: yields
+    each keyframe's index once it and the constraints it completes are in."""
     odometry, arrivals = stream_order(graph)
     cov = graph.covariance()
     for j in range(graph.num_nodes):
@@ -343,6 +333,12 @@ def stream_graph_into(backend: OnlineBackEnd, graph: PoseGraph) -> None:
                 int(graph.edge_i[e]), int(graph.edge_k[e]), SE2.from_array(graph.T_ik[e]),
                 cov[e], EdgeKind(int(graph.kind[e])),
             )  # fmt: skip
+        yield j
+
+
+def stream_graph_into(backend: OnlineBackEnd, graph: PoseGraph) -> None:
+    """Feed a chain graph through the public API, reading the estimate after each keyframe."""
+    for _ in feed_keyframes(backend, graph):
         backend.estimate()
 
 
@@ -379,27 +375,7 @@ def test_with_gps_the_online_estimate_is_the_batch_gps_solve_in_enu():
     enu = truth[fix_keyframes, :2] + rng.normal(size=(len(fix_keyframes), 2)) * 0.5
     lat, lon, _ = pymap3d.enu2geodetic(enu[:, 0], enu[:, 1], 0.0, *vars(origin).values())
     backend = OnlineBackEnd(gps_origin=origin)
-    odometry = {
-        (int(i), int(k)): e
-        for e, (i, k) in enumerate(zip(g.edge_i, g.edge_k, strict=True))
-        if k == i + 1
-    }
-    for n in range(g.num_nodes):
-        if n == 0:
-            backend.add_keyframe(SE2.identity(), np.eye(3))
-        else:
-            e = odometry[(n - 1, n)]
-            backend.add_keyframe(SE2.from_array(g.T_ik[e]), np.linalg.inv(g.information[e]))
-        for e in np.flatnonzero(
-            (np.maximum(g.edge_i, g.edge_k) == n) & (np.abs(g.edge_k - g.edge_i) > 1)
-        ):
-            backend.add_constraint(
-                int(g.edge_i[e]),
-                int(g.edge_k[e]),
-                SE2.from_array(g.T_ik[e]),
-                np.linalg.inv(g.information[e]),
-                EdgeKind.LOOP,
-            )
+    for n in feed_keyframes(backend, g):
         for f in np.flatnonzero(fix_keyframes == n):
             backend.add_gps(n, lat[f], lon[f], 0.5)
     online = backend.estimate()
@@ -423,19 +399,9 @@ def test_with_gps_every_estimate_is_the_batch_gps_solve_without_refactorising_ea
     spoiled = rng.choice(len(fix_keyframes), 4, replace=False)
     enu[spoiled] += 30.0  # multipath, claimed 0.5 m: the gate must leave them out
     lat, lon, _ = pymap3d.enu2geodetic(enu[:, 0], enu[:, 1], 0.0, *vars(origin).values())
-    odometry, arrivals = stream_order(g)
-    cov = g.covariance()
     backend = OnlineBackEnd(gps_origin=origin)
     checked = 0
-    for n in range(g.num_nodes):
-        if n == 0:
-            backend.add_keyframe(SE2(), np.eye(3))
-        else:
-            backend.add_keyframe(SE2.from_array(g.T_ik[odometry[n]]), cov[odometry[n]])
-        for e in arrivals[n]:
-            backend.add_constraint(
-                int(g.edge_i[e]), int(g.edge_k[e]), SE2.from_array(g.T_ik[e]), cov[e]
-            )
+    for n in feed_keyframes(backend, g):
         for f in np.flatnonzero(fix_keyframes == n):
             backend.add_gps(n, lat[f], lon[f], 0.5)
         online = backend.estimate()
@@ -459,17 +425,8 @@ def test_with_gps_a_stalling_stale_factor_is_replaced_and_the_estimate_stays_exa
     sample = synthetic_graph(80, seed=23, noise=True, max_loops=20)
     g = sample.graph
     backend = OnlineBackEnd(gps_origin=None)
-    odometry, arrivals = stream_order(g)
-    cov = g.covariance()
     rng = np.random.default_rng(2)
-    for n in range(g.num_nodes):
-        e = odometry[n]
-        backend.add_keyframe(SE2() if n == 0 else SE2.from_array(g.T_ik[e]),
-                             np.eye(3) if n == 0 else cov[e])  # fmt: skip
-        for e in arrivals[n]:
-            backend.add_constraint(
-                int(g.edge_i[e]), int(g.edge_k[e]), SE2.from_array(g.T_ik[e]), cov[e]
-            )
+    for n in feed_keyframes(backend, g):
         if n % 5 == 0:  # fixes around a point near Zurich, 1e-4 deg ≈ 10 m of scatter
             lat, lon = 47.3769 + 1e-4 * rng.normal(), 8.5417 + 1e-4 * rng.normal()
             backend.add_gps(n, lat, lon, 5.0)
