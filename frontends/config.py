@@ -9,8 +9,9 @@ outdoor worlds; `FrontEndConfig.for_sensor` sets the odometry's ranges to the li
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -49,6 +50,19 @@ class OdometryConfig(_Frozen):
     # along the weak direction is taken from the prediction, not from ICP
     degenerate_confidence: float = Field(0.1, ge=0, le=1)
     normal_baseline_m: float = Field(0.2, gt=0)  # chord over which surface normals are taken
+    # polish every registration point-to-line against the last `line_map_scans` scans (one
+    # kept every `line_map_spacing_m` or `line_map_turn_deg`): KISS-ICP's point-to-point
+    # answer is only as fine as its voxels, coarse against sparse 180-beam scans
+    point_to_line: bool = False
+    line_map_scans: int = Field(10, ge=1)
+    line_map_spacing_m: float = Field(0.5, gt=0)
+    line_map_turn_deg: float = Field(15.0, gt=0)
+    line_max_distance_m: float = Field(0.3, gt=0)  # correspondence gate of the polish
+    line_huber_m: float = Field(0.05, gt=0)
+    # a step that disagrees with the wheel increment by more than this many robust σ of the
+    # log's own disagreements so far is a failed registration: the wheel increment is taken
+    # (0: never). The wheel's errors set the scale, so the gate adapts to every robot.
+    wheel_gate_sigmas: float = Field(0.0, ge=0)
 
     @model_validator(mode="after")
     def _ranges_ordered(self) -> OdometryConfig:
@@ -155,14 +169,38 @@ class FrontEndConfig(_Frozen):
         return self.model_copy(update={"odometry": odometry})
 
 
-def load_frontend_config(path: str | Path | None) -> FrontEndConfig:
-    """Read a front-end YAML file (None: the defaults).
+def merge_config(base: FrontEndConfig, overrides: Mapping[str, Any]) -> FrontEndConfig:
+    """`base` with the values `overrides` names replaced, section by section; everything it
+    does not name (sensor-derived values too) stays.
+
+    Raises:
+        InputError: an unknown key or a value out of range.
+    """
+    merged = _deep_merge(base.model_dump(), overrides)
+    try:
+        return FrontEndConfig.model_validate(merged)
+    except ValidationError as error:
+        first = error.errors()[0]
+        where = ".".join(str(p) for p in first["loc"])
+        raise InputError(f"{where}: {first['msg']} ({error.error_count()} errors)") from None
+
+
+def _deep_merge(base: dict[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in overrides.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), dict):
+            out[key] = _deep_merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def read_frontend_overrides(path: str | Path) -> dict[str, Any]:
+    """The mapping of a front-end YAML file, checked against the config's keys and ranges.
 
     Raises:
         InputError: unreadable file, bad YAML, unknown key or value out of range.
     """
-    if path is None:
-        return FrontEndConfig()
     path = Path(path)
     try:
         data = yaml.safe_load(path.read_text()) or {}
@@ -173,8 +211,18 @@ def load_frontend_config(path: str | Path | None) -> FrontEndConfig:
     if not isinstance(data, dict):
         raise InputError("the front-end config must be a mapping of sections", path)
     try:
-        return FrontEndConfig.model_validate(data)
-    except ValidationError as error:
-        first = error.errors()[0]
-        where = ".".join(str(p) for p in first["loc"])
-        raise InputError(f"{where}: {first['msg']} ({error.error_count()} errors)", path) from None
+        merge_config(FrontEndConfig(), data)
+    except InputError as error:
+        raise InputError(str(error), path) from None
+    return data
+
+
+def load_frontend_config(path: str | Path | None) -> FrontEndConfig:
+    """Read a front-end YAML file over the defaults (None: the defaults).
+
+    Raises:
+        InputError: unreadable file, bad YAML, unknown key or value out of range.
+    """
+    if path is None:
+        return FrontEndConfig()
+    return merge_config(FrontEndConfig(), read_frontend_overrides(path))

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,12 +28,16 @@ from kiss_icp.voxelization import voxel_down_sample
 from numpy.typing import NDArray
 
 from frontends.config import OdometryConfig
+from frontends.point_to_line import LineMap, align_point_to_line, line_map
 from linslam.errors import InputError
 from linslam.se2 import SE2
 
 logger = logging.getLogger(__name__)
 
 _MIN_POINTS = 10  # fewer valid beams than this and ICP is not attempted
+#: disagreements with the wheel kept for the gate's robust scale, and how many it needs first
+_GATE_WINDOW = 200
+_GATE_WARMUP = 20
 
 
 def scan_to_points(
@@ -141,6 +146,8 @@ class OdometryStep:
     `points_query`: `(Q, 3)` the scan downsampled as KISS-ICP registers it (1.5 voxel).
     `points_map`: `(P, 3)` the scan downsampled for maps (0.5 voxel).
     `confidence`, `weak_direction`: see `scan_confidence`, in the base frame.
+    `fallback`: the registration failed the wheel gate and the wheel increment was taken.
+    `inlier_ratio`: share of the scan's points the point-to-line polish matched (nan without).
     """
 
     T_odom_base: SE2
@@ -148,6 +155,8 @@ class OdometryStep:
     points_map: NDArray[np.float64]
     confidence: float
     weak_direction: NDArray[np.float64]
+    fallback: bool = False
+    inlier_ratio: float = math.nan
 
 
 class KissOdometry:
@@ -158,6 +167,22 @@ class KissOdometry:
         self._kiss = KissICP(kiss_config(config))
         self._blind = False
         self.scans = 0
+        self.fallbacks = 0
+        # the point-to-line polish: recent scans in the odometry frame, and their line map
+        self._line_scans: deque[NDArray[np.float64]] = deque(maxlen=config.line_map_scans)
+        self._line_map: LineMap | None = None
+        self._last_line_pose: SE2 | None = None
+        # |registration ⊖ wheel| of recent steps (xy m, θ rad): the wheel gate's scale
+        self._disagreement: deque[tuple[float, float]] = deque(maxlen=_GATE_WINDOW)
+        self._fits: deque[tuple[float, float]] = deque(maxlen=_GATE_WINDOW)  # σ_r, inliers
+
+    def wheel_sigma(self) -> tuple[float, float] | None:
+        """Robust σ (m, rad) of the registration's disagreement with the wheel increments so
+        far (1.4826 · median |d|, the MAD of a zero-mean error), None before the warm-up."""
+        if len(self._disagreement) < _GATE_WARMUP:
+            return None
+        d = np.array(self._disagreement)
+        return 1.4826 * float(np.median(d[:, 0])), 1.4826 * float(np.median(d[:, 1]))
 
     def register_scan(
         self, points: NDArray[np.float64], T_prev_curr_guess: SE2 | None = None
@@ -201,9 +226,49 @@ class KissOdometry:
             )
             T_odom_base = predicted @ fixed
             kiss.last_delta = se2_to_matrix4(previous.inverse() @ T_odom_base)
+        inlier_ratio = math.nan
+        if c.point_to_line and self._line_map is not None:
+            polished = align_point_to_line(
+                points[:, :2],
+                self._line_map,
+                T_odom_base,
+                max_distance_m=c.line_max_distance_m,
+                huber_m=c.line_huber_m,
+                iterations=10,
+            )
+            inlier_ratio = polished.inliers / len(points)
+            if polished.usable:
+                T_odom_base = polished.T
+            fit = (polished.residual_sigma_m, inlier_ratio)
+        else:
+            fit = None
+        fallback = False
+        if self.scans > 0 and T_prev_curr_guess is not None:
+            step = previous.inverse() @ T_odom_base
+            miss = T_prev_curr_guess.inverse() @ step
+            d_xy, d_theta = math.hypot(miss.x, miss.y), abs(miss.theta)
+            sigma = self.wheel_sigma()
+            g = c.wheel_gate_sigmas
+            off_wheel = sigma is not None and (d_xy > g * sigma[0] or d_theta > g * sigma[1])
+            poor = self._poor_fit(fit)  # records every fit, so "typical" is the log's
+            if g > 0 and off_wheel and poor:
+                fallback = True
+                self.fallbacks += 1
+                T_odom_base = previous @ T_prev_curr_guess
+            # every disagreement counts, failures too: the scale must not shrink onto itself
+            self._disagreement.append((d_xy, d_theta))
+            if fallback:
+                logger.debug(
+                    "scan %d: registration off the wheel by %.2f m %.1f°: wheel taken",
+                    self.scans,
+                    d_xy,
+                    math.degrees(d_theta),
+                )
         kiss.last_pose = se2_to_matrix4(T_odom_base)
-        kiss.last_delta = _planar(kiss.last_delta)
+        kiss.last_delta = _planar(se2_to_matrix4(previous.inverse() @ T_odom_base))
         self.scans += 1
+        if c.point_to_line and not fallback:
+            self._update_line_map(points, T_odom_base)
         points_map = voxel_down_sample(points, 0.5 * c.voxel_size_m)
         return OdometryStep(
             T_odom_base=T_odom_base,
@@ -211,4 +276,34 @@ class KissOdometry:
             points_map=points_map,
             confidence=confidence,
             weak_direction=weak,
+            fallback=fallback,
+            inlier_ratio=inlier_ratio,
         )
+
+    def _poor_fit(self, fit: tuple[float, float] | None) -> bool:
+        """A polish that fits worse than this log's typical registration: residual above 3x
+        the median so far, or fewer than half the median share of inliers (a registration
+        off the wheel that fits as well as usual is believed: the wheel slipped). Without the
+        polish, every disagreement counts as a failure."""
+        if fit is None:
+            return True
+        residual, inliers = fit
+        self._fits.append((residual, inliers))
+        if len(self._fits) < _GATE_WARMUP:
+            return False
+        typical = np.nanmedian(np.array(self._fits), axis=0)
+        return not (residual <= 3.0 * typical[0]) or inliers < 0.5 * typical[1]
+
+    def _update_line_map(self, points: NDArray[np.float64], T_odom_base: SE2) -> None:
+        """Keep the scan for the polish when it moved or turned enough since the last kept."""
+        c = self.config
+        if self._last_line_pose is not None:
+            moved = self._last_line_pose.inverse() @ T_odom_base
+            if math.hypot(moved.x, moved.y) < c.line_map_spacing_m and abs(
+                moved.theta
+            ) < math.radians(c.line_map_turn_deg):
+                return
+        self._last_line_pose = T_odom_base
+        self._line_scans.append(T_odom_base @ points[:, :2])
+        xy = np.concatenate(self._line_scans)
+        self._line_map = line_map(xy) if len(xy) >= 3 else None
