@@ -122,12 +122,14 @@ def run_log(name: str, say=print) -> dict[str, Any]:
     truth_kf = truth_scans[scan_index]
     places = revisits(truth_kf)
     closed, false_admitted, true_admitted = set(), 0, 0
+    false_errors = []
     for sent, record in zip(frontend.closures, backend.closures, strict=True):
         if not record.in_solver:
             continue
         error_m, error_deg = closure_error(truth_kf, sent.i, sent.k, sent.T_ik.as_array())
         if error_m > FALSE_TRANSLATION_M or error_deg > FALSE_ROTATION_DEG:
             false_admitted += 1
+            false_errors.append((sent.i, sent.k, round(error_m, 3), round(error_deg, 2)))
         else:
             true_admitted += 1
             closed.add(sent.k)
@@ -149,6 +151,8 @@ def run_log(name: str, say=print) -> dict[str, Any]:
             "accepted": accepted,
             "admitted": true_admitted + false_admitted,
             "false_admitted": false_admitted,
+            "false_admitted_errors": false_errors,
+            "noise_scale": frontend.odometry_noise_scale(),
             "revisits": len(places),
             "closed_revisits": len(places & closed),
             "recall": len(places & closed) / len(places) if places else None,

@@ -128,6 +128,17 @@ class LoopClosureConfig(_Frozen):
     sigma_theta_deg: float = Field(0.06, gt=0)
     # uniqueness: re-registered from the accepted pose shifted this far (m) along each axis,
     # no other pose farther than ambiguity_distance_m may reach the inlier ratio less the margin
+    # wide search (recorded logs): candidates within radius_m plus 3σ of the odometry's
+    # uncertainty since the last closure, each placed by correlative matching over a window of
+    # 3σ (`frontends.correlative`), its best peaks polished point-to-line; accepted when the
+    # polish fits like the odometry's own registrations do (residual at most
+    # `fit_residual_factor` x their median, inliers at least `fit_inlier_factor` x theirs)
+    # and no peak elsewhere fits about as well (`ambiguity_margin`)
+    wide_search: bool = False
+    max_window_m: float = Field(8.0, gt=0)
+    fit_residual_factor: float = Field(2.0, gt=0)
+    fit_inlier_factor: float = Field(0.5, gt=0)
+    fit_weakest_factor: float = Field(3.0, gt=0)  # weakest-direction σ against the odometry's
     ambiguity_shifts_m: tuple[float, ...] = (1.5, 3.0)
     ambiguity_distance_m: float = Field(0.5, gt=0)
     ambiguity_margin: float = Field(0.05, ge=0, le=1)

@@ -38,6 +38,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from frontends.config import LoopClosureConfig
+from frontends.correlative import LikelihoodGrid, correlative_search, likelihood_grid
 from frontends.keyframes import Keyframe
 from frontends.odometry import se2_to_matrix4
 from frontends.point_to_line import LineMap, align_point_to_line, line_map
@@ -47,6 +48,8 @@ logger = logging.getLogger(__name__)
 
 
 _CACHED_MAPS = 256
+_CHI2_3_999 = 16.27  # χ² with 3 degrees of freedom, 99.9 %
+_POLISH_GATE_M = 0.3  # `align_point_to_line`'s default correspondence distance
 
 
 @dataclass(frozen=True)
@@ -56,6 +59,7 @@ class _LocalMap:
     fine: VoxelHashMap
     tree: cKDTree | None
     lines: LineMap | None
+    grid: LikelihoodGrid | None = None
 
 
 @dataclass(frozen=True)
@@ -87,19 +91,39 @@ class LoopVerdict:
         return self.reason == "accepted"
 
 
+def _weakest(covariance: NDArray[np.float64]) -> float:
+    return math.sqrt(max(float(np.linalg.eigvalsh(covariance[:2, :2])[-1]), 0.0))
+
+
 def find_loop_candidates(
-    estimate: NDArray[np.float64], k: int, config: LoopClosureConfig
+    estimate: NDArray[np.float64],
+    k: int,
+    config: LoopClosureConfig,
+    radius_m: float | None = None,
 ) -> list[tuple[int, float]]:
-    """Earlier keyframes `i ≤ k - min_keyframe_gap` within `radius_m` of keyframe `k` in the
-    `(N, 3)` estimate, nearest first, at most `max_candidates`: `(i, distance_m)` pairs."""
+    """Earlier keyframes `i ≤ k - min_keyframe_gap` within `radius_m` (default: the config's)
+    of keyframe `k` in the `(N, 3)` estimate, nearest first, at most `max_candidates`:
+    `(i, distance_m)` pairs. With a search radius wider than the config's (an uncertain
+    estimate), candidates are spread out: none within `local_map_keyframes` of one taken, whose
+    local map already covers it."""
     last = k - config.min_keyframe_gap
     if last < 0:
         return []
+    radius = config.radius_m if radius_m is None else radius_m
     offsets = estimate[: last + 1, :2] - estimate[k, :2]
     distance = np.hypot(offsets[:, 0], offsets[:, 1])
-    near = np.flatnonzero(distance < config.radius_m)
-    order = near[np.argsort(distance[near], kind="stable")][: config.max_candidates]
-    return [(int(i), float(distance[i])) for i in order]
+    near = np.flatnonzero(distance < radius)
+    order = near[np.argsort(distance[near], kind="stable")]
+    if radius_m is None:
+        order = order[: config.max_candidates]
+        return [(int(i), float(distance[i])) for i in order]
+    taken: list[int] = []
+    for i in order:
+        if all(abs(int(i) - j) > 2 * config.local_map_keyframes for j in taken):
+            taken.append(int(i))
+        if len(taken) == config.max_candidates:
+            break
+    return [(i, float(distance[i])) for i in taken]
 
 
 class LoopClosureVerifier:
@@ -146,6 +170,116 @@ class LoopClosureVerifier:
         if len(self._maps) > _CACHED_MAPS:
             self._maps.popitem(last=False)
         return local
+
+    def _grid(
+        self, keyframes: list[Keyframe], i: int, last: int
+    ) -> tuple[_LocalMap, LikelihoodGrid]:
+        """The local map of `_local_map` with its likelihood grid (built once, cached)."""
+        local = self._local_map(keyframes, i, last)
+        if local.grid is None:
+            grid = likelihood_grid(local.points[:, :2], self.config.fine_voxel_m, 0.0)
+            local = dataclasses.replace(local, grid=grid)
+            self._maps[(i, min(last, i + self.config.local_map_keyframes))] = local
+        assert local.grid is not None
+        return local, local.grid
+
+    def verify_wide(
+        self,
+        keyframes: list[Keyframe],
+        estimate: NDArray[np.float64],
+        i: int,
+        k: int,
+        prior_covariance: NDArray[np.float64],
+        typical_fit: tuple[float, float, float],
+        calibrated: bool = True,
+    ) -> LoopVerdict:
+        """Verify candidate `i` for keyframe `k` by correlative matching within 3σ of the
+        back-end's relative estimate (`prior_covariance`, 3x3 in `k`'s frame: the drift since
+        the last closure), its best peaks polished point-to-line; `typical_fit` is the
+        odometry's median (residual σ m, inlier share, weakest-direction σ m). Until the
+        covariance is `calibrated` (its scale learnt from earlier matches), the window also
+        spans the search radius and the prior test is off: the model alone may be too sure."""
+        c = self.config
+        sigma_xy = math.sqrt(max(float(np.linalg.eigvalsh(prior_covariance[:2, :2])[-1]), 0.0))
+        window_m = 3.0 * sigma_xy + (0.0 if calibrated else c.radius_m)
+        window_rad = 3.0 * math.sqrt(max(float(prior_covariance[2, 2]), 0.0))
+        prior = SE2.from_array(compose_batch(inverse_batch(estimate[i]), estimate[k]))
+        scan = keyframes[k].points_map[:, :2]
+        local, grid = self._grid(keyframes, i, k - c.min_keyframe_gap)
+        if len(scan) < 10 or local.lines is None:
+            return self._verdict(
+                i, k, estimate, prior, prior, 0.0, math.inf, keyframes[k].confidence
+            )
+        peaks = correlative_search(
+            scan,
+            grid,
+            prior,
+            min(window_m, c.max_window_m),
+            min(window_rad, math.pi),
+            peaks=3,
+            separation_m=c.ambiguity_distance_m,
+        )
+        fits = []
+        for peak in peaks:
+            polished = align_point_to_line(scan, local.lines, peak.T)
+            if polished.usable:
+                fits.append((polished.inliers / len(scan), polished))
+        if not fits:
+            return self._verdict(
+                i, k, estimate, prior, prior, 0.0, math.inf, keyframes[k].confidence
+            )
+        fits.sort(key=lambda f: -f[0])
+        ratio, best = fits[0]
+        residual, inliers, weakest = typical_fit
+        dev = prior.inverse() @ best.T
+        # the polish may leave the window by its own correspondence gate at most
+        outside = math.hypot(dev.x, dev.y) > window_m + _POLISH_GATE_M or abs(
+            dev.theta
+        ) > window_rad + math.radians(1.0)
+        # and the registered pose must agree with the prior as its uncertainty says (χ²₃
+        # 99.9 %): an alias along a corridor is off by more than the drift explains
+        raw = best.covariance()
+        e = dev.as_array()
+        mahalanobis = float(e @ np.linalg.solve(prior_covariance + self._covariance(raw), e))
+        if outside or (calibrated and mahalanobis > _CHI2_3_999):
+            reason = "prior"
+        elif best.residual_sigma_m > c.fit_residual_factor * residual:
+            reason = "rmse"
+        elif ratio < c.fit_inlier_factor * inliers:
+            reason = "inliers"
+        elif (
+            keyframes[k].confidence < c.min_confidence
+            or _weakest(raw) > c.fit_weakest_factor * weakest
+        ):
+            # a direction the match barely constrains (a corridor, a row of doors) is where
+            # a place's lookalike sits: weaker than the odometry's usual registrations is out
+            reason = "degenerate"
+        elif any(
+            other >= ratio - c.ambiguity_margin
+            and math.hypot(p.T.x - best.T.x, p.T.y - best.T.y) >= c.ambiguity_distance_m
+            and p.residual_sigma_m <= c.fit_residual_factor * residual
+            for other, p in fits[1:]
+        ):
+            reason = "ambiguous"
+        else:
+            reason = "accepted"
+        verdict = LoopVerdict(
+            i=i,
+            k=k,
+            distance_m=float(np.hypot(*(estimate[k, :2] - estimate[i, :2]))),
+            T_ik_prior=prior,
+            T_ik=best.T,
+            inlier_ratio=ratio,
+            rmse_m=best.residual_sigma_m,
+            prior_translation_m=math.hypot(dev.x, dev.y),
+            prior_rotation_deg=math.degrees(abs(dev.theta)),
+            confidence=keyframes[k].confidence,
+            reason=reason,
+        )
+        raw = best.covariance()
+        return dataclasses.replace(
+            verdict, covariance=self._covariance(raw), registration_covariance=raw
+        )
 
     def _voxel_map(self, points: NDArray[np.float64], voxel: float) -> VoxelHashMap:
         voxel_map = VoxelHashMap(

@@ -105,6 +105,14 @@ def scan_confidence(
     return float(max(eigenvalues[0], 0.0) / eigenvalues[1]), eigenvectors[:, 0]
 
 
+def _weakest_sigma(alignment) -> float:
+    """σ (m) along the least constrained direction of a polish's translation (σ_r² H⁻¹)."""
+    if not alignment.usable:
+        return math.nan
+    covariance = alignment.covariance()[:2, :2]
+    return math.sqrt(max(float(np.linalg.eigvalsh(covariance)[-1]), 0.0))
+
+
 def _planar(T: NDArray[np.float64]) -> NDArray[np.float64]:
     """The 4x4 of the SE(2) projection of a 4x4 pose (z, roll, pitch dropped)."""
     theta = math.atan2(T[1, 0], T[0, 0])
@@ -174,7 +182,8 @@ class KissOdometry:
         self._last_line_pose: SE2 | None = None
         # |registration ⊖ wheel| of recent steps (xy m, θ rad): the wheel gate's scale
         self._disagreement: deque[tuple[float, float]] = deque(maxlen=_GATE_WINDOW)
-        self._fits: deque[tuple[float, float]] = deque(maxlen=_GATE_WINDOW)  # σ_r, inliers
+        # σ_r, inlier share, σ of the weakest direction (σ_r²H⁻¹) of recent polishes
+        self._fits: deque[tuple[float, float, float]] = deque(maxlen=_GATE_WINDOW)
 
     def wheel_sigma(self) -> tuple[float, float] | None:
         """Robust σ (m, rad) of the registration's disagreement with the wheel increments so
@@ -239,7 +248,7 @@ class KissOdometry:
             inlier_ratio = polished.inliers / len(points)
             if polished.usable:
                 T_odom_base = polished.T
-            fit = (polished.residual_sigma_m, inlier_ratio)
+            fit = (polished.residual_sigma_m, inlier_ratio, _weakest_sigma(polished))
         else:
             fit = None
         fallback = False
@@ -280,15 +289,23 @@ class KissOdometry:
             inlier_ratio=inlier_ratio,
         )
 
-    def _poor_fit(self, fit: tuple[float, float] | None) -> bool:
+    def typical_fit(self) -> tuple[float, float, float] | None:
+        """Median residual σ (m), inlier share and weakest-direction σ (m) of the polish so
+        far, None before warm-up: what a correct registration looks like with this sensor."""
+        if len(self._fits) < _GATE_WARMUP:
+            return None
+        residual, inliers, weakest = np.nanmedian(np.array(self._fits), axis=0)
+        return float(residual), float(inliers), float(weakest)
+
+    def _poor_fit(self, fit: tuple[float, float, float] | None) -> bool:
         """A polish that fits worse than this log's typical registration: residual above 3x
         the median so far, or fewer than half the median share of inliers (a registration
         off the wheel that fits as well as usual is believed: the wheel slipped). Without the
         polish, every disagreement counts as a failure."""
         if fit is None:
             return True
-        residual, inliers = fit
-        self._fits.append((residual, inliers))
+        residual, inliers, _ = fit
+        self._fits.append(fit)
         if len(self._fits) < _GATE_WARMUP:
             return False
         typical = np.nanmedian(np.array(self._fits), axis=0)

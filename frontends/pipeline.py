@@ -11,6 +11,7 @@ and what the offline command uses when no solver is wanted.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -29,6 +30,10 @@ from linslam.graph import EdgeKind, PoseGraph
 from linslam.se2 import SE2, compose_batch
 
 logger = logging.getLogger(__name__)
+
+#: closures needed before their NEES sets the odometry's noise scale (a median of fewer
+#: would follow single closures)
+_CALIBRATION_CLOSURES = 10
 
 
 class BackEnd(Protocol):
@@ -65,6 +70,13 @@ class OdometryOnlyBackEnd:
 
     def estimate(self) -> np.ndarray:
         return np.array(self._poses).reshape(-1, 3)
+
+
+def _adjoint(T: SE2) -> NDArray[np.float64]:
+    """The SE(2) adjoint of `T` on `(x, y, θ)` perturbations: `T · exp(δ) = exp(Ad δ) · T`.
+    With `T = u⁻¹` it carries a covariance from one keyframe's frame to the next one's."""
+    c, s = math.cos(T.theta), math.sin(T.theta)
+    return np.array([[c, -s, T.y], [s, c, -T.x], [0.0, 0.0, 1.0]])
 
 
 @dataclass(frozen=True)
@@ -125,6 +137,12 @@ class FrontEnd:
         self._last_wheel: SE2 | None = None
         self._last_t_s: float | None = None
         self._weakest: tuple[float, NDArray[np.float64]] | None = None
+        # covariance of the current keyframe relative to the last accepted closure, in its
+        # own frame (first-order compounding of the odometry covariances): the search region
+        self.drift_covariance = np.zeros((3, 3))
+        # eᵀΣ⁻¹e/3 of each fitting match against the estimate, Σ the drift covariance (see
+        # `odometry_noise_scale`)
+        self.closure_nees: list[float] = []
 
     # --- the stream ----------------------------------------------------------------------
 
@@ -204,6 +222,8 @@ class FrontEnd:
             )
         if k > 0:
             self.odometry_constraints.append(OdometryConstraint(k - 1, k, T_prev_new, covariance))
+            A = _adjoint(T_prev_new.inverse())
+            self.drift_covariance = A @ self.drift_covariance @ A.T + covariance
         closures = self._close_loops(k) if c.loop_closure.enabled else []
         return ScanResult(t_s, step.T_odom_base, step.confidence, k, tuple(closures))
 
@@ -220,9 +240,34 @@ class FrontEnd:
             )
         start = time.perf_counter()
         sent: list[LoopClosure] = []
-        for i, _ in find_loop_candidates(estimate, k, c):
-            verdict = self._verifier.verify(self.keyframes, estimate, i, k)
+        typical = self._odometry.typical_fit()
+        wide = c.wide_search and typical is not None
+        if wide:
+            drift = self.odometry_noise_scale() * self.drift_covariance
+            sigma_xy = math.sqrt(max(np.linalg.eigvalsh(drift[:2, :2])[-1], 0.0))
+            candidates = find_loop_candidates(estimate, k, c, c.radius_m + 3.0 * sigma_xy)
+        else:
+            candidates = find_loop_candidates(estimate, k, c)
+        for i, _ in candidates:
+            if wide:
+                verdict = self._verifier.verify_wide(
+                    self.keyframes,
+                    estimate,
+                    i,
+                    k,
+                    drift,
+                    typical,
+                    calibrated=len(self.closure_nees) >= _CALIBRATION_CLOSURES,
+                )
+            else:
+                verdict = self._verifier.verify(self.keyframes, estimate, i, k)
             self.candidates.append(verdict)
+            if wide and verdict.reason in ("accepted", "prior") and verdict.covariance is not None:
+                # every match that fits counts, also those the prior test turns away: learning
+                # the scale only from matches inside the current window would keep it small
+                dev = (verdict.T_ik_prior.inverse() @ verdict.T_ik).as_array()
+                sigma = self.drift_covariance + verdict.covariance
+                self.closure_nees.append(float(dev @ np.linalg.solve(sigma, dev)) / 3.0)
             if not verdict.accepted:
                 continue
             covariance = (
@@ -234,6 +279,8 @@ class FrontEnd:
                 i, k, verdict.T_ik, covariance, candidate=len(self.candidates) - 1
             )
             sent.extend(self._injector.inject(closure, estimate))
+            # the place is recognised: the drift since starts again from this closure
+            self.drift_covariance = np.array(covariance, dtype=np.float64)
         self.timings.loop_closure_s += time.perf_counter() - start
         start = time.perf_counter()
         for closure in sent:
@@ -243,6 +290,17 @@ class FrontEnd:
         self.timings.backend_s += time.perf_counter() - start
         self.closures.extend(sent)
         return sent
+
+    def odometry_noise_scale(self) -> float:
+        """How much larger the back-end's errors at revisits are than the odometry's drift
+        covariance since the last closure says: the median over the matches that fit so far
+        of eᵀΣ⁻¹e/3 (e: registered against estimated relative pose) over its χ²₃ median
+        0.789, at least 1. Every fitting match counts, also those the prior test turns away
+        (a scale learnt inside its own gate would stay small); the median ignores a minority
+        of false ones. The search region then grows with the errors this log shows."""
+        if len(self.closure_nees) < _CALIBRATION_CLOSURES:
+            return 1.0
+        return max(1.0, float(np.median(self.closure_nees)) / 0.789)
 
     # --- results -------------------------------------------------------------------------
 

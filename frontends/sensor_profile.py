@@ -91,6 +91,10 @@ def derived_settings(profile: SensorProfile, has_wheel: bool) -> dict[str, dict[
     chord = profile.range_median_m * profile.angular_resolution_rad
     loop_closure: dict[str, Any] = {
         "fine_voxel_m": max(max_range / 100.0, chord),
+        # a place within the median range shares most of what the scan sees
+        "radius_m": profile.range_median_m,
+        # sparse scans far apart: the search must follow the odometry's uncertainty
+        "wide_search": True,
     }
     return {"odometry": odometry, "loop_closure": loop_closure}
 
