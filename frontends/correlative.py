@@ -52,42 +52,51 @@ def likelihood_grid(
     return LikelihoodGrid(np.exp(-0.5 * distance**2), lo, resolution_m)
 
 
-def correlative_search(
+def _coarse(grid: LikelihoodGrid, factor: int) -> LikelihoodGrid:
+    """The grid max-pooled over `factor`² blocks: an upper bound of every fine placement's
+    score inside a coarse cell, so the coarse pass cannot lose the best fine one (the bound
+    of branch-and-bound scan matching)."""
+    G = grid.values
+    rows = -(-G.shape[0] // factor) * factor
+    cols = -(-G.shape[1] // factor) * factor
+    padded = np.zeros((rows, cols))
+    padded[: G.shape[0], : G.shape[1]] = G
+    pooled = padded.reshape(rows // factor, factor, cols // factor, factor).max(axis=(1, 3))
+    return LikelihoodGrid(pooled, grid.origin, grid.resolution_m * factor)
+
+
+def _rotation_step(scan_xy: NDArray[np.float64], resolution_m: float) -> float:
+    """The rotation that moves the scan's far points (90th percentile of range) by one cell."""
+    reach = float(np.percentile(np.hypot(scan_xy[:, 0], scan_xy[:, 1]), 90))
+    return min(resolution_m / max(reach, resolution_m), math.radians(5.0))
+
+
+def _scores(
     scan_xy: NDArray[np.float64],
     grid: LikelihoodGrid,
-    prior: SE2,
-    window_m: float,
-    window_rad: float,
-    peaks: int = 3,
-    separation_m: float = 0.5,
-) -> list[Placement]:
-    """The best `peaks` placements of `(P, 2)` scan points within `±window_m` and
-    `±window_rad` of `prior`, at least `separation_m` apart, best first.
-
-    Rotations are stepped so that the scan's farthest points (90th percentile of range)
-    move one cell per step: finer would find nothing new on this grid, coarser would skip
-    placements.
-    """
+    center: SE2,
+    angles: NDArray[np.float64],
+    w: int,
+    peaks: int,
+    separation_m: float,
+) -> list[tuple[float, float, float, float]]:
+    """For each rotation, the best `peaks` translations (local maxima `separation_m` apart)
+    within ±w cells of `center`: `(mean likelihood, x, y, θ)`. Cross-correlation by FFT."""
     res = grid.resolution_m
-    reach = (
-        float(np.percentile(np.hypot(scan_xy[:, 0], scan_xy[:, 1]), 90)) if len(scan_xy) else 1.0
-    )
-    step = min(res / max(reach, res), math.radians(5.0))
-    count = math.ceil(window_rad / step)
-    angles = prior.theta + step * np.arange(-count, count + 1)
-    w = math.ceil(window_m / res)
     G = grid.values
     rows, cols = G.shape
-    # correlation by FFT: pad so that shifts of ±w do not wrap
     size = (rows + 2 * w, cols + 2 * w)
     # the FFT's period exceeds the padded grid by a window, so no shift wraps onto the map
     shape = tuple(int(2 ** math.ceil(math.log2(n + w))) for n in size)
     F_G = np.fft.rfft2(np.pad(G, w), s=shape)
-    best: list[tuple[float, float, float, float]] = []  # score, x, y, theta
+    shifts_r = np.r_[shape[0] - w : shape[0], 0 : w + 1]  # -w..w
+    shifts_c = np.r_[shape[1] - w : shape[1], 0 : w + 1]
+    size_nms = max(1, round(separation_m / res))
     n = max(len(scan_xy), 1)
+    out = []
     for theta in angles:
         c, s = math.cos(theta), math.sin(theta)
-        moved = scan_xy @ np.array([[c, s], [-s, c]]) + [prior.x, prior.y]
+        moved = scan_xy @ np.array([[c, s], [-s, c]]) + [center.x, center.y]
         cells = np.floor((moved - grid.origin) / res + 0.5).astype(int) + w
         inside = (
             (cells[:, 0] >= 0)
@@ -97,27 +106,68 @@ def correlative_search(
         )
         hits = np.zeros(shape)
         np.add.at(hits, (cells[inside, 1], cells[inside, 0]), 1.0)
-        # score(d) = Σ_c hits(c) G(c + d): the correlation, read at shifts |d| ≤ w
+        # score(d) = Σ_c hits(c) G(c + d): the correlation, read at shifts |d| ≤ w; a
+        # corridor's aliases are other local maxima of the same rotation
         corr = np.fft.irfft2(np.conj(np.fft.rfft2(hits)) * F_G, s=shape)
-        window = np.concatenate([np.arange(w + 1), np.arange(shape[0] - w, shape[0])])
-        window_c = np.concatenate([np.arange(w + 1), np.arange(shape[1] - w, shape[1])])
-        # reorder the shifts to run -w..w, then the local maxima (one per `separation_m`):
-        # a corridor's aliases are other maxima of the same rotation, not only other rotations
-        order_r = np.concatenate([window[w + 1 :], window[: w + 1]])
-        order_c = np.concatenate([window_c[w + 1 :], window_c[: w + 1]])
-        sub = corr[np.ix_(order_r, order_c)]
-        size_nms = max(1, round(separation_m / res))
+        sub = corr[np.ix_(shifts_r, shifts_c)]
         is_peak = sub == ndimage.maximum_filter(sub, size=2 * size_nms + 1, mode="constant")
         r_idx, q_idx = np.nonzero(is_peak & (sub > 0))
         top = np.argsort(sub[r_idx, q_idx])[::-1][:peaks]
         for r, q in zip(r_idx[top], q_idx[top], strict=True):
-            dy, dx = (r - w) * res, (q - w) * res
-            best.append((float(sub[r, q]) / n, prior.x + dx, prior.y + dy, float(theta)))
-    best.sort(reverse=True)
+            out.append(
+                (float(sub[r, q]) / n, center.x + (q - w) * res, center.y + (r - w) * res, theta)
+            )
+    return out
+
+
+def _distinct(
+    scored: list[tuple[float, float, float, float]], peaks: int, separation_m: float
+) -> list[Placement]:
+    scored = sorted(scored, reverse=True)
     out: list[Placement] = []
-    for score, x, y, theta in best:
+    for score, x, y, theta in scored:
         if all(math.hypot(x - p.T.x, y - p.T.y) >= separation_m for p in out):
-            out.append(Placement(SE2(x, y, theta), score))
+            out.append(Placement(SE2(x, y, float(theta)), score))
         if len(out) == peaks:
             break
     return out
+
+
+def correlative_search(
+    scan_xy: NDArray[np.float64],
+    grid: LikelihoodGrid,
+    prior: SE2,
+    window_m: float,
+    window_rad: float,
+    peaks: int = 3,
+    separation_m: float = 0.5,
+    coarse_factor: int = 4,
+) -> list[Placement]:
+    """The best `peaks` placements of `(P, 2)` scan points within `±window_m` and
+    `±window_rad` of `prior`, at least `separation_m` apart, best first.
+
+    Coarse to fine: the whole window on the grid max-pooled by `coarse_factor` (rotations
+    stepped so the far points move one coarse cell), then each of the best coarse peaks
+    searched again at full resolution within one coarse cell and one coarse rotation step.
+    Finer steps would find nothing new on these grids, coarser ones would skip placements.
+    """
+    if len(scan_xy) == 0:
+        return []
+    coarse = _coarse(grid, coarse_factor)
+    step_c = _rotation_step(scan_xy, coarse.resolution_m)
+    count = math.ceil(window_rad / step_c)
+    angles = prior.theta + step_c * np.arange(-count, count + 1)
+    w_c = max(1, math.ceil(window_m / coarse.resolution_m))
+    seeds = _distinct(
+        _scores(scan_xy, coarse, prior, angles, w_c, peaks, separation_m),
+        2 * peaks,
+        separation_m,
+    )
+    step = _rotation_step(scan_xy, grid.resolution_m)
+    fine: list[tuple[float, float, float, float]] = []
+    for seed in seeds:
+        around = seed.T.theta + step * np.arange(
+            -math.ceil(step_c / step), math.ceil(step_c / step) + 1
+        )
+        fine.extend(_scores(scan_xy, grid, seed.T, around, coarse_factor, 1, separation_m))
+    return _distinct(fine, peaks, separation_m)

@@ -196,12 +196,13 @@ class LoopClosureVerifier:
         """Verify candidate `i` for keyframe `k` by correlative matching within 3σ of the
         back-end's relative estimate (`prior_covariance`, 3x3 in `k`'s frame: the drift since
         the last closure), its best peaks polished point-to-line; `typical_fit` is the
-        odometry's median (residual σ m, inlier share, weakest-direction σ m). Until the
-        covariance is `calibrated` (its scale learnt from earlier matches), the window also
-        spans the search radius and the prior test is off: the model alone may be too sure."""
+        odometry's median (residual σ m, inlier share, weakest-direction σ m). The window
+        also spans the search radius, so matches beyond 3σ are seen (and teach the noise
+        scale) but only those within the prior's χ²₃ 99.9 % bound are accepted, once the
+        covariance is `calibrated` (its scale learnt from earlier matches)."""
         c = self.config
         sigma_xy = math.sqrt(max(float(np.linalg.eigvalsh(prior_covariance[:2, :2])[-1]), 0.0))
-        window_m = 3.0 * sigma_xy + (0.0 if calibrated else c.radius_m)
+        window_m = 3.0 * sigma_xy + c.radius_m
         window_rad = 3.0 * math.sqrt(max(float(prior_covariance[2, 2]), 0.0))
         prior = SE2.from_array(compose_batch(inverse_batch(estimate[i]), estimate[k]))
         scan = keyframes[k].points_map[:, :2]
@@ -241,9 +242,9 @@ class LoopClosureVerifier:
         raw = best.covariance()
         e = dev.as_array()
         mahalanobis = float(e @ np.linalg.solve(prior_covariance + self._covariance(raw), e))
-        if outside or (calibrated and mahalanobis > _CHI2_3_999):
-            reason = "prior"
-        elif best.residual_sigma_m > c.fit_residual_factor * residual:
+        # the tests in order: fit, geometry, uniqueness, and last the prior, so that a
+        # "prior" verdict is a match that passed everything else (what the noise scale learns)
+        if best.residual_sigma_m > c.fit_residual_factor * residual:
             reason = "rmse"
         elif ratio < c.fit_inlier_factor * inliers:
             reason = "inliers"
@@ -261,6 +262,8 @@ class LoopClosureVerifier:
             for other, p in fits[1:]
         ):
             reason = "ambiguous"
+        elif outside or (calibrated and mahalanobis > _CHI2_3_999):
+            reason = "prior"
         else:
             reason = "accepted"
         verdict = LoopVerdict(

@@ -165,6 +165,9 @@ class OdometryStep:
     weak_direction: NDArray[np.float64]
     fallback: bool = False
     inlier_ratio: float = math.nan
+    # the polish fitted worse than the log's typical registration: the step is as uncertain
+    # as the wheel increment (`KissOdometry.wheel_sigma`), not as the noise model says
+    poor_fit: bool = False
 
 
 class KissOdometry:
@@ -251,7 +254,7 @@ class KissOdometry:
             fit = (polished.residual_sigma_m, inlier_ratio, _weakest_sigma(polished))
         else:
             fit = None
-        fallback = False
+        fallback = poor = False
         if self.scans > 0 and T_prev_curr_guess is not None:
             step = previous.inverse() @ T_odom_base
             miss = T_prev_curr_guess.inverse() @ step
@@ -259,8 +262,10 @@ class KissOdometry:
             sigma = self.wheel_sigma()
             g = c.wheel_gate_sigmas
             off_wheel = sigma is not None and (d_xy > g * sigma[0] or d_theta > g * sigma[1])
-            poor = self._poor_fit(fit)  # records every fit, so "typical" is the log's
-            if g > 0 and off_wheel and poor:
+            # records every fit, so "typical" is the log's; without the polish there is no
+            # fit to judge and any disagreement beyond the gate counts as a failure
+            poor = fit is not None and self._poor_fit(fit)
+            if g > 0 and off_wheel and (poor or fit is None):
                 fallback = True
                 self.fallbacks += 1
                 T_odom_base = previous @ T_prev_curr_guess
@@ -286,6 +291,7 @@ class KissOdometry:
             confidence=confidence,
             weak_direction=weak,
             fallback=fallback,
+            poor_fit=poor,
             inlier_ratio=inlier_ratio,
         )
 
@@ -297,13 +303,10 @@ class KissOdometry:
         residual, inliers, weakest = np.nanmedian(np.array(self._fits), axis=0)
         return float(residual), float(inliers), float(weakest)
 
-    def _poor_fit(self, fit: tuple[float, float, float] | None) -> bool:
+    def _poor_fit(self, fit: tuple[float, float, float]) -> bool:
         """A polish that fits worse than this log's typical registration: residual above 3x
         the median so far, or fewer than half the median share of inliers (a registration
-        off the wheel that fits as well as usual is believed: the wheel slipped). Without the
-        polish, every disagreement counts as a failure."""
-        if fit is None:
-            return True
+        off the wheel that fits as well as usual is believed: the wheel slipped)."""
         residual, inliers, _ = fit
         self._fits.append(fit)
         if len(self._fits) < _GATE_WARMUP:

@@ -140,6 +140,8 @@ class FrontEnd:
         # covariance of the current keyframe relative to the last accepted closure, in its
         # own frame (first-order compounding of the odometry covariances): the search region
         self.drift_covariance = np.zeros((3, 3))
+        self._poor_steps = 0
+        self._excess_variance = np.zeros(3)  # (x, y, θ) of the poorly fitted scans since
         # eᵀΣ⁻¹e/3 of each fitting match against the estimate, Σ the drift covariance (see
         # `odometry_noise_scale`)
         self.closure_nees: list[float] = []
@@ -188,6 +190,12 @@ class FrontEnd:
         # the step between keyframes is as weak as its weakest scan
         if self._weakest is None or step.confidence < self._weakest[0]:
             self._weakest = (step.confidence, step.weak_direction)
+        # per-step confidence: a scan the registration fitted poorly carries the wheel's
+        # error, whatever was taken for it; the keyframe step accumulates it
+        sigma = self._odometry.wheel_sigma()
+        if step.poor_fit and sigma is not None:
+            self._poor_steps += 1
+            self._excess_variance += np.array([sigma[0] ** 2, sigma[0] ** 2, sigma[1] ** 2])
 
         if not self._keyframer.is_keyframe(step.T_odom_base):
             return ScanResult(t_s, step.T_odom_base, step.confidence, None)
@@ -212,6 +220,10 @@ class FrontEnd:
             covariance = self._noise.covariance(T_prev_new.as_array(), confidence, weak)
         self.keyframes.append(keyframe)
         self._weakest = None
+        if k > 0 and self._poor_steps:
+            covariance = covariance + np.diag(self._excess_variance)
+        self._poor_steps = 0
+        self._excess_variance = np.zeros(3)
         start = time.perf_counter()
         index = self.backend.add_keyframe(T_prev_new, covariance)
         self.timings.backend_s += time.perf_counter() - start
