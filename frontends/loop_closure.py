@@ -99,20 +99,21 @@ def find_loop_candidates(
     estimate: NDArray[np.float64],
     k: int,
     config: LoopClosureConfig,
-    radius_m: float | None = None,
+    radius_m: float | NDArray[np.float64] | None = None,
 ) -> list[tuple[int, float]]:
-    """Earlier keyframes `i ≤ k - min_keyframe_gap` within `radius_m` (default: the config's)
-    of keyframe `k` in the `(N, 3)` estimate, nearest first, at most `max_candidates`:
-    `(i, distance_m)` pairs. With a search radius wider than the config's (an uncertain
-    estimate), candidates are spread out: none within `local_map_keyframes` of one taken, whose
-    local map already covers it."""
+    """Earlier keyframes `i ≤ k - min_keyframe_gap` within `radius_m` (default: the config's;
+    an array: one radius per keyframe) of keyframe `k` in the `(N, 3)` estimate, nearest
+    first, at most `max_candidates`: `(i, distance_m)` pairs. With a search radius given
+    (an uncertain estimate), candidates are spread out: none within `local_map_keyframes` of
+    one taken, whose local map already covers it."""
     last = k - config.min_keyframe_gap
     if last < 0:
         return []
     radius = config.radius_m if radius_m is None else radius_m
     offsets = estimate[: last + 1, :2] - estimate[k, :2]
     distance = np.hypot(offsets[:, 0], offsets[:, 1])
-    near = np.flatnonzero(distance < radius)
+    radius = np.broadcast_to(np.asarray(radius, dtype=np.float64), (len(estimate),))
+    near = np.flatnonzero(distance < radius[: last + 1])
     order = near[np.argsort(distance[near], kind="stable")]
     if radius_m is None:
         order = order[: config.max_candidates]

@@ -72,11 +72,79 @@ class OdometryOnlyBackEnd:
         return np.array(self._poses).reshape(-1, 3)
 
 
-def _adjoint(T: SE2) -> NDArray[np.float64]:
-    """The SE(2) adjoint of `T` on `(x, y, θ)` perturbations: `T · exp(δ) = exp(Ad δ) · T`.
-    With `T = u⁻¹` it carries a covariance from one keyframe's frame to the next one's."""
-    c, s = math.cos(T.theta), math.sin(T.theta)
-    return np.array([[c, -s, T.y], [s, c, -T.x], [0.0, 0.0, 1.0]])
+class _ChainSums:
+    """First-order covariance of the odometry chain between any two keyframes, in O(1).
+
+    Step j (keyframe j-1 to j, covariance Σ_j in j-1's frame) moves every later keyframe by
+    its translation error (rotated into the odometry frame) and turns it about keyframe j by
+    its heading error σ²_j: between keyframes i < k,
+
+        Σ_xy(i, k) = Σ_j R_{j-1} Σ_j,xy R_{j-1}ᵀ + σ²_j (|d_j|² I - d_j d_jᵀ),  d_j = p_k - p_j
+        σ²_θ(i, k) = Σ_j σ²_j                                        (j = i+1 .. k)
+
+    and the lever-arm sum expands into prefix sums of σ², σ² p and σ² p pᵀ. Correlations
+    between heading and position are left out; the chain ignores the closures, so it is the
+    uncertainty of a place not yet recognised, an upper bound once loops are closed.
+    """
+
+    def __init__(self) -> None:
+        self.poses: list[NDArray[np.float64]] = []
+        self.translation: list[NDArray[np.float64]] = []  # Σ R Σ_xy Rᵀ
+        self.s0: list[float] = []
+        self.s1: list[NDArray[np.float64]] = []
+        self.s2: list[NDArray[np.float64]] = []
+
+    def add(self, T_odom_base: SE2, covariance: NDArray[np.float64] | None) -> None:
+        """Keyframe k's pose and the covariance of the step that reached it (None: the first)."""
+        pose = T_odom_base.as_array()
+        if covariance is None or not self.poses:
+            self.poses.append(pose)
+            self.translation.append(np.zeros((2, 2)))
+            self.s0.append(0.0)
+            self.s1.append(np.zeros(2))
+            self.s2.append(np.zeros((2, 2)))
+            return
+        c, s = math.cos(self.poses[-1][2]), math.sin(self.poses[-1][2])
+        R = np.array([[c, -s], [s, c]])
+        var = float(covariance[2, 2])
+        p = pose[:2]
+        self.poses.append(pose)
+        self.translation.append(self.translation[-1] + R @ covariance[:2, :2] @ R.T)
+        self.s0.append(self.s0[-1] + var)
+        self.s1.append(self.s1[-1] + var * p)
+        self.s2.append(self.s2[-1] + var * np.outer(p, p))
+
+    def _xy(self, i: NDArray[np.intp] | int, k: int) -> NDArray[np.float64]:
+        """`(..., 2, 2)` Σ_xy(i, k) in the odometry frame."""
+        trans = np.asarray(self.translation)[i] - self.translation[k]
+        s0 = self.s0[k] - np.asarray(self.s0)[i]
+        s1 = self.s1[k] - np.asarray(self.s1)[i]
+        s2 = self.s2[k] - np.asarray(self.s2)[i]
+        p = self.poses[k][:2]
+        s0 = np.asarray(s0)[..., None, None]
+        lever = (
+            s0 * np.outer(p, p)
+            - np.einsum("i,...j->...ij", p, s1)
+            - np.einsum("...i,j->...ij", s1, p)
+            + s2
+        )
+        trace = lever[..., 0, 0] + lever[..., 1, 1]
+        return -trans + trace[..., None, None] * np.eye(2) - lever
+
+    def largest_xy_variance(self, k: int) -> NDArray[np.float64]:
+        """`(k+1,)` largest eigenvalue of Σ_xy(i, k) for every i ≤ k."""
+        m = self._xy(np.arange(k + 1), k)
+        a, b, d = m[:, 0, 0], m[:, 0, 1], m[:, 1, 1]
+        return np.maximum(0.5 * (a + d) + np.sqrt(0.25 * (a - d) ** 2 + b**2), 0.0)
+
+    def covariance(self, i: int, k: int) -> NDArray[np.float64]:
+        """3x3 covariance of keyframe k relative to i, in k's frame (block-diagonal)."""
+        c, s = math.cos(self.poses[k][2]), math.sin(self.poses[k][2])
+        R = np.array([[c, -s], [s, c]])
+        out = np.zeros((3, 3))
+        out[:2, :2] = R.T @ self._xy(i, k) @ R
+        out[2, 2] = self.s0[k] - self.s0[i]
+        return out
 
 
 @dataclass(frozen=True)
@@ -137,12 +205,12 @@ class FrontEnd:
         self._last_wheel: SE2 | None = None
         self._last_t_s: float | None = None
         self._weakest: tuple[float, NDArray[np.float64]] | None = None
-        # covariance of the current keyframe relative to the last accepted closure, in its
-        # own frame (first-order compounding of the odometry covariances): the search region
-        self.drift_covariance = np.zeros((3, 3))
+        # the odometry chain's uncertainty, as prefix sums over keyframes so that the
+        # covariance between any two is O(1) (`chain_covariance`): the search region
+        self._chain = _ChainSums()
         self._poor_steps = 0
         self._excess_variance = np.zeros(3)  # (x, y, θ) of the poorly fitted scans since
-        # eᵀΣ⁻¹e/3 of each fitting match against the estimate, Σ the drift covariance (see
+        # eᵀΣ⁻¹e/3 of each fitting match against the estimate, Σ the chain's covariance (see
         # `odometry_noise_scale`)
         self.closure_nees: list[float] = []
 
@@ -234,8 +302,7 @@ class FrontEnd:
             )
         if k > 0:
             self.odometry_constraints.append(OdometryConstraint(k - 1, k, T_prev_new, covariance))
-            A = _adjoint(T_prev_new.inverse())
-            self.drift_covariance = A @ self.drift_covariance @ A.T + covariance
+        self._chain.add(self.keyframes[-1].T_odom_base, covariance if k > 0 else None)
         closures = self._close_loops(k) if c.loop_closure.enabled else []
         return ScanResult(t_s, step.T_odom_base, step.confidence, k, tuple(closures))
 
@@ -255,8 +322,8 @@ class FrontEnd:
         typical = self._odometry.typical_fit()
         wide = c.wide_search and typical is not None
         if wide:
-            drift = self.odometry_noise_scale() * self.drift_covariance
-            sigma_xy = math.sqrt(max(np.linalg.eigvalsh(drift[:2, :2])[-1], 0.0))
+            scale = self.odometry_noise_scale()
+            sigma_xy = np.sqrt(scale * self._chain.largest_xy_variance(k))
             candidates = find_loop_candidates(estimate, k, c, c.radius_m + 3.0 * sigma_xy)
         else:
             candidates = find_loop_candidates(estimate, k, c)
@@ -267,7 +334,7 @@ class FrontEnd:
                     estimate,
                     i,
                     k,
-                    drift,
+                    scale * self._chain.covariance(i, k),
                     typical,
                     calibrated=len(self.closure_nees) >= _CALIBRATION_CLOSURES,
                 )
@@ -278,7 +345,7 @@ class FrontEnd:
                 # every match that fits counts, also those the prior test turns away: learning
                 # the scale only from matches inside the current window would keep it small
                 dev = (verdict.T_ik_prior.inverse() @ verdict.T_ik).as_array()
-                sigma = self.drift_covariance + verdict.covariance
+                sigma = self._chain.covariance(i, k) + verdict.covariance
                 self.closure_nees.append(float(dev @ np.linalg.solve(sigma, dev)) / 3.0)
             if not verdict.accepted:
                 continue
@@ -291,8 +358,6 @@ class FrontEnd:
                 i, k, verdict.T_ik, covariance, candidate=len(self.candidates) - 1
             )
             sent.extend(self._injector.inject(closure, estimate))
-            # the place is recognised: the drift since starts again from this closure
-            self.drift_covariance = np.array(covariance, dtype=np.float64)
         self.timings.loop_closure_s += time.perf_counter() - start
         start = time.perf_counter()
         for closure in sent:
@@ -304,8 +369,8 @@ class FrontEnd:
         return sent
 
     def odometry_noise_scale(self) -> float:
-        """How much larger the back-end's errors at revisits are than the odometry's drift
-        covariance since the last closure says: the median over the matches that fit so far
+        """How much larger the back-end's errors at revisits are than the odometry chain's
+        covariance between the two keyframes says: the median over the matches that fit so far
         of eᵀΣ⁻¹e/3 (e: registered against estimated relative pose) over its χ²₃ median
         0.789, at least 1. Every fitting match counts, also those the prior test turns away
         (a scale learnt inside its own gate would stay small); the median ignores a minority
