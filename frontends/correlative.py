@@ -120,6 +120,39 @@ def _scores(
     return out
 
 
+def _scores_direct(
+    scan_xy: NDArray[np.float64],
+    grid: LikelihoodGrid,
+    center: SE2,
+    angles: NDArray[np.float64],
+    w: int,
+) -> list[tuple[float, float, float, float]]:
+    """The best translation within ±w cells of `center` for each rotation, scored by reading
+    the grid at every shifted point (cheaper than an FFT for a window of a few cells)."""
+    res = grid.resolution_m
+    G = grid.values
+    rows, cols = G.shape
+    shifts = np.arange(-w, w + 1)
+    dr, dc = np.meshgrid(shifts, shifts, indexing="ij")
+    dr, dc = dr.ravel(), dc.ravel()
+    n = max(len(scan_xy), 1)
+    out = []
+    for theta in angles:
+        c, s = math.cos(theta), math.sin(theta)
+        moved = scan_xy @ np.array([[c, s], [-s, c]]) + [center.x, center.y]
+        cells = np.floor((moved - grid.origin) / res + 0.5).astype(int)
+        r = cells[None, :, 1] + dr[:, None]
+        q = cells[None, :, 0] + dc[:, None]
+        inside = (r >= 0) & (r < rows) & (q >= 0) & (q < cols)
+        values = np.where(inside, G[np.clip(r, 0, rows - 1), np.clip(q, 0, cols - 1)], 0.0)
+        total = values.sum(axis=1)
+        best = int(np.argmax(total))
+        out.append(
+            (float(total[best]) / n, center.x + dc[best] * res, center.y + dr[best] * res, theta)
+        )
+    return out
+
+
 def _distinct(
     scored: list[tuple[float, float, float, float]], peaks: int, separation_m: float
 ) -> list[Placement]:
@@ -169,5 +202,5 @@ def correlative_search(
         around = seed.T.theta + step * np.arange(
             -math.ceil(step_c / step), math.ceil(step_c / step) + 1
         )
-        fine.extend(_scores(scan_xy, grid, seed.T, around, coarse_factor, 1, separation_m))
+        fine.extend(_scores_direct(scan_xy, grid, seed.T, around, coarse_factor))
     return _distinct(fine, peaks, separation_m)

@@ -223,7 +223,9 @@ class LoopClosureVerifier:
         )
         fits = []
         for peak in peaks:
-            polished = align_point_to_line(scan, local.lines, peak.T)
+            polished = align_point_to_line(
+                scan, local.lines, peak.T, iterations=10, tolerance_m=5e-4, tolerance_rad=5e-5
+            )
             if polished.usable:
                 fits.append((polished.inliers / len(scan), polished))
         if not fits:

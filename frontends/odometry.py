@@ -247,6 +247,10 @@ class KissOdometry:
                 max_distance_m=c.line_max_distance_m,
                 huber_m=c.line_huber_m,
                 iterations=10,
+                # steps a tenth of a millimetre and a few thousandths of a degree change
+                # nothing next to centimetre residuals; KISS-ICP's start is within a voxel
+                tolerance_m=5e-4,
+                tolerance_rad=5e-5,
             )
             inlier_ratio = polished.inliers / len(points)
             if polished.usable:

@@ -91,39 +91,55 @@ def align_point_to_line(
     max_distance_m: float = 0.3,
     huber_m: float = 0.05,
     iterations: int = 20,
+    tolerance_m: float = 1e-4,
+    tolerance_rad: float = 1e-5,
 ) -> LineAlignment:
-    """Gauss-Newton on Huber-weighted point-to-line residuals from `T_initial`."""
+    """Gauss-Newton on Huber-weighted point-to-line residuals from `T_initial`, until a step
+    is below `tolerance_m` and `tolerance_rad` (converged) or `iterations` are done."""
     scan_xy = np.asarray(scan_xy, dtype=np.float64).reshape(-1, 2)
-    T = T_initial
+    x, y, theta = T_initial.x, T_initial.y, T_initial.theta
     H = np.zeros((3, 3))
     sigma, inliers, converged = math.inf, 0, False
+    valid_normals = target.valid
     for _ in range(iterations):
-        c, s = math.cos(T.theta), math.sin(T.theta)
+        c, s = math.cos(theta), math.sin(theta)
         R = np.array([[c, -s], [s, c]])
-        moved = scan_xy @ R.T + [T.x, T.y]
+        moved = scan_xy @ R.T
+        moved[:, 0] += x
+        moved[:, 1] += y
         distance, index = target.tree.query(moved, distance_upper_bound=max_distance_m)
         ok = np.isfinite(distance)
-        ok[ok] = target.valid[index[ok]]
+        ok[ok] = valid_normals[index[ok]]
         inliers = int(ok.sum())
         if inliers < 10:
             break
-        n = target.normals[index[ok]]
-        r = np.einsum("mi,mi->m", n, moved[ok] - target.xy[index[ok]])
+        matched = index[ok]
+        n = target.normals[matched]
+        r = np.einsum("mi,mi->m", n, moved[ok] - target.xy[matched])
         p = scan_xy[ok]
         n_scan = n @ R  # Rᵀ n, the normal in the scan's frame
-        J = np.column_stack([n_scan, n_scan[:, 1] * p[:, 0] - n_scan[:, 0] * p[:, 1]])
+        J = np.empty((inliers, 3))
+        J[:, :2] = n_scan
+        J[:, 2] = n_scan[:, 1] * p[:, 0] - n_scan[:, 0] * p[:, 1]
         w = np.minimum(1.0, huber_m / np.maximum(np.abs(r), 1e-12))
-        H = (J * w[:, None]).T @ J
-        g = (J * w[:, None]).T @ r
-        sigma = float(np.sqrt(np.sum(w * r**2) / np.sum(w)))
+        Jw = J * w[:, None]
+        H = Jw.T @ J
+        g = Jw.T @ r
+        sigma = math.sqrt(float(w @ (r * r)) / float(w.sum()))
         try:
             delta = -np.linalg.solve(H + 1e-9 * np.eye(3), g)
         except np.linalg.LinAlgError:
             break
-        T = T @ SE2.from_xy_theta(*delta)
-        if np.hypot(delta[0], delta[1]) < 1e-4 and abs(delta[2]) < 1e-5:
+        # T · exp(δ) with the small-step SE(2) exponential, as SE2.from_xy_theta composes
+        step = SE2(x, y, theta) @ SE2.from_xy_theta(*delta)
+        x, y, theta = step.x, step.y, step.theta
+        if math.hypot(delta[0], delta[1]) < tolerance_m and abs(delta[2]) < tolerance_rad:
             converged = True
             break
     return LineAlignment(
-        T=T, information=H, residual_sigma_m=sigma, inliers=inliers, converged=converged
+        T=SE2(x, y, theta),
+        information=H,
+        residual_sigma_m=sigma,
+        inliers=inliers,
+        converged=converged,
     )
