@@ -321,6 +321,10 @@ def _wheel_prior(
                 ):
                     base = candidate  # the stream was reset to the scan's pose
                     resets += 1
+            if base is None and e > b:
+                # no ODOM line before scan k-1 (a raw log's start): its own odometry fields
+                # are the wheel pose then (a corrected log always has the reset line instead)
+                base = odom_fields[k - 1]
             if base is None or e < 0:
                 continue
             increments[k] = between_batch(base, odom_poses[e])
