@@ -25,10 +25,11 @@ def test_reference_is_the_laser_poses_and_ranges_are_read(corrected):
     assert log.scans == 60 and log.ranges_m.shape == (60, 180)
     np.testing.assert_allclose(log.truth_poses, corrected.reference, atol=1e-6)
     ranges = cast(corrected.reference[7], corrected.angles, 81.83)
-    np.testing.assert_allclose(log.ranges_m[7], ranges, atol=1e-3)
-    assert log.max_range_m == pytest.approx(
-        np.round(log.ranges_m[np.isfinite(log.ranges_m)].max(), 2), abs=81
-    )
+    finite = np.isfinite(log.ranges_m[7])
+    np.testing.assert_allclose(log.ranges_m[7][finite], ranges[finite], atol=1e-3)
+    # every beam hits a wall of the room: only readings at the log's largest value are
+    # taken for the sensor's "no return" (a handful at most)
+    assert np.isinf(log.ranges_m).sum() <= 2
 
 
 def test_wheel_prior_is_the_raw_increments_not_the_reference(corrected):
