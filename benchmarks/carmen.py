@@ -33,8 +33,11 @@ import numpy as np
 from frontends.carmen import read_carmen_log
 from frontends.pipeline import FrontEnd
 from frontends.sensor_profile import config_for_log
+from linslam.errors import LinslamError
+from linslam.formats import write_g2o, write_tum
 from linslam.outliers import OutlierOptions
 from linslam.se2 import between_batch
+from linslam.solver import solve
 from sim.experiment import GatedBackEnd
 from sim.metrics import absolute_trajectory_error, relative_pose_error
 
@@ -86,7 +89,7 @@ def closure_error(truth_kf: np.ndarray, i: int, k: int, T_ik: np.ndarray) -> tup
     return float(math.hypot(err[0], err[1])), math.degrees(abs(float(err[2])))
 
 
-def run_log(name: str, say=print) -> dict[str, Any]:
+def run_log(name: str, out_dir: Path | None = None, say=print) -> dict[str, Any]:
     from sim.baselines import gtsam_lago, gtsam_lm_from_odometry, odometry_baseline
 
     log = read_carmen_log(CARMEN / f"{name}-corrected.log.gz")
@@ -108,6 +111,15 @@ def run_log(name: str, say=print) -> dict[str, Any]:
     solver_graph = graph.with_edges(mask)
     estimates = {"linslam": online}
     seconds = {"loop": loop_s}
+    # the linslam stages as batch solves of the same graph: the seed's method alone, and the
+    # Gauss-Newton polish (the online estimate is the default `linear` stage)
+    for method, refine in (("linslam_seed", "none"), ("linslam_gn", "gauss-newton")):
+        tic = time.perf_counter()
+        try:
+            estimates[method] = solve(solver_graph, refine=refine).poses
+        except LinslamError as error:
+            say(f"{name}: {method} failed: {error}")
+        seconds[method] = time.perf_counter() - tic
     for method, run in (
         ("odometry", odometry_baseline),
         ("gtsam_lm", gtsam_lm_from_odometry),
@@ -141,7 +153,7 @@ def run_log(name: str, say=print) -> dict[str, Any]:
         "profile": profile.as_dict(),
         "odometry_steps": step_errors(truth_scans, np.array(frontend.scan_poses)),
         "wheel_steps": step_errors(truth_scans, wheel),
-        "fallbacks": frontend._odometry.fallbacks,
+        "fallbacks": frontend.odometry_fallbacks,
         "ate_m": {m: absolute_trajectory_error(truth_kf, p) for m, p in estimates.items()},
         "rpe_m": {
             m: relative_pose_error(truth_kf, p).translation_m.rmse for m, p in estimates.items()
@@ -167,6 +179,14 @@ def run_log(name: str, say=print) -> dict[str, Any]:
             "outliers": backend.timings.outliers_s,
         },
     }
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        write_g2o(out_dir / f"{name}.g2o", solver_graph)
+        times = frontend.keyframe_times_s
+        write_tum(out_dir / f"{name}-ground_truth.tum", times, truth_kf)
+        for method, poses in estimates.items():
+            write_tum(out_dir / f"{name}-{method}.tum", times, poses)
+        (out_dir / f"{name}.json").write_text(json.dumps(result, indent=1) + "\n")
     say(json.dumps(result, indent=1))
     return result
 
@@ -174,9 +194,10 @@ def run_log(name: str, say=print) -> dict[str, Any]:
 def markdown(results: list[dict[str, Any]]) -> str:
     lines = [
         "| log | scans | odometry step heading median / p95 [°] | wheel step heading median [°] "
-        "| ATE odometry | ATE linslam | ATE GTSAM LM | ATE LAGO | RPE linslam [m] "
-        "| loops admitted / false | recall | scans/s (loop) |",
-        "|---|---:|---|---:|---:|---:|---:|---:|---:|---|---:|---:|",
+        "| ATE odometry | ATE linslam seed | ATE linslam linear (online) | ATE linslam GN "
+        "| ATE GTSAM LM | ATE LAGO | RPE linslam [m] | loops admitted / false | recall "
+        "| scans/s (loop) |",
+        "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|",
     ]
     for r in results:
         a, lo = r["ate_m"], r["loops"]
@@ -184,7 +205,8 @@ def markdown(results: list[dict[str, Any]]) -> str:
             f"| {r['log']} | {r['scans']} | {r['odometry_steps']['heading_median_deg']:.3f} / "
             f"{r['odometry_steps']['heading_p95_deg']:.2f} | "
             f"{r['wheel_steps']['heading_median_deg']:.3f} | {a['odometry']:.3f} | "
-            f"**{a['linslam']:.3f}** | {a['gtsam_lm']:.3f} | {a['lago']:.3f} | "
+            f"{a.get('linslam_seed', math.nan):.3f} | **{a['linslam']:.3f}** | "
+            f"{a.get('linslam_gn', math.nan):.3f} | {a['gtsam_lm']:.3f} | {a['lago']:.3f} | "
             f"{r['rpe_m']['linslam']:.4f} | {lo['admitted']} / {lo['false_admitted']} | "
             f"{lo['closed_revisits']}/{lo['revisits']} | {r['scans_per_s_loop']:.0f} |"
         )
@@ -195,8 +217,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--logs", nargs="+", default=list(LOGS))
     parser.add_argument("--markdown", action="store_true")
+    parser.add_argument("--out", type=Path, help="write each log's graph, trajectories, metrics")
     args = parser.parse_args()
-    results = [run_log(name) for name in args.logs]
+    results = [run_log(name, args.out) for name in args.logs]
     if args.markdown:
         print(markdown(results))
 

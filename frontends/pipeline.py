@@ -382,6 +382,11 @@ class FrontEnd:
     # --- results -------------------------------------------------------------------------
 
     @property
+    def odometry_fallbacks(self) -> int:
+        """Scans whose registration failed the wheel gate (the wheel increment was taken)."""
+        return self._odometry.fallbacks
+
+    @property
     def keyframe_times_s(self) -> NDArray[np.float64]:
         return np.array([kf.t_s for kf in self.keyframes])
 
