@@ -1,6 +1,7 @@
 # Two commands do all the set-up on a fresh machine: `make run` and `make test`.
 # Both create .venv and install the project into it on first use, and again whenever
-# pyproject.toml changes (the stamp file is older than it).
+# pyproject.toml changes (the stamp file is older than it), with every extra: the core
+# alone is `pip install .` (linslam solve/synth and the library), the rest `.[sim,baselines]`.
 
 PYTHON ?= python3
 VENV   := .venv
@@ -12,7 +13,7 @@ STAMP  := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test,ray]'
+	$(BIN)/python -m pip install --quiet -e '.[sim,baselines,ray,test]'
 	@touch $(STAMP)
 
 install: $(STAMP)
@@ -34,7 +35,7 @@ format: $(STAMP)
 	$(BIN)/ruff check --fix .
 
 ## slow measurements (tens of minutes): ratios against baselines measured in the same run
-BENCHMARKS := solve_speed online_stream online_gps outliers distributed sim_speed frontend_speed \
+BENCHMARKS := cli_startup solve_speed online_stream online_gps outliers distributed sim_speed frontend_speed \
               pipeline_speed ablation_executors
 bench: $(STAMP)
 	@for b in $(BENCHMARKS); do echo "== benchmarks.$$b"; $(BIN)/python -m benchmarks.$$b || exit 1; done

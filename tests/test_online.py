@@ -304,8 +304,8 @@ def test_a_graph_that_is_not_a_chain_cannot_be_streamed():
 
 
 def test_cli_online_json_reports_stream_timings(tmp_path, capsys):
+    from linslam.cli import main
     from linslam.formats import write_g2o
-    from sim.cli import main
 
     sample = synthetic_graph(60, seed=9, noise=True)
     path = tmp_path / "in.g2o"

@@ -5,9 +5,9 @@ import json
 import pytest
 
 from linslam import read_g2o
+from linslam.cli import main
 from linslam.formats import write_g2o
 from linslam.synthetic import synthetic_graph
-from sim.cli import main
 
 
 @pytest.fixture

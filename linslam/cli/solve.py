@@ -16,8 +16,6 @@ from typing import Annotated
 
 import typer
 
-from sim.cli import app
-
 
 def solve_summary(graph, solution, read_seconds: float) -> dict:
     """The JSON-ready summary of a solve (keys documented in the README)."""
@@ -55,7 +53,6 @@ def outlier_summary(original, graph, solution, injected, rejection) -> dict:
     return scores
 
 
-@app.command()
 def solve(
     graph_path: Annotated[Path, typer.Argument(metavar="IN.g2o", help="2D pose graph (g2o).")],
     output: Annotated[

@@ -7,10 +7,7 @@ from typing import Annotated
 
 import typer
 
-from sim.cli import app
 
-
-@app.command()
 def synth(
     output: Annotated[Path, typer.Argument(metavar="OUT.g2o", help="Where to write the graph.")],
     keyframes: Annotated[int, typer.Option(min=3, help="Number of keyframes.")] = 500,

@@ -1,54 +1,48 @@
-"""The `linslam` console script: thin commands that call one library function each.
+"""The `linslam` console script: the core commands of `linslam.cli` and the harness's.
 
-Every sub-command lives in its own module of this package and registers itself on `app`.
-Heavy imports happen inside the commands so that `linslam --help` stays instant.
-Known errors (`LinslamError`, `SimError`) become one line on stderr and exit code 2;
-anything else is a bug and keeps its traceback.
+One module per command, each a plain function that `linslam.cli.make_app` registers.
+`solve` and `synth` need the core dependencies only; `run`, `simulate`, `frontend` and
+`ablate` need the `sim` extra, `compare` the `baselines` one: without it a command says in
+one line which extra to install. Known errors (`LinslamError`, `SimError`) become one line
+on stderr and exit code 2; anything else is a bug and keeps its traceback.
 """
 
 from __future__ import annotations
 
-import logging
 import sys
 
-import typer
-
-from linslam.errors import LinslamError
+from linslam.cli import CORE_COMMANDS
+from linslam.cli import main as _core_main
+from sim.cli.ablate import ablate
+from sim.cli.compare import compare
+from sim.cli.frontend import frontend
+from sim.cli.run import run
+from sim.cli.simulate import simulate
 from sim.errors import SimError
 
-app = typer.Typer(
-    add_completion=False,
-    no_args_is_help=True,
-    pretty_exceptions_enable=False,
-    help="linslam: a linear 2D pose-graph back-end, evaluated in the loop.",
-)
+#: The harness's sub-commands, beside the core ones.
+HARNESS_COMMANDS = (ablate, compare, frontend, run, simulate)
 
-# Sub-commands register themselves on import (one module per command).
-from sim.cli import ablate as _ablate  # noqa: E402, F401
-from sim.cli import compare as _compare  # noqa: E402, F401
-from sim.cli import frontend as _frontend  # noqa: E402, F401
-from sim.cli import run as _run  # noqa: E402, F401
-from sim.cli import simulate as _simulate  # noqa: E402, F401
-from sim.cli import solve as _solve  # noqa: E402, F401
-from sim.cli import synth as _synth  # noqa: E402, F401
+#: Top-level module -> the extra of pyproject.toml that installs it.
+EXTRAS = {
+    "pybullet": "sim",
+    "kiss_icp": "sim",
+    "matplotlib": "sim",
+    "yaml": "sim",
+    "tqdm": "sim",
+    "gtsam": "baselines",
+    "ray": "ray",
+}
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point: run the CLI, turning known errors into one line."""
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    try:
-        # Standalone mode: usage errors print click's usage line and raise SystemExit(2).
-        app(args=argv, prog_name="linslam", standalone_mode=True)
-    except SystemExit as exit_:
-        code = exit_.code
-        return code if isinstance(code, int) else (0 if code is None else 1)
-    except (LinslamError, SimError) as error:
-        print(f"linslam: error: {error}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("linslam: interrupted", file=sys.stderr)
-        return 130
-    return 0
+    """Entry point of the console script: every sub-command, known errors as one line."""
+    return _core_main(
+        argv,
+        commands=sorted((*CORE_COMMANDS, *HARNESS_COMMANDS), key=lambda c: c.__name__),
+        known_errors=(SimError,),
+        extras=EXTRAS,
+    )
 
 
 if __name__ == "__main__":

@@ -18,14 +18,11 @@ from typing import Annotated
 
 import typer
 
-from sim.cli import app
-
 
 def _interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt
 
 
-@app.command()
 def ablate(
     worlds: Annotated[
         list[Path], typer.Argument(metavar="WORLD...", help="World files (worlds/*.yaml).")

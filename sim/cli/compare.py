@@ -18,7 +18,6 @@ from typing import Annotated
 import typer
 
 from linslam.errors import LinslamError
-from sim.cli import app
 from sim.errors import SimError
 
 #: Methods in table order: (key, column title).
@@ -243,7 +242,6 @@ def print_rich_table(rows: list[FileComparison]) -> None:
     Console().print(table)
 
 
-@app.command()
 def compare(
     paths: Annotated[list[Path], typer.Argument(help="g2o files to compare on", metavar="IN.g2o")],
     markdown: Annotated[bool, typer.Option("--markdown", help="print a markdown table")] = False,
@@ -255,6 +253,8 @@ def compare(
     When a method fails on a file its cells say "failed", the reason goes to stderr, the
     table is still printed, and the command then exits with an error (code 2).
     """
+    import gtsam  # noqa: F401  (the baselines extra: without it, say so before any work)
+
     rows = [compare_file(path) for path in paths]
     if markdown:
         print(markdown_table(rows), end="")

@@ -7,10 +7,7 @@ from typing import Annotated
 
 import typer
 
-from sim.cli import app
 
-
-@app.command()
 def frontend(
     log_dir: Annotated[Path, typer.Argument(help="a log folder written by `linslam simulate`")],
     out: Annotated[Path, typer.Option("--out", help="output folder (created; must be empty)")],

@@ -7,12 +7,9 @@ from typing import Annotated
 
 import typer
 
-from sim.cli import app
-
 _DEFAULT_WORLD = Path("worlds/office.yaml")
 
 
-@app.command()
 def run(
     world: Annotated[
         Path, typer.Argument(help="World file (default: the office, its ~100 s loop).")

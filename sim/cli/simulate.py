@@ -7,10 +7,7 @@ from typing import Annotated
 
 import typer
 
-from sim.cli import app
 
-
-@app.command()
 def simulate(
     world: Annotated[Path, typer.Argument(help="World file (worlds/*.yaml).")],
     out: Annotated[Path, typer.Option("--out", help="Log folder to create (whole or not at all).")],
