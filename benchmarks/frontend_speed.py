@@ -33,8 +33,8 @@ from frontends.odometry import kiss_config, scan_to_points
 from frontends.offline import SensorLog, evaluate_log, interpolate_poses, sensor_log_from_events
 from frontends.uncertainty import OdometryNoiseModel, calibrate_odometry_noise, odometry_errors
 from linslam.se2 import between_batch
-from sim.config import load_world, world_from_dict
-from sim.simulation import Simulation
+from sim.world.config import load_world, world_from_dict
+from sim.world.simulation import Simulation
 
 WORLDS = Path(__file__).resolve().parents[1] / "worlds"
 

@@ -5,7 +5,7 @@
 A synthetic graph (`linslam.synthetic`, loops on a quarter of the keyframes) is streamed
 keyframe by keyframe with a GPS fix (σ 0.5 m) every `--fix-every` keyframes. After every
 keyframe the whole estimate is read back from `OnlineBackEnd` (incremental,
-`linslam.online_gps`) and, in the same run, computed by `linslam.solve(graph so far,
+`linslam.online.gps`) and, in the same run, computed by `linslam.solve(graph so far,
 gps=...)`, which is what the back-end did before. Reported: the time of each, their ratio,
 the largest difference between the two estimates over the stream, and the incremental
 stages' work.

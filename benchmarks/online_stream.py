@@ -8,7 +8,7 @@
 Both get the same stream (keyframes in order, each constraint as soon as both of its ends
 exist). iSAM2 (GTSAM's default parameters: relinearisation threshold 0.1, skip 10): one
 `update` per keyframe with its new factors, newest pose read back
-(`sim.baselines.gtsam_isam2_stream`). linslam: `linslam.online.stream_graph`, the whole
+(`sim.harness.baselines.gtsam_isam2_stream`). linslam: `linslam.online.stream_graph`, the whole
 trajectory's estimate read back after every keyframe, refine "linear".
 
 Targets (issue 3): total time <= 1/3 of iSAM2's, p99 <= iSAM2's, final χ² <= 1.6x the
@@ -47,7 +47,7 @@ from functools import partial
 import numpy as np
 
 from benchmarks.shared_data import shared_files
-from sim.baselines import REFERENCE_CHI2_OPTIMA
+from sim.harness.baselines import REFERENCE_CHI2_OPTIMA
 
 FACTORIZATION = {"city10000": "cholesky", "manhattan": "qr"}
 
@@ -169,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
         # name -> run(checkpoint=..., checkpoint_every=...) -> a stream result
         methods = {}
         if not args.no_isam2:
-            from sim.baselines import gtsam_isam2_stream
+            from sim.harness.baselines import gtsam_isam2_stream
 
             factorization = FACTORIZATION.get(stem, "auto")
             methods["iSAM2"] = partial(gtsam_isam2_stream, graph, factorization=factorization)

@@ -8,7 +8,7 @@ process, each `--repeats` times (the fastest run counts: the machine is shared):
 1. the simulator alone (every event, nothing consumes them);
 2. simulator + front-end (KISS-ICP, keyframes, loop closures) on an odometry-only back-end;
 3. the full pipeline of `linslam run`: simulator, front-end, the §5 outlier gate and the
-   online back-end in the loop (`sim.experiment.simulate_and_estimate`, baselines off).
+   online back-end in the loop (`sim.harness.experiment.simulate_and_estimate`, baselines off).
 
 The real-time factor is simulated seconds over wall seconds of the loop; the CPU column is
 the same over process CPU time, which other users' load does not inflate (the load average
@@ -28,8 +28,8 @@ WORLDS = Path(__file__).resolve().parents[1] / "worlds"
 
 
 def _simulator_alone(world_path: Path, route: str | None) -> tuple[float, float, float]:
-    from sim.config import load_world
-    from sim.simulation import Simulation
+    from sim.world.config import load_world
+    from sim.world.simulation import Simulation
 
     world = load_world(world_path)
     wall0, cpu0 = time.perf_counter(), time.process_time()
@@ -43,8 +43,8 @@ def _simulator_alone(world_path: Path, route: str | None) -> tuple[float, float,
 def _with_frontend(world_path: Path, route: str | None) -> tuple[float, float, float]:
     from frontends.config import FrontEndConfig
     from frontends.pipeline import FrontEnd, OdometryOnlyBackEnd
-    from sim.config import load_world
-    from sim.simulation import LidarScan, Simulation, WheelOdometry
+    from sim.world.config import load_world
+    from sim.world.simulation import LidarScan, Simulation, WheelOdometry
 
     world = load_world(world_path)
     frontend = FrontEnd(FrontEndConfig(), OdometryOnlyBackEnd())
@@ -61,7 +61,7 @@ def _with_frontend(world_path: Path, route: str | None) -> tuple[float, float, f
 
 
 def _full(world_path: Path, route: str | None, baselines: bool = False):
-    from sim.experiment import ExperimentConfig, compute_metrics, simulate_and_estimate
+    from sim.harness.experiment import ExperimentConfig, compute_metrics, simulate_and_estimate
 
     config = ExperimentConfig(str(world_path), route=route, baselines=baselines)
     data = simulate_and_estimate(config, progress=False, threads=1)

@@ -17,8 +17,8 @@ import os
 import time
 from pathlib import Path
 
-from sim.config import WorldConfig, load_world
-from sim.simulation import Simulation
+from sim.world.config import WorldConfig, load_world
+from sim.world.simulation import Simulation
 
 WORLDS = Path(__file__).resolve().parents[1] / "worlds"
 

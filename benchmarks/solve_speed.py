@@ -31,7 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     from rich.table import Table
 
     from linslam import chi2, read_g2o, solve
-    from sim.baselines import REFERENCE_CHI2_OPTIMA, gtsam_lm_from_odometry
+    from sim.harness.baselines import REFERENCE_CHI2_OPTIMA, gtsam_lm_from_odometry
 
     table = Table(
         title=f"linslam solve(refine='linear') vs GTSAM LM from odometry, median of {args.repeats}"

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from sim.config import WorldConfig, world_from_dict
+from sim.world.config import WorldConfig, world_from_dict
 
 ROOM_X_M, ROOM_Y_M, WALL_M = 10.0, 6.0, 0.2
 

@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sim.ablation import (
+from sim.cli import main
+from sim.harness.ablation.sweep import (
     SINGLE_THREAD_ENV,
     TIMING_COLUMN_PREFIXES,
     AblationError,
@@ -24,7 +25,6 @@ from sim.ablation import (
     run_ablation,
     synthetic_cell,
 )
-from sim.cli import main
 
 WORLDS = Path(__file__).resolve().parents[1] / "worlds"
 OFFICE, CAMPUS = str(WORLDS / "office.yaml"), str(WORLDS / "campus.yaml")  # no GPS / GPS

@@ -12,7 +12,7 @@ from linslam.cost import chi2
 from linslam.errors import GraphError
 from linslam.graph import PoseGraph
 from linslam.se2 import SE2, align_batch, between_batch, compose_batch, wrap_angle
-from sim import baselines
+from sim.harness import baselines
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 INTEL = DATA / "intel.g2o"

@@ -69,7 +69,7 @@ def test_compare_scores_match_chi2_of_the_methods_own_answers(tmp_path):
     path = tmp_path / "loop.g2o"
     graph = _write_noisy_loop_graph(path)
     result = compare_file(path)
-    from sim import baselines
+    from sim.harness import baselines
 
     lago = baselines.gtsam_lago(graph)
     assert result.scores["gtsam-lago"].chi2 == pytest.approx(chi2(graph, lago.poses), rel=1e-9)

@@ -24,15 +24,15 @@ from linslam.errors import InputError
 from linslam.formats import read_g2o, read_tum
 from linslam.solver import solve
 from sim.cli import main
-from sim.config import world_to_yaml
-from sim.experiment import (
+from sim.harness.experiment import (
     METHODS,
     ExperimentConfig,
     compute_metrics,
     simulate_and_estimate,
     write_run,
 )
-from sim.metrics import absolute_trajectory_error
+from sim.harness.metrics import absolute_trajectory_error
+from sim.world.config import world_to_yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 WORLDS = ROOT / "worlds"
@@ -231,12 +231,12 @@ def test_campus_without_gps_is_not_georeferenced(campus_gps, campus_no_gps):
 def test_a_crash_while_writing_leaves_no_folder_and_keeps_the_previous_run(
     office, office_folder, tmp_path, monkeypatch
 ):
-    import sim.plots
+    import sim.harness.plots
 
     def broken(*_args, **_kwargs):
         raise RuntimeError("disk full (simulated)")
 
-    monkeypatch.setattr(sim.plots, "write_plots", broken)
+    monkeypatch.setattr(sim.harness.plots, "write_plots", broken)
     fresh = tmp_path / "fresh"
     with pytest.raises(RuntimeError, match="disk full"):
         write_run(office, fresh)
@@ -365,7 +365,7 @@ def test_gated_back_end_rebuilt_without_a_closure_equals_one_that_never_had_it()
     from linslam.graph import EdgeKind
     from linslam.online import OnlineBackEnd
     from linslam.se2 import SE2
-    from sim.experiment import GatedBackEnd
+    from sim.harness.experiment import GatedBackEnd
 
     rng = np.random.default_rng(7)
     steps = [SE2.from_xy_theta(0.5, 0.0, 0.3) for _ in range(24)]  # a circle of ~1.7 m radius
@@ -390,7 +390,7 @@ def test_gps_fixes_attach_online_as_the_batch_rule_attaches_them():
     from types import SimpleNamespace
 
     from linslam.gps import attach_fixes_by_time
-    from sim.experiment import _GpsAttacher
+    from sim.harness.experiment import _GpsAttacher
 
     rng = np.random.default_rng(8)
     keyframe_t = np.cumsum(rng.uniform(0.05, 1.5, 80))  # with pauses longer than max_dt

@@ -16,8 +16,8 @@ import yaml
 from frontends.config import FrontEndConfig
 from frontends.offline import evaluate_log, interpolate_poses, sensor_log_from_events
 from frontends.uncertainty import odometry_errors
-from sim.config import load_world, world_from_dict
-from sim.simulation import Simulation
+from sim.world.config import load_world, world_from_dict
+from sim.world.simulation import Simulation
 
 WORLDS = Path(__file__).resolve().parents[1] / "worlds"
 

@@ -20,8 +20,8 @@ from frontends.uncertainty import (
 from linslam.formats import read_g2o, write_g2o
 from linslam.graph import EdgeKind
 from linslam.se2 import SE2, between_batch
-from sim.config import load_world
-from sim.simulation import Simulation
+from sim.world.config import load_world
+from sim.world.simulation import Simulation
 
 WORLDS = Path(__file__).resolve().parents[1] / "worlds"
 

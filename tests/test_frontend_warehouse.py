@@ -12,8 +12,8 @@ from frontends.config import FrontEndConfig
 from frontends.offline import evaluate_log, sensor_log_from_events
 from frontends.pipeline import OdometryOnlyBackEnd
 from linslam.se2 import SE2
-from sim.config import load_world
-from sim.simulation import Simulation
+from sim.world.config import load_world
+from sim.world.simulation import Simulation
 
 WORLDS = Path(__file__).resolve().parents[1] / "worlds"
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from linslam.errors import SolverError
-from linslam.growing import GrowingLaplacian
+from linslam.online.growing import GrowingLaplacian
 
 
 def random_spd(rng, d: int) -> np.ndarray:

@@ -9,7 +9,7 @@ import pytest
 
 from linslam.errors import InputError
 from linslam.se2 import SE2, align_batch, between_batch, compose_batch
-from sim.metrics import (
+from sim.harness.metrics import (
     absolute_trajectory_error,
     relative_pose_error,
     rigid_alignment,

@@ -418,7 +418,7 @@ def test_with_gps_every_estimate_is_the_batch_gps_solve_without_refactorising_ea
 
 
 def test_with_gps_a_stalling_stale_factor_is_replaced_and_the_estimate_stays_exact(monkeypatch):
-    import linslam.online_gps as online_gps
+    import linslam.online.gps as online_gps
 
     monkeypatch.setattr(online_gps, "MAX_ITERATIONS", 10**6)  # never refactor for slowness
     monkeypatch.setattr(online_gps, "STALL_ITERATIONS", 2)  # but give up after 2 iterations

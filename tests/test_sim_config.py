@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import yaml
 
-from sim.config import load_world, world_from_dict, world_to_yaml
 from sim.errors import ConfigError
-from sim.geometry2d import ObstacleMap
-from sim.routes import plan_route
+from sim.world.config import load_world, world_from_dict, world_to_yaml
+from sim.world.geometry2d import ObstacleMap
+from sim.world.routes import plan_route
 
 WORLDS = Path(__file__).resolve().parents[1] / "worlds"
 MINIMAL = """

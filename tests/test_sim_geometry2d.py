@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sim.geometry2d import Obstacle, ObstacleMap, circle_outline, rectangle_outline
+from sim.world.geometry2d import Obstacle, ObstacleMap, circle_outline, rectangle_outline
 
 L_SHAPE = np.array([[0, 0], [4, 0], [4, 1], [1, 1], [1, 4], [0, 4]], dtype=float)
 

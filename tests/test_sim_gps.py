@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sim.config import GpsConfig, GpsOrigin
-from sim.gps import enu_to_geodetic, geodetic_to_enu, in_outage, simulate_fixes
+from sim.world.config import GpsConfig, GpsOrigin
+from sim.world.gps import enu_to_geodetic, geodetic_to_enu, in_outage, simulate_fixes
 
 ORIGIN = GpsOrigin(lat_deg=47.3769, lon_deg=8.5417, alt_m=408.0)
 

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from sim_worlds import ROOM_X_M, ROOM_Y_M, box_room
 
-from sim.config import LidarConfig
-from sim.lidar import MAX_RAYS_PER_BATCH, Lidar
-from sim.world import PhysicsClient, build_world
+from sim.world.config import LidarConfig
+from sim.world.lidar import MAX_RAYS_PER_BATCH, Lidar
+from sim.world.physics import PhysicsClient, build_world
 
 
 def _lidar(world, **lidar) -> tuple[Lidar, object]:

@@ -12,9 +12,9 @@ import pytest
 from sim_worlds import box_room
 
 from sim.cli import main
-from sim.config import world_to_yaml
 from sim.errors import SimError
-from sim.recording import load_log, record
+from sim.world.config import world_to_yaml
+from sim.world.recording import load_log, record
 
 GPS_ON = {"enabled": True, "rate_hz": 1, "sigma_m": 2.0}
 DATA_FILES = ["scans.npz", "gps.csv", "wheel_odometry.tum", "ground_truth.tum", "config.yaml"]

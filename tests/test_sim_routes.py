@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 from sim_worlds import box_room
 
-from sim.config import RobotConfig, WheelOdometryConfig
-from sim.geometry2d import ObstacleMap
-from sim.robot import integrate_arcs
-from sim.routes import plan_route
-from sim.wheel_odometry import integrate_wheel_odometry
+from sim.world.config import RobotConfig, WheelOdometryConfig
+from sim.world.geometry2d import ObstacleMap
+from sim.world.robot import integrate_arcs
+from sim.world.routes import plan_route
+from sim.world.wheel_odometry import integrate_wheel_odometry
 
 
 def _plan(world, route="short"):

@@ -7,9 +7,9 @@ import pytest
 from sim_worlds import box_room
 
 from sim.errors import SimError
-from sim.events import Collision, GpsFix, GroundTruth, LidarScan, WheelOdometry
-from sim.gps import geodetic_to_enu
-from sim.simulation import Simulation
+from sim.world.events import Collision, GpsFix, GroundTruth, LidarScan, WheelOdometry
+from sim.world.gps import geodetic_to_enu
+from sim.world.simulation import Simulation
 
 GPS_ON = {"enabled": True, "rate_hz": 2, "sigma_m": 1.0}
 

@@ -77,7 +77,7 @@ def compare_file(path: Path) -> FileComparison:
         InputError: the file cannot be read as a 2D g2o pose graph.
     """
     from linslam import chi2, read_g2o, solve
-    from sim import baselines
+    from sim.harness import baselines
 
     _progress(f"{path}: reading")
     graph = read_g2o(path)

@@ -18,8 +18,8 @@ def simulate(
     """Run a route headless: scans, GPS, wheel odometry and ground truth into --out."""
     from tqdm import tqdm
 
-    from sim.config import load_world
-    from sim.recording import record
+    from sim.world.config import load_world
+    from sim.world.recording import record
 
     config = load_world(world)
     bars: list[tqdm] = []  # opened on the first scan, once the route's duration is known

@@ -20,15 +20,15 @@ from collections.abc import Iterator
 import numpy as np
 from numpy.typing import NDArray
 
-from sim.config import WorldConfig
 from sim.errors import SimError
-from sim.events import Collision, Event, GpsFix, GroundTruth, LidarScan, WheelOdometry
-from sim.geometry2d import ObstacleMap
-from sim.gps import simulate_fixes
-from sim.lidar import Lidar
-from sim.routes import Trajectory, plan_route
-from sim.wheel_odometry import integrate_wheel_odometry
-from sim.world import PhysicsClient, build_robot, build_world, place_robot
+from sim.world.config import WorldConfig
+from sim.world.events import Collision, Event, GpsFix, GroundTruth, LidarScan, WheelOdometry
+from sim.world.geometry2d import ObstacleMap
+from sim.world.gps import simulate_fixes
+from sim.world.lidar import Lidar
+from sim.world.physics import PhysicsClient, build_robot, build_world, place_robot
+from sim.world.routes import Trajectory, plan_route
+from sim.world.wheel_odometry import integrate_wheel_odometry
 
 __all__ = [
     "Collision",

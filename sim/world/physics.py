@@ -9,7 +9,7 @@ polygon needs no triangulation. Both faces of a triangle report hits.
 
 The robot is a body without a collision shape, placed at the ground-truth pose: the lidar
 rays start on its axis and can never hit it (nor start inside it); collisions with the
-world are decided in the plane by `sim.geometry2d`.
+world are decided in the plane by `sim.world.geometry2d`.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sim.errors import SimError
-from sim.geometry2d import Obstacle
+from sim.world.geometry2d import Obstacle
 
 
 @contextmanager

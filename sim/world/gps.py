@@ -15,8 +15,8 @@ import numpy as np
 import pymap3d
 from numpy.typing import NDArray
 
-from sim.config import GpsConfig, GpsOrigin
-from sim.events import GpsFix
+from sim.world.config import GpsConfig, GpsOrigin
+from sim.world.events import GpsFix
 
 
 def enu_to_geodetic(

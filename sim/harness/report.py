@@ -1,6 +1,6 @@
 """`report.md`: a run's metrics as a page a person reads (tables and the figures).
 
-Definitions used in the tables (also in `sim.metrics`):
+Definitions used in the tables (also in `sim.harness.metrics`):
 
 - ATE: translation RMSE of the keyframes after SE(2) alignment to ground truth (evo's APE,
   translation part, `align=True, correct_scale=False`).
@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from sim.experiment import METHODS, ExperimentConfig
+from sim.harness.experiment import METHODS, ExperimentConfig
 
 _NAMES = {
     "odometry": "odometry only",

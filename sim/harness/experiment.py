@@ -16,7 +16,7 @@ from the admitted constraints (counted in `metrics.json` as `backend_rebuilds`).
 **GPS.** Fixes are attached to the keyframe nearest in time (within `GPS_MAX_DT_S`) as they
 arrive and handed to `OnlineBackEnd.add_gps`; from the second fixed keyframe on, the
 back-end's estimate (what the loop-closure search sees) is the GPS solve in ENU, computed
-incrementally (`linslam.online_gps`). The final
+incrementally (`linslam.online.gps`). The final
 linslam answer with GPS is `linslam.solve(graph, refine, gps=...)` on the graph the back-end
 holds after the last keyframe, the same computation (without GPS it is the online estimate).
 
@@ -27,7 +27,7 @@ flagged closures when the outlier module is on; with every closure sent when it 
 the end; a stale one from a killed run is removed by the next run):
 
     config.yaml            the resolved experiment, world, front-end and outlier settings
-    metrics.json           ATE/RPE per method, counts, timing (see `sim.report`)
+    metrics.json           ATE/RPE per method, counts, timing (see `sim.harness.report`)
     report.md              a readable summary with the figures
     graph.g2o              keyframes (odometry poses) and every constraint sent, flagged too
     loops.csv              every closure sent: verdict, injected label, ground-truth error
@@ -66,12 +66,12 @@ from linslam.online import OnlineBackEnd
 from linslam.outliers import OnlineOutlierFilter, OutlierOptions, Verdict
 from linslam.se2 import SE2, between_batch
 from linslam.solver import REFINE_CHOICES, solve
-from sim.config import WorldConfig, load_world
 from sim.errors import SimError
-from sim.metrics import (
+from sim.harness.metrics import (
     absolute_trajectory_error,
     relative_pose_error,
 )
+from sim.world.config import WorldConfig, load_world
 
 logger = logging.getLogger(__name__)
 
@@ -372,7 +372,7 @@ def simulate_and_estimate(
     config: ExperimentConfig, *, progress: bool = True, threads: int | None = None
 ) -> RunData:
     """Drive the route with the whole pipeline in the loop and run the baselines; no files."""
-    from sim.simulation import GpsFix, GroundTruth, LidarScan, Simulation, WheelOdometry
+    from sim.world.simulation import GpsFix, GroundTruth, LidarScan, Simulation, WheelOdometry
 
     config.validate()
     threads = 1 if threads is None else int(threads)
@@ -485,7 +485,7 @@ def simulate_and_estimate(
     if config.baselines:
         estimates.update(_run_baselines(solver_graph, timings, extra))
     else:
-        from sim.baselines import odometry_poses
+        from sim.harness.baselines import odometry_poses
 
         estimates["odometry"] = odometry_poses(solver_graph)
     return RunData(
@@ -530,7 +530,7 @@ def _gps_measurements(
 def _run_baselines(
     graph: PoseGraph, timings: RunTimings, extra: dict[str, Any]
 ) -> dict[str, NDArray[np.float64]]:
-    from sim.baselines import (
+    from sim.harness.baselines import (
         gtsam_isam2_stream,
         gtsam_lago,
         gtsam_lm_from_odometry,
@@ -742,8 +742,8 @@ def write_run_folder(
     folder: Path, data: RunData, metrics: dict[str, Any], threads: int | None
 ) -> None:
     """Write every output of a run into `folder` (an empty, temporary folder)."""
-    from sim.plots import write_plots
-    from sim.report import render_report
+    from sim.harness.plots import write_plots
+    from sim.harness.report import render_report
 
     write_g2o(folder / "graph.g2o", data.graph, data.frontend.keyframe_odometry_poses)
     (folder / "loops.csv").write_text(_loops_csv(data))

@@ -77,8 +77,8 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from linslam.errors import InputError
 from linslam.graph import EdgeKind, PoseGraph
+from linslam.outliers.paths import Alternatives, Buffer, SupportGraph, adjoint, carry
 from linslam.se2 import between_batch, inverse_batch, rotate_batch, wrap_angle
-from linslam.support import Alternatives, Buffer, SupportGraph, adjoint, carry
 
 logger = logging.getLogger(__name__)
 

@@ -20,10 +20,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from linslam.se2 import compose_batch
-from sim.metrics import align_to_reference, translation_errors
+from sim.harness.metrics import align_to_reference, translation_errors
 
 if TYPE_CHECKING:
-    from sim.experiment import RunData
+    from sim.harness.experiment import RunData
 
 #: Colour and line style of each method, everywhere.
 STYLE = {

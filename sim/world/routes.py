@@ -16,9 +16,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from sim.config import Goto, RobotConfig, Rotate, Route, Wait, flatten_segments
-from sim.geometry2d import ObstacleMap
-from sim.robot import limited_step
+from sim.world.config import Goto, RobotConfig, Rotate, Route, Wait, flatten_segments
+from sim.world.geometry2d import ObstacleMap
+from sim.world.robot import limited_step
 
 logger = logging.getLogger(__name__)
 

@@ -13,8 +13,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from sim.config import WheelOdometryConfig
-from sim.robot import integrate_arcs
+from sim.world.config import WheelOdometryConfig
+from sim.world.robot import integrate_arcs
 
 
 def integrate_wheel_odometry(

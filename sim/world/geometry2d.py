@@ -3,7 +3,7 @@
 The robot moves in the plane, so whether it touches an obstacle is a 2D question: does the
 disc of its footprint overlap the obstacle's outline? Answering it here with numpy (instead
 of a pybullet contact query) is exact, costs microseconds, and also serves the config check
-"is this waypoint inside a wall". pybullet only casts the lidar rays (`sim.world`).
+"is this waypoint inside a wall". pybullet only casts the lidar rays (`sim.world.physics`).
 """
 
 from __future__ import annotations

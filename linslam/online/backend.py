@@ -17,7 +17,7 @@ current estimate when the constraint arrives and checked after the solve that in
 kitti_00 the final estimate equals the batch's (tests/test_online.py).
 
 Each Laplacian is solved on a factor that is *grown*, never rebuilt per keyframe
-(`linslam.growing`): a keyframe attached only by its odometry hangs off the factor as a
+(`linslam.online.growing`): a keyframe attached only by its odometry hangs off the factor as a
 pendant chain, which leaves every earlier solution exact, so its pose follows by
 propagation in O(1) without any solve; every other constraint is a low-rank (Woodbury)
 term; after `max_extra` of them the factor is rebuilt (amortised).
@@ -77,7 +77,7 @@ benchmarks.online_stream` interleaves repeated passes and reports medians).**
 - `max_extra` (low-rank budget between rebuilds) = 48. `--max-extra 32 48 96`: 2.13 /
   2.14 / 2.29 s.
 - Column-major buffers solved in place, and the Woodbury product by cvxopt's BLAS
-  (`linslam.growing`). CHOLMOD reads column-major data: converting C-ordered `(size, k)`
+  (`linslam.online.growing`). CHOLMOD reads column-major data: converting C-ordered `(size, k)`
   arrays cost 72 µs against 29 µs for 3 columns of 7000 rows, each way. cvxopt's gemv on
   `Z` (single-threaded) takes 224 µs against numpy einsum's 357 µs for 96 columns of 7000
   rows; multithreaded OpenBLAS had been 15x slower under contention on this 2-core
@@ -106,7 +106,7 @@ benchmarks.online_stream` interleaves repeated passes and reports medians).**
 Figures: `benchmarks/online_stream.py`.
 
 **With GPS** (fixes at two or more keyframes) the estimate is in ENU: the batch's linear
-GPS stages and gate, incrementally (`linslam.online_gps`).
+GPS stages and gate, incrementally (`linslam.online.gps`).
 
 `refine="none"` (the seed) and `"gauss-newton"` are computed from the accumulated buffers
 when `estimate()` is called, with the batch stages (not incrementally).
@@ -128,8 +128,8 @@ from linslam.cost import chi2
 from linslam.errors import GraphError, InputError
 from linslam.gps import GeodeticOrigin, GpsMeasurements, GpsOptions
 from linslam.graph import EdgeKind, PoseGraph
-from linslam.growing import GrowingLaplacian, Rows
-from linslam.online_gps import OnlineGps
+from linslam.online.gps import OnlineGps
+from linslam.online.growing import GrowingLaplacian, Rows
 from linslam.se2 import SE2, inverse_batch, wrap_angle
 from linslam.structure import EPS_FLOOR_M, EPS_SIGMAS, ReducedGraph, SpanningTree
 
@@ -872,7 +872,7 @@ class OnlineBackEnd:
 
     def _estimate_with_gps(self) -> NDArray:
         """With GPS the estimate is in ENU: the batch's linear GPS stages and gate (§4.2),
-        incrementally (`linslam.online_gps`: warm-started PCG on factors refreshed only when
+        incrementally (`linslam.online.gps`: warm-started PCG on factors refreshed only when
         it slows down). `refine="none"` and `"gauss-newton"` solve the graph so far in batch.
         Cached until something arrives."""
         key = (self.num_keyframes, self.num_constraints, len(self.gps_fixes))

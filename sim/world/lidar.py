@@ -15,10 +15,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
-from sim.config import LidarConfig
+from sim.world.config import LidarConfig
 
 if TYPE_CHECKING:
-    from sim.world import PhysicsClient
+    from sim.world.physics import PhysicsClient
 
 # pybullet refuses batches above MAX_RAY_INTERSECTION_BATCH_SIZE (16384 - 1).
 MAX_RAYS_PER_BATCH = 16_383

@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from sim.errors import ConfigError
-from sim.geometry2d import (
+from sim.world.geometry2d import (
     Obstacle,
     ObstacleMap,
     circle_outline,

@@ -32,10 +32,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from sim.config import WorldConfig, load_world, world_to_yaml
 from sim.errors import SimError
-from sim.events import Collision, GpsFix, GroundTruth, LidarScan, WheelOdometry
-from sim.simulation import Simulation
+from sim.world.config import WorldConfig, load_world, world_to_yaml
+from sim.world.events import Collision, GpsFix, GroundTruth, LidarScan, WheelOdometry
+from sim.world.simulation import Simulation
 
 logger = logging.getLogger(__name__)
 

@@ -87,7 +87,7 @@ TIMING_COLUMN_PREFIXES: tuple[str, ...] = ("timing_s", "realtime_factor", "cell_
 
 _KEY_COLUMNS = ("world", "route", "seed_index", "seed", "gps", "outliers", "false_loops")
 
-# The ATE figures summarised in results.md, when the cells have them (see sim.experiment).
+# The ATE figures summarised in results.md, when the cells have them (see sim.harness.experiment).
 ATE_METRICS: dict[str, str] = {
     "ate_m": "after the best rigid alignment to ground truth",
     "ate_enu_m": "each method's output as it is, in the ENU frame (GPS on)",
@@ -216,7 +216,7 @@ class AblationGrid:
             AblationError: an unreadable world, unknown routes, two worlds of one name.
             ConfigError: a world file that is not valid.
         """
-        from sim.config import load_world
+        from sim.world.config import load_world
 
         worlds = []
         for path in self.worlds:
@@ -334,7 +334,7 @@ CellFunction = Callable[[Cell, Path], Mapping[str, Any]]
 
 def run_experiment_cell(cell: Cell, out_dir: Path) -> dict[str, Any]:
     """The default cell: the real experiment (simulator, KISS-ICP, linslam, baselines)."""
-    from sim.experiment import ExperimentConfig, run_experiment
+    from sim.harness.experiment import ExperimentConfig, run_experiment
 
     config = ExperimentConfig(
         world=cell.world,

@@ -1,0 +1,1 @@
+"""The evaluation harness: the experiment loop, baselines, metrics, run folders, ablations."""

@@ -1,0 +1,1 @@
+"""Ablation sweeps: grid, cells, executors, resume, results."""
