@@ -24,7 +24,7 @@ WORLD = Path(__file__).resolve().parents[1] / "worlds" / "campus.yaml"
 
 
 def _numbers(path: Path) -> list[dict[str, str]]:
-    from sim.harness.ablation.sweep import TIMING_COLUMN_PREFIXES
+    from sim.harness.ablation import TIMING_COLUMN_PREFIXES
 
     with open(path) as handle:
         return [
@@ -42,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from sim.harness.ablation.sweep import AblationGrid, run_ablation, synthetic_cell
+    from sim.harness.ablation import AblationGrid, run_ablation, synthetic_cell
 
     grid = AblationGrid(
         worlds=(str(WORLD),), seeds=args.seeds, gps=(False,), outliers=(True, False),

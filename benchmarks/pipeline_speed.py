@@ -8,7 +8,7 @@ process, each `--repeats` times (the fastest run counts: the machine is shared):
 1. the simulator alone (every event, nothing consumes them);
 2. simulator + front-end (KISS-ICP, keyframes, loop closures) on an odometry-only back-end;
 3. the full pipeline of `linslam run`: simulator, front-end, the §5 outlier gate and the
-   online back-end in the loop (`sim.harness.experiment.simulate_and_estimate`, baselines off).
+   online back-end in the loop (`sim.harness.loop.simulate_and_estimate`, baselines off).
 
 The real-time factor is simulated seconds over wall seconds of the loop; the CPU column is
 the same over process CPU time, which other users' load does not inflate (the load average
@@ -61,7 +61,9 @@ def _with_frontend(world_path: Path, route: str | None) -> tuple[float, float, f
 
 
 def _full(world_path: Path, route: str | None, baselines: bool = False):
-    from sim.harness.experiment import ExperimentConfig, compute_metrics, simulate_and_estimate
+    from sim.harness.evaluation import compute_metrics
+    from sim.harness.loop import simulate_and_estimate
+    from sim.harness.run_data import ExperimentConfig
 
     config = ExperimentConfig(str(world_path), route=route, baselines=baselines)
     data = simulate_and_estimate(config, progress=False, threads=1)

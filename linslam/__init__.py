@@ -34,6 +34,7 @@ _EXPORTS = {
     "GpsOptions": "linslam.gps",
     "EdgeKind": "linslam.graph",
     "PoseGraph": "linslam.graph",
+    "GatedBackEnd": "linslam.online",
     "OnlineBackEnd": "linslam.online",
     "stream_graph": "linslam.online",
     "OnlineOutlierFilter": "linslam.outliers",
@@ -51,6 +52,7 @@ __all__ = [
     "REFINE_CHOICES",
     "SE2",
     "EdgeKind",
+    "GatedBackEnd",
     "GeodeticOrigin",
     "GpsMeasurements",
     "GpsOptions",
@@ -97,7 +99,7 @@ if TYPE_CHECKING:
     from linslam.formats import read_g2o, read_tum, write_g2o, write_tum
     from linslam.gps import GeodeticOrigin, GpsMeasurements, GpsOptions
     from linslam.graph import EdgeKind, PoseGraph
-    from linslam.online import OnlineBackEnd, stream_graph
+    from linslam.online import GatedBackEnd, OnlineBackEnd, stream_graph
     from linslam.outliers import OnlineOutlierFilter, OutlierOptions, detect_outliers
     from linslam.se2 import SE2, wrap_angle
     from linslam.solver import REFINE_CHOICES, Solution, Stage, solve

@@ -34,6 +34,53 @@ def inverse_3x3(A: NDArray[np.float64]) -> NDArray[np.float64]:
     return cof / det[:, None, None]
 
 
+def spd_problem(
+    matrices: NDArray[np.float64], what: str = "information matrix"
+) -> tuple[int, str] | None:
+    """The first of `(M, 3, 3)` matrices that is not a finite, symmetric, positive-definite
+    `what`, with what is wrong ("an asymmetric information matrix"); None when all are.
+
+    Symmetry and definiteness are judged relative to each matrix's largest entry, so the
+    test does not depend on units: asymmetry beyond 1e-9 of it (round-off of an inverse is
+    ~1e-16), or a smallest eigenvalue below 1e-12 of it (no constraint is that certain in
+    one direction and not another: the system would be singular in double precision).
+    """
+    matrices = np.asarray(matrices, dtype=np.float64).reshape(-1, 3, 3)
+    if len(matrices) == 0:
+        return None
+    finite = np.all(np.isfinite(matrices.reshape(len(matrices), -1)), axis=1)
+    bad = np.flatnonzero(~finite)
+    if len(bad):
+        return int(bad[0]), f"a non-finite {what}"
+    scale = np.abs(matrices).max(axis=(1, 2))
+    asymmetry = np.abs(matrices - matrices.transpose(0, 2, 1)).max(axis=(1, 2))
+    bad = np.flatnonzero(asymmetry > 1e-9 * scale)
+    if len(bad):
+        return int(bad[0]), f"an asymmetric {what}"
+    smallest = np.linalg.eigvalsh(matrices)[:, 0]
+    bad = np.flatnonzero(smallest <= 1e-12 * np.maximum(scale, 1e-300))
+    if len(bad):
+        e = int(bad[0])
+        article = "an" if what[0] in "aeiou" else "a"
+        return e, (
+            f"{article} {what} that is not positive definite (smallest eigenvalue "
+            f"{smallest[e]:.3g}); every constraint needs full rank"
+        )
+    return None
+
+
+def check_spd_3x3(matrix, what: str, where: str) -> NDArray[np.float64]:
+    """`matrix` as a `(3, 3)` array, or `InputError` unless it is a finite, symmetric,
+    positive-definite `what` ("covariance"); `where` names it in the message."""
+    arr = np.asarray(matrix, dtype=np.float64)
+    if arr.shape != (3, 3):
+        raise InputError(f"{where}: the {what} must be a finite 3x3 matrix, got {arr!r}")
+    problem = spd_problem(arr[None], what)
+    if problem is not None:
+        raise InputError(f"{where} has {problem[1]}")
+    return arr
+
+
 class EdgeKind(IntEnum):
     """What produced a constraint. Odometry joins consecutive keyframes."""
 
@@ -184,33 +231,10 @@ class PoseGraph:
         if len(bad):
             e = int(bad[0])
             raise InputError(f"{self._where(e)} has a non-finite pose", self.source, self._line(e))
-        info = self.information
-        finite = np.all(np.isfinite(info.reshape(len(info), -1)), axis=1)
-        bad = np.flatnonzero(~finite)
-        if len(bad):
-            e = int(bad[0])
-            raise InputError(
-                f"{self._where(e)} has a non-finite information matrix", self.source, self._line(e)
-            )
-        asym = np.abs(info - info.transpose(0, 2, 1)).max(axis=(1, 2)) if len(info) else np.zeros(0)
-        scale = np.abs(info).max(axis=(1, 2)) if len(info) else np.zeros(0)
-        bad = np.flatnonzero(asym > 1e-9 * np.maximum(scale, 1.0))
-        if len(bad):
-            e = int(bad[0])
-            raise InputError(
-                f"{self._where(e)} has an asymmetric information matrix", self.source, self._line(e)
-            )
-        if len(info):
-            smallest = np.linalg.eigvalsh(info)[:, 0]
-            bad = np.flatnonzero(smallest <= 1e-12 * np.maximum(scale, 1e-300))
-            if len(bad):
-                e = int(bad[0])
-                raise InputError(
-                    f"{self._where(e)} has an information matrix that is not positive definite "
-                    f"(smallest eigenvalue {smallest[e]:.3g}); every constraint needs full rank",
-                    self.source,
-                    self._line(e),
-                )
+        problem = spd_problem(self.information)
+        if problem is not None:
+            e, what = problem
+            raise InputError(f"{self._where(e)} has {what}", self.source, self._line(e))
         if self.initial_poses is not None:
             if self.initial_poses.shape != (len(ids), 3):
                 raise InputError(

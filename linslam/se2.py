@@ -14,6 +14,8 @@ from typing import overload
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from linslam.errors import InputError
+
 _TWO_PI = 2.0 * np.pi
 
 
@@ -34,6 +36,37 @@ def wrap_angle(theta_rad: ArrayLike) -> NDArray[np.float64] | float:
     wrapped[wrapped >= np.pi] -= _TWO_PI
     wrapped[wrapped < -np.pi] += _TWO_PI
     return wrapped
+
+
+# --- one pose as three numbers: scalar arithmetic, no array overhead ----------------------
+
+
+def compose_pose(T_a_b, T_b_c) -> tuple[float, float, float]:
+    """`T_a_b @ T_b_c` of two poses given as `(x, y, θ)` sequences, in scalar arithmetic (the
+    online stages compose one pose at a time, where array calls cost more than the math)."""
+    c, s = math.cos(T_a_b[2]), math.sin(T_a_b[2])
+    return (
+        T_a_b[0] + c * T_b_c[0] - s * T_b_c[1],
+        T_a_b[1] + s * T_b_c[0] + c * T_b_c[1],
+        wrap_angle(T_a_b[2] + T_b_c[2]),
+    )
+
+
+def inverse_pose(T_a_b) -> tuple[float, float, float]:
+    """`T_a_b⁻¹` of a pose given as an `(x, y, θ)` sequence, in scalar arithmetic."""
+    c, s = math.cos(T_a_b[2]), math.sin(T_a_b[2])
+    return (-(c * T_a_b[0] + s * T_a_b[1]), s * T_a_b[0] - c * T_a_b[1], wrap_angle(-T_a_b[2]))
+
+
+def check_pose(T, where: str) -> NDArray[np.float64]:
+    """`(3,)` `[x, y, θ]` of an `SE2` or of three numbers; `InputError` unless finite.
+
+    `where` names the pose in the message ("constraint 3 -> 7").
+    """
+    arr = T.as_array() if isinstance(T, SE2) else np.asarray(T, dtype=np.float64).reshape(-1)
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise InputError(f"{where}: the relative pose must be a finite SE2 or [x, y, θ]")
+    return arr
 
 
 @dataclass(frozen=True, slots=True)
@@ -79,10 +112,7 @@ class SE2:
         return np.array([self.x, self.y])
 
     def inverse(self) -> SE2:
-        c, s = math.cos(self.theta), math.sin(self.theta)
-        return SE2(
-            -(c * self.x + s * self.y), s * self.x - c * self.y, float(wrap_angle(-self.theta))
-        )
+        return SE2(*inverse_pose((self.x, self.y, self.theta)))
 
     @overload
     def __matmul__(self, other: SE2) -> SE2: ...
@@ -91,13 +121,9 @@ class SE2:
 
     def __matmul__(self, other):
         """Compose with another pose, or act on points of shape `(2,)` or `(N, 2)`."""
-        c, s = math.cos(self.theta), math.sin(self.theta)
         if isinstance(other, SE2):
-            return SE2(
-                self.x + c * other.x - s * other.y,
-                self.y + s * other.x + c * other.y,
-                float(wrap_angle(self.theta + other.theta)),
-            )
+            return SE2(*compose_pose((self.x, self.y, self.theta), (other.x, other.y, other.theta)))
+        c, s = math.cos(self.theta), math.sin(self.theta)
         points = np.asarray(other, dtype=np.float64)
         R = np.array([[c, -s], [s, c]])
         return points @ R.T + np.array([self.x, self.y])

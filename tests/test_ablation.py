@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from sim.cli import main
-from sim.harness.ablation.sweep import (
+from sim.harness.ablation import (
     SINGLE_THREAD_ENV,
     TIMING_COLUMN_PREFIXES,
     AblationError,

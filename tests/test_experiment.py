@@ -24,14 +24,11 @@ from linslam.errors import InputError
 from linslam.formats import read_g2o, read_tum
 from linslam.solver import solve
 from sim.cli import main
-from sim.harness.experiment import (
-    METHODS,
-    ExperimentConfig,
-    compute_metrics,
-    simulate_and_estimate,
-    write_run,
-)
+from sim.harness.evaluation import compute_metrics
+from sim.harness.loop import simulate_and_estimate
 from sim.harness.metrics import absolute_trajectory_error
+from sim.harness.run_data import METHODS, ExperimentConfig
+from sim.harness.run_folder import write_run
 from sim.world.config import world_to_yaml
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -363,9 +360,8 @@ def test_stale_partial_of_a_dead_process_is_removed_but_a_live_ones_is_kept(box_
 
 def test_gated_back_end_rebuilt_without_a_closure_equals_one_that_never_had_it():
     from linslam.graph import EdgeKind
-    from linslam.online import OnlineBackEnd
+    from linslam.online import GatedBackEnd, OnlineBackEnd
     from linslam.se2 import SE2
-    from sim.harness.experiment import GatedBackEnd
 
     rng = np.random.default_rng(7)
     steps = [SE2.from_xy_theta(0.5, 0.0, 0.3) for _ in range(24)]  # a circle of ~1.7 m radius
@@ -390,7 +386,7 @@ def test_gps_fixes_attach_online_as_the_batch_rule_attaches_them():
     from types import SimpleNamespace
 
     from linslam.gps import attach_fixes_by_time
-    from sim.harness.experiment import _GpsAttacher
+    from sim.harness.loop import _GpsAttacher
 
     rng = np.random.default_rng(8)
     keyframe_t = np.cumsum(rng.uniform(0.05, 1.5, 80))  # with pauses longer than max_dt

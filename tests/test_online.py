@@ -2,15 +2,14 @@
 
 import json
 import time
-from collections.abc import Iterator
 
 import numpy as np
 import pytest
 from shared_data import data_file
+from streams import feed_keyframes
 
 from linslam import SE2, GraphError, InputError, PoseGraph, chi2, read_g2o, solve
-from linslam.graph import EdgeKind
-from linslam.online import OnlineBackEnd, OnlineStats, stream_graph, stream_order
+from linslam.online import OnlineBackEnd, OnlineStats, stream_graph
 from linslam.refine import express_in_frame_of
 from linslam.se2 import between_batch, wrap_angle
 from linslam.similarity import build_similarity_system
@@ -316,24 +315,6 @@ def test_cli_online_json_reports_stream_timings(tmp_path, capsys):
     assert set(summary["update_ms"]) == {"median", "p99", "max"}
     assert summary["chi2"] == pytest.approx(solve(read_g2o(path)).chi2, rel=1e-6)
     assert 0.0 <= summary["lag_bound_max"] <= 0.1  # isotropic: no lag at all
-
-
-def feed_keyframes(backend: OnlineBackEnd, graph: PoseGraph) -> Iterator[int]:
-    """Feed a chain graph through the public API (covariances), keyframe by keyframe: yields
-    each keyframe's index once it and the constraints it completes are in."""
-    odometry, arrivals = stream_order(graph)
-    cov = graph.covariance()
-    for j in range(graph.num_nodes):
-        if j == 0:
-            backend.add_keyframe(SE2(), np.eye(3))
-        else:
-            backend.add_keyframe(SE2.from_array(graph.T_ik[odometry[j]]), cov[odometry[j]])
-        for e in arrivals[j]:
-            backend.add_constraint(
-                int(graph.edge_i[e]), int(graph.edge_k[e]), SE2.from_array(graph.T_ik[e]),
-                cov[e], EdgeKind(int(graph.kind[e])),
-            )  # fmt: skip
-        yield j
 
 
 def stream_graph_into(backend: OnlineBackEnd, graph: PoseGraph) -> None:

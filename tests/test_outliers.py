@@ -228,7 +228,7 @@ def test_evaluate_rejection_counts_true_and_false_positives():
 def test_runs_compose_like_the_chained_odometry_with_first_order_covariance():
     """A run's prefix-product transform equals the chained odometry; its covariance matches
     Monte Carlo of the chained noise."""
-    from linslam.outliers.online import _support_graph_of
+    from linslam.outliers.batch import _support_graph_of
     from linslam.outliers.paths import RUN
 
     rng = np.random.default_rng(7)

@@ -29,6 +29,7 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from linslam.gps import GpsMeasurements, GpsOptions, gate_fixes
+from linslam.online.pcg import preconditioned_cg
 from linslam.sparse import SparseCholesky
 
 logger = logging.getLogger(__name__)
@@ -113,28 +114,8 @@ class _Stage:
                     z[nf:] = np.einsum("nab,nb->na", D_inv, r[nf:])
             return z
 
-        def dot(a: NDArray, c: NDArray) -> float:
-            return float(np.vdot(a, c).real)
-
-        r = b - apply(x)
-        z = precondition(r)
-        rz = dot(r, z)
-        scale = max(dot(b, precondition(b)), 1e-300)
-        p = z
-        iterations = 0
-        while rz > PCG_TOLERANCE**2 * scale:
-            if iterations == STALL_ITERATIONS:
-                return x, False, iterations
-            Ap = apply(p)
-            alpha = rz / dot(p, Ap)
-            x = x + alpha * p
-            r = r - alpha * Ap
-            z = precondition(r)
-            rz_new = dot(r, z)
-            p = z + (rz_new / rz) * p
-            rz = rz_new
-            iterations += 1
-        return x, True, iterations
+        scale = max(float(np.vdot(b, precondition(b)).real), 1e-300)
+        return preconditioned_cg(apply, precondition, b, x, PCG_TOLERANCE, STALL_ITERATIONS, scale)
 
 
 class OnlineGps:

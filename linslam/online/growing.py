@@ -27,29 +27,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from linslam.errors import SolverError
+from linslam.rows import Rows
 from linslam.sparse import SparseCholesky
-
-
-class Rows:
-    """A growable numpy array (amortised O(1) append along the first axis)."""
-
-    def __init__(self, tail: tuple[int, ...] = (), dtype=np.float64, capacity: int = 64):
-        self.data = np.zeros((capacity, *tail), dtype=dtype)
-        self.n = 0
-
-    def append(self, value) -> int:
-        if self.n == len(self.data):
-            grown = np.zeros((2 * len(self.data), *self.data.shape[1:]), dtype=self.data.dtype)
-            grown[: self.n] = self.data[: self.n]
-            self.data = grown
-        self.data[self.n] = value
-        self.n += 1
-        return self.n - 1
-
-    @property
-    def view(self) -> NDArray:
-        return self.data[: self.n]
-
 
 #: Signs of a constraint's four Laplacian blocks, in `_triplets`' order (ii, kk, ki, ik).
 _BLOCK_SIGNS = np.array([1.0, 1.0, -1.0, -1.0])

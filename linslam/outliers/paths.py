@@ -14,17 +14,15 @@ from __future__ import annotations
 import itertools
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
+from linslam.outliers.options import OutlierOptions
+from linslam.rows import Rows
 from linslam.se2 import between_batch, compose_batch, inverse_batch
-
-if TYPE_CHECKING:
-    from linslam.outliers import OutlierOptions
 
 
 def adjoint(T: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -47,44 +45,6 @@ NONE, RUN, CON = 0, 1, 2  # hop kinds
 FAR = 1 << 20  # hop count of nodes a run cannot join
 
 
-class Buffer:
-    """A growable numpy array (amortised O(1) append)."""
-
-    def __init__(self, tail: tuple[int, ...], dtype: type, fill: float = 0) -> None:
-        self._a = np.full((64, *tail), fill, dtype=dtype)
-        self._fill = fill
-        self.n = 0
-
-    def append(self, row: ArrayLike) -> None:
-        if self.n == len(self._a):
-            grown = np.full((2 * len(self._a), *self._a.shape[1:]), self._fill, self._a.dtype)
-            grown[: self.n] = self._a
-            self._a = grown
-        self._a[self.n] = row
-        self.n += 1
-
-    def append_many(self, rows: NDArray) -> None:
-        rows = np.asarray(rows, dtype=self._a.dtype)
-        need = self.n + len(rows)
-        if need > len(self._a):
-            grown = np.full((max(2 * len(self._a), need), *self._a.shape[1:]), self._fill)
-            grown = grown.astype(self._a.dtype)
-            grown[: self.n] = self._a[: self.n]
-            self._a = grown
-        self._a[self.n : need] = rows
-        self.n = need
-
-    @property
-    def data(self) -> NDArray:
-        return self._a[: self.n]
-
-    def set_all(self, values: NDArray) -> None:
-        self._a = np.array(values, dtype=self._a.dtype, copy=True)
-        if len(self._a) == 0:
-            self._a = np.full((64, *self._a.shape[1:]), self._fill, self._a.dtype)
-        self.n = len(values)
-
-
 @dataclass
 class Alternatives:
     edges: NDArray[np.int64]  # (E,) the constraints tested
@@ -104,17 +64,17 @@ class SupportGraph:
         self.R = options.max_run_keyframes
         self.run_cost = -math.log1p(-min(options.prior_probabilities))
         # chain, per node: segment id, pose in the segment's first frame, prefix covariance
-        self.seg = Buffer((), np.int64)
-        self.P = Buffer((3,), np.float64)
-        self.S = Buffer((3, 3), np.float64)
+        self.seg = Rows(dtype=np.int64)
+        self.P = Rows((3,))
+        self.S = Rows((3, 3))
         # constraints, per edge
-        self.ei = Buffer((), np.int64)
-        self.ek = Buffer((), np.int64)
-        self.T = Buffer((3,), np.float64)
-        self.cov = Buffer((3, 3), np.float64)
-        self.cost = Buffer((), np.float64)  # -log(1 - p): path costs add
-        self.usable = Buffer((), np.bool_, fill=False)
-        self.is_constraint = Buffer((), np.bool_, fill=False)
+        self.ei = Rows(dtype=np.int64)
+        self.ek = Rows(dtype=np.int64)
+        self.T = Rows((3,))
+        self.cov = Rows((3, 3))
+        self.cost = Rows()  # -log(1 - p): path costs add
+        self.usable = Rows(dtype=np.bool_)
+        self.is_constraint = Rows(dtype=np.bool_)
         self.adj: list[list[tuple[int, int, int]]] = []
         self._csr: tuple[NDArray, ...] | None = None
         # online: constraints added since the grid index was last built
@@ -127,14 +87,14 @@ class SupportGraph:
         """A keyframe; `T_prev_new` is the odometry from the previous one, None: a new segment."""
         n = self.seg.n
         if T_prev_new is None or n == 0:
-            self.seg.append(0 if n == 0 else self.seg.data[-1] + 1)
+            self.seg.append(0 if n == 0 else self.seg.view[-1] + 1)
             self.P.append(np.zeros(3))
-            self.S.append(self.S.data[-1] if n else np.zeros((3, 3)))
+            self.S.append(self.S.view[-1] if n else np.zeros((3, 3)))
         else:
-            self.seg.append(self.seg.data[-1])
-            P_new = compose_batch(self.P.data[-1], T_prev_new)
+            self.seg.append(self.seg.view[-1])
+            P_new = compose_batch(self.P.view[-1], T_prev_new)
             Ad = adjoint(P_new[None])
-            self.S.append(self.S.data[-1] + carry(Ad, cov[None])[0])
+            self.S.append(self.S.view[-1] + carry(Ad, cov[None])[0])
             self.P.append(P_new)
         self.adj.append([])
         return n
@@ -159,8 +119,8 @@ class SupportGraph:
         """Index the oriented constraints by the cells `(start // R, end // R)` of a grid over
         node pairs, so a query for "leaving near i, arriving near k" reads only the cells it
         needs. Online, constraints added later wait in a short list until the next build."""
-        ei, ek = self.ei.data, self.ek.data
-        con = np.flatnonzero(self.is_constraint.data)
+        ei, ek = self.ei.view, self.ek.view
+        con = np.flatnonzero(self.is_constraint.view)
         start = np.concatenate([ei[con], ek[con]])
         other = np.concatenate([ek[con], ei[con]])
         eid = np.concatenate([con, con])
@@ -232,9 +192,9 @@ class SupportGraph:
         """
         opt = self.options
         H, R = opt.max_hops, self.R
-        seg, usable, cost = self.seg.data, self.usable.data, self.cost.data
+        seg, usable, cost = self.seg.view, self.usable.view, self.cost.view
         edges = np.asarray(edges, dtype=np.int64)
-        Ie, Ke = self.ei.data[edges], self.ek.data[edges]
+        Ie, Ke = self.ei.view[edges], self.ek.view[edges]
 
         def hops(x: NDArray, y: NDArray) -> NDArray:
             h = -(-np.abs(x - y) // R)
@@ -386,7 +346,7 @@ class SupportGraph:
         if len(run):
             ra, rb = a[run], b[run]
             lo, hi = np.minimum(ra, rb), np.maximum(ra, rb)
-            P, S = self.P.data, self.S.data
+            P, S = self.P.view, self.S.view
             T_lo_hi = between_batch(P[lo], P[hi])
             C_lo_hi = carry(adjoint(inverse_batch(P[hi])), S[hi] - S[lo])
             back = ra > rb
@@ -398,7 +358,7 @@ class SupportGraph:
         con = np.flatnonzero(kind == CON)
         if len(con):
             eid, rev = a[con], b[con] == 1
-            T_con, C_con = self.T.data[eid].copy(), self.cov.data[eid].copy()
+            T_con, C_con = self.T.view[eid].copy(), self.cov.view[eid].copy()
             if np.any(rev):
                 C_con[rev] = carry(adjoint(T_con[rev]), C_con[rev])
                 T_con[rev] = inverse_batch(T_con[rev])
@@ -411,7 +371,7 @@ class SupportGraph:
         edges = np.asarray(edges, dtype=np.int64).reshape(-1)
         paths, owner = self.candidate_paths(edges)
         A, CA = self.compose_paths(paths)
-        z, Cz = self.T.data[edges], self.cov.data[edges]
+        z, Cz = self.T.view[edges], self.cov.view[edges]
         err = between_batch(A, z[owner])
         d2 = np.einsum("ni,nij,nj->n", err, np.linalg.inv(CA + Cz[owner]), err)
         return Alternatives(edges, owner, np.bincount(owner, minlength=len(edges)), A, CA, d2)
@@ -430,7 +390,7 @@ class SupportGraph:
         opt = self.options
         edges = np.asarray(edges, dtype=np.int64).reshape(-1)
         n, R = self.seg.n, self.R
-        seg, ei, ek, cost = self.seg.data, self.ei.data, self.ek.data, self.cost.data
+        seg, ei, ek, cost = self.seg.view, self.ei.view, self.ek.view, self.cost.view
         steps = np.flatnonzero(seg[1:] == seg[:-1])
         con = np.flatnonzero(allowed)
         lo = np.concatenate([steps, np.minimum(ei[con], ek[con])])
@@ -466,7 +426,7 @@ class SupportGraph:
         chi2s: list[float] = []
         for pos, e in enumerate(edges.tolist()):
             i, k = int(ei[e]), int(ek[e])
-            z, Cz = self.T.data[e], self.cov.data[e]
+            z, Cz = self.T.view[e], self.cov.view[e]
             removed: list[tuple[int, float]] = []
             agree = disagree = 0
             for _ in range(opt.extended_paths):

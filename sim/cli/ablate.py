@@ -65,7 +65,7 @@ def ablate(
     from tqdm import tqdm
 
     from linslam import REFINE_CHOICES
-    from sim.harness.ablation.sweep import (
+    from sim.harness.ablation import (
         AblationError,
         AblationGrid,
         CellOutcome,

@@ -42,7 +42,8 @@ def run(
     from rich.console import Console
     from rich.table import Table
 
-    from sim.harness.experiment import METHODS, ExperimentConfig, default_run_dir, run_experiment
+    from sim.harness.experiment import run_experiment
+    from sim.harness.run_data import METHODS, ExperimentConfig, default_run_dir
     from sim.world.config import load_world
 
     # SIGTERM unwinds like Ctrl-C, so the temporary run folder is removed on the way out.

@@ -20,7 +20,6 @@ GTSAM conventions used here (checked against GTSAM's source and by `tests/test_b
 
 from __future__ import annotations
 
-import heapq
 import logging
 import time
 from collections.abc import Callable
@@ -33,8 +32,9 @@ from numpy.typing import NDArray
 from linslam.cost import chi2
 from linslam.errors import GraphError, format_node_list
 from linslam.graph import PoseGraph
-from linslam.online import UpdateTimes
+from linslam.online import StreamResult
 from linslam.se2 import SE2, align_batch, compose_batch, inverse_batch, rotate_batch, wrap_angle
+from linslam.structure import grow_spanning_tree
 
 logger = logging.getLogger(__name__)
 
@@ -88,24 +88,19 @@ class BaselineResult:
     gtsam_error: float | None = None
 
 
-@dataclass(frozen=True)
-class StreamResult(UpdateTimes):
-    """iSAM2 fed keyframe by keyframe.
+@dataclass(frozen=True, kw_only=True)
+class Isam2StreamResult(StreamResult):
+    """iSAM2 fed keyframe by keyframe: `StreamResult` (`update_ms`: each keyframe's `update`
+    plus the read-back; `seconds`: factor building, updates and the final estimate), and
 
     Attributes:
-        poses: `(N, 3)` final estimate, keyframe order, first keyframe at identity.
         newest_poses: `(N, 3)` the newest keyframe's estimate read back right after its update
             (what an online system would have used at that moment).
-        update_ms: `(N,)` wall time of each keyframe's `update` plus the read-back, in ms.
-        seconds: wall time of the whole stream (factor building, updates, final estimate).
         factorization: the one that produced the result ("cholesky" or "qr").
         restarted: True when Cholesky failed and the stream was rerun with QR.
     """
 
-    poses: NDArray[np.float64]
     newest_poses: NDArray[np.float64]
-    update_ms: NDArray[np.float64]
-    seconds: float
     factorization: str
     restarted: bool = False
     gtsam_error: float | None = None
@@ -179,46 +174,23 @@ def costs_of(graph: PoseGraph, poses: NDArray[np.float64]) -> Costs:
 
 
 def _spanning_tree(graph: PoseGraph) -> tuple[NDArray[np.intp], NDArray[np.float64]]:
-    """Parent of every keyframe and the pose of each keyframe in its parent's frame.
+    """Parent of every keyframe and the pose of each keyframe in its parent's frame: the
+    predecessor tree of linslam's solver (`linslam.structure.grow_spanning_tree`), grown in
+    keyframe order; when the odometry chain is complete this is exactly the chain `0-1-2-…`.
 
-    The tree is grown in keyframe order: the next keyframe attached is always the smallest
-    index reachable from the tree, through its closest-in-order placed neighbour. When the
-    odometry chain is complete this is exactly the chain `0-1-2-…`.
+    Raises:
+        GraphError: the graph is not connected (names the keyframes that cannot be reached).
     """
-    n = graph.num_nodes
-    # Both directions of every constraint: (from, to, T_from_to).
-    T_rev = inverse_batch(graph.T_ik)
-    src = np.concatenate([graph.edge_i, graph.edge_k])
-    dst = np.concatenate([graph.edge_k, graph.edge_i])
-    T = np.concatenate([graph.T_ik, T_rev])
-    order = np.argsort(src, kind="stable")
-    src, dst, T = src[order], dst[order], T[order]
-    starts = np.searchsorted(src, np.arange(n + 1))
-
-    parent = np.full(n, -1, dtype=np.intp)
-    T_parent_child = np.zeros((n, 3))
-    placed = np.zeros(n, dtype=bool)
-    heap: list[tuple[int, int, int]] = [(0, 0, -1)]  # (child, |child - parent|, directed edge)
-    while heap:
-        child, _, edge = heapq.heappop(heap)
-        if placed[child]:
-            continue
-        placed[child] = True
-        if edge >= 0:
-            parent[child] = src[edge]
-            T_parent_child[child] = T[edge]
-        for e in range(starts[child], starts[child + 1]):
-            nb = int(dst[e])
-            if not placed[nb]:
-                heapq.heappush(heap, (nb, abs(nb - child), e))
-    if not placed.all():
-        missing = graph.node_ids[~placed]
+    try:
+        tree = grow_spanning_tree(graph)
+    except GraphError as error:
+        missing = np.asarray(error.nodes, dtype=np.int64)
         raise GraphError(
             f"the graph is not connected: keyframes {format_node_list(missing)} cannot be "
             f"reached from keyframe {graph.node_ids[0]}; add constraints or solve the parts apart",
             missing,
-        )
-    return parent, T_parent_child
+        ) from None
+    return tree.parent, tree.T_parent_node
 
 
 def require_connected(graph: PoseGraph) -> None:
@@ -417,7 +389,7 @@ def gtsam_isam2_stream(
     factorization: Factorization = "auto",
     checkpoint: Checkpoint | None = None,
     checkpoint_every: int = 0,
-) -> StreamResult:
+) -> Isam2StreamResult:
     """Feed keyframes to GTSAM iSAM2 one by one, one `update` per keyframe.
 
     Each constraint enters with the later of its two keyframes. The new keyframe's initial
@@ -484,7 +456,7 @@ def _arrivals(graph: PoseGraph) -> _Arrivals:
 
 def _stream(
     graph: PoseGraph, factorization: str, checkpoint: Checkpoint | None, every: int
-) -> StreamResult:
+) -> Isam2StreamResult:
     import gtsam
 
     n = graph.num_nodes
@@ -537,11 +509,12 @@ def _stream(
     final = _poses_of(isam.calculateEstimate(), n)
     seconds = time.perf_counter() - start - paused
     poses = _in_first_frame(final)
-    return StreamResult(
+    return Isam2StreamResult(
         poses=poses,
         newest_poses=newest,
         update_ms=update_ms,
         seconds=seconds,
+        chi2=chi2(graph, poses),
         factorization=factorization,
         gtsam_error=gtsam_error(graph, poses),
     )

@@ -19,13 +19,13 @@ Checked against evo itself in tests/test_metrics.py.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
 from linslam.errors import InputError
+from linslam.gps import GpsMeasurements, align_to_fixes
 from linslam.se2 import SE2, align_batch, between_batch
 
 
@@ -44,17 +44,17 @@ def _check_pair(reference: NDArray, estimate: NDArray) -> tuple[NDArray, NDArray
 
 def rigid_alignment(reference_xy: NDArray, estimate_xy: NDArray) -> SE2:
     """`T_ref_est`: the rotation and translation (no scale) that best map the `(N, 2)`
-    estimated positions onto the reference ones in the least-squares sense (Umeyama 1991)."""
-    p = np.asarray(estimate_xy, dtype=np.float64)
-    q = np.asarray(reference_xy, dtype=np.float64)
-    p_mean, q_mean = p.mean(axis=0), q.mean(axis=0)
-    dp, dq = p - p_mean, q - q_mean
-    # In complex numbers the 2D Procrustes rotation is arg Σ conj(dp) dq (a proper rotation,
-    # never a reflection, so Umeyama's sign fix is built in).
-    cross = np.sum((dp[:, 0] - 1j * dp[:, 1]) * (dq[:, 0] + 1j * dq[:, 1]))
-    theta = float(np.angle(cross)) if abs(cross) > 0 else 0.0
-    c, s = math.cos(theta), math.sin(theta)
-    t = q_mean - np.array([[c, -s], [s, c]]) @ p_mean
+    estimated positions onto the reference ones in the least-squares sense (Umeyama 1991).
+
+    The 2D Procrustes fit is `linslam.gps.align_to_fixes` (there weighted by each fix's σ),
+    here with every position weighing the same.
+    """
+    p = np.asarray(estimate_xy, dtype=np.float64).reshape(-1, 2)
+    q = np.asarray(reference_xy, dtype=np.float64).reshape(-1, 2)
+    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q))):
+        nan = float("nan")  # a failed estimate: its error is NaN, not an exception here
+        return SE2(nan, nan, nan)
+    theta, t = align_to_fixes(p, GpsMeasurements(np.arange(len(p)), q, np.ones(len(p))))
     return SE2.from_xy_theta(float(t[0]), float(t[1]), theta)
 
 

@@ -23,7 +23,7 @@ from linslam.se2 import compose_batch
 from sim.harness.metrics import align_to_reference, translation_errors
 
 if TYPE_CHECKING:
-    from sim.harness.experiment import RunData
+    from sim.harness.run_data import RunData
 
 #: Colour and line style of each method, everywhere.
 STYLE = {

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from sim.harness.experiment import METHODS, ExperimentConfig
+from sim.harness.run_data import METHODS, ExperimentConfig
 
 _NAMES = {
     "odometry": "odometry only",

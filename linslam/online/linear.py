@@ -1,0 +1,528 @@
+"""The incremental linear estimate (`refine="linear"`): headings, then positions.
+
+The batch's linear stages (DESIGN.md, "Beyond the seed") are two sparse least-squares
+problems on graph Laplacians: headings `θ_k - θ_i = θ_ik + 2π n_ik`, then positions
+`p_k - p_i = R(θ_i) t_ik`. They depend on the seed only through the unwrapping integers
+`n_ik`: online, `n_ik` is read off the current estimate when the constraint arrives and
+checked after the solve that includes it (a residual beyond π is re-unwrapped and solved
+again).
+
+Each Laplacian is solved on a factor that is *grown*, never rebuilt per keyframe
+(`linslam.online.growing`): a keyframe attached only by its odometry hangs off the factor
+as a pendant chain, which leaves every earlier solution exact, so its pose follows by
+propagation in O(1) without any solve; every other constraint is a low-rank (Woodbury)
+term; after `max_extra` of them the factor is rebuilt (amortised). When the position
+weights are one multiple of the heading weights (isotropic information, as city10000),
+the two Laplacians are proportional and the heading factor serves both.
+
+With anisotropic translation information the position weights `W_e = R Λ_e Rᵀ` rotate
+with the headings (R by θ_i + θ_ik, where g2o's error lives). *Complex weights*:
+`W_e = μ_e I + [[Re z_e, Im z_e], [Im z_e, -Re z_e]]` with `μ_e` fixed and
+`z_e = e^{2iθ_i} κ_e`, so rotating every weight is one complex product. The solver keeps
+*lagged* weights `W̃_e` (those at arrival, at the last refresh, or as last corrected), for
+which the grown factor is exact. At the lagged solution `x̃`, with residuals `r_e`, the
+position objective `f` exceeds its exact minimum by at most `δ(x̃) + δ(x*) ≈ 2 δ(x̃)`,
+`δ(x) = Σ_e |r_eᵀ (W_e - W̃_e) r_e|`. This bound is computed at every solve (O(m)); when it
+exceeds `lag_tolerance · f`, the constraints contributing most are brought to the current
+weights (at most `correction_max` low-rank corrections on the kept factor, else every
+weight is refreshed) and the positions re-solved. `exact` estimates polish with conjugate
+gradients on the current weights, preconditioned by the grown factor, to round-off.
+What was measured to choose this, and the defaults: docs/decisions.md ("Online back-end").
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from linslam.online.arrivals import Arrivals
+from linslam.online.growing import GrowingLaplacian
+from linslam.online.pcg import preconditioned_cg
+from linslam.rows import Rows
+from linslam.se2 import wrap_angle
+
+#: A refresh of every anisotropic weight with at most this many low-rank terms: numeric
+#: refactorisation on the old symbolic analysis and recomputed columns; with more, a full
+#: rebuild is cheaper.
+REWEIGHT_MAX_EXTRA = 3
+#: At most this many lagging constraints are corrected one by one (low-rank terms on the
+#: kept factor); with more, every weight is refreshed.
+CORRECTION_MAX = 8
+#: Absolute slack of the lag test (χ² units): noise-free graphs have f ≈ 0 at any lag.
+LAG_FLOOR = 1e-12
+#: PCG tolerance of an `exact` estimate: relative preconditioned residual at round-off.
+EXACT_TOLERANCE = 1e-13
+#: PCG iterations at most for an `exact` estimate (warm-started, it needs a handful).
+EXACT_MAX_ITERATIONS = 200
+TWO_PI = 2.0 * math.pi
+
+
+@dataclass
+class OnlineStats:
+    """Counters of the work done: solves, factor rebuilds, PCG iterations."""
+
+    solves: int = 0
+    propagations: int = 0
+    heading_rebuilds: int = 0
+    position_rebuilds: int = 0
+    pcg_iterations: int = 0
+    rewraps: int = 0
+    position_reweights: int = 0
+    position_corrections: int = 0
+    #: The lag's bound on the position objective's excess (fraction): last solve, and worst.
+    last_lag_bound: float = 0.0
+    max_lag_bound: float = 0.0
+
+
+class IncrementalLinear:
+    """The linear stages over the arrivals, grown with them (module docstring).
+
+    Args:
+        arrivals: the keyframes and constraints (shared with the other stages).
+        max_extra: low-rank terms beyond the chain before a factor is rebuilt.
+        lag_tolerance, correction_max, reweight_max_extra: see `OnlineBackEnd`.
+    """
+
+    def __init__(
+        self,
+        arrivals: Arrivals,
+        max_extra: int,
+        lag_tolerance: float,
+        correction_max: int,
+        reweight_max_extra: int,
+    ) -> None:
+        self.lag_tolerance = lag_tolerance
+        self.correction_max = correction_max
+        self.reweight_max_extra = reweight_max_extra
+        self.stats = OnlineStats()
+        self._arrivals = arrivals
+        # The shared buffers, under the names the solver code reads them by.
+        self._ei, self._ek, self._T = arrivals.ei, arrivals.ek, arrivals.T
+        self._chain_edge = arrivals.chain_edge
+        # Keyframes.
+        self._theta = Rows()  # continuous headings of the current estimate
+        self._xy = Rows((2,))
+        self._b_theta = Rows()  # heading right-hand side, kept up to date
+        # Constraints.
+        self._w_theta = Rows()  # heading precision 1/Σθθ
+        self._lam = Rows((2, 2))  # translation information inv(Σ_tt)
+        self._turns = Rows()
+        # Solvers.
+        self._isotropic = True
+        self._ratio: float | None = 0.0  # position/heading weight ratio while it is one number
+        self._t_c = Rows(dtype=np.complex128)  # translations as complex numbers
+        self._headings = GrowingLaplacian(1, "online heading", max_extra)
+        self._positions = GrowingLaplacian(1, "online position", max_extra)
+        self._max_extra = max_extra
+        self._solved_edges = 0  # constraints included in the current estimate
+        self._solved_nodes = 0  # keyframes at the last solve
+        self._dirty = False  # a constraint beyond the chain is not in the estimate yet
+        self._positions_stale = False  # the position factor needs rebuilding
+        self._exact = True  # the estimate is the least-squares solution to round-off
+        # Anisotropic translation weights as (μ, z), see `add_weights`: μ never changes.
+        self._mu = Rows()
+        self._kappa = Rows(dtype=np.complex128)
+        self._z_lag = Rows(dtype=np.complex128)  # the weight the solver uses
+        self._z_base = Rows(dtype=np.complex128)  # the weight inside M (if it is there)
+        self._in_factor = Rows(dtype=bool)  # in M (factor or pendant chain), not a term
+        self._term = Rows(dtype=np.intp)  # its low-rank term (or correction), else -1
+        self._poses = np.zeros((64, 3))  # the last estimate, wrapped, first rows valid
+        self._poses_valid = 0
+
+    def gps_weights(self) -> tuple[NDArray, NDArray, NDArray]:
+        """Heading precisions and translation information `(μ, κ)` of every constraint, for
+        the GPS stages (`linslam.online.gps`)."""
+        return self._w_theta.view, self._mu.view, self._kappa.view
+
+    # --- arrivals --------------------------------------------------------------------------
+
+    def add_first_keyframe(self) -> None:
+        """Keyframe 0, at the origin (the anchor)."""
+        self._theta.append(0.0)
+        self._xy.append((0.0, 0.0))
+        self._b_theta.append(0.0)
+        self._headings.add_node(np.ones((1, 1)))
+        self._positions.add_node(np.eye(self._positions.d))
+
+    def turns_of(self, i: int, k: int, T) -> float:
+        """The unwrapping integer of a new constraint, read off the current headings."""
+        theta = self._theta.data
+        return float(round((theta[k] - theta[i] - T[2]) / TWO_PI))
+
+    def add_weights(self, e: int, T, cov: NDArray, turns: float) -> None:
+        """The weights of constraint `e`, which just arrived, from its covariance."""
+        self._w_theta.append(1.0 / cov[2, 2])
+        a, b, d = cov[0, 0], cov[0, 1], cov[1, 1]
+        det = a * d - b * b
+        lam = np.array([[d / det, -b / det], [-b / det, a / det]])
+        self._lam.append(lam)
+        # R(φ) Λ R(φ)ᵀ = μ I + [[Re z, Im z], [Im z, -Re z]] with z = e^{2iφ}(α + iβ): with
+        # φ = θ_i + θ_ik, z = e^{2iθ_i} κ (module docstring, "complex weights").
+        self._mu.append(0.5 * (lam[0, 0] + lam[1, 1]))
+        self._kappa.append(
+            complex(0.5 * (lam[0, 0] - lam[1, 1]), lam[0, 1]) * complex(math.cos(2 * T[2]),
+            math.sin(2 * T[2]))
+        )  # fmt: skip
+        self._turns.append(turns)
+        self._t_c.append(complex(T[0], T[1]))
+        if self._ratio is not None:
+            ratio = lam[0, 0] * cov[2, 2]  # position weight / heading weight
+            if self._ratio == 0.0:
+                self._ratio = ratio
+            elif abs(ratio - self._ratio) > 1e-12 * self._ratio:
+                self._ratio = None
+                self._positions_stale = True  # its own factor from now on
+        if self._isotropic and (
+            abs(lam[0, 0] - lam[1, 1]) > 1e-12 * lam[0, 0] or abs(lam[0, 1]) > 1e-12 * lam[0, 0]
+        ):
+            self._isotropic = False
+            self._positions_stale = True  # switch to 2x2 blocks and PCG
+
+    def add_keyframe(self, e: int, T_prev_new) -> None:
+        """A keyframe attached by its odometry constraint `e`: its pose follows its
+        predecessor's by composition (exact while it hangs off the factor as a pendant)."""
+        prev = self._theta.n - 1
+        theta_prev = float(self._theta.data[prev])
+        c, s = math.cos(theta_prev), math.sin(theta_prev)
+        x_prev, y_prev = self._xy.data[prev]
+        tx, ty = float(T_prev_new[0]), float(T_prev_new[1])
+        self._theta.append(theta_prev + T_prev_new[2])
+        self._xy.append((x_prev + c * tx - s * ty, y_prev + s * tx + c * ty))
+        self._b_theta.append(0.0)
+        self._add_heading_rows(e)
+        self._headings.add_node(1.0 / self._w_theta.data[e])
+        self._positions.add_node(self._position_winv(e, in_factor=True))
+
+    def add_constraint(self, e: int, i: int, k: int) -> None:
+        """Constraint `e` between known keyframes: a low-rank term in both stages."""
+        self._add_heading_rows(e)
+        self._headings.add_extra(i, k, 1.0 / self._w_theta.data[e])
+        term = self._positions.add_extra(i, k, self._position_winv(e, in_factor=False), e)
+        self._term.data[e] = term
+        self._dirty = True
+
+    def _add_heading_rows(self, e: int) -> None:
+        i, k = self._ei.data[e], self._ek.data[e]
+        value = self._w_theta.data[e] * (self._T.data[e, 2] + TWO_PI * self._turns.data[e])
+        self._b_theta.data[k] += value
+        self._b_theta.data[i] -= value
+
+    def _position_winv(self, e: int, in_factor: bool) -> NDArray:
+        """Inverse weight of constraint `e` for the position solver (records the lagged W).
+
+        `in_factor`: the weight enters `M` (an odometry edge of the pendant chain), not a
+        low-rank term of its own.
+        """
+        theta_i = self._theta.data[self._ei.data[e]]
+        z = complex(math.cos(2 * theta_i), math.sin(2 * theta_i)) * self._kappa.data[e]
+        self._in_factor.append(in_factor)
+        self._term.append(-1)
+        self._z_lag.append(z)
+        self._z_base.append(z)
+        mu = float(self._mu.data[e])
+        if self._isotropic or self._positions.d == 1:
+            return 1.0 / mu  # z = 0 (reset by the d = 2 rebuild if that comes)
+        return _inverse_weight_block(mu, z)
+
+    # --- the estimate ----------------------------------------------------------------------
+
+    def estimate(self, exact: bool = False) -> NDArray[np.float64]:
+        """`(N, 3)` poses of every keyframe so far (`OnlineBackEnd.estimate`, no GPS)."""
+        n = self._arrivals.num_keyframes
+        if self._dirty or self._positions_stale or (exact and not self._exact):
+            self._solve(exact)
+            self._poses_valid = 0
+        else:
+            self.stats.propagations += 1
+        # Rows of unchanged keyframes are kept: after a propagation only the new one is new.
+        poses, first = self._poses, self._poses_valid
+        if len(poses) < n:
+            poses = np.zeros((2 * n, 3))
+            poses[:first] = self._poses[:first]
+            self._poses = poses
+        poses[first:n, :2] = self._xy.data[first:n]
+        if first == n - 1:  # a propagation: one heading, scalar arithmetic
+            poses[first, 2] = wrap_angle(float(self._theta.data[first]))
+        else:
+            poses[first:n, 2] = wrap_angle(self._theta.data[first:n])
+        self._poses_valid = n
+        return poses[:n].copy()
+
+    def _solve(self, exact: bool = False) -> None:
+        n, m = self._arrivals.num_keyframes, self._arrivals.num_constraints
+        self.stats.solves += 1
+        ei, ek = self._ei.view, self._ek.view
+        chain = self._chain_edge.data[1:n]
+        if self._headings.needs_rebuild():
+            self._rebuild_headings()
+        theta = self._solve_headings(n)
+        # Unwrapping check of the constraints that just entered (the rest were checked before).
+        T, turns = self._T.data, self._turns.data
+        for _ in range(3):
+            bad = [
+                e
+                for e in range(self._solved_edges, m)  # a few: plain Python is quicker here
+                if abs(theta[ek[e]] - theta[ei[e]] - T[e, 2] - TWO_PI * turns[e]) > math.pi
+            ]
+            if not bad:
+                break
+            self.stats.rewraps += len(bad)
+            for e in bad:
+                self._add_heading_rows_delta(e, -1.0)
+                r = theta[ek[e]] - theta[ei[e]] - self._T.data[e, 2]
+                self._turns.data[e] = round(r / TWO_PI)
+                self._add_heading_rows_delta(e, 1.0)
+            theta = self._solve_headings(n)
+        self._theta.data[:n] = theta
+
+        # Positions given the headings: expected offsets R(θ_i) t_ik, one rotation per keyframe.
+        # e^{iθ} per keyframe, from cos and sin (1.5x faster than the complex exponential).
+        rotation = np.empty(n, dtype=np.complex128)
+        rotation.real, rotation.imag = np.cos(theta), np.sin(theta)
+        d_complex = rotation[ei] * self._t_c.view
+        if self._isotropic and self._ratio is not None:
+            # Position weights proportional to heading weights (city10000: Σθθ = Σxx / 2):
+            # the same Laplacian up to the ratio, so the heading factor serves both.
+            s = self._lam.data[:m, 0, 0]
+            g = _scatter_complex(ei, ek, s * d_complex, n) / self._ratio
+            xy = self._headings.solve(g.reshape(n, 1, 2))[:, 0, :]
+        elif self._isotropic:
+            if self._positions_stale or self._positions.needs_rebuild():
+                self._rebuild_positions(chain)
+            s = self._lam.data[:m, 0, 0]
+            g = _scatter_complex(ei, ek, s * d_complex, n)
+            xy = self._positions.solve(g.reshape(n, 1, 2))[:, 0, :]
+        else:
+            xy = self._lagged_positions(n, chain, rotation, d_complex, exact)
+        self._exact = self._isotropic or exact
+        self._xy.data[:n] = xy
+        self._solved_edges = m
+        self._solved_nodes = n
+        self._dirty = False
+
+    def _lagged_positions(
+        self, n: int, chain: NDArray, rotation: NDArray, d: NDArray, exact: bool
+    ) -> NDArray:
+        """Positions with anisotropic information: solved with the lagged weights, whose
+        effect on the objective is then bounded and, past `lag_tolerance`, corrected.
+
+        With `r_e` the residuals at the lagged solution `x̃`, `W_e` the current weights and
+        `ΔW_e = W_e - W̃_e` their lag, the objectives differ by at most
+        `δ(x) = Σ |r_eᵀ ΔW_e r_e|`, so `f(x̃) - min f ≤ δ(x̃) + δ(x*) ≈ 2 δ(x̃)`. While
+        `2 δ(x̃)` exceeds `lag_tolerance · f(x̃)`, the constraints contributing most to `δ`
+        are corrected (at most `correction_max` low-rank corrections, twice at most, else
+        every weight is refreshed, which leaves no lag) until `δ` is under a quarter of the
+        tolerance, re-solving after each step.
+        """
+        ei, ek = self._ei.view, self._ek.view
+        mu = self._mu.view
+        z = self._current_z(rotation)  # the headings are fixed from here on
+        if self._positions_stale or self._positions.needs_rebuild():
+            self._rebuild_positions(chain, z)
+        else:
+            self._refresh_new_weights(z)
+        corrections = 0
+        while True:
+            z_lag = self._z_lag.view
+            g = _scatter_complex(ei, ek, mu * d + z_lag * np.conj(d), n)
+            xy = np.ascontiguousarray(self._positions.solve(g.reshape(n, 2, 1))[:, :, 0])
+            x = xy.view(np.complex128)[:, 0]
+            r = x[ek] - x[ei] - d
+            r2 = r * r
+            lag = np.abs((np.conj(z - z_lag) * r2).real)
+            f = float(np.dot(mu, r.real**2 + r.imag**2) + np.vdot(z, r2).real)
+            bound = float(lag.sum())
+            self.stats.last_lag_bound = 2.0 * bound / f if f > 0.0 else 0.0
+            if 2.0 * bound <= self.lag_tolerance * f + LAG_FLOOR:
+                break
+            # The fewest constraints whose correction leaves δ under a quarter of the budget.
+            order = np.argsort(-lag, kind="stable")
+            remaining = bound - np.cumsum(lag[order])
+            count = int(np.searchsorted(-remaining, -0.125 * self.lag_tolerance * f)) + 1
+            room = self._positions.num_extra + count <= self._max_extra
+            if corrections < 2 and count <= self.correction_max and room:
+                corrections += 1
+                self._correct_positions(order[:count], z[order[:count]])
+            elif self._positions.num_extra <= self.reweight_max_extra:  # no lag left after this
+                self._reweight_positions(chain, z)
+            else:
+                self._rebuild_positions(chain, z)
+        self.stats.max_lag_bound = max(self.stats.max_lag_bound, self.stats.last_lag_bound)
+        if exact:
+            g = _scatter_complex(ei, ek, mu * d + z * np.conj(d), n)
+            xy = self._pcg_positions(n, z, g, xy, EXACT_TOLERANCE)
+        return xy
+
+    def _add_heading_rows_delta(self, e: int, sign: float) -> None:
+        i, k = self._ei.data[e], self._ek.data[e]
+        value = sign * self._w_theta.data[e] * (self._T.data[e, 2] + TWO_PI * self._turns.data[e])
+        self._b_theta.data[k] += value
+        self._b_theta.data[i] -= value
+
+    def _solve_headings(self, n: int) -> NDArray:
+        b = self._b_theta.data[:n].reshape(n, 1, 1)
+        return self._headings.solve(b)[:, 0, 0]
+
+    def _rebuild_headings(self) -> None:
+        n, m = self._arrivals.num_keyframes, self._arrivals.num_constraints
+        self.stats.heading_rebuilds += 1
+        w = self._w_theta.data[:m]
+        chain = self._chain_edge.data[1:n]
+        self._headings.rebuild(
+            n,
+            self._ei.view,
+            self._ek.view,
+            w.reshape(m, 1, 1),
+            np.concatenate([[[[1.0]]], (1.0 / w[chain]).reshape(-1, 1, 1)]),
+        )
+
+    def _current_z(self, rotation: NDArray) -> NDArray:
+        """`z` of every constraint's translation information rotated into the global frame
+        (g2o's error lives in the frame rotated by θ_i + θ_ik), from `rotation = e^{iθ}`."""
+        return (rotation * rotation)[self._ei.view] * self._kappa.view
+
+    def _rebuild_positions(self, chain: NDArray, z: NDArray | None = None) -> None:
+        n, m = self._arrivals.num_keyframes, self._arrivals.num_constraints
+        self.stats.position_rebuilds += 1
+        d = 1 if self._isotropic else 2
+        if self._positions.d != d:
+            self._positions = GrowingLaplacian(d, "online position", self._max_extra)
+        if d == 1:
+            s = self._lam.data[:m, 0, 0]
+            weights = s.reshape(m, 1, 1)
+            winv = np.concatenate([[[[1.0]]], (1.0 / s[chain]).reshape(-1, 1, 1)])
+        else:
+            mu = self._mu.view
+            weights = _weight_blocks(mu, z)
+            winv = np.concatenate([np.eye(2)[None], _inverse_weight_blocks(mu[chain], z[chain])])
+            self._z_lag.data[:m] = self._z_base.data[:m] = z
+        self._in_factor.data[:m] = True
+        self._term.data[:m] = -1
+        self._positions.rebuild(n, self._ei.view, self._ek.view, weights, winv)
+        self._positions_stale = False
+
+    def _reweight_positions(self, chain: NDArray, z: NDArray) -> None:
+        """Anisotropic weights rotated to the current headings, same symbolic analysis."""
+        m = self._arrivals.num_constraints
+        self.stats.position_reweights += 1
+        W, W_inv = _weight_blocks(self._mu.view, z), _inverse_weight_blocks(self._mu.view, z)
+        chain_winv = np.concatenate([np.eye(2)[None], W_inv[chain]])
+        self._positions.reweight(W, chain_winv, W_inv)  # drops the corrections
+        self._z_lag.data[:m] = self._z_base.data[:m] = z
+        self._term.data[:m] = -1
+        self._term.data[np.asarray(self._positions.extra_edge, dtype=np.intp)] = np.arange(
+            self._positions.num_extra
+        )
+
+    def _refresh_new_weights(self, z: NDArray) -> None:
+        """Constraints that arrived since the last solve take the current headings' weights,
+        for free: no low-rank column has been computed with them yet (a new keyframe's
+        odometry weight only enters columns computed from now on, and a new low-rank
+        constraint's weight only the small Woodbury matrix)."""
+        positions = self._positions
+        for e in range(self._solved_edges, len(z)):  # a few: plain Python is quicker here
+            if self._in_factor.data[e]:
+                node = max(int(self._ei.data[e]), int(self._ek.data[e]))
+                if node < positions.n0 or node < self._solved_nodes:
+                    continue  # in the factor, or columns were computed through it
+                positions.chain_winv.data[node] = _inverse_weight_block(self._mu.data[e], z[e])
+                self._z_base.data[e] = z[e]
+            else:
+                inverse = _inverse_weight_block(self._mu.data[e], z[e])
+                positions.set_winv(int(self._term.data[e]), inverse)
+            self._z_lag.data[e] = z[e]
+
+    def _correct_positions(self, edges: NDArray, z: NDArray) -> None:
+        """The weights of the few constraints that lag most, brought to the current headings
+        without touching the factor: a low-rank term's own `C` changes; a constraint inside
+        `M` gets (or updates) a correction term `ΔW = W_now - W_in_M` (Woodbury, no new
+        factorisation; a new term costs one solve for its columns)."""
+        self.stats.position_corrections += len(edges)
+        mu = self._mu.data[edges]
+        W_inv = _inverse_weight_blocks(mu, z)
+        # ΔW = [[Re Δz, Im Δz], [Im Δz, -Re Δz]] (μ cancels), whose inverse is ΔW / |Δz|².
+        # |Δz| is tiny only if the constraint came back to where M has it; its correction
+        # is then switched off (C⁻¹ huge).
+        dz = z - self._z_base.data[edges]
+        tiny = np.abs(dz) <= 1e-9 * mu
+        dz_inv = np.where(tiny, 0.0, dz / np.where(tiny, 1.0, np.abs(dz) ** 2))
+        delta_inv = _weight_blocks(np.where(tiny, 1e12 / mu, 0.0), dz_inv)
+        for j, e in enumerate(edges):
+            term = int(self._term.data[e])
+            if not self._in_factor.data[e]:
+                self._positions.set_winv(term, W_inv[j])
+            elif tiny[j] and term < 0:
+                pass  # M already has this weight
+            elif term >= 0:
+                self._positions.set_winv(term, delta_inv[j])
+            else:
+                i, k = int(self._ei.data[e]), int(self._ek.data[e])
+                self._term.data[e] = self._positions.add_extra(
+                    i, k, delta_inv[j], int(e), correction=True
+                )
+            self._z_lag.data[e] = z[j]
+
+    def _pcg_positions(
+        self, n: int, z_now: NDArray, g: NDArray, x: NDArray, tolerance: float
+    ) -> NDArray:
+        """Conjugate gradients on the position system with the current headings' weights
+        (`z_now`), warm-started at `x` (the lagged-weight solution), preconditioned by the
+        grown factor."""
+        ei, ek = self._ei.view, self._ek.view
+        x = x.copy()
+        x[0] = 0.0
+
+        mu = self._mu.view
+
+        def apply(v: NDArray) -> NDArray:
+            c = v[:, 0] + 1j * v[:, 1]
+            diff = c[ek] - c[ei]
+            out = _scatter_complex(ei, ek, mu * diff + z_now * np.conj(diff), n)
+            out[0] = 0.0
+            return out
+
+        def precondition(r: NDArray) -> NDArray:
+            return self._positions.solve(r.reshape(n, 2, 1))[:, :, 0]
+
+        g = g.copy()
+        g[0] = 0.0
+        # Stop when the preconditioned residual is tiny against the solution's energy x·g.
+        x, _, iterations = preconditioned_cg(
+            apply, precondition, g, x, tolerance, EXACT_MAX_ITERATIONS
+        )
+        self.stats.pcg_iterations += iterations
+        return x
+
+
+def _weight_blocks(mu, z) -> NDArray:
+    """`(..., 2, 2)` blocks `μ I + [[Re z, Im z], [Im z, -Re z]]`."""
+    mu, z = np.asarray(mu, dtype=np.float64), np.asarray(z, dtype=np.complex128)
+    W = np.empty((*np.broadcast_shapes(mu.shape, z.shape), 2, 2))
+    W[..., 0, 0] = mu + z.real
+    W[..., 1, 1] = mu - z.real
+    W[..., 0, 1] = W[..., 1, 0] = z.imag
+    return W
+
+
+def _inverse_weight_blocks(mu, z) -> NDArray:
+    """Inverses of `_weight_blocks(μ, z)`: `(μ I - Z) / (μ² - |z|²)`."""
+    mu = np.asarray(mu, dtype=np.float64)
+    return _weight_blocks(mu, -np.asarray(z)) / (mu * mu - np.abs(z) ** 2)[..., None, None]
+
+
+def _inverse_weight_block(mu: float, z: complex) -> NDArray:
+    """`_inverse_weight_blocks` of one constraint, by scalar arithmetic (no array overhead)."""
+    zr, zi = z.real, z.imag
+    det = mu * mu - zr * zr - zi * zi
+    return np.array([[(mu - zr) / det, -zi / det], [-zi / det, (mu + zr) / det]])
+
+
+def _scatter_complex(ei: NDArray, ek: NDArray, v: NDArray, n: int) -> NDArray:
+    """`Σ_e B_eᵀ v_e` for complex `v` (x + iy), as `(n, 2)` real."""
+    out = np.empty((n, 2))
+    for c, part in enumerate((v.real, v.imag)):
+        out[:, c] = np.bincount(ek, part, n) - np.bincount(ei, part, n)
+    return out

@@ -1,0 +1,135 @@
+"""A run's numbers: ATE/RPE per method, loop-closure counts, χ², timings (`metrics.json`)."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from frontends.offline import LabelThresholds
+from linslam.cost import chi2
+from linslam.gps import GpsMeasurements, align_to_fixes
+from linslam.outliers.options import Verdict
+from linslam.se2 import SE2, align_batch, between_batch
+from sim.harness.metrics import absolute_trajectory_error, relative_pose_error
+from sim.harness.run_data import METHODS, RunData
+
+
+def closure_labels(data: RunData, thresholds: LabelThresholds | None = None) -> list[bool]:
+    """Whether each closure sent is true: its transform is within the thresholds of the
+    ground truth's (injected ones are false by construction)."""
+    thresholds = thresholds or LabelThresholds()
+    labels = []
+    for sent, closure in zip(data.frontend.closures, data.backend.closures, strict=True):
+        gt = between_batch(data.truth[closure.i], data.truth[closure.k])
+        err = between_batch(gt, closure.T_ik.as_array())
+        ok = (
+            float(np.hypot(err[0], err[1])) <= thresholds.max_translation_m
+            and math.degrees(abs(float(err[2]))) <= thresholds.max_rotation_deg
+        )
+        labels.append(bool(ok and sent.injected is None))
+    return labels
+
+
+def compute_metrics(data: RunData) -> dict[str, Any]:
+    """The `metrics.json` dictionary of a run."""
+    truth = data.truth
+    ate = {m: absolute_trajectory_error(truth, p) for m, p in data.estimates.items()}
+    rpe = {m: relative_pose_error(truth, p).as_dict() for m, p in data.estimates.items()}
+    metrics: dict[str, Any] = {
+        "world": data.world.name,
+        "route": data.route,
+        "seed": data.config.seed,
+        "simulated_s": data.duration_s,
+        "ate_m": {m: ate[m] for m in METHODS if m in ate},
+    }
+    if data.gps is not None and len(data.gps) >= 2:
+        # no alignment: each method's output as it is (only linslam with GPS is in ENU)
+        metrics["ate_enu_m"] = {
+            m: absolute_trajectory_error(truth, data.estimates[m], align=False)
+            for m in METHODS
+            if m in data.estimates
+        }
+        # georeferenced after the fact: a rigid fit of the keyframes to their GPS fixes
+        metrics["ate_georeferenced_m"] = {
+            m: absolute_trajectory_error(
+                truth, georeference(data.estimates[m], data.gps), align=False
+            )
+            for m in METHODS
+            if m in data.estimates
+        }
+        metrics["gps_sigma_m"] = float(data.world.gps.sigma_m)
+    metrics["rpe"] = {m: rpe[m] for m in METHODS if m in rpe}
+
+    closures = data.frontend.closures
+    records = data.backend.closures
+    labels = closure_labels(data)
+    injected = [c.injected is not None for c in closures]
+    entered = [r.in_solver for r in records]
+    verified = data.frontend.candidates
+    metrics["keyframes"] = len(data.frontend.keyframes)
+    metrics["scans"] = len(data.frontend.scan_times_s)
+    metrics["coincident_sets"] = len(data.coincident_sets)
+    metrics["coincident_keyframes"] = int(sum(len(s) for s in data.coincident_sets))
+    metrics["loops"] = {
+        "candidates": len(verified),
+        "accepted": sum(1 for v in verified if v.accepted),
+        "sent": len(closures),
+        "rejected_by_outliers": sum(1 for e in entered if not e),
+        "false_injected": sum(injected),
+        "false_accepted": sum(1 for ok, e in zip(labels, entered, strict=True) if e and not ok),
+        "true_rejected": sum(1 for ok, e in zip(labels, entered, strict=True) if ok and not e),
+        "injected_rejected": sum(
+            1 for inj, e in zip(injected, entered, strict=True) if inj and not e
+        ),
+        "verdicts": {v.name.lower(): sum(1 for r in records if r.verdict == v) for v in Verdict},
+        "outlier_module": data.config.outliers,
+        "backend_rebuilds": data.backend.rebuilds,
+    }
+    gps_world = data.world.gps.enabled
+    metrics["gps_fixes"] = {
+        "world_has_gps": gps_world,
+        "used": data.gps_used,
+        "given_to_backend": len(data.backend.gps),
+        "keyframes_with_fix": 0 if data.gps is None else len(data.gps),
+        "in_solver": "final batch solve (OnlineBackEnd stores fixes, linear stages do not use them)"
+        if data.gps_used
+        else "none",
+    }
+    t = data.timings
+    loop = {
+        "simulation": t.simulation_s,
+        "odometry": t.odometry_s,
+        "loop_closure": t.loop_closure_s,
+        "outliers": t.outliers_s,
+        "backend": t.backend_s,
+    }
+    metrics["timing_s"] = {
+        **loop,
+        "in_loop_total": t.loop_wall_s,
+        "final_solve": t.final_solve_s,
+        "baselines": dict(t.baselines_s),
+    }
+    metrics["timing_s"]["in_loop_cpu"] = t.loop_cpu_s
+    # simulated seconds per wall second of the loop (simulator + front-end + back-end); the CPU
+    # figure is the same over process CPU time, steadier on a shared machine
+    metrics["realtime_factor"] = data.duration_s / t.loop_wall_s if t.loop_wall_s > 0 else None
+    metrics["realtime_factor_cpu"] = data.duration_s / t.loop_cpu_s if t.loop_cpu_s > 0 else None
+    metrics["chi2"] = _chi2_of(data)
+    if "gtsam_error" in data.extra:
+        metrics["gtsam_error"] = data.extra["gtsam_error"]
+    metrics["collision"] = data.extra.get("collision")
+    return metrics
+
+
+def georeference(poses: NDArray[np.float64], gps: GpsMeasurements) -> NDArray[np.float64]:
+    """`(N, 3)` poses moved into ENU by the rigid motion that best fits their GPS fixes."""
+    theta, t = align_to_fixes(poses[:, :2], gps)
+    return align_batch(poses, SE2.from_xy_theta(float(t[0]), float(t[1]), theta))
+
+
+def _chi2_of(data: RunData) -> dict[str, float]:
+    graph = data.solver_graph
+    return {m: float(chi2(graph, data.estimates[m])) for m in METHODS if m in data.estimates}

@@ -1,0 +1,282 @@
+"""The loop: simulator -> front-end -> gated online back-end, then the baselines.
+
+`simulate_and_estimate` drives the route; every lidar scan goes through the `FrontEnd`
+(KISS-ICP odometry, keyframes, loop closures); each keyframe and each loop closure goes at
+once to `linslam.online.GatedBackEnd`, whose current estimate is what the loop-closure
+search uses. GPS fixes are attached to the keyframe nearest in time (within
+`GPS_MAX_DT_S`) as they arrive and handed to the back-end; the final linslam answer with
+GPS is the batch GPS solve of the graph the back-end holds (the same computation; without
+GPS it is the online estimate). The baselines run on the same final graph: the
+constraints the solver used.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import asdict
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from frontends.config import FrontEndConfig
+from frontends.offline import interpolate_poses
+from frontends.pipeline import FrontEnd
+from linslam.gps import GeodeticOrigin, GpsMeasurements, geodetic_to_enu
+from linslam.graph import PoseGraph
+from linslam.online.gated import GatedBackEnd
+from linslam.outliers.options import OutlierOptions
+from linslam.solver import solve
+from sim.errors import SimError
+from sim.harness.run_data import ExperimentConfig, RunData, RunTimings
+from sim.world.config import WorldConfig, load_world
+
+logger = logging.getLogger(__name__)
+
+#: A GPS fix is attached to the keyframe nearest in time when it is at most this far (s).
+#: Keyframes come every 0.5 m or 15°, so on the move the nearest is ≤ 0.15 s away (≤ 0.3 m at
+#: 2 m/s, well inside a 2 m fix); a robot standing still makes no keyframes and its fixes wait.
+GPS_MAX_DT_S = 0.5
+
+
+class _GpsAttacher:
+    """Attaches each fix to the keyframe nearest in time, as soon as no later keyframe can be
+    nearer (the online form of `linslam.gps.attach_fixes_by_time`)."""
+
+    def __init__(self, max_dt_s: float) -> None:
+        self.max_dt_s = max_dt_s
+        self.pending: list[Any] = []  # GpsFix events
+        self.attached: list[tuple[int, Any]] = []
+        self.dropped = 0
+
+    def on_keyframe(self, times_s: list[float]) -> list[tuple[int, Any]]:
+        """Fixes decided now that keyframe `len(times_s) - 1` exists."""
+        k = len(times_s) - 1
+        t_k = times_s[k]
+        done, keep = [], []
+        for fix in self.pending:
+            if fix.t_s > t_k:
+                keep.append(fix)
+                continue
+            best = k
+            if k > 0 and abs(times_s[k - 1] - fix.t_s) <= abs(t_k - fix.t_s):
+                best = k - 1
+            if abs(times_s[best] - fix.t_s) <= self.max_dt_s:
+                done.append((best, fix))
+            else:
+                self.dropped += 1
+        self.pending = keep
+        self.attached.extend(done)
+        return done
+
+    def on_end(self, times_s: list[float]) -> list[tuple[int, Any]]:
+        done = []
+        for fix in self.pending:
+            if times_s and abs(times_s[-1] - fix.t_s) <= self.max_dt_s:
+                done.append((len(times_s) - 1, fix))
+            else:
+                self.dropped += 1
+        self.pending = []
+        self.attached.extend(done)
+        return done
+
+
+def _frontend_config(config: ExperimentConfig, world: WorldConfig, threads: int) -> FrontEndConfig:
+    # KISS-ICP keeps its local map within its max range of the robot: the sensor's range, so
+    # a 12 m indoor lidar does not get a 30 m map that holds the whole floor
+    base = FrontEndConfig().for_sensor(world.lidar.min_range_m, world.lidar.max_range_m)
+    return base.model_copy(
+        update={
+            "odometry": base.odometry.model_copy(update={"threads": threads}),
+            "false_loops": base.false_loops.model_copy(
+                update={"fraction": float(config.false_loops), "seed": int(config.seed)}
+            ),
+        }
+    )
+
+
+def simulate_and_estimate(
+    config: ExperimentConfig, *, progress: bool = True, threads: int | None = None
+) -> RunData:
+    """Drive the route with the whole pipeline in the loop and run the baselines; no files."""
+    from sim.world.simulation import GpsFix, GroundTruth, LidarScan, Simulation, WheelOdometry
+
+    config.validate()
+    threads = 1 if threads is None else int(threads)
+    world = load_world(config.world)
+    world = world.model_copy(update={"ray_threads": threads})
+    route = world.default_route if config.route is None else config.route
+    gps_world = bool(world.gps.enabled)  # fixes are collected for the evaluation
+    gps_on = bool(config.gps and gps_world)  # ... and given to the back-end
+    frontend_config = _frontend_config(config, world, threads)
+    backend = GatedBackEnd(config.refine, OutlierOptions() if config.outliers else None)
+    frontend = FrontEnd(frontend_config, backend)
+    attacher = _GpsAttacher(GPS_MAX_DT_S)
+    timings = RunTimings()
+
+    truth_t: list[float] = []
+    truth_pose: list[NDArray[np.float64]] = []
+    wheel: NDArray[np.float64] | None = None
+    collision = None
+    scan_s = 0.0
+    start = time.perf_counter()
+    cpu_start = time.process_time()
+    with Simulation(world, route=route, seed=config.seed) as sim:
+        duration = sim.duration_s
+        bar = _progress_bar(duration, f"{world.name}/{route}", progress)
+        try:
+            for event in sim.run():
+                if isinstance(event, GroundTruth):
+                    truth_t.append(event.t_s)
+                    truth_pose.append(event.pose)
+                elif isinstance(event, WheelOdometry):
+                    wheel = event.pose
+                elif isinstance(event, LidarScan):
+                    tic = time.perf_counter()
+                    result = frontend.process_scan(
+                        event.t_s, event.ranges_m, event.angles_rad, wheel
+                    )
+                    if result.keyframe is not None and gps_world:
+                        times = [kf.t_s for kf in frontend.keyframes]
+                        for k, fix in attacher.on_keyframe(times):
+                            if gps_on:
+                                backend.add_gps(k, fix.lat_deg, fix.lon_deg, fix.sigma_m)
+                    scan_s += time.perf_counter() - tic
+                    if bar is not None:
+                        bar.update(round(event.t_s, 1) - bar.n)
+                        if len(frontend.scan_times_s) % 10 == 0:
+                            bar.set_postfix(
+                                keyframes=len(frontend.keyframes),
+                                loops=len(frontend.closures),
+                                refresh=False,
+                            )
+                elif isinstance(event, GpsFix):
+                    if gps_world:
+                        attacher.pending.append(event)
+                else:
+                    collision = event
+        finally:
+            if bar is not None:
+                bar.close()
+    if gps_world:
+        times = [kf.t_s for kf in frontend.keyframes]
+        for k, fix in attacher.on_end(times):
+            if gps_on:
+                backend.add_gps(k, fix.lat_deg, fix.lon_deg, fix.sigma_m)
+    backend.finish()
+    online = backend.estimate()
+    timings.loop_wall_s = time.perf_counter() - start
+    timings.loop_cpu_s = time.process_time() - cpu_start
+    t = frontend.timings
+    timings.odometry_s = t.odometry_s
+    timings.loop_closure_s = t.loop_closure_s
+    timings.outliers_s = backend.timings.outliers_s
+    timings.backend_s = backend.timings.solver_s
+    timings.simulation_s = timings.loop_wall_s - scan_s
+    if collision is not None:
+        logger.warning(
+            "the route stopped at t = %.1f s before hitting %s", collision.t_s, collision.obstacle
+        )
+
+    graph = frontend.pose_graph()
+    n_odometry = len(frontend.odometry_constraints)
+    if len(frontend.closures) != len(backend.closures):
+        raise SimError("the front-end and the back-end disagree on the closures sent")
+    solver_mask = np.ones(graph.num_edges, dtype=bool)
+    solver_mask[n_odometry:] = [c.in_solver for c in backend.closures]
+    solver_graph = graph.with_edges(solver_mask)
+
+    keyframe_times = frontend.keyframe_times_s
+    truth = interpolate_poses(np.array(truth_t), np.array(truth_pose), keyframe_times)
+    origin = world.gps_origin
+    gps = _gps_measurements(
+        [(k, f.lat_deg, f.lon_deg, f.sigma_m) for k, f in attacher.attached],
+        GeodeticOrigin(origin.lat_deg, origin.lon_deg, origin.alt_m),
+    )
+
+    estimates: dict[str, NDArray[np.float64]] = {}
+    enu_frame: set[str] = set()
+    start = time.perf_counter()
+    gps_used = gps_on and gps is not None and len(gps) >= 2
+    if gps_used:
+        solution = solve(solver_graph, refine=config.refine, gps=gps)
+        estimates["linslam"] = solution.poses
+        coincident = list(solution.coincident_sets)
+        enu_frame.add("linslam")
+    else:
+        estimates["linslam"] = online
+        coincident = backend.solver.reduced_graph().coincident_sets()
+    timings.final_solve_s = time.perf_counter() - start
+
+    extra: dict[str, Any] = {"collision": None if collision is None else asdict(collision)}
+    if config.baselines:
+        estimates.update(_run_baselines(solver_graph, timings, extra))
+    else:
+        from sim.harness.baselines import odometry_poses
+
+        estimates["odometry"] = odometry_poses(solver_graph)
+    return RunData(
+        config=config,
+        world=world,
+        route=route,
+        frontend=frontend,
+        backend=backend,
+        duration_s=float(duration),
+        keyframe_times_s=keyframe_times,
+        truth=truth,
+        graph=graph,
+        solver_mask=solver_mask,
+        estimates=estimates,
+        enu_frame=enu_frame,
+        gps=gps,
+        gps_used=gps_used,
+        coincident_sets=coincident,
+        timings=timings,
+        extra=extra,
+    )
+
+
+def _progress_bar(duration_s: float, name: str, enabled: bool):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=round(duration_s, 1), unit="sim s", desc=name, leave=False)
+
+
+def _gps_measurements(
+    fixes: list[tuple[int, float, float, float]], origin: GeodeticOrigin
+) -> GpsMeasurements | None:
+    if not fixes:
+        return None
+    keyframe, lat, lon, sigma = (np.array(column) for column in zip(*fixes, strict=True))
+    enu = geodetic_to_enu(lat, lon, np.full(len(lat), origin.alt_m), origin)
+    return GpsMeasurements.from_fixes(keyframe, enu, sigma)
+
+
+def _run_baselines(
+    graph: PoseGraph, timings: RunTimings, extra: dict[str, Any]
+) -> dict[str, NDArray[np.float64]]:
+    from sim.harness.baselines import (
+        gtsam_isam2_stream,
+        gtsam_lago,
+        gtsam_lm_from_odometry,
+        odometry_baseline,
+    )
+
+    out: dict[str, NDArray[np.float64]] = {}
+    for name, method in (
+        ("odometry", odometry_baseline),
+        ("gtsam_lm", gtsam_lm_from_odometry),
+        ("isam2", gtsam_isam2_stream),
+        ("lago", gtsam_lago),
+    ):
+        start = time.perf_counter()
+        result = method(graph)
+        timings.baselines_s[name] = time.perf_counter() - start
+        out[name] = result.poses
+        gtsam_error = getattr(result, "gtsam_error", None)
+        if gtsam_error is not None:
+            extra.setdefault("gtsam_error", {})[name] = gtsam_error
+    return out
