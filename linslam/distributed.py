@@ -36,15 +36,10 @@ What is not neighbour-only (a one-off or occasional global reduction, as in any 
 solver): the power iteration that bounds `λ_max` before the first round, and, every
 `check` rounds, two norms for the stopping rule (and for momentum's tuning).
 
-Measured (benchmarks/distributed.py, tol 1e-8, at most 3·10⁵ rounds): the seed's scalar form
-contracts by `1 - ε λ_min` per round, so it needs of order `κ(H)` rounds, and `κ(H)` grows
-steeply with the graph (6.7·10⁴ at 20 keyframes, 3.5·10⁶ at 80, 2·10⁷ at 200 with loops);
-within 3·10⁵ rounds it converges only on graphs of a few sets (tests: 4-6 sets). Jacobi
-scaling cuts `κ` 3-36x on those graphs. "momentum" needs of order `√κ(M⁻¹H)` iterations and met
-tol on every graph tried: synthetic 20-500 keyframes in 2·10³-10⁴ iterations, intel.g2o
-(1283 sets) in 6.4·10⁴, relative difference to `solve_shape` ≤ 2·10⁻⁹. On one machine it is
-40-800 times slower than the direct Cholesky solve: its merit is that no node ever holds the
-whole system.
+The seed's scalar form needs of order `κ(H)` rounds, which grows steeply with the graph;
+"momentum" needs of order `√κ(M⁻¹H)` and is the one that converges on real graphs, still
+far slower on one machine than the direct solve: its merit is that no node ever holds the
+whole system (figures: docs/decisions.md, "Distributed iteration").
 """
 
 from __future__ import annotations

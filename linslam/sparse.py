@@ -20,9 +20,23 @@ def _cvxopt():
     import cvxopt
     import cvxopt.cholmod
 
-    cvxopt.cholmod.options["supernodal"] = 2
-    cvxopt.cholmod.options["print"] = 0
     return cvxopt
+
+
+def _cholmod(function, *args, supernodal: int = 2, **kwargs):
+    """`function(*args, **kwargs)` of `cvxopt.cholmod` with our options only (supernodal or
+    simplicial analysis, no printing, CHOLMOD's defaults otherwise), the caller's options
+    restored afterwards: `cholmod.options` is one dict for the whole process."""
+    options = _cvxopt().cholmod.options
+    saved = dict(options)
+    options.clear()
+    options["supernodal"] = supernodal
+    options["print"] = 0
+    try:
+        return function(*args, **kwargs)
+    finally:
+        options.clear()
+        options.update(saved)
 
 
 class SparseCholesky:
@@ -60,14 +74,12 @@ class SparseCholesky:
         matrix = self._matrix(values)
         self._A = matrix  # kept for `update_values`
         self._ccs_of_triplet: NDArray | None = None
-        if simplicial:
-            cvxopt.cholmod.options["supernodal"] = 0
         try:
-            self._symbolic = cvxopt.cholmod.symbolic(matrix)
+            self._symbolic = _cholmod(
+                cvxopt.cholmod.symbolic, matrix, supernodal=0 if simplicial else 2
+            )
         except (ArithmeticError, ValueError) as error:
             raise SolverError(f"cannot analyse the {what} system: {error}") from None
-        finally:
-            cvxopt.cholmod.options["supernodal"] = 2
         self._numeric(matrix)
 
     @staticmethod
@@ -84,7 +96,7 @@ class SparseCholesky:
 
     def _numeric(self, matrix) -> None:
         try:
-            _cvxopt().cholmod.numeric(matrix, self._symbolic)
+            _cholmod(_cvxopt().cholmod.numeric, matrix, self._symbolic)
         except ArithmeticError:
             raise SolverError(
                 f"the {self.what} system is not positive definite (singular or indefinite); "
@@ -121,7 +133,7 @@ class SparseCholesky:
         rhs = np.asarray(rhs)
         dtype = complex if (self.is_complex or np.iscomplexobj(rhs)) else float
         b = cvxopt.matrix(np.ascontiguousarray(rhs.reshape(self.size, -1), dtype=dtype))
-        cvxopt.cholmod.solve(self._symbolic, b)
+        _cholmod(cvxopt.cholmod.solve, self._symbolic, b)
         x = np.array(b).reshape(rhs.shape)
         if not np.all(np.isfinite(x)):
             raise SolverError(
@@ -133,7 +145,7 @@ class SparseCholesky:
         """`A⁻¹` applied in place to `nrhs` columns of the column-major cvxopt matrix `buffer`
         (leading dimension `ld`, the first column's first row at `offset`). The caller
         checks the answer is finite."""
-        _cvxopt().cholmod.solve(self._symbolic, buffer, nrhs=nrhs, ldB=ld, offsetB=offset)
+        _cholmod(_cvxopt().cholmod.solve, self._symbolic, buffer, nrhs=nrhs, ldB=ld, offsetB=offset)
 
 
 def solve_normal(normal: sp.spmatrix, rhs: NDArray, what: str) -> NDArray:

@@ -27,7 +27,7 @@ EXTRAS_AND_HARNESS = (
 
 #: The test modules of the core: they must import with the core dependencies alone.
 CORE_TEST_MODULES = (
-    "test_architecture", "test_distributed", "test_formats", "test_gps",
+    "test_architecture", "test_distributed", "test_formats", "test_global_state", "test_gps",
     "test_growing",
     "test_online", "test_online_gated", "test_outliers", "test_real_data", "test_se2",
     "test_solve_cli", "test_solver",

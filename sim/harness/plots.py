@@ -1,4 +1,4 @@
-"""The PNG figures of a run (matplotlib, Agg backend: headless).
+"""The PNG figures of a run (matplotlib figures drawn by Agg: headless, no pyplot).
 
     map.png           lidar points of every keyframe placed by linslam's poses, its trajectory
     trajectories.png  ground truth, odometry, linslam and each baseline; GPS fixes
@@ -41,13 +41,13 @@ STYLE = {
 }
 
 
-def _pyplot():
-    import matplotlib
+def _subplots(figsize: tuple[float, float]):
+    """A figure and its axes, drawn headless by Agg when saved. No pyplot: its global
+    state (the backend, the list of open figures) stays as the caller had it."""
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
-
-    return plt
+    fig = Figure(figsize=figsize, dpi=110)
+    return fig, fig.subplots()
 
 
 def world_frame_poses(data: RunData) -> dict[str, NDArray[np.float64]]:
@@ -81,8 +81,8 @@ def _finish(ax, title: str) -> None:
     ax.grid(True, alpha=0.3)
 
 
-def _map_figure(plt, data: RunData, world: dict[str, NDArray]) -> object:
-    fig, ax = plt.subplots(figsize=(9, 7), dpi=110)
+def _map_figure(data: RunData, world: dict[str, NDArray]) -> object:
+    fig, ax = _subplots((9, 7))
     points = _map_points(data, world["linslam"])
     ax.scatter(points[:, 0], points[:, 1], s=0.4, c="0.25", linewidths=0, label="lidar points")
     ax.plot(*world["linslam"][:, :2].T, **STYLE["linslam"])
@@ -91,8 +91,8 @@ def _map_figure(plt, data: RunData, world: dict[str, NDArray]) -> object:
     return fig
 
 
-def _trajectory_figure(plt, data: RunData, world: dict[str, NDArray]) -> object:
-    fig, ax = plt.subplots(figsize=(9, 7), dpi=110)
+def _trajectory_figure(data: RunData, world: dict[str, NDArray]) -> object:
+    fig, ax = _subplots((9, 7))
     ax.plot(*data.truth[:, :2].T, **STYLE["ground_truth"])
     for method, poses in world.items():
         ax.plot(*poses[:, :2].T, **STYLE.get(method, {"label": method}))
@@ -114,10 +114,10 @@ def _trajectory_figure(plt, data: RunData, world: dict[str, NDArray]) -> object:
     return fig
 
 
-def _loop_figure(plt, data: RunData, world: dict[str, NDArray]) -> object:
+def _loop_figure(data: RunData, world: dict[str, NDArray]) -> object:
     from matplotlib.collections import LineCollection
 
-    fig, ax = plt.subplots(figsize=(9, 7), dpi=110)
+    fig, ax = _subplots((9, 7))
     xy = world["linslam"][:, :2]
     ax.plot(*xy.T, color="0.6", linewidth=1.0, label="linslam trajectory")
     # A closure is drawn from keyframe i to where it says k is (i's pose composed with T_ik):
@@ -175,8 +175,8 @@ def _loop_figure(plt, data: RunData, world: dict[str, NDArray]) -> object:
     return fig
 
 
-def _error_figure(plt, data: RunData) -> object:
-    fig, ax = plt.subplots(figsize=(9, 4.5), dpi=110)
+def _error_figure(data: RunData) -> object:
+    fig, ax = _subplots((9, 4.5))
     t = data.keyframe_times_s
     for method in data.estimates:
         style = dict(STYLE.get(method, {"label": method}))
@@ -204,16 +204,14 @@ def _error_figure(plt, data: RunData) -> object:
 
 def write_plots(folder: Path, data: RunData) -> list[str]:
     """Write the figures into `folder`; returns their file names."""
-    plt = _pyplot()
     world = world_frame_poses(data)
     figures = {
-        "map.png": _map_figure(plt, data, world),
-        "trajectories.png": _trajectory_figure(plt, data, world),
-        "loops.png": _loop_figure(plt, data, world),
-        "errors.png": _error_figure(plt, data),
+        "map.png": _map_figure(data, world),
+        "trajectories.png": _trajectory_figure(data, world),
+        "loops.png": _loop_figure(data, world),
+        "errors.png": _error_figure(data),
     }
     for name, fig in figures.items():
         fig.tight_layout()
         fig.savefig(folder / name)
-        plt.close(fig)
     return list(figures)
