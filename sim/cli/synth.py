@@ -18,20 +18,25 @@ def synth(
     noise: Annotated[
         bool, typer.Option("--noise/--no-noise", help="Add measurement noise.")
     ] = True,
+    world: Annotated[
+        str,
+        typer.Option(
+            help="default (wander near the start, spin in place), spread (the same at "
+            "constant density) or grid (a random route through a street grid).",
+        ),
+    ] = "default",
 ) -> None:
-    """A random trajectory with in-place spins and revisits; ground truth beside it (.tum)."""
+    """A synthetic pose graph (linslam.synthetic's worlds); ground truth beside it (.tum)."""
     import numpy as np
 
     from linslam.formats import write_g2o, write_tum
-    from linslam.synthetic import synthetic_graph
+    from linslam.synthetic import world_graph
 
-    sample = synthetic_graph(
-        keyframes, seed=seed, noise=noise, loop_radius_m=2.0, max_loops=keyframes // 3
-    )
+    sample = world_graph(world, keyframes, seed=seed, noise=noise)  # type: ignore[arg-type]
     write_g2o(output, sample.graph, sample.true_poses)
     truth_path = output.with_suffix(".truth.tum")
     write_tum(truth_path, np.arange(keyframes, dtype=float), sample.true_poses)
     typer.echo(
-        f"wrote {output} ({sample.graph.num_nodes} keyframes, "
+        f"wrote {output} ({world} world, {sample.graph.num_nodes} keyframes, "
         f"{sample.graph.num_edges} constraints) and {truth_path}"
     )
