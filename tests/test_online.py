@@ -304,8 +304,8 @@ def test_a_graph_that_is_not_a_chain_cannot_be_streamed():
 
 
 def test_cli_online_json_reports_stream_timings(tmp_path, capsys):
+    from linslam.cli import main
     from linslam.formats import write_g2o
-    from sim.cli import main
 
     sample = synthetic_graph(60, seed=9, noise=True)
     path = tmp_path / "in.g2o"
@@ -418,7 +418,7 @@ def test_with_gps_every_estimate_is_the_batch_gps_solve_without_refactorising_ea
 
 
 def test_with_gps_a_stalling_stale_factor_is_replaced_and_the_estimate_stays_exact(monkeypatch):
-    import linslam.online_gps as online_gps
+    import linslam.online.gps as online_gps
 
     monkeypatch.setattr(online_gps, "MAX_ITERATIONS", 10**6)  # never refactor for slowness
     monkeypatch.setattr(online_gps, "STALL_ITERATIONS", 2)  # but give up after 2 iterations
