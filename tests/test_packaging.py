@@ -30,7 +30,7 @@ CORE_TEST_MODULES = (
     "test_architecture", "test_distributed", "test_formats", "test_global_state", "test_gps",
     "test_growing",
     "test_online", "test_online_gated", "test_outliers", "test_real_data", "test_se2",
-    "test_solve_cli", "test_solver",
+    "test_solve_cli", "test_solver", "test_synth_cli", "test_synthetic",
 )  # fmt: skip
 
 _BLOCKER = """
@@ -82,6 +82,21 @@ print(json.dumps(loaded))
     summaries = [json.loads(line) for line in lines if line.startswith("{")]
     assert len(summaries) == 3 and all(s["nodes"] == 60 for s in summaries)
     assert "outliers" in summaries[2]
+
+
+def test_the_console_script_runs_the_core_commands_without_the_extras(tmp_path):
+    # `linslam` is sim.cli:main (every sub-command); its core commands need no extra.
+    graph = str(tmp_path / "synth.g2o")
+    code = f"""
+import sys
+from sim.cli import main
+assert main(["synth", {graph!r}, "--keyframes", "40"]) == 0
+assert main(["solve", {graph!r}, "--json"]) == 0
+assert main(["--help"]) == 0
+"""
+    result = _run_blocked(EXTRAS_AND_HARNESS[:-2], code, tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert '"nodes": 40' in result.stdout
 
 
 @pytest.mark.parametrize(

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from linslam import read_g2o, read_tum
+from linslam.cli import main
 from linslam.synthetic import world_graph
-from sim.cli import main
 
 
 @pytest.mark.parametrize("world", ["default", "spread", "grid"])
