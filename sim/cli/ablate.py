@@ -18,14 +18,11 @@ from typing import Annotated
 
 import typer
 
-from sim.cli import app
-
 
 def _interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt
 
 
-@app.command()
 def ablate(
     worlds: Annotated[
         list[Path], typer.Argument(metavar="WORLD...", help="World files (worlds/*.yaml).")
@@ -68,7 +65,7 @@ def ablate(
     from tqdm import tqdm
 
     from linslam import REFINE_CHOICES
-    from sim.ablation import (
+    from sim.harness.ablation import (
         AblationError,
         AblationGrid,
         CellOutcome,

@@ -1,0 +1,305 @@
+"""The online back-end: keyframes, constraints and GPS fixes arrive one at a time (§2.3).
+
+`OnlineBackEnd` wires three stages over one record of what arrived (`arrivals.Arrivals`):
+
+- the seed's Processes 1 and 2 on arrival (`seed.SeedSystem`): coincident sets and the
+  rows of `L p = 0`, so that the seed's estimate never needs a rebuild;
+- the incremental linear estimate (`linear.IncrementalLinear`, `refine="linear"`, the
+  default): headings then positions on grown factors, equal to the batch's linear stages
+  (tests/test_online.py);
+- with GPS fixes at two or more keyframes, the estimate in ENU: the batch's linear GPS
+  stages and gate, incrementally (`gps.OnlineGps`).
+
+`refine="none"` (the seed) and `"gauss-newton"` are computed from the buffers when
+`estimate()` is called, with the batch stages (not incrementally). Keyframes are numbered
+`0..N-1` in arrival order (what `add_keyframe` returns); constraints are given with their
+3x3 covariance over `(x, y, θ)`.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from linslam.errors import InputError
+from linslam.gps import GeodeticOrigin, GpsMeasurements, GpsOptions
+from linslam.graph import EdgeKind, PoseGraph, check_spd_3x3
+from linslam.online.arrivals import Arrivals
+from linslam.online.gps import OnlineGps
+from linslam.online.linear import (
+    CORRECTION_MAX,
+    REWEIGHT_MAX_EXTRA,
+    IncrementalLinear,
+    OnlineStats,
+)
+from linslam.online.seed import SeedSystem
+from linslam.se2 import SE2, check_pose, wrap_angle
+from linslam.structure import ReducedGraph, SpanningTree
+
+logger = logging.getLogger(__name__)
+
+ONLINE_REFINE_CHOICES = ("none", "linear", "gauss-newton")
+
+
+@dataclass(frozen=True)
+class GpsFix:
+    """A GPS fix as it arrived (wired into the equations by linslam.gps, §4.2)."""
+
+    keyframe: int
+    lat_deg: float
+    lon_deg: float
+    sigma_m: float
+
+
+class OnlineBackEnd:
+    """Incremental linear back-end (module docstring).
+
+    Args:
+        refine: "linear" (incremental, default), "none" (the seed) or "gauss-newton".
+        eps: coincidence threshold in metres; None: 3σ of each odometry constraint's
+            translation (floor 1e-9 m), as the batch.
+        max_extra: constraints beyond the chain kept as a low-rank term before the factors
+            are rebuilt.
+        lag_tolerance: anisotropic translation information only: the lagged weights may
+            raise the position stage's objective by at most this fraction over its exact
+            minimum (a first-order bound checked at every solve; `linslam.online.linear`).
+            The final `exact` estimate is exact regardless.
+        correction_max: anisotropic information: at most this many lagging constraints are
+            corrected by low-rank terms in one step; with more, every weight is refreshed.
+        reweight_max_extra: a refresh of every weight with at most this many low-rank terms
+            refactorises on the kept symbolic analysis; with more, the factor is rebuilt.
+        gps_origin: origin of the local ENU frame of GPS fixes; None: the first fix.
+        gps_options: settings of the GPS triangles and gate (`linslam.gps.GpsOptions`).
+    """
+
+    def __init__(
+        self,
+        refine: str = "linear",
+        eps: float | None = None,
+        max_extra: int = 48,
+        lag_tolerance: float = 0.2,
+        correction_max: int = CORRECTION_MAX,
+        reweight_max_extra: int = REWEIGHT_MAX_EXTRA,
+        gps_origin: GeodeticOrigin | None = None,
+        gps_options: GpsOptions | None = None,
+    ) -> None:
+        if refine not in ONLINE_REFINE_CHOICES:
+            raise InputError(
+                f"refine must be one of {', '.join(ONLINE_REFINE_CHOICES)}, not {refine!r}"
+            )
+        if eps is not None and not (np.isfinite(eps) and eps >= 0.0):
+            raise InputError(f"eps must be a non-negative number of metres, not {eps!r}")
+        self.refine = refine
+        self.eps = eps
+        if not (np.isfinite(lag_tolerance) and lag_tolerance >= 0.0):
+            raise InputError(f"lag_tolerance must be a fraction >= 0, not {lag_tolerance!r}")
+        self.lag_tolerance = lag_tolerance
+        counts = {"max_extra": max_extra, "correction_max": correction_max,
+                  "reweight_max_extra": reweight_max_extra}  # fmt: skip
+        for name, value in counts.items():
+            least = 1 if name == "max_extra" else 0
+            if not (isinstance(value, (int, np.integer)) and value >= least):
+                raise InputError(f"{name} must be an integer >= {least}, not {value!r}")
+        self.correction_max = int(correction_max)
+        self.reweight_max_extra = int(reweight_max_extra)
+        self._arrivals = Arrivals()
+        self._seed = SeedSystem(self._arrivals, eps)
+        self._linear = IncrementalLinear(
+            self._arrivals, max_extra, lag_tolerance, self.correction_max,
+            self.reweight_max_extra,
+        )  # fmt: skip
+        self.stats: OnlineStats = self._linear.stats
+        self.gps_fixes: list[GpsFix] = []
+        self.gps_origin = gps_origin
+        self.gps_options = gps_options
+        self._gps_estimate: tuple[tuple[int, int, int], NDArray] | None = None
+        self._online_gps = OnlineGps(gps_options)
+        #: The fixes (`gps_measurements()` order) the GPS gate left out of the last estimate.
+        self.gps_rejected: NDArray[np.bool_] | None = None
+        self.gps_stats = self._online_gps.stats  # work of the incremental GPS stages
+        self._other_estimate: tuple[int, int, NDArray] | None = None
+
+    # --- sizes -----------------------------------------------------------------------------
+
+    @property
+    def num_keyframes(self) -> int:
+        return self._arrivals.num_keyframes
+
+    @property
+    def num_constraints(self) -> int:
+        return self._arrivals.num_constraints
+
+    @property
+    def num_sets(self) -> int:
+        return self._seed.num_sets
+
+    # --- arrivals --------------------------------------------------------------------------
+
+    def add_keyframe(self, T_prev_new: SE2, covariance: np.ndarray) -> int:
+        """Add a keyframe with its pose in the previous keyframe's frame; returns its index.
+
+        The first call's pose and covariance are ignored: keyframe 0 is the origin.
+        """
+        n = self.num_keyframes
+        if n == 0:
+            self._linear.add_first_keyframe()
+            self._arrivals.add_keyframe(-1)
+            self._seed.add_first_keyframe()
+            return 0
+        where = f"keyframe {n}"
+        T = check_pose(T_prev_new, where)
+        cov = check_spd_3x3(covariance, "covariance", where)
+        self._append_keyframe(n - 1, n, T, np.linalg.inv(cov), cov, T)
+        return n
+
+    def _append_keyframe(self, i, k, T_ik, info, cov, T_prev_new) -> None:
+        """Keyframe `n`, its odometry constraint stored as `(i, k, T_ik)`, {i, k} = {n-1, n}
+        (inputs checked by the caller)."""
+        n = self.num_keyframes
+        e = self._arrivals.add_constraint(i, k, T_ik, info, EdgeKind.ODOMETRY)
+        self._linear.add_weights(e, T_ik, cov, turns=0.0)
+        self._seed.add_variance(cov)
+        self._linear.add_keyframe(e, T_prev_new)
+        self._arrivals.add_keyframe(e)
+        self._seed.add_keyframe(n, e, T_prev_new, cov)
+
+    def add_constraint(
+        self, i: int, k: int, T_ik: SE2, covariance: np.ndarray, kind: EdgeKind = EdgeKind.LOOP
+    ) -> int:
+        """Add the pose of keyframe `k` in keyframe `i`'s frame, with its 3x3 covariance;
+        returns the constraint's number (arrival order, odometry included)."""
+        n = self.num_keyframes
+        where = f"constraint {i} -> {k}"
+        if not (0 <= int(i) < n and 0 <= int(k) < n):
+            raise InputError(f"{where}: both keyframes must exist (there are {n}); add them first")
+        if int(i) == int(k):
+            raise InputError(f"{where} joins a keyframe to itself; remove it")
+        T = check_pose(T_ik, where)
+        cov = check_spd_3x3(covariance, "covariance", where)
+        return self._add_constraint(int(i), int(k), T, np.linalg.inv(cov), cov, EdgeKind(int(kind)))
+
+    def _add_constraint(self, i, k, T, info, cov, kind) -> int:
+        """Process 2 for a constraint between known keyframes (inputs checked by the caller)."""
+        turns = self._linear.turns_of(i, k, T)
+        e = self._arrivals.add_constraint(i, k, T, info, kind)
+        self._linear.add_weights(e, T, cov, turns)
+        self._seed.add_variance(cov)
+        self._linear.add_constraint(e, i, k)
+        self._seed.add_constraint(e)
+        return e
+
+    def add_gps(self, keyframe: int, lat_deg: float, lon_deg: float, sigma_m: float) -> None:
+        """A GPS fix of a keyframe (§4.2). Once two keyframes have fixes, estimates are in the
+        local ENU frame about `gps_origin` (else the first fix)."""
+        if not 0 <= int(keyframe) < self.num_keyframes:
+            raise InputError(f"GPS fix for keyframe {keyframe}, which does not exist yet")
+        if not (np.isfinite(lat_deg) and np.isfinite(lon_deg) and np.isfinite(sigma_m)):
+            raise InputError(f"GPS fix of keyframe {keyframe} is not finite")
+        if sigma_m <= 0.0:
+            raise InputError(f"GPS fix of keyframe {keyframe}: sigma_m must be positive")
+        self.gps_fixes.append(GpsFix(int(keyframe), float(lat_deg), float(lon_deg), float(sigma_m)))
+
+    # --- the estimate ----------------------------------------------------------------------
+
+    def estimate(self, exact: bool = False) -> np.ndarray:
+        """`(N, 3)` poses of every keyframe so far, keyframe order, keyframe 0 at identity.
+
+        Headings, and positions with isotropic translation information, are always the exact
+        least-squares solution of the graph so far. With anisotropic information the
+        positions are exact for lagged weights whose effect on the objective is bounded by
+        `lag_tolerance` (`linslam.online.linear`), and polished to round-off when `exact`.
+        """
+        if self.num_keyframes == 0:
+            return np.zeros((0, 3))
+        if len({fix.keyframe for fix in self.gps_fixes}) >= 2:
+            return self._estimate_with_gps()
+        if self.refine != "linear":
+            return self._batch_stage_estimate()
+        return self._linear.estimate(exact)
+
+    def gps_measurements(self) -> GpsMeasurements | None:
+        """The fixes so far in ENU (repeated fixes of a keyframe fused), or None."""
+        if not self.gps_fixes:
+            return None
+        fixes = self.gps_fixes
+        gps, origin = GpsMeasurements.from_geodetic(
+            [f.keyframe for f in fixes],
+            [f.lat_deg for f in fixes],
+            [f.lon_deg for f in fixes],
+            [f.sigma_m for f in fixes],
+            origin=self.gps_origin,
+        )
+        self.gps_origin = origin  # the frame stays put once chosen
+        return gps
+
+    def _estimate_with_gps(self) -> NDArray:
+        """With GPS the estimate is in ENU: the batch's linear GPS stages and gate (§4.2),
+        incrementally (`linslam.online.gps`: warm-started PCG on factors refreshed only when
+        it slows down). `refine="none"` and `"gauss-newton"` solve the graph so far in batch.
+        Cached until something arrives."""
+        key = (self.num_keyframes, self.num_constraints, len(self.gps_fixes))
+        if self._gps_estimate is not None and self._gps_estimate[0] == key:
+            return self._gps_estimate[1].copy()
+        gps = self.gps_measurements()
+        if self.refine == "linear":
+            a = self._arrivals
+            w_theta, mu, kappa = self._linear.gps_weights()
+            poses, self.gps_rejected = self._online_gps.estimate(
+                a.ei.view, a.ek.view, a.T.view, 1.0 / self._seed.var.view, w_theta, mu, kappa,
+                a.chain_edge.view, gps,
+            )  # fmt: skip
+            poses[:, 2] = wrap_angle(poses[:, 2])
+        else:
+            from linslam.solver import solve
+
+            solution = solve(
+                self.graph(), refine=self.refine, eps=self.eps, gps=gps,
+                gps_options=self.gps_options,
+            )  # fmt: skip
+            poses, self.gps_rejected = solution.poses, solution.gps_rejected
+        self._gps_estimate = (key, poses)
+        return poses.copy()
+
+    def _batch_stage_estimate(self) -> NDArray:
+        """`refine="none"` or `"gauss-newton"`: the batch stages on the accumulated buffers."""
+        key = (self.num_keyframes, self.num_constraints)
+        if self.num_constraints == 0:
+            return np.zeros((1, 3))  # keyframe 0 alone, at the origin
+        if self._other_estimate is not None and self._other_estimate[:2] == key:
+            return self._other_estimate[2].copy()
+        from linslam.refine import express_in_frame_of, gauss_newton
+        from linslam.solver import refine_linear
+
+        graph = self.graph()
+        poses = self.seed_estimate()
+        if self.refine == "gauss-newton":
+            poses = express_in_frame_of(refine_linear(graph, poses), 0)
+            poses, _ = gauss_newton(graph, poses, anchor=0)
+            poses = express_in_frame_of(poses, 0)
+        self._other_estimate = (*key, poses)
+        return poses.copy()
+
+    # --- the seed and the graph so far -----------------------------------------------------
+
+    def spanning_tree(self) -> SpanningTree:
+        """The chain as the batch's `SpanningTree` (the predecessor is the previous keyframe)."""
+        return self._seed.spanning_tree()
+
+    def reduced_graph(self) -> ReducedGraph:
+        """The coincident sets and re-expressed constraints built on arrival (§2.3)."""
+        return self._seed.reduced_graph()
+
+    def similarity_system(self):
+        """`L p = 0` as appended by Processes 1 and 2 (rows in arrival order)."""
+        return self._seed.similarity_system()
+
+    def seed_estimate(self) -> NDArray[np.float64]:
+        """The seed's poses (§2-§6) from the online buffers (solved afresh when called)."""
+        return self._seed.estimate()
+
+    def graph(self) -> PoseGraph:
+        """The pose graph so far (keyframe ids 0..N-1, constraints in arrival order)."""
+        return self._arrivals.graph()

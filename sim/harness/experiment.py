@@ -1,0 +1,46 @@
+"""The end-to-end experiment: simulator -> front-end -> online back-end -> evaluation.
+
+    metrics = run_experiment(ExperimentConfig("worlds/office.yaml"), Path("runs/office"))
+
+`run_experiment` is one pure function of its config (and seed): `sim.harness.loop` drives
+the route with the front-end and the gated online back-end in the loop and runs the
+baselines; `sim.harness.run_folder` evaluates the run and writes its folder whole or not
+at all (its docstring lists the files).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from sim.harness.loop import simulate_and_estimate
+from sim.harness.run_data import ExperimentConfig
+from sim.harness.run_folder import check_replaceable, write_run
+
+
+def run_experiment(
+    config: ExperimentConfig,
+    out_dir: Path,
+    *,
+    progress: bool = True,
+    threads: int | None = None,
+) -> dict[str, Any]:
+    """Run the whole pipeline and write `out_dir` whole or not at all.
+
+    Args:
+        config: the experiment.
+        out_dir: the run folder; an existing previous run's folder there is replaced.
+        progress: a progress bar on stderr (simulated time, keyframes, loop closures).
+        threads: threads of KISS-ICP and of the lidar's ray casting (default 1).
+
+    Returns:
+        the `metrics.json` dictionary.
+
+    Raises:
+        InputError, SimError (ConfigError): bad config or world, unusable output folder.
+    """
+    out_dir = Path(out_dir)
+    config.validate()
+    check_replaceable(out_dir)
+    data = simulate_and_estimate(config, progress=progress, threads=threads)
+    return write_run(data, out_dir, threads=threads)
