@@ -35,11 +35,11 @@ from frontends.pipeline import FrontEnd
 from frontends.sensor_profile import config_for_log
 from linslam.errors import LinslamError
 from linslam.formats import write_g2o, write_tum
+from linslam.online import GatedBackEnd
 from linslam.outliers import OutlierOptions
 from linslam.se2 import between_batch
 from linslam.solver import solve
-from sim.experiment import GatedBackEnd
-from sim.metrics import absolute_trajectory_error, relative_pose_error
+from sim.harness.metrics import absolute_trajectory_error, relative_pose_error
 
 CARMEN = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "carmen"
 LOGS = ("intel", "aces", "freiburg-079")
@@ -90,7 +90,7 @@ def closure_error(truth_kf: np.ndarray, i: int, k: int, T_ik: np.ndarray) -> tup
 
 
 def run_log(name: str, out_dir: Path | None = None, say=print) -> dict[str, Any]:
-    from sim.baselines import gtsam_lago, gtsam_lm_from_odometry, odometry_baseline
+    from sim.harness.baselines import gtsam_lago, gtsam_lm_from_odometry, odometry_baseline
 
     log = read_carmen_log(CARMEN / f"{name}-corrected.log.gz")
     config, profile = config_for_log(log)

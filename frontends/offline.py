@@ -33,60 +33,17 @@ import yaml
 from numpy.typing import NDArray
 
 from frontends.config import FrontEndConfig
+from frontends.log_folder import read_log_folder
 from frontends.pipeline import BackEnd, FrontEnd, OdometryOnlyBackEnd
+from frontends.sensor_log import SensorLog, interpolate_poses
 from linslam.errors import InputError
-from linslam.formats import read_tum, write_g2o, write_tum
-from linslam.se2 import between_batch, compose_batch, wrap_angle
+from linslam.formats import write_g2o, write_tum
+from linslam.se2 import between_batch, compose_batch
 
 logger = logging.getLogger(__name__)
 
-
-@dataclass(frozen=True)
-class SensorLog:
-    """The streams of a recorded run the front-end needs."""
-
-    scan_times_s: NDArray[np.float64]  # (S,)
-    ranges_m: NDArray[np.float64]  # (S, B), inf = invalid
-    angles_rad: NDArray[np.float64]  # (B,) in the base frame
-    wheel_times_s: NDArray[np.float64] | None = None
-    wheel_poses: NDArray[np.float64] | None = None  # (W, 3)
-    truth_times_s: NDArray[np.float64] | None = None
-    truth_poses: NDArray[np.float64] | None = None  # (G, 3) world frame
-
-
-def read_sensor_log(log_dir: str | Path) -> SensorLog:
-    """Read the scans, wheel odometry and ground truth of a log folder.
-
-    Raises:
-        InputError: no such folder, no or malformed `scans.npz`.
-    """
-    log_dir = Path(log_dir)
-    scans_path = log_dir / "scans.npz"
-    if not log_dir.is_dir():
-        raise InputError("no such log folder; give a folder written by `linslam simulate`", log_dir)
-    if not scans_path.is_file():
-        raise InputError("no scans.npz: is this a folder written by `linslam simulate`?", log_dir)
-    try:
-        with np.load(scans_path) as npz:
-            t_s = np.asarray(npz["t_s"], dtype=np.float64)
-            ranges = np.asarray(npz["ranges_m"], dtype=np.float64)
-            angles = np.asarray(npz["angles_rad"], dtype=np.float64)
-    except KeyError as error:
-        raise InputError(f"scans.npz lacks the array {error}", scans_path) from None
-    except (OSError, ValueError) as error:
-        raise InputError(f"cannot read scans.npz: {error}", scans_path) from None
-    if ranges.ndim != 2 or ranges.shape != (len(t_s), len(angles)):
-        raise InputError(
-            f"ranges_m has shape {ranges.shape}, expected ({len(t_s)}, {len(angles)})", scans_path
-        )
-    if len(t_s) == 0:
-        raise InputError("the log holds no scans", scans_path)
-    wheel_t = wheel = truth_t = truth = None
-    if (log_dir / "wheel_odometry.tum").is_file():
-        wheel_t, wheel = read_tum(log_dir / "wheel_odometry.tum")
-    if (log_dir / "ground_truth.tum").is_file():
-        truth_t, truth = read_tum(log_dir / "ground_truth.tum")
-    return SensorLog(t_s, ranges, angles, wheel_t, wheel, truth_t, truth)
+#: the log folder's reader, under the name the offline command has always used
+read_sensor_log = read_log_folder
 
 
 def sensor_log_from_events(events: Iterable[Any]) -> SensorLog:
@@ -124,22 +81,6 @@ def sensor_log_from_events(events: Iterable[Any]) -> SensorLog:
     wheel_t, wheel = stream("WheelOdometry")
     truth_t, truth = stream("GroundTruth")
     return SensorLog(np.array(scan_t), np.array(ranges), angles, wheel_t, wheel, truth_t, truth)
-
-
-def interpolate_poses(
-    times_s: NDArray[np.float64], poses: NDArray[np.float64], query_s: NDArray[np.float64]
-) -> NDArray[np.float64]:
-    """`(Q, 3)` poses at `query_s`: linear in position and (unwrapped) heading, held at the ends."""
-    heading = np.unwrap(poses[:, 2])
-    out = np.column_stack(
-        [
-            np.interp(query_s, times_s, poses[:, 0]),
-            np.interp(query_s, times_s, poses[:, 1]),
-            np.interp(query_s, times_s, heading),
-        ]
-    )
-    out[:, 2] = wrap_angle(out[:, 2])
-    return out
 
 
 def run_frontend(

@@ -2,13 +2,13 @@
 
 `SensorLog` is data only, shared by the readers (`frontends.log_folder` for folders written
 by `linslam simulate`, `frontends.carmen` for CARMEN logs) and by the code that runs the
-front-end on a log (`frontends.offline`). `read_recorded_log` picks the reader from the path.
+front-end on a log (`frontends.offline`); `frontends.recorded.read_recorded_log` picks the
+reader from the path.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
@@ -70,30 +70,3 @@ def interpolate_poses(
     )
     out[:, 2] = wrap_angle(out[:, 2])
     return out
-
-
-def read_recorded_log(path: str | Path) -> SensorLog:
-    """A log folder written by `linslam simulate`, or a CARMEN log (`.log`, `.log.gz`).
-
-    Raises:
-        InputError: no such path, an unknown kind of file, or an unreadable log.
-    """
-    from frontends.carmen import is_carmen_path, read_carmen_log
-    from frontends.log_folder import read_log_folder
-    from linslam.errors import InputError
-
-    path = Path(path)
-    if path.is_dir():
-        return read_log_folder(path)
-    if not path.exists():
-        raise InputError(
-            "no such log: give a folder written by `linslam simulate` or a CARMEN .log/.log.gz",
-            path,
-        )
-    if is_carmen_path(path):
-        return read_carmen_log(path)
-    raise InputError(
-        "not a log this tool reads: give a folder written by `linslam simulate` or a CARMEN "
-        ".log/.log.gz file",
-        path,
-    )

@@ -10,7 +10,7 @@ from shared_data import DATA_DIR
 
 from frontends.carmen import flaser_angles, read_carmen_log
 from frontends.log_folder import read_log_folder, write_log_folder
-from frontends.sensor_log import read_recorded_log
+from frontends.recorded import read_recorded_log
 from linslam.errors import InputError
 from linslam.se2 import between_batch
 

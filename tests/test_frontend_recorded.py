@@ -103,9 +103,9 @@ def test_chain_sums_equal_first_order_compounding():
 
 
 def test_two_laps_of_a_room_close_their_loops_against_the_reference(room_log):
+    from linslam.online import GatedBackEnd
     from linslam.outliers import OutlierOptions
-    from sim.experiment import GatedBackEnd
-    from sim.metrics import absolute_trajectory_error
+    from sim.harness.metrics import absolute_trajectory_error
 
     log = read_carmen_log(room_log.path)
     config, _ = config_for_log(log)
