@@ -110,3 +110,20 @@ def config_for_log(
     if overrides:
         config = merge_config(config, overrides)
     return config, profile
+
+
+def frontend_config_for_log(
+    log: SensorLog, overrides: dict[str, Any] | None = None
+) -> tuple[FrontEndConfig, SensorProfile]:
+    """The front-end config a command uses for `log`, then the user's `overrides`.
+
+    A log that states its lidar's range interval (a `linslam simulate` folder) keeps the
+    built-in defaults, which were calibrated on the simulator, with the odometry's ranges
+    set to the lidar's; any other log (CARMEN, imported) gets the values derived from it.
+    """
+    if log.min_range_m is not None and log.max_range_m is not None:
+        config = FrontEndConfig().for_sensor(log.min_range_m, log.max_range_m)
+        if overrides:
+            config = merge_config(config, overrides)
+        return config, sensor_profile(log)
+    return config_for_log(log, overrides)

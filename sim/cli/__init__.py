@@ -16,12 +16,13 @@ from linslam.cli import main as _core_main
 from sim.cli.ablate import ablate
 from sim.cli.compare import compare
 from sim.cli.frontend import frontend
+from sim.cli.import_log import import_log
 from sim.cli.run import run
 from sim.cli.simulate import simulate
 from sim.errors import SimError
 
 #: The harness's sub-commands, beside the core ones.
-HARNESS_COMMANDS = (ablate, compare, frontend, run, simulate)
+HARNESS_COMMANDS = (ablate, compare, frontend, import_log, run, simulate)
 
 #: Top-level module -> the extra of pyproject.toml that installs it.
 EXTRAS = {

@@ -1,4 +1,5 @@
-"""`linslam frontend LOGDIR --out DIR`: run the front-end on a recorded log."""
+"""`linslam frontend LOG --out DIR`: run the front-end on a recorded log (a log folder
+written by `linslam simulate` or `linslam import`, or a CARMEN .log/.log.gz)."""
 
 from __future__ import annotations
 
@@ -9,10 +10,13 @@ import typer
 
 
 def frontend(
-    log_dir: Annotated[Path, typer.Argument(help="a log folder written by `linslam simulate`")],
+    log_dir: Annotated[
+        Path, typer.Argument(help="a log folder (`linslam simulate`/`import`) or a CARMEN log")
+    ],
     out: Annotated[Path, typer.Option("--out", help="output folder (created; must be empty)")],
     config: Annotated[
-        Path | None, typer.Option("--config", help="front-end YAML (default: built-in)")
+        Path | None,
+        typer.Option("--config", help="front-end YAML: overrides only what it names"),
     ] = None,
     false_fraction: Annotated[
         float | None,
@@ -32,29 +36,27 @@ def frontend(
     from rich.table import Table
     from tqdm import tqdm
 
-    from frontends.config import FalseLoopConfig, load_frontend_config
-    from frontends.offline import process_log, read_sensor_log, write_outputs
+    from frontends.config import read_frontend_overrides
+    from frontends.offline import evaluate_log, write_outputs
+    from frontends.recorded import read_recorded_log
+    from frontends.sensor_profile import frontend_config_for_log
 
-    cfg = load_frontend_config(config)
-    if config is None:  # the built-in ranges follow the recorded lidar, as in `linslam run`
-        import numpy as np
-
-        scans_path = log_dir / "scans.npz"
-        if scans_path.is_file():
-            with np.load(scans_path) as npz:
-                if {"min_range_m", "max_range_m"} <= set(npz.files):
-                    cfg = cfg.for_sensor(float(npz["min_range_m"]), float(npz["max_range_m"]))
-    updates = {}
+    log = read_recorded_log(log_dir)
+    overrides = read_frontend_overrides(config) if config is not None else {}
+    false_loops = {}
     if false_fraction is not None:
-        updates["fraction"] = false_fraction
+        false_loops["fraction"] = false_fraction
     if seed is not None:
-        updates["seed"] = seed
-    if updates:
-        false_loops = FalseLoopConfig.model_validate({**cfg.false_loops.model_dump(), **updates})
-        cfg = cfg.model_copy(update={"false_loops": false_loops})
-    scans = len(read_sensor_log(log_dir).scan_times_s)
-    with tqdm(total=scans, unit="scan", disable=not progress) as bar:
-        _, result = process_log(log_dir, cfg, on_scan=lambda _s: bar.update())
+        false_loops["seed"] = seed
+    if false_loops:
+        overrides = {
+            **overrides,
+            "false_loops": {**overrides.get("false_loops", {}), **false_loops},
+        }
+    # the sensor's values (its ranges, or those derived from the log) stay unless named
+    cfg, _ = frontend_config_for_log(log, overrides)
+    with tqdm(total=log.scans, unit="scan", disable=not progress) as bar:
+        result = evaluate_log(log, cfg, on_scan=lambda _s: bar.update())
     write_outputs(result, out, overwrite=overwrite)
 
     table = Table(title=f"front-end on {log_dir}")
