@@ -164,7 +164,9 @@ def run_log(name: str, out_dir: Path | None = None, say=print) -> dict[str, Any]
             "admitted": true_admitted + false_admitted,
             "false_admitted": false_admitted,
             "false_admitted_errors": false_errors,
-            "noise_scale": frontend.odometry_noise_scale(),
+            "noise_scale": dict(
+                zip(("translation", "heading"), frontend.odometry_noise_scale(), strict=True)
+            ),
             "revisits": len(places),
             "closed_revisits": len(places & closed),
             "recall": len(places & closed) / len(places) if places else None,

@@ -1,11 +1,21 @@
-"""Correlative scan matching: the best rigid placement of a scan in a map over a whole window.
+"""Correlative scan matching by branch and bound: the best rigid placement of a scan in a map.
 
 ICP (KISS-ICP's or point-to-line) converges to the nearest minimum, so a loop closure whose
 prior is metres or tens of degrees off (odometry drift before the loop closes) is lost. Here
-every placement of a window is scored: the map becomes a likelihood grid (a Gaussian of the
-distance to the nearest map point), and for each rotation of the scan the scores of all
-translations come at once as a cross-correlation by FFT. The best peaks, with the runner-up
-at another place, are returned; the caller polishes them point-to-line and tests them.
+every placement of a window is scored, exactly, without visiting most of them (Olson 2009,
+"Real-time correlative scan matching"; Cartographer's fast correlative scan matcher):
+
+    grid = CorrelativeGrid(map_xy, resolution_m)      # once per map, its pyramid on demand
+    placements = correlative_search(scan_xy, grid, prior, window_m, window_rad)
+
+The map is a likelihood grid (a Gaussian of the distance to the nearest map point, quantised
+to a byte). Level h of its pyramid holds, at each cell, the maximum of the 2^h x 2^h block of
+fine cells starting there, so a scan scored on level h bounds every placement within that
+block from above. For each rotation (stepped so the far points move one cell) the window is
+covered by blocks of the top level; blocks whose bound cannot reach the best placement found
+are dropped, the others split in four, level by level down to single cells, all blocks of a
+level scored at once in numpy. The placements returned are the best one and every distinct
+one that scores nearly as well (the aliases a caller's uniqueness test must see).
 """
 
 from __future__ import annotations
@@ -19,6 +29,15 @@ from scipy import ndimage
 
 from linslam.se2 import SE2
 
+#: Likelihoods are stored as bytes (Cartographer does the same): 1/255 is far below what a
+#: score of a few hundred points resolves, and a map's whole pyramid stays small.
+_QUANTUM = 255
+#: Cells of zero likelihood around the map: exp(-d²/2) < 1/(2·255) from 3.4 cells on, so the
+#: border reads exactly 0 and a point clipped onto it scores nothing.
+_BORDER_CELLS = 4
+#: Blocks scored at once (bounds the temporary (blocks x points) index arrays to ~10 MB).
+_CHUNK = 4096
+
 
 @dataclass(frozen=True)
 class Placement:
@@ -28,179 +47,220 @@ class Placement:
     score: float
 
 
-@dataclass(frozen=True)
-class LikelihoodGrid:
-    """The map as a likelihood grid: cell (r, c) holds exp(-d²/2σ²) at `origin + (c, r)·res`."""
+class CorrelativeGrid:
+    """A map as a likelihood grid: cell (r, c) holds exp(-d²/2σ²) at `origin + (c, r)·res`,
+    d the distance to the nearest map point and σ one cell; with its pyramid of block maxima
+    (`level`), computed on first use and kept."""
 
-    values: NDArray[np.float64]
-    origin: NDArray[np.float64]  # (2,) x, y of cell (0, 0)
-    resolution_m: float
+    def __init__(self, map_xy: NDArray[np.float64], resolution_m: float):
+        map_xy = np.asarray(map_xy, dtype=np.float64).reshape(-1, 2)
+        if len(map_xy) == 0:
+            raise ValueError("a correlative grid needs at least one map point")
+        border = _BORDER_CELLS * resolution_m
+        lo = map_xy.min(axis=0) - border
+        hi = map_xy.max(axis=0) + border
+        shape = np.ceil((hi - lo) / resolution_m).astype(int) + 1
+        free = np.ones((shape[1], shape[0]), dtype=bool)
+        cells = np.floor((map_xy - lo) / resolution_m + 0.5).astype(int)
+        free[cells[:, 1], cells[:, 0]] = False
+        distance = ndimage.distance_transform_edt(free)  # in cells
+        likelihood = np.rint(_QUANTUM * np.exp(-0.5 * distance**2)).astype(np.uint8)
+        self.origin = lo
+        self.resolution_m = float(resolution_m)
+        self._levels: list[NDArray[np.uint8]] = [likelihood]
 
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self._levels[0].shape  # type: ignore[return-value]
 
-def likelihood_grid(
-    map_xy: NDArray[np.float64], resolution_m: float, margin_m: float
-) -> LikelihoodGrid:
-    """The likelihood grid of `(M, 2)` map points, extended by `margin_m` on each side; σ is
-    one cell (a point's likelihood halves a cell and a bit away from the nearest map point)."""
-    lo = map_xy.min(axis=0) - margin_m
-    hi = map_xy.max(axis=0) + margin_m
-    shape = np.ceil((hi - lo) / resolution_m).astype(int) + 1
-    occupied = np.ones((shape[1], shape[0]), dtype=bool)
-    cells = np.floor((map_xy - lo) / resolution_m).astype(int)
-    occupied[cells[:, 1], cells[:, 0]] = False
-    distance = ndimage.distance_transform_edt(occupied)  # in cells
-    return LikelihoodGrid(np.exp(-0.5 * distance**2), lo, resolution_m)
+    @property
+    def values(self) -> NDArray[np.float64]:
+        """The fine grid's likelihoods in [0, 1]."""
+        return self._levels[0] / _QUANTUM
 
+    def level(self, h: int) -> NDArray[np.uint8]:
+        """Level h: at (r, c) the maximum of the fine cells [r, r+2^h) x [c, c+2^h) (zero
+        beyond the grid). Built from level h-1 by two shifted maxima (rows, then columns)."""
+        while len(self._levels) <= h:
+            previous = self._levels[-1]
+            s = 1 << (len(self._levels) - 1)
+            rows = previous.copy()
+            rows[:-s] = np.maximum(previous[:-s], previous[s:])
+            both = rows.copy()
+            both[:, :-s] = np.maximum(rows[:, :-s], rows[:, s:])
+            self._levels.append(both)
+        return self._levels[h]
 
-def _coarse(grid: LikelihoodGrid, factor: int) -> LikelihoodGrid:
-    """The grid max-pooled over `factor`² blocks: an upper bound of every fine placement's
-    score inside a coarse cell, so the coarse pass cannot lose the best fine one (the bound
-    of branch-and-bound scan matching)."""
-    G = grid.values
-    rows = -(-G.shape[0] // factor) * factor
-    cols = -(-G.shape[1] // factor) * factor
-    padded = np.zeros((rows, cols))
-    padded[: G.shape[0], : G.shape[1]] = G
-    pooled = padded.reshape(rows // factor, factor, cols // factor, factor).max(axis=(1, 3))
-    return LikelihoodGrid(pooled, grid.origin, grid.resolution_m * factor)
+    def nbytes(self) -> int:
+        return sum(level.nbytes for level in self._levels)
 
 
 def _rotation_step(scan_xy: NDArray[np.float64], resolution_m: float) -> float:
-    """The rotation that moves the scan's far points (90th percentile of range) by one cell."""
+    """The rotation that moves the scan's far points (90th percentile of range) by one cell:
+    finer steps find nothing new at this resolution, coarser ones skip placements."""
     reach = float(np.percentile(np.hypot(scan_xy[:, 0], scan_xy[:, 1]), 90))
     return min(resolution_m / max(reach, resolution_m), math.radians(5.0))
 
 
-def _scores(
-    scan_xy: NDArray[np.float64],
-    grid: LikelihoodGrid,
-    center: SE2,
-    angles: NDArray[np.float64],
-    w: int,
-    peaks: int,
-    separation_m: float,
-) -> list[tuple[float, float, float, float]]:
-    """For each rotation, the best `peaks` translations (local maxima `separation_m` apart)
-    within ±w cells of `center`: `(mean likelihood, x, y, θ)`. Cross-correlation by FFT."""
-    res = grid.resolution_m
-    G = grid.values
-    rows, cols = G.shape
-    size = (rows + 2 * w, cols + 2 * w)
-    # the FFT's period exceeds the padded grid by a window, so no shift wraps onto the map
-    shape = tuple(int(2 ** math.ceil(math.log2(n + w))) for n in size)
-    F_G = np.fft.rfft2(np.pad(G, w), s=shape)
-    shifts_r = np.r_[shape[0] - w : shape[0], 0 : w + 1]  # -w..w
-    shifts_c = np.r_[shape[1] - w : shape[1], 0 : w + 1]
-    size_nms = max(1, round(separation_m / res))
-    n = max(len(scan_xy), 1)
-    out = []
-    for theta in angles:
-        c, s = math.cos(theta), math.sin(theta)
-        moved = scan_xy @ np.array([[c, s], [-s, c]]) + [center.x, center.y]
-        cells = np.floor((moved - grid.origin) / res + 0.5).astype(int) + w
-        inside = (
-            (cells[:, 0] >= 0)
-            & (cells[:, 0] < size[1])
-            & (cells[:, 1] >= 0)
-            & (cells[:, 1] < size[0])
-        )
-        hits = np.zeros(shape)
-        np.add.at(hits, (cells[inside, 1], cells[inside, 0]), 1.0)
-        # score(d) = Σ_c hits(c) G(c + d): the correlation, read at shifts |d| ≤ w; a
-        # corridor's aliases are other local maxima of the same rotation
-        corr = np.fft.irfft2(np.conj(np.fft.rfft2(hits)) * F_G, s=shape)
-        sub = corr[np.ix_(shifts_r, shifts_c)]
-        is_peak = sub == ndimage.maximum_filter(sub, size=2 * size_nms + 1, mode="constant")
-        r_idx, q_idx = np.nonzero(is_peak & (sub > 0))
-        top = np.argsort(sub[r_idx, q_idx])[::-1][:peaks]
-        for r, q in zip(r_idx[top], q_idx[top], strict=True):
-            out.append(
-                (float(sub[r, q]) / n, center.x + (q - w) * res, center.y + (r - w) * res, theta)
-            )
-    return out
+class _Scorer:
+    """Sums of a pyramid level over the scan's points, for many blocks at once."""
+
+    def __init__(self, grid: CorrelativeGrid, rows: NDArray[np.int64], cols: NDArray[np.int64]):
+        self.grid = grid
+        self.rows = rows  # (rotations, points) cell row of each rotated point
+        self.cols = cols
+        self.evaluated = 0
+
+    def __call__(
+        self, h: int, rotation: NDArray[np.intp], dx: NDArray[np.int64], dy: NDArray[np.int64]
+    ) -> NDArray[np.int64]:
+        G = self.grid.level(h)
+        R, C = G.shape
+        flat = G.reshape(-1)
+        out = np.empty(len(rotation), dtype=np.int64)
+        for start in range(0, len(rotation), _CHUNK):
+            part = slice(start, start + _CHUNK)
+            # a point beyond the grid is clipped onto its edge: the border's zero on the far
+            # sides; on the near sides the block maximum there, still an upper bound
+            r = np.clip(self.rows[rotation[part]] + dy[part, None], 0, R - 1)
+            c = np.clip(self.cols[rotation[part]] + dx[part, None], 0, C - 1)
+            out[part] = flat[r * C + c].sum(axis=1, dtype=np.int64)
+        self.evaluated += len(rotation)
+        return out
 
 
-def _scores_direct(
-    scan_xy: NDArray[np.float64],
-    grid: LikelihoodGrid,
-    center: SE2,
-    angles: NDArray[np.float64],
-    w: int,
-) -> list[tuple[float, float, float, float]]:
-    """The best translation within ±w cells of `center` for each rotation, scored by reading
-    the grid at every shifted point (cheaper than an FFT for a window of a few cells)."""
-    res = grid.resolution_m
-    G = grid.values
-    rows, cols = G.shape
-    shifts = np.arange(-w, w + 1)
-    dr, dc = np.meshgrid(shifts, shifts, indexing="ij")
-    dr, dc = dr.ravel(), dc.ravel()
-    n = max(len(scan_xy), 1)
-    out = []
-    for theta in angles:
-        c, s = math.cos(theta), math.sin(theta)
-        moved = scan_xy @ np.array([[c, s], [-s, c]]) + [center.x, center.y]
-        cells = np.floor((moved - grid.origin) / res + 0.5).astype(int)
-        r = cells[None, :, 1] + dr[:, None]
-        q = cells[None, :, 0] + dc[:, None]
-        inside = (r >= 0) & (r < rows) & (q >= 0) & (q < cols)
-        values = np.where(inside, G[np.clip(r, 0, rows - 1), np.clip(q, 0, cols - 1)], 0.0)
-        total = values.sum(axis=1)
-        best = int(np.argmax(total))
-        out.append(
-            (float(total[best]) / n, center.x + dc[best] * res, center.y + dr[best] * res, theta)
-        )
-    return out
+def _children(
+    rotation: NDArray[np.intp], dx: NDArray[np.int64], dy: NDArray[np.int64], half: int, W: int
+) -> tuple[NDArray[np.intp], NDArray[np.int64], NDArray[np.int64]]:
+    """The four sub-blocks of each block (its start plus 0 or `half` cells on each axis),
+    those starting inside the window `[-W, W]` only."""
+    ox = np.array([0, half, 0, half])
+    oy = np.array([0, 0, half, half])
+    rotation = np.repeat(rotation, 4)
+    dx = (dx[:, None] + ox).reshape(-1)
+    dy = (dy[:, None] + oy).reshape(-1)
+    inside = (dx <= W) & (dy <= W)
+    return rotation[inside], dx[inside], dy[inside]
 
 
-def _distinct(
-    scored: list[tuple[float, float, float, float]], peaks: int, separation_m: float
-) -> list[Placement]:
-    scored = sorted(scored, reverse=True)
-    out: list[Placement] = []
-    for score, x, y, theta in scored:
-        if all(math.hypot(x - p.T.x, y - p.T.y) >= separation_m for p in out):
-            out.append(Placement(SE2(x, y, float(theta)), score))
-        if len(out) == peaks:
-            break
-    return out
+def _descend(
+    score: _Scorer, h: int, rotation: int, dx: int, dy: int, W: int
+) -> tuple[int, int, int, int]:
+    """Greedy descent from one block of level h to a single placement (the best sub-block at
+    each level): a placement that exists, whose exact score bounds the search from below."""
+    r = np.array([rotation])
+    x, y = np.array([dx], dtype=np.int64), np.array([dy], dtype=np.int64)
+    value = 0
+    while h > 0:
+        h -= 1
+        r, x, y = _children(r, x, y, 1 << h, W)
+        values = score(h, r, x, y)
+        best = int(np.argmax(values))
+        r, x, y, value = r[best : best + 1], x[best : best + 1], y[best : best + 1], values[best]
+    if value == 0:
+        value = int(score(0, r, x, y)[0])
+    return int(value), int(r[0]), int(x[0]), int(y[0])
 
 
 def correlative_search(
     scan_xy: NDArray[np.float64],
-    grid: LikelihoodGrid,
+    grid: CorrelativeGrid,
     prior: SE2,
     window_m: float,
     window_rad: float,
     peaks: int = 3,
     separation_m: float = 0.5,
-    coarse_factor: int = 4,
+    alias_ratio: float = 0.8,
 ) -> list[Placement]:
-    """The best `peaks` placements of `(P, 2)` scan points within `±window_m` and
-    `±window_rad` of `prior`, at least `separation_m` apart, best first.
-
-    Coarse to fine: the whole window on the grid max-pooled by `coarse_factor` (rotations
-    stepped so the far points move one coarse cell), then each of the best coarse peaks
-    searched again at full resolution within one coarse cell and one coarse rotation step.
-    Finer steps would find nothing new on these grids, coarser ones would skip placements.
+    """The best placement of `(P, 2)` scan points within `±window_m` (each axis) and
+    `±window_rad` of `prior`, and up to `peaks - 1` others at least `separation_m` from every
+    better one that score at least `alias_ratio` times the best; best first. Exact: every
+    placement of the window (cells of the grid, rotations one cell at the far points apart)
+    is bounded or scored.
     """
-    if len(scan_xy) == 0:
+    scan_xy = np.asarray(scan_xy, dtype=np.float64).reshape(-1, 2)
+    n = len(scan_xy)
+    if n == 0:
         return []
-    coarse = _coarse(grid, coarse_factor)
-    step_c = _rotation_step(scan_xy, coarse.resolution_m)
-    count = math.ceil(window_rad / step_c)
-    angles = prior.theta + step_c * np.arange(-count, count + 1)
-    w_c = max(1, math.ceil(window_m / coarse.resolution_m))
-    seeds = _distinct(
-        _scores(scan_xy, coarse, prior, angles, w_c, peaks, separation_m),
-        2 * peaks,
-        separation_m,
+    res = grid.resolution_m
+    W = max(1, math.ceil(window_m / res))
+    step = _rotation_step(scan_xy, res)
+    J = math.ceil(max(window_rad, 0.0) / step)
+    thetas = prior.theta + step * np.arange(-J, J + 1)
+    c, s = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
+    x = c * scan_xy[:, 0] - s * scan_xy[:, 1] + prior.x
+    y = s * scan_xy[:, 0] + c * scan_xy[:, 1] + prior.y
+    cols = np.floor((x - grid.origin[0]) / res + 0.5).astype(np.int64)
+    rows = np.floor((y - grid.origin[1]) / res + 0.5).astype(np.int64)
+    score = _Scorer(grid, rows, cols)
+
+    # the top level's blocks tile the window [-W, W]² for every rotation
+    H = max(0, math.ceil(math.log2(2 * W + 1)))
+    starts = np.arange(-W, W + 1, 1 << H, dtype=np.int64)
+    rotation = np.repeat(np.arange(len(thetas)), len(starts) ** 2)
+    dx = np.tile(np.repeat(starts, len(starts)), len(thetas))
+    dy = np.tile(np.tile(starts, len(starts)), len(thetas))
+    best = 0
+    for h in range(H, -1, -1):
+        bounds = score(h, rotation, dx, dy)
+        top = int(np.argmax(bounds))
+        if h > 0 and alias_ratio * bounds[top] > best:
+            # a good placement early prunes most blocks: follow the most promising one down
+            # (again whenever the best block could hold a much better one)
+            value, *_ = _descend(score, h, int(rotation[top]), int(dx[top]), int(dy[top]), W)
+            best = max(best, value)
+        if h == 0:
+            best = max(best, int(bounds[top]))
+        keep = bounds >= alias_ratio * best
+        rotation, dx, dy, bounds = rotation[keep], dx[keep], dy[keep], bounds[keep]
+        if h > 0:
+            rotation, dx, dy = _children(rotation, dx, dy, 1 << (h - 1), W)
+    # the leaves: single placements with their exact scores, all within alias_ratio of the best
+    inside = (dx >= -W) & (dy >= -W)
+    rotation, dx, dy, bounds = rotation[inside], dx[inside], dy[inside], bounds[inside]
+    order = np.argsort(-bounds, kind="stable")
+    out: list[Placement] = []
+    for index in order:
+        px = prior.x + float(dx[index]) * res
+        py = prior.y + float(dy[index]) * res
+        if all(math.hypot(px - p.T.x, py - p.T.y) >= separation_m for p in out):
+            placement = SE2(px, py, float(thetas[rotation[index]]))
+            out.append(Placement(placement, float(bounds[index]) / (_QUANTUM * n)))
+            if len(out) == peaks:
+                break
+    return out
+
+
+def exhaustive_search(
+    scan_xy: NDArray[np.float64],
+    grid: CorrelativeGrid,
+    prior: SE2,
+    window_m: float,
+    window_rad: float,
+) -> Placement:
+    """The best placement by scoring every one of the window (the reference the branch and
+    bound must equal; slow, for tests and measurements)."""
+    scan_xy = np.asarray(scan_xy, dtype=np.float64).reshape(-1, 2)
+    res = grid.resolution_m
+    W = max(1, math.ceil(window_m / res))
+    step = _rotation_step(scan_xy, res)
+    J = math.ceil(max(window_rad, 0.0) / step)
+    thetas = prior.theta + step * np.arange(-J, J + 1)
+    c, s = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
+    x = c * scan_xy[:, 0] - s * scan_xy[:, 1] + prior.x
+    y = s * scan_xy[:, 0] + c * scan_xy[:, 1] + prior.y
+    cols = np.floor((x - grid.origin[0]) / res + 0.5).astype(np.int64)
+    rows = np.floor((y - grid.origin[1]) / res + 0.5).astype(np.int64)
+    score = _Scorer(grid, rows, cols)
+    offsets = np.arange(-W, W + 1, dtype=np.int64)
+    rotation = np.repeat(np.arange(len(thetas)), len(offsets) ** 2)
+    dx = np.tile(np.repeat(offsets, len(offsets)), len(thetas))
+    dy = np.tile(np.tile(offsets, len(offsets)), len(thetas))
+    values = score(0, rotation, dx, dy)
+    best = int(np.argmax(values))
+    T = SE2(
+        prior.x + float(dx[best]) * res,
+        prior.y + float(dy[best]) * res,
+        float(thetas[rotation[best]]),
     )
-    step = _rotation_step(scan_xy, grid.resolution_m)
-    fine: list[tuple[float, float, float, float]] = []
-    for seed in seeds:
-        around = seed.T.theta + step * np.arange(
-            -math.ceil(step_c / step), math.ceil(step_c / step) + 1
-        )
-        fine.extend(_scores_direct(scan_xy, grid, seed.T, around, coarse_factor))
-    return _distinct(fine, peaks, separation_m)
+    return Placement(T, float(values[best]) / (_QUANTUM * len(scan_xy)))

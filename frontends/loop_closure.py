@@ -38,7 +38,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from frontends.config import LoopClosureConfig
-from frontends.correlative import LikelihoodGrid, correlative_search, likelihood_grid
+from frontends.correlative import CorrelativeGrid, correlative_search
 from frontends.keyframes import Keyframe
 from frontends.odometry import se2_to_matrix4
 from frontends.point_to_line import LineMap, align_point_to_line, line_map
@@ -52,14 +52,52 @@ _CHI2_3_999 = 16.27  # χ² with 3 degrees of freedom, 99.9 %
 _POLISH_GATE_M = 0.3  # `align_point_to_line`'s default correspondence distance
 
 
-@dataclass(frozen=True)
 class _LocalMap:
-    points: NDArray[np.float64]
-    coarse: VoxelHashMap
-    fine: VoxelHashMap
-    tree: cKDTree | None
-    lines: LineMap | None
-    grid: LikelihoodGrid | None = None
+    """A candidate's neighbourhood in its frame; each form of it built on first use (the
+    simulated path matches against KISS-ICP voxel maps, the wide search against the
+    correlative grid, both polish against the line map)."""
+
+    def __init__(self, xy: NDArray[np.float64], config: LoopClosureConfig, max_range_m: float):
+        self.xy = xy
+        self._config = config
+        self._max_range_m = max_range_m
+        self._built: dict[str, object] = {}
+
+    def _once(self, name: str, build):
+        if name not in self._built:
+            self._built[name] = build()
+        return self._built[name]
+
+    @property
+    def points(self) -> NDArray[np.float64]:
+        return np.column_stack([self.xy, np.zeros(len(self.xy))])
+
+    @property
+    def coarse(self) -> VoxelHashMap:
+        return self._once("coarse", lambda: self._voxel_map(self._config.coarse_voxel_m))
+
+    @property
+    def fine(self) -> VoxelHashMap:
+        return self._once("fine", lambda: self._voxel_map(self._config.fine_voxel_m))
+
+    @property
+    def tree(self) -> cKDTree | None:
+        return self._once("tree", lambda: cKDTree(self.xy) if len(self.xy) else None)
+
+    @property
+    def lines(self) -> LineMap | None:
+        return self._once("lines", lambda: line_map(self.xy) if len(self.xy) >= 3 else None)
+
+    @property
+    def grid(self) -> CorrelativeGrid:
+        return self._once("grid", lambda: CorrelativeGrid(self.xy, self._config.fine_voxel_m))
+
+    def _voxel_map(self, voxel: float) -> VoxelHashMap:
+        voxel_map = VoxelHashMap(
+            voxel_size=voxel, max_distance=4.0 * self._max_range_m, max_points_per_voxel=20
+        )
+        voxel_map.add_points(self.points)
+        return voxel_map
 
 
 @dataclass(frozen=True)
@@ -158,31 +196,11 @@ class LoopClosureVerifier:
             (T_i_odom @ keyframes[j].T_odom_base) @ keyframes[j].points_map[:, :2]
             for j in range(max(0, i - m), hi + 1)
         ]
-        xy = np.concatenate(parts)
-        points = np.column_stack([xy, np.zeros(len(xy))])
-        local = _LocalMap(
-            points=points,
-            coarse=self._voxel_map(points, self.config.coarse_voxel_m),
-            fine=self._voxel_map(points, self.config.fine_voxel_m),
-            tree=cKDTree(xy) if len(xy) else None,
-            lines=line_map(xy) if len(xy) >= 3 else None,
-        )
+        local = _LocalMap(np.concatenate(parts), self.config, self._max_range_m)
         self._maps[key] = local
         if len(self._maps) > _CACHED_MAPS:
             self._maps.popitem(last=False)
         return local
-
-    def _grid(
-        self, keyframes: list[Keyframe], i: int, last: int
-    ) -> tuple[_LocalMap, LikelihoodGrid]:
-        """The local map of `_local_map` with its likelihood grid (built once, cached)."""
-        local = self._local_map(keyframes, i, last)
-        if local.grid is None:
-            grid = likelihood_grid(local.points[:, :2], self.config.fine_voxel_m, 0.0)
-            local = dataclasses.replace(local, grid=grid)
-            self._maps[(i, min(last, i + self.config.local_map_keyframes))] = local
-        assert local.grid is not None
-        return local, local.grid
 
     def verify_wide(
         self,
@@ -195,29 +213,33 @@ class LoopClosureVerifier:
         calibrated: bool = True,
     ) -> LoopVerdict:
         """Verify candidate `i` for keyframe `k` by correlative matching within 3σ of the
-        back-end's relative estimate (`prior_covariance`, 3x3 in `k`'s frame: the drift since
-        the last closure), its best peaks polished point-to-line; `typical_fit` is the
-        odometry's median (residual σ m, inlier share, weakest-direction σ m). The window
-        also spans the search radius, so matches beyond 3σ are seen (and teach the noise
-        scale) but only those within the prior's χ²₃ 99.9 % bound are accepted, once the
-        covariance is `calibrated` (its scale learnt from earlier matches)."""
+        back-end's relative estimate (`prior_covariance`, 3x3 in `k`'s frame), its best
+        placement and the aliases that score nearly as well polished point-to-line;
+        `typical_fit` is the odometry's median (residual σ m, inlier share,
+        weakest-direction σ m). The window also spans the search radius, so matches beyond
+        3σ are seen (and teach the noise scale) but only those within the prior's χ²₃
+        99.9 % bound are accepted, once the covariance is `calibrated` (its scale learnt
+        from earlier matches)."""
         c = self.config
         sigma_xy = math.sqrt(max(float(np.linalg.eigvalsh(prior_covariance[:2, :2])[-1]), 0.0))
-        window_m = 3.0 * sigma_xy + c.radius_m
-        window_rad = 3.0 * math.sqrt(max(float(prior_covariance[2, 2]), 0.0))
+        window_m = min(3.0 * sigma_xy + c.radius_m, c.max_window_m)
+        window_rad = min(3.0 * math.sqrt(max(float(prior_covariance[2, 2]), 0.0)), math.pi)
         prior = SE2.from_array(compose_batch(inverse_batch(estimate[i]), estimate[k]))
         scan = keyframes[k].points_map[:, :2]
-        local, grid = self._grid(keyframes, i, k - c.min_keyframe_gap)
+        local = self._local_map(keyframes, i, k - c.min_keyframe_gap)
         if len(scan) < 10 or local.lines is None:
             return self._verdict(
                 i, k, estimate, prior, prior, 0.0, math.inf, keyframes[k].confidence
             )
+        # the search scores the scan as KISS-ICP registers it (1.5 voxels apart: points
+        # closer than a grid cell add nothing to a placement's score), the polish every point
+        query = keyframes[k].points_query[:, :2]
         peaks = correlative_search(
-            scan,
-            grid,
+            query if len(query) >= 10 else scan,
+            local.grid,
             prior,
-            min(window_m, c.max_window_m),
-            min(window_rad, math.pi),
+            window_m,
+            window_rad,
             peaks=3,
             separation_m=c.ambiguity_distance_m,
         )
@@ -286,13 +308,6 @@ class LoopClosureVerifier:
         return dataclasses.replace(
             verdict, covariance=self._covariance(raw), registration_covariance=raw
         )
-
-    def _voxel_map(self, points: NDArray[np.float64], voxel: float) -> VoxelHashMap:
-        voxel_map = VoxelHashMap(
-            voxel_size=voxel, max_distance=4.0 * self._max_range_m, max_points_per_voxel=20
-        )
-        voxel_map.add_points(points)
-        return voxel_map
 
     def _align(
         self, points: NDArray[np.float64], voxel_map: VoxelHashMap, T: NDArray, voxel: float

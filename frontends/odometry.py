@@ -28,6 +28,7 @@ from kiss_icp.voxelization import voxel_down_sample
 from numpy.typing import NDArray
 
 from frontends.config import OdometryConfig
+from frontends.correlative import CorrelativeGrid, correlative_search
 from frontends.point_to_line import LineMap, align_point_to_line, line_map
 from linslam.errors import InputError
 from linslam.se2 import SE2
@@ -38,6 +39,36 @@ _MIN_POINTS = 10  # fewer valid beams than this and ICP is not attempted
 #: disagreements with the wheel kept for the gate's robust scale, and how many it needs first
 _GATE_WINDOW = 200
 _GATE_WARMUP = 20
+
+
+class _RecentRows:
+    """The last `size` rows appended, and their column medians (NaNs left out), cached
+    until the next append: the gate reads them at every scan."""
+
+    def __init__(self, size: int, columns: int):
+        self._rows = np.full((size, columns), np.nan)
+        self._count = 0
+        self._median: NDArray[np.float64] | None = None
+
+    def __len__(self) -> int:
+        return min(self._count, len(self._rows))
+
+    def append(self, row: tuple[float, ...]) -> None:
+        self._rows[self._count % len(self._rows)] = row
+        self._count += 1
+        self._median = None
+
+    def median(self) -> NDArray[np.float64]:
+        if self._median is None:
+            # NaNs sort last: each column's median sits in its first `finite` entries
+            ordered = np.sort(self._rows[: len(self)], axis=0)
+            finite = np.sum(~np.isnan(ordered), axis=0)
+            lo = np.maximum((finite - 1) // 2, 0)
+            hi = np.maximum(finite // 2, 0)
+            columns = np.arange(ordered.shape[1])
+            median = 0.5 * (ordered[lo, columns] + ordered[hi, columns])
+            self._median = np.where(finite > 0, median, np.nan)
+        return self._median
 
 
 def scan_to_points(
@@ -179,22 +210,24 @@ class KissOdometry:
         self._blind = False
         self.scans = 0
         self.fallbacks = 0
+        self.recoveries = 0  # poorly fitted registrations found again by correlative search
         # the point-to-line polish: recent scans in the odometry frame, and their line map
         self._line_scans: deque[NDArray[np.float64]] = deque(maxlen=config.line_map_scans)
         self._line_map: LineMap | None = None
+        self._line_grid: CorrelativeGrid | None = None  # the line map's, for recoveries
         self._last_line_pose: SE2 | None = None
         # |registration ⊖ wheel| of recent steps (xy m, θ rad): the wheel gate's scale
-        self._disagreement: deque[tuple[float, float]] = deque(maxlen=_GATE_WINDOW)
+        self._disagreement = _RecentRows(_GATE_WINDOW, 2)
         # σ_r, inlier share, σ of the weakest direction (σ_r²H⁻¹) of recent polishes
-        self._fits: deque[tuple[float, float, float]] = deque(maxlen=_GATE_WINDOW)
+        self._fits = _RecentRows(_GATE_WINDOW, 3)
 
     def wheel_sigma(self) -> tuple[float, float] | None:
         """Robust σ (m, rad) of the registration's disagreement with the wheel increments so
         far (1.4826 · median |d|, the MAD of a zero-mean error), None before the warm-up."""
         if len(self._disagreement) < _GATE_WARMUP:
             return None
-        d = np.array(self._disagreement)
-        return 1.4826 * float(np.median(d[:, 0])), 1.4826 * float(np.median(d[:, 1]))
+        d_xy, d_theta = self._disagreement.median()
+        return 1.4826 * float(d_xy), 1.4826 * float(d_theta)
 
     def register_scan(
         self, points: NDArray[np.float64], T_prev_curr_guess: SE2 | None = None
@@ -239,36 +272,33 @@ class KissOdometry:
             T_odom_base = predicted @ fixed
             kiss.last_delta = se2_to_matrix4(previous.inverse() @ T_odom_base)
         inlier_ratio = math.nan
+        # the scan thinned to half a voxel: what maps keep, and what the polish fits (beams
+        # closer than that along a wall add no information about the pose, only cost)
+        points_map = voxel_down_sample(points, 0.5 * c.voxel_size_m)
+        fit = None
         if c.point_to_line and self._line_map is not None:
-            polished = align_point_to_line(
-                points[:, :2],
-                self._line_map,
-                T_odom_base,
-                max_distance_m=c.line_max_distance_m,
-                huber_m=c.line_huber_m,
-                iterations=10,
-                # steps a tenth of a millimetre and a few thousandths of a degree change
-                # nothing next to centimetre residuals; KISS-ICP's start is within a voxel
-                tolerance_m=5e-4,
-                tolerance_rad=5e-5,
-            )
-            inlier_ratio = polished.inliers / len(points)
+            polished = self._polish(points_map, T_odom_base)
+            inlier_ratio = polished.inliers / len(points_map)
             if polished.usable:
                 T_odom_base = polished.T
             fit = (polished.residual_sigma_m, inlier_ratio, _weakest_sigma(polished))
-        else:
-            fit = None
         fallback = poor = False
         if self.scans > 0 and T_prev_curr_guess is not None:
-            step = previous.inverse() @ T_odom_base
-            miss = T_prev_curr_guess.inverse() @ step
-            d_xy, d_theta = math.hypot(miss.x, miss.y), abs(miss.theta)
             sigma = self.wheel_sigma()
             g = c.wheel_gate_sigmas
-            off_wheel = sigma is not None and (d_xy > g * sigma[0] or d_theta > g * sigma[1])
             # records every fit, so "typical" is the log's; without the polish there is no
             # fit to judge and any disagreement beyond the gate counts as a failure
             poor = fit is not None and self._poor_fit(fit)
+            if poor and g > 0 and sigma is not None:
+                recovered = self._recover(points_map, previous @ T_prev_curr_guess, g, sigma)
+                if recovered is not None:
+                    T_odom_base, fit = recovered
+                    inlier_ratio, poor = fit[1], False
+                    self.recoveries += 1
+            step = previous.inverse() @ T_odom_base
+            miss = T_prev_curr_guess.inverse() @ step
+            d_xy, d_theta = math.hypot(miss.x, miss.y), abs(miss.theta)
+            off_wheel = sigma is not None and (d_xy > g * sigma[0] or d_theta > g * sigma[1])
             if g > 0 and off_wheel and (poor or fit is None):
                 fallback = True
                 self.fallbacks += 1
@@ -286,8 +316,7 @@ class KissOdometry:
         kiss.last_delta = _planar(se2_to_matrix4(previous.inverse() @ T_odom_base))
         self.scans += 1
         if c.point_to_line and not fallback:
-            self._update_line_map(points, T_odom_base)
-        points_map = voxel_down_sample(points, 0.5 * c.voxel_size_m)
+            self._update_line_map(points_map, T_odom_base)
         return OdometryStep(
             T_odom_base=T_odom_base,
             points_query=points_query,
@@ -299,23 +328,80 @@ class KissOdometry:
             inlier_ratio=inlier_ratio,
         )
 
+    def _polish(self, points_map: NDArray[np.float64], T_start: SE2):
+        c = self.config
+        assert self._line_map is not None
+        return align_point_to_line(
+            points_map[:, :2],
+            self._line_map,
+            T_start,
+            max_distance_m=c.line_max_distance_m,
+            huber_m=c.line_huber_m,
+            iterations=10,
+            # steps a tenth of a millimetre and a few thousandths of a degree change nothing
+            # next to centimetre residuals; KISS-ICP's start is within a voxel
+            tolerance_m=5e-4,
+            tolerance_rad=5e-5,
+        )
+
+    def _recover(
+        self,
+        points_map: NDArray[np.float64],
+        T_wheel: SE2,
+        gate_sigmas: float,
+        sigma: tuple[float, float],
+    ) -> tuple[SE2, tuple[float, float, float]] | None:
+        """A poorly fitted registration searched again: the best placement against the
+        polish's map anywhere the wheel gate allows (its σ times the gate, around the wheel's
+        prediction), polished; returned with its fit when that fit is not poor. ICP settles
+        in the nearest minimum; where it was the wrong one (a fast turn, a start between two
+        walls), correlative matching scores every placement of the window."""
+        c = self.config
+        assert self._line_map is not None
+        if self._line_grid is None:
+            self._line_grid = CorrelativeGrid(self._line_map.xy, c.voxel_size_m)
+        peaks = correlative_search(
+            points_map[:, :2],
+            self._line_grid,
+            T_wheel,
+            gate_sigmas * sigma[0] + c.voxel_size_m,
+            gate_sigmas * sigma[1],
+            peaks=1,
+        )
+        if not peaks:
+            return None
+        polished = self._polish(points_map, peaks[0].T)
+        if not polished.usable:
+            return None
+        fit = (
+            polished.residual_sigma_m,
+            polished.inliers / len(points_map),
+            _weakest_sigma(polished),
+        )
+        if self._is_poor(fit):
+            return None
+        return polished.T, fit
+
     def typical_fit(self) -> tuple[float, float, float] | None:
         """Median residual σ (m), inlier share and weakest-direction σ (m) of the polish so
         far, None before warm-up: what a correct registration looks like with this sensor."""
         if len(self._fits) < _GATE_WARMUP:
             return None
-        residual, inliers, weakest = np.nanmedian(np.array(self._fits), axis=0)
+        residual, inliers, weakest = self._fits.median()
         return float(residual), float(inliers), float(weakest)
 
     def _poor_fit(self, fit: tuple[float, float, float]) -> bool:
         """A polish that fits worse than this log's typical registration: residual above 3x
         the median so far, or fewer than half the median share of inliers (a registration
         off the wheel that fits as well as usual is believed: the wheel slipped)."""
-        residual, inliers, _ = fit
         self._fits.append(fit)
+        return self._is_poor(fit)
+
+    def _is_poor(self, fit: tuple[float, float, float]) -> bool:
         if len(self._fits) < _GATE_WARMUP:
             return False
-        typical = np.nanmedian(np.array(self._fits), axis=0)
+        residual, inliers, _ = fit
+        typical = self._fits.median()
         return not (residual <= 3.0 * typical[0]) or inliers < 0.5 * typical[1]
 
     def _update_line_map(self, points: NDArray[np.float64], T_odom_base: SE2) -> None:
@@ -331,3 +417,4 @@ class KissOdometry:
         self._line_scans.append(T_odom_base @ points[:, :2])
         xy = np.concatenate(self._line_scans)
         self._line_map = line_map(xy) if len(xy) >= 3 else None
+        self._line_grid = None  # built again on the next recovery

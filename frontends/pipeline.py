@@ -11,7 +11,6 @@ and what the offline command uses when no solver is wanted.
 from __future__ import annotations
 
 import logging
-import math
 import time
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -24,9 +23,11 @@ from frontends.false_loops import FalseLoopInjector, LoopClosure
 from frontends.keyframes import Keyframe, Keyframer
 from frontends.loop_closure import LoopClosureVerifier, LoopVerdict, find_loop_candidates
 from frontends.odometry import KissOdometry, scan_to_points
+from frontends.relative_uncertainty import RelativeUncertainty
 from frontends.uncertainty import OdometryNoiseModel
 from linslam.errors import InputError, LinslamError
 from linslam.graph import EdgeKind, PoseGraph
+from linslam.outliers.options import Verdict
 from linslam.se2 import SE2, compose_batch
 
 logger = logging.getLogger(__name__)
@@ -43,7 +44,7 @@ class BackEnd(Protocol):
 
     def add_constraint(
         self, i: int, k: int, T_ik: SE2, covariance: np.ndarray, kind: EdgeKind
-    ) -> None: ...
+    ) -> int | None: ...
 
     def estimate(self) -> np.ndarray: ...
 
@@ -70,81 +71,6 @@ class OdometryOnlyBackEnd:
 
     def estimate(self) -> np.ndarray:
         return np.array(self._poses).reshape(-1, 3)
-
-
-class _ChainSums:
-    """First-order covariance of the odometry chain between any two keyframes, in O(1).
-
-    Step j (keyframe j-1 to j, covariance Σ_j in j-1's frame) moves every later keyframe by
-    its translation error (rotated into the odometry frame) and turns it about keyframe j by
-    its heading error σ²_j: between keyframes i < k,
-
-        Σ_xy(i, k) = Σ_j R_{j-1} Σ_j,xy R_{j-1}ᵀ + σ²_j (|d_j|² I - d_j d_jᵀ),  d_j = p_k - p_j
-        σ²_θ(i, k) = Σ_j σ²_j                                        (j = i+1 .. k)
-
-    and the lever-arm sum expands into prefix sums of σ², σ² p and σ² p pᵀ. Correlations
-    between heading and position are left out; the chain ignores the closures, so it is the
-    uncertainty of a place not yet recognised, an upper bound once loops are closed.
-    """
-
-    def __init__(self) -> None:
-        self.poses: list[NDArray[np.float64]] = []
-        self.translation: list[NDArray[np.float64]] = []  # Σ R Σ_xy Rᵀ
-        self.s0: list[float] = []
-        self.s1: list[NDArray[np.float64]] = []
-        self.s2: list[NDArray[np.float64]] = []
-
-    def add(self, T_odom_base: SE2, covariance: NDArray[np.float64] | None) -> None:
-        """Keyframe k's pose and the covariance of the step that reached it (None: the first)."""
-        pose = T_odom_base.as_array()
-        if covariance is None or not self.poses:
-            self.poses.append(pose)
-            self.translation.append(np.zeros((2, 2)))
-            self.s0.append(0.0)
-            self.s1.append(np.zeros(2))
-            self.s2.append(np.zeros((2, 2)))
-            return
-        c, s = math.cos(self.poses[-1][2]), math.sin(self.poses[-1][2])
-        R = np.array([[c, -s], [s, c]])
-        var = float(covariance[2, 2])
-        p = pose[:2]
-        self.poses.append(pose)
-        self.translation.append(self.translation[-1] + R @ covariance[:2, :2] @ R.T)
-        self.s0.append(self.s0[-1] + var)
-        self.s1.append(self.s1[-1] + var * p)
-        self.s2.append(self.s2[-1] + var * np.outer(p, p))
-
-    def _xy(self, i: NDArray[np.intp] | int, k: int) -> NDArray[np.float64]:
-        """`(..., 2, 2)` Σ_xy(i, k) in the odometry frame."""
-        trans = np.asarray(self.translation)[i] - self.translation[k]
-        s0 = self.s0[k] - np.asarray(self.s0)[i]
-        s1 = self.s1[k] - np.asarray(self.s1)[i]
-        s2 = self.s2[k] - np.asarray(self.s2)[i]
-        p = self.poses[k][:2]
-        s0 = np.asarray(s0)[..., None, None]
-        lever = (
-            s0 * np.outer(p, p)
-            - np.einsum("i,...j->...ij", p, s1)
-            - np.einsum("...i,j->...ij", s1, p)
-            + s2
-        )
-        trace = lever[..., 0, 0] + lever[..., 1, 1]
-        return -trans + trace[..., None, None] * np.eye(2) - lever
-
-    def largest_xy_variance(self, k: int) -> NDArray[np.float64]:
-        """`(k+1,)` largest eigenvalue of Σ_xy(i, k) for every i ≤ k."""
-        m = self._xy(np.arange(k + 1), k)
-        a, b, d = m[:, 0, 0], m[:, 0, 1], m[:, 1, 1]
-        return np.maximum(0.5 * (a + d) + np.sqrt(0.25 * (a - d) ** 2 + b**2), 0.0)
-
-    def covariance(self, i: int, k: int) -> NDArray[np.float64]:
-        """3x3 covariance of keyframe k relative to i, in k's frame (block-diagonal)."""
-        c, s = math.cos(self.poses[k][2]), math.sin(self.poses[k][2])
-        R = np.array([[c, -s], [s, c]])
-        out = np.zeros((3, 3))
-        out[:2, :2] = R.T @ self._xy(i, k) @ R
-        out[2, 2] = self.s0[k] - self.s0[i]
-        return out
 
 
 @dataclass(frozen=True)
@@ -205,14 +131,15 @@ class FrontEnd:
         self._last_wheel: SE2 | None = None
         self._last_t_s: float | None = None
         self._weakest: tuple[float, NDArray[np.float64]] | None = None
-        # the odometry chain's uncertainty, as prefix sums over keyframes so that the
-        # covariance between any two is O(1) (`chain_covariance`): the search region
-        self._chain = _ChainSums()
+        # how well the back-end knows the newest keyframe relative to each earlier one (the
+        # chain and the closures in the solver): the search region, window and prior test
+        self._uncertainty = RelativeUncertainty()
+        self._closure_ids: list[int | None] = []  # the back-end's id of each closure sent
         self._poor_steps = 0
         self._excess_variance = np.zeros(3)  # (x, y, θ) of the poorly fitted scans since
-        # eᵀΣ⁻¹e/3 of each fitting match against the estimate, Σ the chain's covariance (see
-        # `odometry_noise_scale`)
-        self.closure_nees: list[float] = []
+        # (translation, heading) NEES of each fitting match against the estimate, with the
+        # relative uncertainty's own covariances (see `odometry_noise_scale`)
+        self.closure_nees: list[tuple[float, float]] = []
 
     # --- the stream ----------------------------------------------------------------------
 
@@ -302,7 +229,8 @@ class FrontEnd:
             )
         if k > 0:
             self.odometry_constraints.append(OdometryConstraint(k - 1, k, T_prev_new, covariance))
-        self._chain.add(self.keyframes[-1].T_odom_base, covariance if k > 0 else None)
+        if k > 0:
+            self._uncertainty.add_step(covariance)
         closures = self._close_loops(k) if c.loop_closure.enabled else []
         return ScanResult(t_s, step.T_odom_base, step.confidence, k, tuple(closures))
 
@@ -322,19 +250,26 @@ class FrontEnd:
         typical = self._odometry.typical_fit()
         wide = c.wide_search and typical is not None
         if wide:
-            scale = self.odometry_noise_scale()
-            sigma_xy = np.sqrt(scale * self._chain.largest_xy_variance(k))
-            candidates = find_loop_candidates(estimate, k, c, c.radius_m + 3.0 * sigma_xy)
+            scale_xy, scale_theta = self.odometry_noise_scale()
+            s2, v = self._uncertainty.to_newest(
+                estimate[:, :2], self._closures_in_solver(), heading_scale=scale_theta
+            )
+            candidates = find_loop_candidates(
+                estimate, k, c, c.radius_m + 3.0 * np.sqrt(scale_xy * s2)
+            )
         else:
             candidates = find_loop_candidates(estimate, k, c)
         for i, _ in candidates:
             if wide:
+                # the relative estimate's uncertainty along its best path: isotropic, as large
+                # as its largest direction (`frontends.relative_uncertainty`)
+                prior_covariance = np.diag([scale_xy * s2[i], scale_xy * s2[i], v[i]])
                 verdict = self._verifier.verify_wide(
                     self.keyframes,
                     estimate,
                     i,
                     k,
-                    scale * self._chain.covariance(i, k),
+                    prior_covariance,
                     typical,
                     calibrated=len(self.closure_nees) >= _CALIBRATION_CLOSURES,
                 )
@@ -343,10 +278,12 @@ class FrontEnd:
             self.candidates.append(verdict)
             if wide and verdict.reason in ("accepted", "prior") and verdict.covariance is not None:
                 # every match that fits counts, also those the prior test turns away: learning
-                # the scale only from matches inside the current window would keep it small
+                # the scale only from matches inside the current window would keep it small.
+                # Unscaled: what the odometry's own covariances say, against what happened
                 dev = (verdict.T_ik_prior.inverse() @ verdict.T_ik).as_array()
-                sigma = self._chain.covariance(i, k) + verdict.covariance
-                self.closure_nees.append(float(dev @ np.linalg.solve(sigma, dev)) / 3.0)
+                sigma = np.diag([s2[i], s2[i], v[i] / scale_theta]) + verdict.covariance
+                nees_xy = float(dev[:2] @ np.linalg.solve(sigma[:2, :2], dev[:2])) / 2.0
+                self.closure_nees.append((nees_xy, float(dev[2] ** 2 / sigma[2, 2])))
             if not verdict.accepted:
                 continue
             covariance = (
@@ -361,23 +298,45 @@ class FrontEnd:
         self.timings.loop_closure_s += time.perf_counter() - start
         start = time.perf_counter()
         for closure in sent:
-            self.backend.add_constraint(
-                closure.i, closure.k, closure.T_ik, closure.covariance, EdgeKind.LOOP
+            self._closure_ids.append(
+                self.backend.add_constraint(
+                    closure.i, closure.k, closure.T_ik, closure.covariance, EdgeKind.LOOP
+                )
             )
+            self._uncertainty.add_closure(closure.i, closure.k, closure.covariance)
         self.timings.backend_s += time.perf_counter() - start
         self.closures.extend(sent)
         return sent
 
-    def odometry_noise_scale(self) -> float:
-        """How much larger the back-end's errors at revisits are than the odometry chain's
-        covariance between the two keyframes says: the median over the matches that fit so far
-        of eᵀΣ⁻¹e/3 (e: registered against estimated relative pose) over its χ²₃ median
-        0.789, at least 1. Every fitting match counts, also those the prior test turns away
-        (a scale learnt inside its own gate would stay small); the median ignores a minority
-        of false ones. The search region then grows with the errors this log shows."""
+    def _closures_in_solver(self) -> NDArray[np.bool_]:
+        """Which closures sent the back-end's estimate holds: those its gate admitted, when it
+        says (a `verdict(id)` as `linslam.online.GatedBackEnd` has), else all."""
+        verdict = getattr(self.backend, "verdict", None)
+        if verdict is None:
+            return np.ones(len(self._closure_ids), dtype=bool)
+        return np.array(
+            [cid is None or verdict(cid) == Verdict.ADMITTED for cid in self._closure_ids],
+            dtype=bool,
+        )
+
+    def odometry_noise_scale(self) -> tuple[float, float]:
+        """How much larger the back-end's errors at revisits are than the odometry's
+        covariances say, in translation and in heading: the median over the matches that fit
+        so far of e_xyᵀΣ_xy⁻¹e_xy/2 and of e_θ²/σ²_θ (e: registered against estimated relative
+        pose, Σ: the relative uncertainty plus the closure's) over their χ² medians (0.693
+        with 2 degrees of freedom, 0.455 with 1), at least 1. Heading apart: its variance is
+        a plain sum along the path while the position's is an upper bound, so a shared scale
+        would let the loose translation hide a heading that is too sure. Every fitting match
+        counts, also those the prior test turns away (a scale learnt inside its own gate
+        would stay small); the median ignores a minority of false ones. The search region
+        then grows with the errors this log shows."""
         if len(self.closure_nees) < _CALIBRATION_CLOSURES:
-            return 1.0
-        return max(1.0, float(np.median(self.closure_nees)) / 0.789)
+            return 1.0, 1.0
+        nees = np.array(self.closure_nees)
+        return (
+            max(1.0, float(np.median(nees[:, 0])) / 0.693),
+            max(1.0, float(np.median(nees[:, 1])) / 0.455),
+        )
 
     # --- results -------------------------------------------------------------------------
 

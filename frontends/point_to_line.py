@@ -54,9 +54,14 @@ def line_map(xy: NDArray[np.float64], neighbours: int = 6, radius_m: float = 0.5
     mean = (points * weight).sum(axis=1) / np.maximum(count, 1.0)
     centred = (points - mean[:, None, :]) * weight
     cov = np.einsum("mki,mkj->mij", centred, centred) / np.maximum(count, 1.0)[..., None]
-    eigenvalues, eigenvectors = np.linalg.eigh(cov)
-    normals = eigenvectors[:, :, 0]  # the smaller eigenvalue's vector: across the line
-    valid = (count[:, 0] >= 3) & (eigenvalues[:, 0] < 0.1 * np.maximum(eigenvalues[:, 1], 1e-12))
+    # the 2x2 eigen-decomposition in closed form (a batched eigh costs ten times more)
+    a, b, d = cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 1]
+    mean_eig = 0.5 * (a + d)
+    spread = np.sqrt(0.25 * (a - d) ** 2 + b * b)
+    smaller, larger = mean_eig - spread, mean_eig + spread
+    along = 0.5 * np.arctan2(2.0 * b, a - d)  # the larger eigenvalue's axis: along the line
+    normals = np.column_stack([-np.sin(along), np.cos(along)])
+    valid = (count[:, 0] >= 3) & (smaller < 0.1 * np.maximum(larger, 1e-12))
     return LineMap(xy=xy, normals=normals, valid=valid, tree=tree)
 
 

@@ -9,9 +9,10 @@ from carmen_synthetic import cast, route, write_corrected_log
 
 from frontends.carmen import read_carmen_log
 from frontends.config import FrontEndConfig, merge_config, read_frontend_overrides
-from frontends.correlative import correlative_search, likelihood_grid
-from frontends.pipeline import FrontEnd, _ChainSums
+from frontends.correlative import CorrelativeGrid, correlative_search, exhaustive_search
+from frontends.pipeline import FrontEnd
 from frontends.point_to_line import align_point_to_line, line_map
+from frontends.relative_uncertainty import RelativeUncertainty
 from frontends.sensor_profile import config_for_log, sensor_profile
 from linslam.errors import InputError
 from linslam.se2 import SE2, between_batch, compose_batch
@@ -53,53 +54,159 @@ def test_a_user_config_overrides_only_what_it_names(room_log, tmp_path):
         merge_config(FrontEndConfig(), {"odometry": {"voxel_size_m": -1}})
 
 
+_ANGLES = np.radians(np.arange(-90, 90, 1.0))
+
+
+def _room_points(pose, angles=_ANGLES):
+    r = cast(pose, angles, 30.0)
+    ok = r < 30.0
+    return np.column_stack([r[ok] * np.cos(angles[ok]), r[ok] * np.sin(angles[ok])])
+
+
 def test_correlative_search_finds_a_pose_far_off_its_prior():
-    angles = np.radians(np.arange(-90, 90, 1.0))
     map_pose, scan_pose = np.array([0.0, 0.0, 0.3]), np.array([1.2, -0.5, 0.5])
-
-    def points(pose):
-        r = cast(pose, angles, 30.0)
-        ok = r < 30.0
-        return np.column_stack([r[ok] * np.cos(angles[ok]), r[ok] * np.sin(angles[ok])])
-
-    map_xy = SE2.from_array(map_pose) @ points(map_pose)
+    map_xy = SE2.from_array(map_pose) @ _room_points(map_pose)
     truth = SE2.from_array(scan_pose)
     prior = truth @ SE2(1.5, -1.0, math.radians(20.0))  # 1.8 m and 20° off
-    grid = likelihood_grid(map_xy, 0.1, 0.0)
-    best = correlative_search(points(scan_pose), grid, prior, 3.0, math.radians(30.0))[0]
+    grid = CorrelativeGrid(map_xy, 0.1)
+    best = correlative_search(_room_points(scan_pose), grid, prior, 3.0, math.radians(30.0))[0]
     off = truth.inverse() @ best.T
+    # measured: 4 cm and 0.5°, within a cell and a rotation step
     assert math.hypot(off.x, off.y) < 0.15 and abs(off.theta) < math.radians(1.5)
-    polished = align_point_to_line(points(scan_pose), line_map(map_xy), best.T)
+    polished = align_point_to_line(_room_points(scan_pose), line_map(map_xy), best.T)
     off = truth.inverse() @ polished.T
     # noise-free: the polish lands on the pose (measured 2e-4 m: normals of sampled corners)
     assert math.hypot(off.x, off.y) < 3e-3 and abs(off.theta) < 1e-3
 
 
-def test_chain_sums_equal_first_order_compounding():
+def test_branch_and_bound_scores_the_best_placement_of_the_whole_window():
+    rng = np.random.default_rng(7)
+    map_pose = np.array([0.5, 0.0, 0.0])
+    map_xy = _room_points(map_pose) @ SE2.from_array(map_pose).as_matrix()[:2, :2].T + map_pose[:2]
+    grid = CorrelativeGrid(map_xy, 0.2)
+    for _ in range(6):
+        pose = np.array([rng.uniform(-2, 2), rng.uniform(-1, 1), rng.uniform(-0.5, 0.5)])
+        scan = _room_points(pose) + rng.normal(0.0, 0.02, (180, 2))[: len(_room_points(pose))]
+        prior = SE2.from_array(pose) @ SE2(rng.uniform(-1, 1), rng.uniform(-1, 1), 0.1)
+        found = correlative_search(scan, grid, prior, 1.5, math.radians(10.0), peaks=3)
+        every = exhaustive_search(scan, grid, prior, 1.5, math.radians(10.0))
+        # exact: the same score as scoring every placement (ties may sit elsewhere)
+        assert found[0].score == pytest.approx(every.score, abs=1e-12)
+        assert all(p.score >= 0.8 * found[0].score for p in found)  # the aliases kept
+
+
+def _chain_poses(steps):
+    poses = [np.zeros(3)]
+    for s in steps:
+        poses.append(compose_batch(poses[-1], s))
+    return np.array(poses)
+
+
+def test_chain_uncertainty_sums_each_steps_largest_direction_and_lever_arm():
     rng = np.random.default_rng(3)
     steps = np.column_stack(
         [rng.uniform(0.2, 1.0, 40), rng.normal(0, 0.1, 40), rng.normal(0, 0.3, 40)]
     )
-    poses = [np.zeros(3)]
-    for s in steps:
-        poses.append(compose_batch(poses[-1], s))
+    poses = _chain_poses(steps)
     covariances = [np.diag(rng.uniform(1e-4, 1e-3, 3)) for _ in steps]
-    chain = _ChainSums()
-    chain.add(SE2.from_array(poses[0]), None)
-    for pose, cov in zip(poses[1:], covariances, strict=True):
-        chain.add(SE2.from_array(pose), cov)
+    uncertainty = RelativeUncertainty()
+    for cov in covariances:
+        uncertainty.add_step(cov)
     i, k = 5, 33
+    s2, v = uncertainty.chain(poses[:, :2], k)
     # direct: Jacobian of p_k (in the world) with respect to each step's (x, y, θ) error
-    total = np.zeros((2, 2))
+    total, bound = np.zeros((2, 2)), 0.0
     for j in range(i + 1, k + 1):
         theta = poses[j - 1][2]
         R = np.array([[math.cos(theta), -math.sin(theta)], [math.sin(theta), math.cos(theta)]])
         d = poses[k][:2] - poses[j][:2]
         J = np.column_stack([R, [-d[1], d[0]]])
         total += J @ covariances[j - 1] @ J.T
-    np.testing.assert_allclose(chain._xy(i, k), total, rtol=1e-9, atol=1e-12)
-    assert chain.covariance(i, k)[2, 2] == pytest.approx(sum(c[2, 2] for c in covariances[i:k]))
-    assert chain.largest_xy_variance(k)[i] == pytest.approx(np.linalg.eigvalsh(total)[-1])
+        bound += covariances[j - 1][:2, :2].max() + covariances[j - 1][2, 2] * (d @ d)
+    assert s2[i] == pytest.approx(bound, rel=1e-12)
+    assert np.linalg.eigvalsh(total)[-1] <= s2[i]  # an upper bound of the exact largest
+    assert v[i] == pytest.approx(sum(c[2, 2] for c in covariances[i:k]))
+    assert s2[k] == 0.0 and v[k] == 0.0
+
+
+def test_a_closure_ties_the_newest_keyframe_to_the_place_it_closed():
+    # a 60-keyframe loop around a 10 m square: keyframe 59 back beside keyframe 0
+    n = 60
+    t = np.linspace(0.0, 2 * math.pi, n, endpoint=False)
+    xy = np.column_stack([5 * np.cos(t), 5 * np.sin(t)])
+    step = np.diag([1e-4, 1e-4, 1e-5])
+    closure = np.diag([4e-6, 4e-6, 1e-7])
+    uncertainty = RelativeUncertainty()
+    for _ in range(n - 1):
+        uncertainty.add_step(step)
+    chain_s2, _ = uncertainty.chain(xy)
+    uncertainty.add_closure(1, 57, closure)
+    s2, v = uncertainty.to_newest(xy)
+    lever = np.sum((xy - xy[59]) ** 2, axis=1)
+    # keyframe 0: back along the chain to 57, the closure, one step back to 0
+    via = (
+        2 * 1e-4
+        + 1e-5 * (lever[58] + lever[59])  # steps 58, 59
+        + 4e-6
+        + 1e-7 * max(lever[1], lever[57])  # the closure
+        + 1e-4
+        + 1e-5 * lever[1]  # step 1 (between 0 and 1)
+    )
+    assert s2[0] == pytest.approx(via, rel=1e-9)
+    assert s2[0] < 0.02 * chain_s2[0]  # the chain alone: around the whole square
+    assert v[0] == pytest.approx(3 * 1e-5 + 1e-7)
+    assert np.all(s2 <= chain_s2 + 1e-15)
+    # a closure the gate has not admitted ties nothing
+    np.testing.assert_allclose(uncertainty.to_newest(xy, np.array([False]))[0], chain_s2)
+
+
+def test_relative_uncertainty_bounds_the_exact_marginal_of_a_graph_with_loops():
+    """Against the first-order marginal covariance of a pose graph (three laps of a circle,
+    closures between the laps): an upper bound at every keyframe, and not a loose one."""
+    rng = np.random.default_rng(11)
+    per_lap, laps = 24, 3
+    n = per_lap * laps
+    t = 2 * math.pi * np.arange(n) / per_lap
+    truth = np.column_stack([4 * np.cos(t), 4 * np.sin(t), t + math.pi / 2])
+    steps = between_batch(truth[:-1], truth[1:])
+    step_cov = [np.diag([*rng.uniform(2e-4, 6e-4, 2), rng.uniform(1e-5, 4e-5)]) for _ in steps]
+    closures = [(j, j + per_lap) for j in range(2, n - per_lap, 5)]
+    closure_cov = np.diag([1e-5, 1e-5, 1e-6])
+    uncertainty = RelativeUncertainty()
+    for cov in step_cov:
+        uncertainty.add_step(cov)
+    for i, k in closures:
+        uncertainty.add_closure(i, k, closure_cov)
+    s2, v = uncertainty.to_newest(truth[:, :2])
+    # the exact first-order marginal: information of every factor at the truth (residual
+    # [R_aᵀ(p_b - p_a), θ_b - θ_a] minus the measurement, covariance in a's frame), keyframe
+    # i held fixed, the covariance of the newest keyframe's pose
+    edges = [(j, j + 1, c) for j, c in enumerate(step_cov)]
+    edges += [(i, k, closure_cov) for i, k in closures]
+    information = np.zeros((3 * n, 3 * n))
+    for a, b, cov in edges:
+        J = np.zeros((3, 3 * n))
+        J[:, 3 * a : 3 * a + 3], J[:, 3 * b : 3 * b + 3] = _between_jacobians(truth[a], truth[b])
+        information += J.T @ np.linalg.inv(cov) @ J
+    for i in range(0, n - 1, 7):
+        free = np.setdiff1d(np.arange(3 * n), np.arange(3 * i, 3 * i + 3))
+        covariance = np.linalg.inv(information[np.ix_(free, free)])[-3:, -3:]
+        exact_xy = np.linalg.eigvalsh(covariance[:2, :2])[-1]
+        assert exact_xy <= s2[i] * (1 + 1e-9) and covariance[2, 2] <= v[i] * (1 + 1e-9)
+        # measured: the bound is 1.1-4.8x the exact variance (paths fused, λ_max summed)
+        assert s2[i] < 8.0 * exact_xy and v[i] < 8.0 * covariance[2, 2]
+
+
+def _between_jacobians(pose_a, pose_b):
+    """∂r/∂pose_a and ∂r/∂pose_b (world-frame x, y, θ) of r = [R_aᵀ(p_b - p_a), θ_b - θ_a]."""
+    c, s = math.cos(pose_a[2]), math.sin(pose_a[2])
+    Rt = np.array([[c, s], [-s, c]])
+    d = pose_b[:2] - pose_a[:2]
+    A, B = np.zeros((3, 3)), np.zeros((3, 3))
+    A[:2, :2], B[:2, :2] = -Rt, Rt
+    A[:2, 2] = -Rt @ np.array([-d[1], d[0]])
+    A[2, 2], B[2, 2] = -1.0, 1.0
+    return A, B
 
 
 def test_two_laps_of_a_room_close_their_loops_against_the_reference(room_log):
