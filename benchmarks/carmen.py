@@ -2,10 +2,10 @@
 
     .venv/bin/python -m benchmarks.carmen [--logs intel aces freiburg-079] [--markdown]
 
-For each corrected log in `../shared/data/carmen`: the front-end with the settings derived
-from the log (`frontends.sensor_profile`), the §5 outlier gate and linslam's online back-end
-in the loop (the same `GatedBackEnd` as `linslam run`), then odometry, GTSAM LM and LAGO on
-the graph the solver used. Reported per log:
+For each corrected log in `../shared/data/carmen`: `linslam run --log` (the same code,
+`sim.harness.recorded`): the front-end with the settings derived from the log, the §5
+outlier gate and linslam's online back-end in the loop, then odometry, GTSAM LM, iSAM2 and
+LAGO on the graph the solver used. Reported per log:
 
 - per-step odometry error of the front-end (consecutive scans) against the reference, and of
   the wheel prior alone;
@@ -30,58 +30,17 @@ from typing import Any
 
 import numpy as np
 
-from frontends.carmen import read_carmen_log
-from frontends.pipeline import FrontEnd
-from frontends.sensor_profile import config_for_log
 from linslam.errors import LinslamError
 from linslam.formats import write_g2o, write_tum
-from linslam.online import GatedBackEnd
-from linslam.outliers import OutlierOptions
 from linslam.se2 import between_batch
 from linslam.solver import solve
+from sim.harness.evaluation import reference_revisits, step_errors
 from sim.harness.metrics import absolute_trajectory_error, relative_pose_error
+from sim.harness.recorded import RECORDED_LABELS, estimate_log
+from sim.harness.run_data import ExperimentConfig
 
 CARMEN = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "carmen"
 LOGS = ("intel", "aces", "freiburg-079")
-
-#: Recall and false-closure thresholds (the issue's, fixed).
-REVISIT_DISTANCE_M = 1.0
-REVISIT_TURN_DEG = 30.0
-REVISIT_MIN_TRAVEL_M = 5.0
-FALSE_TRANSLATION_M = 0.5
-FALSE_ROTATION_DEG = 5.0
-
-
-def step_errors(reference: np.ndarray, estimate: np.ndarray) -> dict[str, float]:
-    """Median and 95th percentile of the per-step translation and heading errors."""
-    e = between_batch(
-        between_batch(reference[:-1], reference[1:]), between_batch(estimate[:-1], estimate[1:])
-    )
-    xy = np.hypot(e[:, 0], e[:, 1])
-    deg = np.degrees(np.abs(e[:, 2]))
-    return {
-        "xy_median_m": float(np.median(xy)),
-        "xy_p95_m": float(np.percentile(xy, 95)),
-        "heading_median_deg": float(np.median(deg)),
-        "heading_p95_deg": float(np.percentile(deg, 95)),
-        "heading_max_deg": float(deg.max()),
-    }
-
-
-def revisits(truth_kf: np.ndarray) -> set[int]:
-    """Keyframes the reference says revisit an earlier place (module docstring)."""
-    xy = truth_kf[:, :2]
-    travelled = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
-    out = set()
-    for k in range(len(xy)):
-        earlier = np.flatnonzero(travelled <= travelled[k] - REVISIT_MIN_TRAVEL_M)
-        if len(earlier) == 0:
-            continue
-        d = np.hypot(*(xy[earlier] - xy[k]).T)
-        turn = np.degrees(np.abs(np.angle(np.exp(1j * (truth_kf[earlier, 2] - truth_kf[k, 2])))))
-        if np.any((d < REVISIT_DISTANCE_M) & (turn < REVISIT_TURN_DEG)):
-            out.add(k)
-    return out
 
 
 def closure_error(truth_kf: np.ndarray, i: int, k: int, T_ik: np.ndarray) -> tuple[float, float]:
@@ -90,27 +49,17 @@ def closure_error(truth_kf: np.ndarray, i: int, k: int, T_ik: np.ndarray) -> tup
 
 
 def run_log(name: str, out_dir: Path | None = None, say=print) -> dict[str, Any]:
-    from sim.harness.baselines import gtsam_lago, gtsam_lm_from_odometry, odometry_baseline
+    """`linslam run --log` on one corrected log (`sim.harness.recorded.estimate_log`, the
+    same code), with the linslam stages as batch solves of the same graph beside it."""
+    from frontends.carmen import read_carmen_log
 
-    log = read_carmen_log(CARMEN / f"{name}-corrected.log.gz")
-    config, profile = config_for_log(log)
-    backend = GatedBackEnd("linear", OutlierOptions())
-    frontend = FrontEnd(config, backend)
-    wheel = log.wheel_at_scans()
-    start = time.perf_counter()
-    for s, t_s in enumerate(log.scan_times_s):
-        frontend.process_scan(float(t_s), log.ranges_m[s], log.angles_rad, wheel[s])
-    backend.finish()
-    online = backend.estimate()
-    loop_s = time.perf_counter() - start
-
-    graph = frontend.pose_graph()
-    n_odometry = len(frontend.odometry_constraints)
-    mask = np.ones(graph.num_edges, dtype=bool)
-    mask[n_odometry:] = [c.in_solver for c in backend.closures]
-    solver_graph = graph.with_edges(mask)
-    estimates = {"linslam": online}
-    seconds = {"loop": loop_s}
+    path = CARMEN / f"{name}-corrected.log.gz"
+    log = read_carmen_log(path)
+    data = estimate_log(ExperimentConfig(log=str(path)), progress=False)
+    frontend, backend = data.frontend, data.backend
+    solver_graph = data.solver_graph
+    estimates = {m: data.estimates[m] for m in ("linslam", "odometry", "gtsam_lm", "lago")}
+    seconds = {"loop": data.timings.loop_wall_s, **data.timings.baselines_s}
     # the linslam stages as batch solves of the same graph: the seed's method alone, and the
     # Gauss-Newton polish (the online estimate is the default `linear` stage)
     for method, refine in (("linslam_seed", "none"), ("linslam_gn", "gauss-newton")):
@@ -120,26 +69,19 @@ def run_log(name: str, out_dir: Path | None = None, say=print) -> dict[str, Any]
         except LinslamError as error:
             say(f"{name}: {method} failed: {error}")
         seconds[method] = time.perf_counter() - tic
-    for method, run in (
-        ("odometry", odometry_baseline),
-        ("gtsam_lm", gtsam_lm_from_odometry),
-        ("lago", gtsam_lago),
-    ):
-        tic = time.perf_counter()
-        estimates[method] = run(solver_graph).poses
-        seconds[method] = time.perf_counter() - tic
 
-    truth_scans = log.truth_at_scans()
-    scan_index = np.array([kf.scan_index for kf in frontend.keyframes])
-    truth_kf = truth_scans[scan_index]
-    places = revisits(truth_kf)
+    truth_kf = data.truth
+    places = reference_revisits(truth_kf)
     closed, false_admitted, true_admitted = set(), 0, 0
     false_errors = []
     for sent, record in zip(frontend.closures, backend.closures, strict=True):
         if not record.in_solver:
             continue
         error_m, error_deg = closure_error(truth_kf, sent.i, sent.k, sent.T_ik.as_array())
-        if error_m > FALSE_TRANSLATION_M or error_deg > FALSE_ROTATION_DEG:
+        if (
+            error_m > RECORDED_LABELS.max_translation_m
+            or error_deg > RECORDED_LABELS.max_rotation_deg
+        ):
             false_admitted += 1
             false_errors.append((sent.i, sent.k, round(error_m, 3), round(error_deg, 2)))
         else:
@@ -150,9 +92,9 @@ def run_log(name: str, out_dir: Path | None = None, say=print) -> dict[str, Any]
         "log": name,
         "scans": log.scans,
         "keyframes": len(frontend.keyframes),
-        "profile": profile.as_dict(),
-        "odometry_steps": step_errors(truth_scans, np.array(frontend.scan_poses)),
-        "wheel_steps": step_errors(truth_scans, wheel),
+        "profile": data.extra["log"]["sensor"],
+        "odometry_steps": data.extra["odometry_steps"],
+        "wheel_steps": step_errors(log.truth_at_scans(), log.wheel_at_scans()),
         "fallbacks": frontend.odometry_fallbacks,
         "ate_m": {m: absolute_trajectory_error(truth_kf, p) for m, p in estimates.items()},
         "rpe_m": {
@@ -171,7 +113,8 @@ def run_log(name: str, out_dir: Path | None = None, say=print) -> dict[str, Any]
             "closed_revisits": len(places & closed),
             "recall": len(places & closed) / len(places) if places else None,
         },
-        "scans_per_s_loop": log.scans / loop_s,
+        "scans_per_s_loop": log.scans / data.timings.loop_wall_s,
+        "scans_per_s_loop_cpu": log.scans / data.timings.loop_cpu_s,
         "scans_per_s_total": log.scans / sum(seconds.values()),
         "seconds": seconds,
         "timing_s": {

@@ -1,4 +1,5 @@
-"""`linslam run [WORLD]`: the whole pipeline in the loop, one run folder out."""
+"""`linslam run [WORLD]` or `linslam run --log PATH`: the whole pipeline in the loop, one run
+folder out."""
 
 from __future__ import annotations
 
@@ -29,19 +30,37 @@ def run(
     baselines: Annotated[
         bool, typer.Option("--baselines/--no-baselines", help="Odometry, GTSAM LM/iSAM2/LAGO.")
     ] = True,
+    log: Annotated[
+        Path | None,
+        typer.Option(
+            "--log",
+            help="A recorded log instead of a world: a CARMEN .log/.log.gz or a log folder "
+            "(`linslam simulate`/`import`).",
+        ),
+    ] = None,
+    config_file: Annotated[
+        Path | None,
+        typer.Option("--config", help="With --log: front-end YAML, overrides only what it names."),
+    ] = None,
     out: Annotated[
-        Path | None, typer.Option(help="Run folder (default runs/<world>-<route>-<seed>/).")
+        Path | None,
+        typer.Option(
+            help="Run folder (default runs/<world>-<route>-<seed>/ or runs/<log>-<seed>/)."
+        ),
     ] = None,
     threads: Annotated[int, typer.Option(help="KISS-ICP and ray-casting threads.")] = 1,
     progress: Annotated[bool, typer.Option("--progress/--no-progress")] = True,
 ) -> None:
-    """Simulate a route with KISS-ICP and linslam in the loop, run the baselines on the same
-    graph, and write trajectories, graph, metrics, plots and report.md into one folder."""
+    """Simulate a route (or replay a recorded log) with KISS-ICP and linslam in the loop, run
+    the baselines on the same graph, and write trajectories, graph, metrics, plots and
+    report.md into one folder."""
     import signal
 
     from rich.console import Console
     from rich.table import Table
 
+    from frontends.config import read_frontend_overrides
+    from linslam.errors import InputError
     from sim.harness.experiment import run_experiment
     from sim.harness.run_data import METHODS, ExperimentConfig, default_run_dir
     from sim.world.config import load_world
@@ -51,6 +70,12 @@ def run(
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, _terminate)
+    if log is not None and world != _DEFAULT_WORLD:
+        raise InputError("give a world or --log, not both", world)
+    if config_file is not None and log is None:
+        raise InputError("--config sets a recorded log's front-end: use it with --log", config_file)
+    if log is not None and route is not None:
+        raise InputError("--route names a world's route; a log has one", log)
     config = ExperimentConfig(
         world=str(world),
         route=route,
@@ -60,10 +85,17 @@ def run(
         false_loops=false_loops,
         refine=refine,
         baselines=baselines,
+        log=None if log is None else str(log),
     )
     config.validate()
-    out_dir = out if out is not None else default_run_dir(config, load_world(world))
-    metrics = run_experiment(config, out_dir, progress=progress, threads=threads)
+    overrides = read_frontend_overrides(config_file) if config_file is not None else None
+    if out is not None:
+        out_dir = out
+    else:
+        out_dir = default_run_dir(config, None if log is not None else load_world(world))
+    metrics = run_experiment(
+        config, out_dir, progress=progress, threads=threads, frontend_overrides=overrides
+    )
 
     table = Table(title=f"{metrics['world']}/{metrics['route']} seed {seed}")
     table.add_column("method")
@@ -72,7 +104,7 @@ def run(
         table.add_column("ATE ENU [m]", justify="right")
     table.add_column("RPE [m]", justify="right")
     for method in METHODS:
-        if method not in metrics["ate_m"]:
+        if method not in metrics.get("ate_m", {}):
             continue
         row = [method, f"{metrics['ate_m'][method]:.4f}"]
         if "ate_enu_m" in metrics:
@@ -81,13 +113,18 @@ def run(
         row.append(f"{metrics['rpe'][method]['translation_m']['rmse']:.4f}")
         table.add_row(*row)
     console = Console(stderr=True)
-    console.print(table)
+    if metrics["reference"]:
+        console.print(table)
+    else:
+        console.print("no reference trajectory in the log: no error metrics")
     loops = metrics["loops"]
+    false = "?" if loops["false_accepted"] is None else loops["false_accepted"]
     console.print(
         f"{metrics['keyframes']} keyframes, {metrics['coincident_sets']} coincident sets, "
         f"loops: {loops['accepted']}/{loops['candidates']} accepted, "
         f"{loops['rejected_by_outliers']} flagged, {loops['false_injected']} injected "
-        f"({loops['false_accepted']} false in the solver); "
-        f"real-time factor {metrics['realtime_factor']:.1f}x"
+        f"({false} false in the solver); "
+        f"{metrics['scans_per_s']:.1f} scans/s, real-time factor "
+        f"{metrics['realtime_factor']:.1f}x"
     )
     typer.echo(str(out_dir))

@@ -2,6 +2,7 @@
 
 run_data.py     ExperimentConfig, RunData, METHODS (data only, shared by the rest)
 loop.py         simulate_and_estimate: simulator -> front-end -> GatedBackEnd, baselines
+recorded.py     estimate_log: the same loop on a recorded log (CARMEN or a log folder)
 evaluation.py   compute_metrics: ATE/RPE per method, loop counts, χ², timings
 metrics.py      ATE and RPE with evo's definitions, in SE(2)
 baselines.py    odometry, GTSAM LM, iSAM2 and LAGO on the same graph

@@ -1,4 +1,8 @@
-"""A run's numbers: ATE/RPE per method, loop-closure counts, χ², timings (`metrics.json`)."""
+"""A run's numbers: ATE/RPE per method, loop-closure counts, χ², timings (`metrics.json`).
+
+Error metrics need a reference (a simulation's ground truth, a corrected log's poses); a run
+without one gets everything else.
+"""
 
 from __future__ import annotations
 
@@ -16,11 +20,54 @@ from linslam.se2 import SE2, align_batch, between_batch
 from sim.harness.metrics import absolute_trajectory_error, relative_pose_error
 from sim.harness.run_data import METHODS, RunData
 
+#: A keyframe revisits a place when the reference puts it within 1 m and 30° of an earlier
+#: keyframe at least 5 m of travel behind: the recall's denominator, fixed by the issue and
+#: independent of the search settings (so that recall compares settings fairly).
+REVISIT_DISTANCE_M = 1.0
+REVISIT_TURN_DEG = 30.0
+REVISIT_MIN_TRAVEL_M = 5.0
 
-def closure_labels(data: RunData, thresholds: LabelThresholds | None = None) -> list[bool]:
-    """Whether each closure sent is true: its transform is within the thresholds of the
-    ground truth's (injected ones are false by construction)."""
-    thresholds = thresholds or LabelThresholds()
+
+def reference_revisits(truth_kf: NDArray[np.float64]) -> set[int]:
+    """The keyframes the reference says revisit an earlier place (see the constants)."""
+    xy = truth_kf[:, :2]
+    travelled = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
+    out = set()
+    for k in range(len(xy)):
+        earlier = np.flatnonzero(travelled <= travelled[k] - REVISIT_MIN_TRAVEL_M)
+        if len(earlier) == 0:
+            continue
+        d = np.hypot(*(xy[earlier] - xy[k]).T)
+        turn = np.degrees(np.abs(np.angle(np.exp(1j * (truth_kf[earlier, 2] - truth_kf[k, 2])))))
+        if np.any((d < REVISIT_DISTANCE_M) & (turn < REVISIT_TURN_DEG)):
+            out.add(k)
+    return out
+
+
+def step_errors(reference: NDArray[np.float64], estimate: NDArray[np.float64]) -> dict[str, float]:
+    """Median and 95th percentile of the per-step translation and heading errors of
+    consecutive poses (e.g. the odometry at every scan) against the reference's steps."""
+    e = between_batch(
+        between_batch(reference[:-1], reference[1:]), between_batch(estimate[:-1], estimate[1:])
+    )
+    xy = np.hypot(e[:, 0], e[:, 1])
+    deg = np.degrees(np.abs(e[:, 2]))
+    return {
+        "xy_median_m": float(np.median(xy)),
+        "xy_p95_m": float(np.percentile(xy, 95)),
+        "heading_median_deg": float(np.median(deg)),
+        "heading_p95_deg": float(np.percentile(deg, 95)),
+        "heading_max_deg": float(deg.max()),
+    }
+
+
+def closure_labels(data: RunData, thresholds: LabelThresholds | None = None) -> list[bool] | None:
+    """Whether each closure sent is true: its transform is within the thresholds (default:
+    the run's) of the reference's (injected ones are false by construction); None without
+    a reference."""
+    if data.truth is None:
+        return None
+    thresholds = thresholds or data.label_thresholds
     labels = []
     for sent, closure in zip(data.frontend.closures, data.backend.closures, strict=True):
         gt = between_batch(data.truth[closure.i], data.truth[closure.k])
@@ -36,16 +83,19 @@ def closure_labels(data: RunData, thresholds: LabelThresholds | None = None) -> 
 def compute_metrics(data: RunData) -> dict[str, Any]:
     """The `metrics.json` dictionary of a run."""
     truth = data.truth
-    ate = {m: absolute_trajectory_error(truth, p) for m, p in data.estimates.items()}
-    rpe = {m: relative_pose_error(truth, p).as_dict() for m, p in data.estimates.items()}
     metrics: dict[str, Any] = {
-        "world": data.world.name,
+        "world": data.source,
         "route": data.route,
         "seed": data.config.seed,
         "simulated_s": data.duration_s,
-        "ate_m": {m: ate[m] for m in METHODS if m in ate},
+        "reference": truth is not None,
     }
-    if data.gps is not None and len(data.gps) >= 2:
+    if data.world is None:
+        metrics["log"] = data.config.log
+    if truth is not None:
+        ate = {m: absolute_trajectory_error(truth, p) for m, p in data.estimates.items()}
+        metrics["ate_m"] = {m: ate[m] for m in METHODS if m in ate}
+    if truth is not None and data.gps is not None and len(data.gps) >= 2 and data.world:
         # no alignment: each method's output as it is (only linslam with GPS is in ENU)
         metrics["ate_enu_m"] = {
             m: absolute_trajectory_error(truth, data.estimates[m], align=False)
@@ -61,7 +111,9 @@ def compute_metrics(data: RunData) -> dict[str, Any]:
             if m in data.estimates
         }
         metrics["gps_sigma_m"] = float(data.world.gps.sigma_m)
-    metrics["rpe"] = {m: rpe[m] for m in METHODS if m in rpe}
+    if truth is not None:
+        rpe = {m: relative_pose_error(truth, p).as_dict() for m, p in data.estimates.items()}
+        metrics["rpe"] = {m: rpe[m] for m in METHODS if m in rpe}
 
     closures = data.frontend.closures
     records = data.backend.closures
@@ -79,8 +131,12 @@ def compute_metrics(data: RunData) -> dict[str, Any]:
         "sent": len(closures),
         "rejected_by_outliers": sum(1 for e in entered if not e),
         "false_injected": sum(injected),
-        "false_accepted": sum(1 for ok, e in zip(labels, entered, strict=True) if e and not ok),
-        "true_rejected": sum(1 for ok, e in zip(labels, entered, strict=True) if ok and not e),
+        "false_accepted": None
+        if labels is None
+        else sum(1 for ok, e in zip(labels, entered, strict=True) if e and not ok),
+        "true_rejected": None
+        if labels is None
+        else sum(1 for ok, e in zip(labels, entered, strict=True) if ok and not e),
         "injected_rejected": sum(
             1 for inj, e in zip(injected, entered, strict=True) if inj and not e
         ),
@@ -88,7 +144,17 @@ def compute_metrics(data: RunData) -> dict[str, Any]:
         "outlier_module": data.config.outliers,
         "backend_rebuilds": data.backend.rebuilds,
     }
-    gps_world = data.world.gps.enabled
+    if truth is not None and labels is not None:
+        places = reference_revisits(truth)
+        closed = {c.k for c, ok, e in zip(closures, labels, entered, strict=True) if ok and e}
+        metrics["loops"]["false_thresholds"] = {
+            "translation_m": data.label_thresholds.max_translation_m,
+            "rotation_deg": data.label_thresholds.max_rotation_deg,
+        }
+        metrics["loops"]["revisits"] = len(places)
+        metrics["loops"]["closed_revisits"] = len(places & closed)
+        metrics["loops"]["recall"] = len(places & closed) / len(places) if places else None
+    gps_world = data.gps_world
     metrics["gps_fixes"] = {
         "world_has_gps": gps_world,
         "used": data.gps_used,
@@ -117,6 +183,13 @@ def compute_metrics(data: RunData) -> dict[str, Any]:
     # figure is the same over process CPU time, steadier on a shared machine
     metrics["realtime_factor"] = data.duration_s / t.loop_wall_s if t.loop_wall_s > 0 else None
     metrics["realtime_factor_cpu"] = data.duration_s / t.loop_cpu_s if t.loop_cpu_s > 0 else None
+    scans = metrics["scans"]
+    metrics["scans_per_s"] = scans / t.loop_wall_s if t.loop_wall_s > 0 else None
+    metrics["scans_per_s_cpu"] = scans / t.loop_cpu_s if t.loop_cpu_s > 0 else None
+    if "odometry_steps" in data.extra:
+        metrics["odometry_steps"] = data.extra["odometry_steps"]
+    if "log_warnings" in data.extra:
+        metrics["log_warnings"] = data.extra["log_warnings"]
     metrics["chi2"] = _chi2_of(data)
     if "gtsam_error" in data.extra:
         metrics["gtsam_error"] = data.extra["gtsam_error"]

@@ -3,9 +3,9 @@
     metrics = run_experiment(ExperimentConfig("worlds/office.yaml"), Path("runs/office"))
 
 `run_experiment` is one pure function of its config (and seed): `sim.harness.loop` drives
-the route with the front-end and the gated online back-end in the loop and runs the
-baselines; `sim.harness.run_folder` evaluates the run and writes its folder whole or not
-at all (its docstring lists the files).
+the route (or `sim.harness.recorded` a recorded log's scans, `config.log`) with the front-end
+and the gated online back-end in the loop and runs the baselines; `sim.harness.run_folder`
+evaluates the run and writes its folder whole or not at all (its docstring lists the files).
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from sim.harness.loop import simulate_and_estimate
+from sim.harness.recorded import estimate_log
 from sim.harness.run_data import ExperimentConfig
 from sim.harness.run_folder import check_replaceable, write_run
 
@@ -24,6 +25,7 @@ def run_experiment(
     *,
     progress: bool = True,
     threads: int | None = None,
+    frontend_overrides: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Run the whole pipeline and write `out_dir` whole or not at all.
 
@@ -32,6 +34,8 @@ def run_experiment(
         out_dir: the run folder; an existing previous run's folder there is replaced.
         progress: a progress bar on stderr (simulated time, keyframes, loop closures).
         threads: threads of KISS-ICP and of the lidar's ray casting (default 1).
+        frontend_overrides: a recorded log's front-end settings beyond those derived from
+            it (a nested mapping as in a front-end YAML; only what it names changes).
 
     Returns:
         the `metrics.json` dictionary.
@@ -42,5 +46,10 @@ def run_experiment(
     out_dir = Path(out_dir)
     config.validate()
     check_replaceable(out_dir)
-    data = simulate_and_estimate(config, progress=progress, threads=threads)
+    if config.log is not None:
+        data = estimate_log(
+            config, overrides=frontend_overrides, progress=progress, threads=threads
+        )
+    else:
+        data = simulate_and_estimate(config, progress=progress, threads=threads)
     return write_run(data, out_dir, threads=threads)

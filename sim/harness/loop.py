@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from frontends.config import FrontEndConfig
-from frontends.offline import interpolate_poses
+from frontends.offline import LabelThresholds, interpolate_poses
 from frontends.pipeline import FrontEnd
 from linslam.gps import GeodeticOrigin, GpsMeasurements, geodetic_to_enu
 from linslam.graph import PoseGraph
@@ -165,27 +165,11 @@ def simulate_and_estimate(
             if gps_on:
                 backend.add_gps(k, fix.lat_deg, fix.lon_deg, fix.sigma_m)
     backend.finish()
-    online = backend.estimate()
-    timings.loop_wall_s = time.perf_counter() - start
-    timings.loop_cpu_s = time.process_time() - cpu_start
-    t = frontend.timings
-    timings.odometry_s = t.odometry_s
-    timings.loop_closure_s = t.loop_closure_s
-    timings.outliers_s = backend.timings.outliers_s
-    timings.backend_s = backend.timings.solver_s
-    timings.simulation_s = timings.loop_wall_s - scan_s
+    loop_timings(timings, frontend, backend, start, cpu_start, scan_s)
     if collision is not None:
         logger.warning(
             "the route stopped at t = %.1f s before hitting %s", collision.t_s, collision.obstacle
         )
-
-    graph = frontend.pose_graph()
-    n_odometry = len(frontend.odometry_constraints)
-    if len(frontend.closures) != len(backend.closures):
-        raise SimError("the front-end and the back-end disagree on the closures sent")
-    solver_mask = np.ones(graph.num_edges, dtype=bool)
-    solver_mask[n_odometry:] = [c.in_solver for c in backend.closures]
-    solver_graph = graph.with_edges(solver_mask)
 
     keyframe_times = frontend.keyframe_times_s
     truth = interpolate_poses(np.array(truth_t), np.array(truth_pose), keyframe_times)
@@ -194,6 +178,68 @@ def simulate_and_estimate(
         [(k, f.lat_deg, f.lon_deg, f.sigma_m) for k, f in attacher.attached],
         GeodeticOrigin(origin.lat_deg, origin.lon_deg, origin.alt_m),
     )
+    return finish_run(
+        config,
+        frontend,
+        backend,
+        timings,
+        world=world,
+        source=world.name,
+        route=route,
+        duration_s=float(duration),
+        truth=truth,
+        gps=gps,
+        gps_on=gps_on,
+        extra={"collision": None if collision is None else asdict(collision)},
+    )
+
+
+def loop_timings(
+    timings: RunTimings,
+    frontend: FrontEnd,
+    backend: GatedBackEnd,
+    start: float,
+    cpu_start: float,
+    pipeline_s: float,
+) -> None:
+    """Fill `timings` once the stream has ended: wall and CPU time since `start`/`cpu_start`,
+    each module's share, and the rest (the simulator, or reading a log) beside the
+    `pipeline_s` the front-end and back-end took."""
+    timings.loop_wall_s = time.perf_counter() - start
+    timings.loop_cpu_s = time.process_time() - cpu_start
+    timings.odometry_s = frontend.timings.odometry_s
+    timings.loop_closure_s = frontend.timings.loop_closure_s
+    timings.outliers_s = backend.timings.outliers_s
+    timings.backend_s = backend.timings.solver_s
+    timings.simulation_s = timings.loop_wall_s - pipeline_s
+
+
+def finish_run(
+    config: ExperimentConfig,
+    frontend: FrontEnd,
+    backend: GatedBackEnd,
+    timings: RunTimings,
+    *,
+    world: WorldConfig | None,
+    source: str,
+    route: str,
+    duration_s: float,
+    truth: NDArray[np.float64] | None,
+    gps: GpsMeasurements | None = None,
+    gps_on: bool = False,
+    extra: dict[str, Any] | None = None,
+    label_thresholds: LabelThresholds | None = None,
+) -> RunData:
+    """The run once the stream has ended (`backend.finish()` called): the graph the solver
+    used, linslam's final answer (the online estimate, or the batch GPS solve of the same
+    graph), the baselines on that graph. Shared by simulated and recorded runs."""
+    graph = frontend.pose_graph()
+    n_odometry = len(frontend.odometry_constraints)
+    if len(frontend.closures) != len(backend.closures):
+        raise SimError("the front-end and the back-end disagree on the closures sent")
+    solver_mask = np.ones(graph.num_edges, dtype=bool)
+    solver_mask[n_odometry:] = [c.in_solver for c in backend.closures]
+    solver_graph = graph.with_edges(solver_mask)
 
     estimates: dict[str, NDArray[np.float64]] = {}
     enu_frame: set[str] = set()
@@ -205,11 +251,11 @@ def simulate_and_estimate(
         coincident = list(solution.coincident_sets)
         enu_frame.add("linslam")
     else:
-        estimates["linslam"] = online
+        estimates["linslam"] = backend.estimate()
         coincident = backend.solver.reduced_graph().coincident_sets()
     timings.final_solve_s = time.perf_counter() - start
 
-    extra: dict[str, Any] = {"collision": None if collision is None else asdict(collision)}
+    extra = {} if extra is None else dict(extra)
     if config.baselines:
         estimates.update(_run_baselines(solver_graph, timings, extra))
     else:
@@ -219,11 +265,12 @@ def simulate_and_estimate(
     return RunData(
         config=config,
         world=world,
+        source=source,
         route=route,
         frontend=frontend,
         backend=backend,
-        duration_s=float(duration),
-        keyframe_times_s=keyframe_times,
+        duration_s=duration_s,
+        keyframe_times_s=frontend.keyframe_times_s,
         truth=truth,
         graph=graph,
         solver_mask=solver_mask,
@@ -234,6 +281,7 @@ def simulate_and_estimate(
         coincident_sets=coincident,
         timings=timings,
         extra=extra,
+        label_thresholds=label_thresholds or LabelThresholds(),
     )
 
 

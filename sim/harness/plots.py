@@ -51,10 +51,11 @@ def _subplots(figsize: tuple[float, float]):
 
 
 def world_frame_poses(data: RunData) -> dict[str, NDArray[np.float64]]:
-    """Each method's poses in the world frame: as output when in ENU, else aligned (ATE)."""
+    """Each method's poses in the world frame: as output when in ENU, else aligned (ATE);
+    without a reference, as output (every method starts from the first keyframe's frame)."""
     out = {}
     for method, poses in data.estimates.items():
-        if method in data.enu_frame:
+        if method in data.enu_frame or data.truth is None:
             out[method] = poses
         else:
             out[method] = align_to_reference(data.truth, poses)
@@ -87,13 +88,14 @@ def _map_figure(data: RunData, world: dict[str, NDArray]) -> object:
     ax.scatter(points[:, 0], points[:, 1], s=0.4, c="0.25", linewidths=0, label="lidar points")
     ax.plot(*world["linslam"][:, :2].T, **STYLE["linslam"])
     ax.legend(loc="best", fontsize=8, markerscale=8)
-    _finish(ax, f"map from linslam's poses: {data.world.name}/{data.route}")
+    _finish(ax, f"map from linslam's poses: {data.source}/{data.route}")
     return fig
 
 
 def _trajectory_figure(data: RunData, world: dict[str, NDArray]) -> object:
     fig, ax = _subplots((9, 7))
-    ax.plot(*data.truth[:, :2].T, **STYLE["ground_truth"])
+    if data.truth is not None:
+        ax.plot(*data.truth[:, :2].T, **STYLE["ground_truth"])
     for method, poses in world.items():
         ax.plot(*poses[:, :2].T, **STYLE.get(method, {"label": method}))
     if data.gps is not None and len(data.gps):
@@ -107,7 +109,10 @@ def _trajectory_figure(data: RunData, world: dict[str, NDArray]) -> object:
         )
     ax.legend(loc="best", fontsize=8)
     aligned = ", ".join(m for m in world if m not in data.enu_frame)
-    title = f"trajectories; SE(2)-aligned to ground truth: {aligned}"
+    if data.truth is None:
+        title = "trajectories as output (no reference)"
+    else:
+        title = f"trajectories; SE(2)-aligned to ground truth: {aligned}"
     if data.enu_frame:
         title += f"\nin ENU as output (GPS): {', '.join(sorted(data.enu_frame))}"
     _finish(ax, title)
@@ -193,7 +198,7 @@ def _error_figure(data: RunData) -> object:
                 alpha=0.6,
                 label=f"{STYLE[method]['label']} (ENU, not aligned)",
             )
-    ax.set_xlabel("simulated time [s]")
+    ax.set_xlabel("simulated time [s]" if data.world is not None else "log time [s]")
     ax.set_ylabel("translation error [m]")
     ax.set_yscale("log")
     ax.grid(True, which="both", alpha=0.3)
@@ -203,14 +208,16 @@ def _error_figure(data: RunData) -> object:
 
 
 def write_plots(folder: Path, data: RunData) -> list[str]:
-    """Write the figures into `folder`; returns their file names."""
+    """Write the figures into `folder`; returns their file names (no errors.png without a
+    reference)."""
     world = world_frame_poses(data)
     figures = {
         "map.png": _map_figure(data, world),
         "trajectories.png": _trajectory_figure(data, world),
         "loops.png": _loop_figure(data, world),
-        "errors.png": _error_figure(data),
     }
+    if data.truth is not None:
+        figures["errors.png"] = _error_figure(data)
     for name, fig in figures.items():
         fig.tight_layout()
         fig.savefig(folder / name)

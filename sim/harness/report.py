@@ -39,29 +39,53 @@ def _num(value: Any, digits: int = 4) -> str:
 def render_report(metrics: dict[str, Any], config: ExperimentConfig, figures: list[str]) -> str:
     """The markdown text of `report.md`."""
     m = metrics
+    recorded = "log" in m
+    source = "recorded log" if recorded else "simulated"
+    reading = "reading the log" if recorded else "simulator"
+    gps = (
+        "no GPS (a log has none)"
+        if recorded
+        else f"GPS {'on' if config.gps else 'off'} (used: {m['gps_fixes']['used']})"
+    )
     lines = [
         f"# linslam run: {m['world']} / {m['route']} / seed {m['seed']}",
         "",
-        f"{_num(m['simulated_s'])} s simulated, {m['keyframes']} keyframes from {m['scans']} "
-        f"scans, {m['coincident_sets']} coincident sets ({m['coincident_keyframes']} keyframes), "
+        *([f"Log: `{m['log']}`.", ""] if recorded else []),
+        f"{_num(m['simulated_s'])} s {source}, {m['keyframes']} keyframes from {m['scans']} "
+        f"scans ({_num(m['scans_per_s'], 3)} scans/s), {m['coincident_sets']} coincident sets "
+        f"({m['coincident_keyframes']} keyframes), "
         f"real-time factor **{_num(m['realtime_factor'], 3)}x** wall, "
-        f"{_num(m['realtime_factor_cpu'], 3)}x CPU (simulator, front-end and back-end in the "
+        f"{_num(m['realtime_factor_cpu'], 3)}x CPU ({reading}, front-end and back-end in the "
         "loop).",
         "",
-        f"Settings: GPS {'on' if config.gps else 'off'} (used: {m['gps_fixes']['used']}), "
+        f"Settings: {gps}, "
         f"outlier module {'on' if config.outliers else 'off'}, false loops "
         f"{config.false_loops:g}, refine `{config.refine}`.",
         "",
         "## Accuracy",
         "",
-        "| method | ATE [m] | ATE ENU [m] | ATE georef. [m] | RPE trans RMSE [m] "
-        "| RPE rot RMSE [deg] | χ² (g2o) |",
-        "|---|---:|---:|---:|---:|---:|---:|",
     ]
+    for warning in m.get("log_warnings", []):
+        lines += [f"- reader: {warning}"]
+    if not m["reference"]:
+        lines += [
+            "No reference trajectory in this log: no error figures. χ² of each method on "
+            "the graph the solver used:",
+            "",
+            "| method | χ² (g2o) |",
+            "|---|---:|",
+        ]
+        lines += [f"| {_NAMES[k]} | {_num(v)} |" for k, v in m["chi2"].items() if k in _NAMES]
+    else:
+        lines += [
+            "| method | ATE [m] | ATE ENU [m] | ATE georef. [m] | RPE trans RMSE [m] "
+            "| RPE rot RMSE [deg] | χ² (g2o) |",
+            "|---|---:|---:|---:|---:|---:|---:|",
+        ]
     enu = m.get("ate_enu_m", {})
     georef = m.get("ate_georeferenced_m", {})
     for method in METHODS:
-        if method not in m["ate_m"]:
+        if method not in m.get("ate_m", {}):
             continue
         rpe = m["rpe"][method]
         lines.append(
@@ -82,8 +106,27 @@ def render_report(metrics: dict[str, Any], config: ExperimentConfig, figures: li
         "|---:|---:|---:|---:|---:|---:|---:|",
         f"| {loops['candidates']} | {loops['accepted']} | {loops['sent']} | "
         f"{loops['rejected_by_outliers']} | {loops['false_injected']} | "
-        f"{loops['false_accepted']} | {loops['true_rejected']} |",
+        f"{_num(loops['false_accepted'])} | {_num(loops['true_rejected'])} |",
         "",
+    ]
+    if "recall" in loops:
+        limits = loops["false_thresholds"]
+        lines += [
+            f"False: off the reference by more than {_num(limits['translation_m'])} m or "
+            f"{_num(limits['rotation_deg'])}°. Recall: {loops['closed_revisits']} of "
+            f"{loops['revisits']} reference revisits (within 1 m and 30° of a keyframe 5 m of "
+            "travel back) closed by a true closure in the solver.",
+            "",
+        ]
+    steps = m.get("odometry_steps")
+    if steps:
+        lines += [
+            f"Odometry per scan against the reference: translation median "
+            f"{_num(steps['xy_median_m'])} m, heading median {_num(steps['heading_median_deg'])}° "
+            f"(95th percentile {_num(steps['heading_p95_deg'])}°).",
+            "",
+        ]
+    lines += [
         "## Time per module [s]",
         "",
         "| module | seconds |",

@@ -1,5 +1,8 @@
 """What one run is and what it produced: `ExperimentConfig`, `RunData`, the method names.
 
+A run drives either a simulated world or a recorded log (`ExperimentConfig.log`) through the
+same pipeline; `RunData` says which by `world` (None for a log) and may lack a reference.
+
 Data only, shared by the loop, the evaluation, the run folder, the report and the plots
 (so that none of them imports another for a type).
 """
@@ -14,6 +17,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from frontends.offline import LabelThresholds
 from frontends.pipeline import FrontEnd
 from linslam.errors import InputError
 from linslam.gps import GpsMeasurements
@@ -28,10 +32,11 @@ METHODS = ("odometry", "linslam", "gtsam_lm", "isam2", "lago")
 
 @dataclass(frozen=True)
 class ExperimentConfig:
-    """One run: a world, a route, a seed and the switches the ablations turn.
+    """One run: a world (or a recorded log), a route, a seed and the switches the ablations
+    turn.
 
     Attributes:
-        world: path to a world YAML.
+        world: path to a world YAML (ignored when `log` is given).
         route: a route of the world; None: its default (first) route.
         seed: seeds the simulator's noise and the false-closure injection.
         gps: GPS used by the back-end (only if the world has GPS).
@@ -39,6 +44,8 @@ class ExperimentConfig:
         false_loops: fraction of verified closures for which a false one is injected.
         refine: the back-end's stage: "none" (the seed), "linear" or "gauss-newton".
         baselines: also run odometry, GTSAM LM, iSAM2 and LAGO on the final graph.
+        log: a recorded log instead of a world: a CARMEN .log/.log.gz or a log folder
+            written by `linslam simulate`/`linslam import` (no GPS is read from it).
     """
 
     world: str = "worlds/office.yaml"
@@ -49,6 +56,7 @@ class ExperimentConfig:
     false_loops: float = 0.0
     refine: str = "linear"
     baselines: bool = True
+    log: str | None = None
 
     def validate(self) -> None:
         if self.refine not in REFINE_CHOICES:
@@ -60,9 +68,12 @@ class ExperimentConfig:
 
 
 def default_run_dir(
-    config: ExperimentConfig, world: WorldConfig, runs: Path = Path("runs")
+    config: ExperimentConfig, world: WorldConfig | None, runs: Path = Path("runs")
 ) -> Path:
-    """`runs/<world>-<route>-<seed>/`."""
+    """`runs/<world>-<route>-<seed>/`, or `runs/<log name>-<seed>/` for a recorded log."""
+    if world is None:
+        name = Path(str(config.log)).name.removesuffix(".gz").removesuffix(".log")
+        return runs / f"{name}-{config.seed}"
     route = world.default_route if config.route is None else config.route
     return runs / f"{world.name}-{route}-{config.seed}"
 
@@ -87,13 +98,14 @@ class RunData:
     """Everything a run produced, for the metrics, the files and the plots."""
 
     config: ExperimentConfig
-    world: WorldConfig
+    world: WorldConfig | None  # None: a recorded log (`config.log`)
+    source: str  # the world's name, or the log's
     route: str
     frontend: FrontEnd
     backend: GatedBackEnd
     duration_s: float
     keyframe_times_s: NDArray[np.float64]
-    truth: NDArray[np.float64]  # (N, 3) ground truth at the keyframes, world frame
+    truth: NDArray[np.float64] | None  # (N, 3) reference at the keyframes; None: a log without
     graph: PoseGraph  # every constraint sent
     solver_mask: NDArray[np.bool_]  # (M,) constraints the solver used
     estimates: dict[str, NDArray[np.float64]]  # method -> (N, 3), its own output frame
@@ -103,6 +115,14 @@ class RunData:
     coincident_sets: list[NDArray[np.intp]]
     timings: RunTimings
     extra: dict[str, Any] = field(default_factory=dict)
+    #: when a closure counts as true against `truth` (a corrected log's reference is itself
+    #: an estimate, so recorded runs use looser ones, `sim.harness.recorded`)
+    label_thresholds: LabelThresholds = field(default_factory=LabelThresholds)
+
+    @property
+    def gps_world(self) -> bool:
+        """The source has GPS (only simulated worlds do)."""
+        return self.world is not None and bool(self.world.gps.enabled)
 
     @property
     def solver_graph(self) -> PoseGraph:

@@ -9,6 +9,9 @@
                            keyframe trajectories (each method in its own output frame)
     map.png, trajectories.png, loops.png, errors.png   (`sim.harness.plots`)
 
+A recorded log without a reference has no ground_truth.tum and no errors.png, and its
+metrics no error figures.
+
 On any error, or Ctrl-C, the temporary folder is removed; a stale one from a killed run
 is removed by the next run into the same parent.
 """
@@ -47,12 +50,14 @@ def resolved_config(data: RunData, threads: int | None) -> dict[str, Any]:
         "gps_max_dt_s": GPS_MAX_DT_S,
         "frontend": data.frontend.config.model_dump(mode="json"),
         "outliers": OutlierOptions().model_dump(mode="json") if data.config.outliers else None,
-        "world": data.world.model_dump(mode="json"),
+        "world": None if data.world is None else data.world.model_dump(mode="json"),
+        **({"log": data.extra["log"]} if "log" in data.extra else {}),
     }
 
 
 def _loops_csv(data: RunData) -> str:
     labels = closure_labels(data)
+    known = labels is not None
     buffer = io.StringIO()
     writer = csv.writer(buffer, lineterminator="\n")
     writer.writerow(
@@ -73,10 +78,18 @@ def _loops_csv(data: RunData) -> str:
         ]
     )
     times = data.keyframe_times_s
-    for sent, record, ok in zip(data.frontend.closures, data.backend.closures, labels, strict=True):
+    rows = zip(
+        data.frontend.closures,
+        data.backend.closures,
+        labels if known else [None] * len(data.backend.closures),
+        strict=True,
+    )
+    for sent, record, ok in rows:
         T = sent.T_ik.as_array()
-        gt = between_batch(data.truth[sent.i], data.truth[sent.k])
-        err = between_batch(gt, T)
+        error = ""
+        if data.truth is not None:
+            err = between_batch(between_batch(data.truth[sent.i], data.truth[sent.k]), T)
+            error = f"{math.hypot(err[0], err[1]):.4f}"
         writer.writerow(
             [
                 sent.i,
@@ -85,10 +98,10 @@ def _loops_csv(data: RunData) -> str:
                 f"{times[sent.k]:.3f}",
                 *(f"{v:.6f}" for v in T),
                 sent.injected or "",
-                int(ok),
+                "" if ok is None else int(ok),
                 record.verdict.name.lower(),
                 int(record.in_solver),
-                f"{math.hypot(err[0], err[1]):.4f}",
+                error,
                 record.reason,
             ]
         )
@@ -102,7 +115,8 @@ def write_run_folder(
     write_g2o(folder / "graph.g2o", data.graph, data.frontend.keyframe_odometry_poses)
     (folder / "loops.csv").write_text(_loops_csv(data))
     times = data.keyframe_times_s
-    write_tum(folder / "ground_truth.tum", times, data.truth)
+    if data.truth is not None:
+        write_tum(folder / "ground_truth.tum", times, data.truth)
     for method, poses in data.estimates.items():
         write_tum(folder / f"{method}.tum", times, poses)
     (folder / "config.yaml").write_text(
