@@ -1,16 +1,18 @@
 """Graph structure for the seed's equations: predecessors and coincident sets (§2.2, §2.3).
 
 Every keyframe's *predecessor* is its parent in a spanning tree grown in keyframe order
-(for an odometry chain: the previous keyframe). A keyframe closer than `ε` to its
-predecessor joins the predecessor's *coincident set* (§2.3): the set has one position,
-one virtual node and one reference frame, that of its first member. Every constraint is
-then re-expressed between the reference frames of its ends' sets, giving a *reduced
-graph* whose nodes are the sets (a keyframe alone is a set of one).
+(for an odometry chain: the previous keyframe). A keyframe whose measured step from its
+predecessor is not significant under the step's own covariance joins the predecessor's
+*coincident set* (§2.3; DESIGN.md's significance reading, `coincident_steps`): the set has
+one position, one virtual node and one reference frame, that of its first member. Every
+constraint is then re-expressed between the reference frames of its ends' sets, giving a
+*reduced graph* whose nodes are the sets (a keyframe alone is a set of one).
 """
 
 from __future__ import annotations
 
 import heapq
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,13 +20,24 @@ from numpy.typing import NDArray
 
 from linslam.errors import GraphError, format_node_list
 from linslam.graph import PoseGraph
-from linslam.se2 import compose_batch, inverse_batch
+from linslam.se2 import compose_batch, inverse_batch, wrap_angle
 
-#: ε is at least this many standard deviations of the predecessor constraint's translation
-#: (DESIGN.md, "Coincident nodes"): below it the direction to the predecessor is noise.
-EPS_SIGMAS = 3.0
-#: ... and at least this (metres), so that exactly coincident keyframes always merge.
+#: A step is *not significant* when its Mahalanobis distance² `tᵀ Σ_tt⁻¹ t` is below the 99%
+#: point of χ² with 2 degrees of freedom (`-2 ln 0.01`): if the keyframe did not move, its
+#: measured step is N(0, Σ_tt) and d² is χ²(2), so such a keyframe is merged 99% of the time.
+COINCIDENCE_CHI2 = -2.0 * math.log(0.01)
+#: ... and no set reaches farther from its first member than this fraction of the motion's
+#: median step (the median of the significant steps): keyframes made by moving are spaced
+#: about the keyframer's distance, so one under half of that from where the set began was
+#: made by turning or waiting, while farther is motion, however uncertain each step is
+#: (correlated or very anisotropic information can make a whole trajectory of 8 cm steps
+#: "not significant"; the cap keeps it from merging into sets that span real motion).
+COINCIDENCE_CAP_FRACTION = 0.5
+#: Keyframes closer than this (metres) always merge: exact coincidence has no direction.
 EPS_FLOOR_M = 1e-9
+#: The rule before the significance test (ε = 3σ of the largest axis); the online back-end
+#: still reads it until it calls `step_is_coincident`.
+EPS_SIGMAS = 3.0
 
 
 @dataclass(frozen=True)
@@ -134,17 +147,118 @@ def _grow_in_keyframe_order(
     return np.asarray(order, dtype=np.intp)
 
 
-def default_eps(graph: PoseGraph, tree: SpanningTree) -> NDArray[np.float64]:
-    """`(N,)` coincidence threshold per keyframe: `EPS_SIGMAS` σ of its predecessor edge.
+def step_mahalanobis2(
+    T_ik: NDArray[np.float64], covariance: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """`(M,)` Mahalanobis distance² of each constraint's translation from zero motion.
 
-    σ is the square root of the largest eigenvalue of the edge's translation covariance.
+    g2o's translation error lives in the measurement's frame (`R_mᵀ (…)`), so the measured
+    translation is first rotated by `-θ_m`; then `d² = uᵀ Σ_tt⁻¹ u` with the full 2x2
+    translation block of the `(M, 3, 3)` covariance (correlation and anisotropy included).
     """
-    eps = np.full(graph.num_nodes, EPS_FLOOR_M)
-    has_parent = tree.parent_edge >= 0
-    cov_t = graph.covariance()[tree.parent_edge[has_parent]][:, :2, :2]
-    sigma = np.sqrt(np.linalg.eigvalsh(cov_t)[:, -1])
-    eps[has_parent] = np.maximum(EPS_SIGMAS * sigma, EPS_FLOOR_M)
-    return eps
+    c, s = np.cos(T_ik[:, 2]), np.sin(T_ik[:, 2])
+    u0 = c * T_ik[:, 0] + s * T_ik[:, 1]
+    u1 = -s * T_ik[:, 0] + c * T_ik[:, 1]
+    a, b, d = covariance[:, 0, 0], covariance[:, 0, 1], covariance[:, 1, 1]
+    return (d * u0 * u0 - 2.0 * b * u0 * u1 + a * u1 * u1) / (a * d - b * b)
+
+
+def step_is_coincident(mahalanobis2: float, offset_m: float, cap_m: float) -> bool:
+    """The significance rule for one keyframe, for callers that decide one at a time.
+
+    Args:
+        mahalanobis2: d² of its step from its predecessor (`step_mahalanobis2`).
+        offset_m: its distance from the first member of the predecessor's set, were it to
+            join (its step's length when the predecessor is alone).
+        cap_m: `motion_cap` of the steps so far.
+    """
+    return offset_m < EPS_FLOOR_M or (mahalanobis2 < COINCIDENCE_CHI2 and offset_m <= cap_m)
+
+
+def motion_cap(step_m: NDArray[np.float64], mahalanobis2: NDArray[np.float64]) -> float:
+    """How far a coincident set may reach from its first member: `COINCIDENCE_CAP_FRACTION`
+    of the median significant step (of every step when none is significant; ∞ when there
+    is no step)."""
+    if len(step_m) == 0:
+        return math.inf
+    significant = step_m[mahalanobis2 >= COINCIDENCE_CHI2]
+    typical = np.median(significant if len(significant) else step_m)
+    return float(COINCIDENCE_CAP_FRACTION * typical)
+
+
+@dataclass(frozen=True)
+class Coincidence:
+    """Why every keyframe did or did not join its predecessor's set (§2.3).
+
+    Attributes:
+        rule: "significance" (the default) or "eps" (an explicit threshold in metres).
+        step_m: `(N,)` length of each keyframe's measured step from its predecessor (0 at
+            the root).
+        mahalanobis2: `(N,)` that step's Mahalanobis distance² under its own covariance.
+        offset_m: `(N,)` distance from the first member of the set it would join (its
+            step's length when the predecessor is alone).
+        joined: `(N,)` true where the keyframe joined its predecessor's set.
+        chi2_threshold: d² below which a step is not significant (`COINCIDENCE_CHI2`).
+        cap_m: no set reaches farther than this from its first member (`motion_cap`).
+        eps_m: the explicit threshold with rule "eps" (None when per keyframe).
+    """
+
+    rule: str
+    step_m: NDArray[np.float64]
+    mahalanobis2: NDArray[np.float64]
+    offset_m: NDArray[np.float64]
+    joined: NDArray[np.bool_]
+    chi2_threshold: float
+    cap_m: float
+    eps_m: float | None = None
+
+
+def coincident_steps(
+    graph: PoseGraph, tree: SpanningTree, eps_m: float | NDArray[np.float64] | None = None
+) -> Coincidence:
+    """Decide, for every keyframe, whether it joins its predecessor's coincident set.
+
+    Default (DESIGN.md, "Coincident nodes"): it joins when its measured step is not
+    significant (`d² < COINCIDENCE_CHI2`) and it stays within `motion_cap` of the set's
+    first member (`step_is_coincident`). With `eps_m` (scalar or `(N,)` metres) it joins
+    when its step is shorter than that instead (the seed's ε, §2.3).
+    """
+    n = graph.num_nodes
+    has_parent = tree.parent >= 0
+    step = np.hypot(tree.T_parent_node[:, 0], tree.T_parent_node[:, 1])
+    d2 = np.zeros(n)
+    e = tree.parent_edge[has_parent]
+    d2[has_parent] = step_mahalanobis2(graph.T_ik[e], graph.covariance()[e])
+    cap = motion_cap(step[has_parent], d2[has_parent])
+    offset = step.copy()
+    if eps_m is not None:
+        eps = np.broadcast_to(np.asarray(eps_m, float), (n,))
+        joins = has_parent & (step < eps)
+        scalar = float(eps[0]) if np.ndim(eps_m) == 0 else None
+        return Coincidence("eps", step, d2, offset, joins, COINCIDENCE_CHI2, cap, scalar)
+    joins = has_parent & ((step < EPS_FLOOR_M) | ((d2 < COINCIDENCE_CHI2) & (step <= cap)))
+    # The cap bounds the whole set's reach, so candidates are decided in tree order (parents
+    # first), each one's offset composed from its parent's offset to the set's first member.
+    x_first = np.zeros(n)
+    y_first = np.zeros(n)
+    th_first = np.zeros(n)
+    candidates = tree.order[joins[tree.order]]
+    for node in candidates.tolist():
+        up = int(tree.parent[node])
+        tx, ty, tth = tree.T_parent_node[node]
+        if joins[up]:
+            c, s = math.cos(th_first[up]), math.sin(th_first[up])
+            x = x_first[up] + c * tx - s * ty
+            y = y_first[up] + s * tx + c * ty
+            th = th_first[up] + tth
+        else:
+            x, y, th = tx, ty, tth
+        offset[node] = math.hypot(x, y)
+        if not step_is_coincident(d2[node], offset[node], cap):
+            joins[node] = False
+            continue
+        x_first[node], y_first[node], th_first[node] = x, y, th
+    return Coincidence("significance", step, d2, offset, joins, COINCIDENCE_CHI2, cap)
 
 
 @dataclass(frozen=True)
@@ -173,6 +287,7 @@ class ReducedGraph:
     T_ab: NDArray[np.float64]
     variance: NDArray[np.float64]
     parent_edge: NDArray[np.intp]
+    coincidence: Coincidence | None = None
 
     @property
     def num_groups(self) -> int:
@@ -197,21 +312,16 @@ class ReducedGraph:
 def merge_coincident(
     graph: PoseGraph, tree: SpanningTree, eps_m: float | NDArray[np.float64] | None = None
 ) -> ReducedGraph:
-    """Merge every keyframe closer than ε to its predecessor into the predecessor's set.
+    """Merge every keyframe coincident with its predecessor into the predecessor's set.
 
     Args:
-        eps_m: threshold in metres, scalar or `(N,)`; None derives it from each predecessor
-            constraint's uncertainty (`default_eps`).
+        eps_m: threshold in metres, scalar or `(N,)`; None: the significance test
+            (`coincident_steps`), whose verdicts the result keeps in `coincidence`.
     """
     n = graph.num_nodes
-    eps = (
-        default_eps(graph, tree)
-        if eps_m is None
-        else np.broadcast_to(np.asarray(eps_m, float), (n,))
-    )
+    coincidence = coincident_steps(graph, tree, eps_m)
     variance = graph.translation_variance()
-    step = np.hypot(tree.T_parent_node[:, 0], tree.T_parent_node[:, 1])
-    joins = (tree.parent >= 0) & (step < eps)
+    joins = coincidence.joined
 
     group = np.empty(n, dtype=np.intp)
     T_first_node = np.zeros((n, 3))
@@ -256,4 +366,38 @@ def merge_coincident(
         T_ab=T_ab,
         variance=edge_variance,
         parent_edge=parent_edge,
+        coincidence=coincidence,
     )
+
+
+def tree_poses(tree: SpanningTree) -> NDArray[np.float64]:
+    """`(N, 3)` poses chained along the tree from identity at its root (chained odometry).
+
+    For a chain this is the cumulative composition of the odometry, done by cumulative sums;
+    otherwise parents are composed before children, in tree order.
+    """
+    n = len(tree.parent)
+    poses = np.zeros((n, 3))
+    if n == 1:
+        return poses
+    step = tree.T_parent_node
+    chain = np.array_equal(tree.order, np.arange(n))
+    if chain and np.array_equal(tree.parent[1:], np.arange(n - 1)):
+        heading = np.concatenate([[0.0], np.cumsum(step[1:, 2])])
+        c, s = np.cos(heading[:-1]), np.sin(heading[:-1])
+        offsets = np.column_stack(
+            [c * step[1:, 0] - s * step[1:, 1], s * step[1:, 0] + c * step[1:, 1]]
+        )
+        poses[1:, :2] = np.cumsum(offsets, axis=0)
+        poses[:, 2] = heading
+    else:
+        x, y, th = poses[:, 0], poses[:, 1], poses[:, 2]
+        for node in tree.order[1:].tolist():
+            up = int(tree.parent[node])
+            tx, ty, tth = step[node]
+            c, s = math.cos(th[up]), math.sin(th[up])
+            x[node] = x[up] + c * tx - s * ty
+            y[node] = y[up] + s * tx + c * ty
+            th[node] = th[up] + tth
+    poses[:, 2] = wrap_angle(poses[:, 2])
+    return poses
