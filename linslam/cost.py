@@ -6,6 +6,8 @@ weighted by the constraint's full information matrix.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -29,3 +31,49 @@ def edge_chi2(graph: PoseGraph, poses: NDArray[np.float64]) -> NDArray[np.float6
 def chi2(graph: PoseGraph, poses: NDArray[np.float64]) -> float:
     """The total g2o χ² of `(N, 3)` poses (keyframe order) on `graph`."""
     return float(edge_chi2(graph, poses).sum())
+
+
+#: Level of the consistency test: the chance that the optimum of a graph whose noise model
+#: is right fails it (for the total, and for the worst edge after a Bonferroni correction).
+CONSISTENCY_LEVEL = 1e-3
+
+
+@dataclass(frozen=True)
+class Consistency:
+    """Whether poses explain a graph as its noise model predicts (`chi2_consistency`)."""
+
+    chi2: float
+    dof: int
+    chi2_bound: float
+    max_edge_chi2: float
+    edge_bound: float
+
+    @property
+    def consistent(self) -> bool:
+        return self.chi2 <= self.chi2_bound and self.max_edge_chi2 <= self.edge_bound
+
+
+def chi2_consistency(graph: PoseGraph, poses: NDArray[np.float64]) -> Consistency:
+    """The χ² test of an answer against the graph's own noise model.
+
+    At the optimum of a graph whose information matrices are right, χ² is about χ² with
+    `3M - 3(N - 1)` degrees of freedom and every edge's χ² at most χ²(3): the bounds are
+    their `1 - CONSISTENCY_LEVEL` points (the edge's with a Bonferroni correction over the
+    `M` edges). A local minimum usually breaks one of them; a graph whose information is
+    overconfident breaks them everywhere (then nothing can be concluded from passing).
+    """
+    from scipy.special import gammainccinv  # scipy.stats would take seconds to import
+
+    def upper_point(probability: float, dof: int) -> float:  # χ²(dof).isf(probability)
+        return float(2.0 * gammainccinv(0.5 * dof, probability))
+
+    per_edge = edge_chi2(graph, poses)
+    m = graph.num_edges
+    dof = max(1, 3 * m - 3 * (graph.num_nodes - 1))
+    return Consistency(
+        chi2=float(per_edge.sum()),
+        dof=dof,
+        chi2_bound=upper_point(CONSISTENCY_LEVEL, dof),
+        max_edge_chi2=float(per_edge.max(initial=0.0)),
+        edge_bound=upper_point(CONSISTENCY_LEVEL / max(m, 1), 3),
+    )

@@ -74,6 +74,12 @@ class GpsMeasurements:
             raise InputError("GPS positions and sigmas must be finite")
         if np.any(self.sigma_m <= 0):
             raise InputError("every GPS fix needs a positive sigma (metres)")
+        if len(self.keyframe) and self.keyframe.min() < 0:
+            bad = int(np.flatnonzero(self.keyframe < 0)[0])
+            raise InputError(
+                f"GPS fix {bad} is attached to keyframe index {int(self.keyframe[bad])}: "
+                "keyframe indices start at 0 (keyframe order); attach fixes by graph.index_of(id)"
+            )
         if len(self.keyframe) > 1 and np.any(np.diff(self.keyframe) <= 0):
             raise InputError(
                 "GPS keyframes must be ascending and unique; fuse repeated fixes first"

@@ -1,33 +1,39 @@
 """Refinement stages after the seed (DESIGN.md, "Beyond the seed").
 
 The similarity relaxation loses absolute lengths along the chain, so the seed's raw answer
-is far from the maximum-likelihood one on real data. Two linear stages recover most of it,
-and neither needs an initial guess beyond the seed's own headings:
+is far from the maximum-likelihood one on real data. The linear stage recovers most of it
+with three linear least-squares solves and no initial guess:
 
-1. `linear_headings`: least squares on `θ_k - θ_i = θ_ik + 2π n_ik`, with the integers
-   `n_ik` read off the seed's headings (unwrapping);
-2. `linear_positions`: given the headings, `p_k - p_i = R(θ_i) t_ik` is linear in the
+1. `linear_headings`: `θ_k - θ_i = θ_ik + 2π n_ik`, the integers `n_ik` from a heading
+   estimate (`linslam.unwrapping` chooses which);
+2. `joint_heading_correction`: the headings once more, now with the translations: every
+   constraint's `p_k - p_i = R(θ_i) t_ik` linearised about the headings of step 1, solved
+   together with the heading rows over positions and heading corrections (the second
+   phase of LAGO, Carlone et al. 2014). Heading-only estimates ignore what the translations
+   say about rotations; with heading noise of 0.1-0.3 rad that is most of what is known;
+3. `linear_positions`: given the headings, `p_k - p_i = R(θ_i) t_ik` is linear in the
    positions; least squares with each constraint's translation information, rotated.
 
-`gauss_newton` then polishes to the minimum of g2o's χ² (damped, so χ² never rises).
+`levenberg_marquardt` (`linslam.levenberg_marquardt`) then polishes to a minimum of g2o's χ².
 """
 
 from __future__ import annotations
-
-import logging
-from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from linslam.cost import chi2, edge_errors
 from linslam.gps import GpsMeasurements
 from linslam.graph import PoseGraph
+from linslam.levenberg_marquardt import LevenbergMarquardtReport, levenberg_marquardt
+from linslam.pose_system import PosePattern
 from linslam.se2 import compose_batch, inverse_batch, rotate_batch, wrap_angle
-from linslam.sparse import SparseCholesky, solve_normal
+from linslam.sparse import solve_normal
+from linslam.unwrapping import HeadingLaplacian, turns_from
 
-logger = logging.getLogger(__name__)
+#: Kept names: the polish was a damped Gauss-Newton before it became a trust region.
+GaussNewtonReport = LevenbergMarquardtReport
+gauss_newton = levenberg_marquardt
 
 
 def _marginals(graph: PoseGraph) -> tuple[NDArray, NDArray]:
@@ -41,27 +47,54 @@ def linear_headings(graph: PoseGraph, theta_guess: NDArray[np.float64], anchor: 
 
     The result is continuous (not wrapped); keyframe `anchor` keeps its guessed heading.
     """
-    n = graph.num_nodes
+    system = HeadingLaplacian(graph, anchor)
+    return system.solve(turns_from(graph, theta_guess), theta_guess[anchor])
+
+
+def joint_heading_correction(
+    graph: PoseGraph,
+    theta: NDArray[np.float64],
+    anchor: int = 0,
+    pattern: PosePattern | None = None,
+) -> NDArray[np.float64]:
+    """`(N,)` headings corrected by what the translations say, in one linear solve.
+
+    Linearised about `theta`, each constraint's g2o error is linear in the positions `p`
+    and in heading corrections `δ`: `R_mᵀ [R(θ_i)ᵀ (p_k - p_i) - (I + δ_i S) t_m]` and
+    `δ_k - δ_i - wrap(θ_m - θ_k + θ_i)` (S the 90° rotation; the rotation is linearised at
+    the measured translation, so nothing depends on positions not yet known). One weighted
+    least squares with the full information over `(p, δ)`, keyframe `anchor` held, gives
+    `δ`; `(I + δ S)` is a rotation by `atan δ` (and a scale), so `θ + atan δ` is returned.
+    Heading rows are wrapped: `theta` only needs to be right to well within π on every
+    constraint, which the unwrapped least squares of `linear_headings` is.
+    """
+    n, m = graph.num_nodes, graph.num_edges
+    if n == 1:
+        return np.array(theta, dtype=np.float64)
     i, k = graph.edge_i, graph.edge_k
-    measured = graph.T_ik[:, 2]
-    turns = np.round((theta_guess[k] - theta_guess[i] - measured) / (2.0 * np.pi))
-    rhs = measured + 2.0 * np.pi * turns
-    w, _ = _marginals(graph)
-    # Graph Laplacian normal equations, anchor column removed.
-    L = sp.coo_matrix(
-        (
-            np.concatenate([w, w, -w, -w]),
-            (np.concatenate([i, k, i, k]), np.concatenate([i, k, k, i])),
-        ),
-        shape=(n, n),
-    ).tocsc()
-    b = np.bincount(k, w * rhs, n) - np.bincount(i, w * rhs, n)
-    free = np.arange(n) != anchor
-    theta = np.full(n, theta_guess[anchor], dtype=np.float64)
-    if n > 1:
-        b_free = b[free] - L[free][:, [anchor]].toarray().ravel() * theta_guess[anchor]
-        theta[free] = solve_normal(L[free][:, free], b_free, "heading")
-    return theta
+    t_m, th_m = graph.T_ik[:, :2], graph.T_ik[:, 2]
+    a = -(theta[i] + th_m)
+    c, s = np.cos(a), np.sin(a)
+    Q = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # R_mᵀ R(θ_i)ᵀ
+    cm, sm = np.cos(th_m), np.sin(th_m)
+    # R_mᵀ S t_m and R_mᵀ t_m.
+    St = np.column_stack([-t_m[:, 1], t_m[:, 0]])
+    Rm_St = np.column_stack([cm * St[:, 0] + sm * St[:, 1], -sm * St[:, 0] + cm * St[:, 1]])
+    Rm_t = np.column_stack([cm * t_m[:, 0] + sm * t_m[:, 1], -sm * t_m[:, 0] + cm * t_m[:, 1]])
+    J_i = np.zeros((m, 3, 3))
+    J_i[:, :2, :2] = -Q
+    J_i[:, :2, 2] = -Rm_St
+    J_i[:, 2, 2] = -1.0
+    J_k = np.zeros((m, 3, 3))
+    J_k[:, :2, :2] = Q
+    J_k[:, 2, 2] = 1.0
+    # The error at p = 0, δ = 0 (the model is linear in p, so any p would do).
+    e = np.column_stack([-Rm_t, wrap_angle(theta[k] - theta[i] - th_m)])
+    pattern = pattern or PosePattern(graph, anchor)
+    blocks, g = pattern.assemble(J_i, J_k, graph.information, e, i, k)
+    factor = pattern.factor(blocks, np.zeros(pattern.num_free), "joint heading correction")
+    x = pattern.full_step(-factor.solve(g))
+    return np.asarray(theta, dtype=np.float64) + np.arctan(x[:, 2])
 
 
 def chordal_headings(graph: PoseGraph, gps: GpsMeasurements) -> NDArray[np.float64]:
@@ -172,150 +205,6 @@ def linear_positions(
     if free.any():
         xy[free] = solve_normal(H[free][:, free], g[free], "position")
     return xy.reshape(n, 2)
-
-
-@dataclass(frozen=True)
-class GaussNewtonReport:
-    iterations: int
-    chi2_start: float
-    chi2_end: float
-    converged: bool
-
-
-def _jacobians(graph: PoseGraph, poses: NDArray) -> tuple[NDArray, NDArray, NDArray]:
-    """Errors `(M, 3)` and their Jacobians `(M, 3, 3)` w.r.t. the global `(x, y, θ)` of i and k."""
-    i, k = graph.edge_i, graph.edge_k
-    e = edge_errors(graph, poses)
-    th_i, th_m = poses[i, 2], graph.T_ik[:, 2]
-    # t_e = R_mᵀ (R_iᵀ (t_k - t_i) - t_m), θ_e = θ_k - θ_i - θ_m.
-    delta_t = rotate_batch(-th_i, poses[k, :2] - poses[i, :2])
-    a = -(th_i + th_m)
-    c, s = np.cos(a), np.sin(a)
-    RmRi = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # R_mᵀ R_iᵀ
-    cm, sm = np.cos(th_m), np.sin(th_m)
-    # ∂t_e/∂θ_i = -R_mᵀ S t_Δ, with S the 90° rotation: S t = (-t_y, t_x).
-    S_t = np.stack([-delta_t[:, 1], delta_t[:, 0]], -1)
-    d_theta_i = -np.stack([cm * S_t[:, 0] + sm * S_t[:, 1], -sm * S_t[:, 0] + cm * S_t[:, 1]], -1)
-    m = len(i)
-    J_k = np.zeros((m, 3, 3))
-    J_k[:, :2, :2] = RmRi
-    J_k[:, 2, 2] = 1.0
-    J_i = np.zeros((m, 3, 3))
-    J_i[:, :2, :2] = -RmRi
-    J_i[:, :2, 2] = d_theta_i
-    J_i[:, 2, 2] = -1.0
-    return e, J_i, J_k
-
-
-def gps_chi2(gps: GpsMeasurements | None, poses: NDArray[np.float64]) -> float:
-    """χ² of the GPS priors `Σ |p_i - enu_i|² / σ²` (0 without GPS)."""
-    if gps is None or not len(gps):
-        return 0.0
-    r = poses[gps.keyframe, :2] - gps.enu_m
-    return float(np.sum(r**2 * gps.sigma_m[:, None] ** -2))
-
-
-def gauss_newton(
-    graph: PoseGraph,
-    poses: NDArray[np.float64],
-    anchor: int | None = 0,
-    max_iterations: int = 50,
-    relative_tolerance: float = 1e-10,
-    gps: GpsMeasurements | None = None,
-) -> tuple[NDArray[np.float64], GaussNewtonReport]:
-    """Polish `(N, 3)` poses to a minimum of g2o's χ², holding keyframe `anchor` fixed.
-
-    With GPS the cost adds the position priors and `anchor` may be None (GPS fixes the frame).
-
-    Levenberg-style damping: a step is taken only if it lowers χ², otherwise the damping
-    grows and the step is retried, so χ² never rises. The normal matrix keeps one sparsity
-    pattern (3x3 blocks of the graph's adjacency), analysed once.
-    """
-    n = graph.num_nodes
-    poses = np.array(poses, dtype=np.float64)
-    info = graph.information
-    i, k = graph.edge_i, graph.edge_k
-
-    def cost(p: NDArray) -> float:
-        return chi2(graph, p) + gps_chi2(gps, p)
-
-    current = cost(poses)
-    start = current
-
-    # Fixed triplet pattern of the lower triangle over the free unknowns.
-    free_index = np.arange(3 * n)
-    if anchor is not None:
-        free_index -= 3 * (free_index >= 3 * anchor)
-        free_index[3 * anchor : 3 * anchor + 3] = -1
-    blk_r, blk_c = np.repeat(np.arange(3), 3), np.tile(np.arange(3), 3)
-    pairs = ((i, i), (k, k), (i, k), (k, i))
-    rows = np.concatenate([(3 * a[:, None] + blk_r[None]).ravel() for a, _ in pairs])
-    cols = np.concatenate([(3 * b[:, None] + blk_c[None]).ravel() for _, b in pairs])
-    rows, cols = free_index[rows], free_index[cols]
-    keep = (rows >= 0) & (cols >= 0) & (rows >= cols)
-    num_free = int(np.sum(free_index >= 0))
-    diag = np.arange(num_free)
-    has_gps = gps is not None and len(gps) > 0
-    if has_gps:
-        gps_w = np.repeat(gps.sigma_m**-2, 2)
-        gps_dofs = free_index[np.column_stack([3 * gps.keyframe, 3 * gps.keyframe + 1]).ravel()]
-        gps_keep = gps_dofs >= 0
-    rows_all = np.concatenate([rows[keep], diag])
-    cols_all = np.concatenate([cols[keep], diag])
-
-    damping = 1e-8
-    factor: SparseCholesky | None = None
-    converged = False
-    iteration = 0
-    for iteration in range(1, max_iterations + 1):
-        e, J_i, J_k = _jacobians(graph, poses)
-        J = {0: J_i, 1: J_k}
-        g_full = np.zeros(3 * n)
-        for node, Jn in ((i, J_i), (k, J_k)):
-            v = np.einsum("mji,mjk,mk->mi", Jn, info, e)
-            for c in range(3):
-                g_full += np.bincount(3 * node + c, v[:, c], 3 * n)
-        g = g_full[free_index >= 0]
-        blocks = np.concatenate(
-            [
-                np.einsum("mji,mjl,mlk->mik", J[a], info, J[b]).ravel()
-                for a, b in ((0, 0), (1, 1), (0, 1), (1, 0))
-            ]
-        )[keep]
-        on_diag = rows[keep] == cols[keep]
-        hessian_diag = np.bincount(rows[keep][on_diag], blocks[on_diag], num_free)
-        gps_diag = 0.0
-        if has_gps:  # priors p_i - enu_i: identity Jacobian on the position
-            residual = (poses[gps.keyframe, :2] - gps.enu_m).ravel()
-            g = g + np.bincount(gps_dofs[gps_keep], (gps_w * residual)[gps_keep], num_free)
-            gps_diag = np.bincount(gps_dofs[gps_keep], gps_w[gps_keep], num_free)
-            hessian_diag = hessian_diag + gps_diag
-        while True:
-            diagonal = gps_diag + damping * np.maximum(hessian_diag, 1e-12)
-            values = np.concatenate([blocks, diagonal])
-            if factor is None:
-                factor = SparseCholesky(rows_all, cols_all, values, num_free, "Gauss-Newton")
-            else:
-                factor.refactor(values)
-            step = np.zeros(3 * n)
-            step[free_index >= 0] = -factor.solve(g)
-            trial = poses + step.reshape(n, 3)
-            trial[:, 2] = wrap_angle(trial[:, 2])
-            value = cost(trial)
-            if value <= current:
-                break
-            damping *= 10.0
-            if damping > 1e8:
-                value, trial = current, poses
-                break
-        decrease = current - value
-        poses, current = trial, value
-        damping = max(damping / 10.0, 1e-12)
-        logger.debug("Gauss-Newton iteration %d: χ² %.6g", iteration, current)
-        if decrease <= relative_tolerance * max(current, 1e-300):
-            converged = True
-            break
-    return poses, GaussNewtonReport(iteration, start, current, converged)
 
 
 def poses_from(theta: NDArray[np.float64], xy: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -2,15 +2,18 @@
 
     spanning tree -> coincident sets (§2.3) -> similarity system L p = 0 (§2.2, §4.3)
     -> anchors p_0 = 0, p_1 = x (§2.4) -> scale x from the quartic (§3)
-    -> headings by registration and Process 5 (§6)  ==> stage "seed"
-    -> linear headings + linear positions          ==> stage "linear"
-    -> damped Gauss-Newton on g2o's χ²              ==> stage "gauss-newton"
+    -> headings by registration and Process 5 (§6)            ==> stage "seed"
+    -> unwrapping (seed's headings or rotation synchronisation)
+       -> linear headings -> joint correction -> linear positions ==> stage "linear"
+    -> Levenberg-Marquardt on g2o's χ², from the linear answer
+       and from chained odometry, the better kept             ==> stage "gauss-newton"
 
 No stage needs an initial guess; none is nonlinear except the optional polish.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -19,8 +22,8 @@ from typing import Literal, get_args
 import numpy as np
 from numpy.typing import NDArray
 
-from linslam.cost import chi2
-from linslam.errors import InputError
+from linslam.cost import chi2, chi2_consistency
+from linslam.errors import InputError, SolverError
 from linslam.gps import (
     GpsMeasurements,
     GpsOptions,
@@ -31,18 +34,27 @@ from linslam.gps import (
 )
 from linslam.graph import PoseGraph
 from linslam.headings import seed_headings
+from linslam.levenberg_marquardt import LevenbergMarquardtReport, levenberg_marquardt
+from linslam.pose_system import PosePattern
 from linslam.refine import (
     chordal_headings,
     express_in_frame_of,
-    gauss_newton,
-    linear_headings,
+    joint_heading_correction,
     linear_positions,
     poses_from,
 )
 from linslam.scale import quartic_coefficients, scale_from_quartic
-from linslam.se2 import SE2, align_batch
+from linslam.se2 import SE2, align_batch, compose_batch
 from linslam.similarity import SimilaritySystem, Triangles, build_similarity_system, solve_shape
-from linslam.structure import ReducedGraph, SpanningTree, grow_spanning_tree, merge_coincident
+from linslam.structure import (
+    Coincidence,
+    ReducedGraph,
+    SpanningTree,
+    grow_spanning_tree,
+    merge_coincident,
+    tree_poses,
+)
+from linslam.unwrapping import TWO_PI, HeadingLaplacian, rotation_synchronisation, turns_from
 
 Refine = Literal["none", "linear", "gauss-newton"]
 ShapeSolver = Callable[[SimilaritySystem], NDArray[np.complex128]]
@@ -54,12 +66,19 @@ class Stage:
     """One stage of a solve: its name, wall time in seconds, its poses and their χ².
 
     The poses are in the first keyframe's frame (ENU with GPS), before any caller's prior.
+    `details` says how the stage got its answer (JSON-ready): for "linear", which
+    unwrapping won and each candidate's scores; for "gauss-newton", which start won and, per
+    start, the iterations, the stop reason and the χ² reached. `iterations` and
+    `stop_reason` are those of the answer kept (None for stages that do not iterate).
     """
 
     name: str
     seconds: float
     chi2: float
     poses: NDArray[np.float64] | None = field(default=None, repr=False, compare=False)
+    iterations: int | None = None
+    stop_reason: str | None = None
+    details: dict = field(default_factory=dict, compare=False)
 
 
 @dataclass(frozen=True)
@@ -75,6 +94,7 @@ class Solution:
         frame: "enu" when GPS fixed the frame, else "first-keyframe" (or "prior").
         gps_triangles: how many GPS triangles entered the similarity system (§4.2).
         gps_rejected: `(M,)` true for the fixes the GPS gate left out (multipath), or None.
+        coincidence: why each keyframe did or did not join its predecessor's set (§2.3).
     """
 
     poses: NDArray[np.float64]
@@ -84,6 +104,7 @@ class Solution:
     frame: str = "first-keyframe"
     gps_triangles: int = 0
     gps_rejected: NDArray[np.bool_] | None = None
+    coincidence: Coincidence | None = None
 
     @property
     def seconds(self) -> float:
@@ -146,23 +167,164 @@ def solve_seed(
     return SeedResult(poses, tree, reduced, set_positions, x)
 
 
-def refine_linear(
-    graph: PoseGraph, poses: NDArray[np.float64], gps: GpsMeasurements | None = None
-) -> NDArray[np.float64]:
-    """The two linear stages: headings, then positions given the headings.
+def _same_headings(a: NDArray[np.float64], b: NDArray[np.float64]) -> bool:
+    """Headings equal up to whole turns per keyframe (the same integers, up to a gauge)."""
+    d = a - b
+    return bool(np.max(np.abs(d - TWO_PI * np.round(d / TWO_PI)), initial=0.0) < 1e-6)
 
-    Without GPS the headings are unwrapped by `poses` and keyframe 0 keeps its pose from
-    `poses`. With GPS the headings come from the chordal relaxation, which sees the fixes,
-    and the positions take the fixes as priors (the output frame is ENU).
+
+@dataclass(frozen=True)
+class LinearResult:
+    """The linear stage's answer, how it was chosen, and the candidates it beat."""
+
+    poses: NDArray[np.float64]
+    details: dict
+    alternatives: dict[str, NDArray[np.float64]]
+
+
+def linear_stage(
+    graph: PoseGraph,
+    seed_poses: NDArray[np.float64],
+    joint: bool = True,
+    pattern: PosePattern | None = None,
+) -> LinearResult:
+    """The linear stage without GPS: poses in `seed_poses[0]`'s frame, and how they were got.
+
+    Unwrapping candidates (`linslam.unwrapping`): the seed's headings and rotation
+    synchronisation; each gives integers and headings by least squares on one factor.
+    With `joint` (the default) every distinct candidate is corrected by the translations
+    (`joint_heading_correction`) and positioned, and the least χ² wins; the winner's corrected
+    headings then propose integers of their own (the repair: they saw the translations), kept
+    when they lower χ² further. Without `joint`, the least heading objective wins and the
+    positions follow its headings (the decoupled stages the online back-end runs).
+    """
+    anchor_xy, anchor_theta = seed_poses[0, :2], float(seed_poses[0, 2])
+    system = HeadingLaplacian(graph, 0)
+    guesses = {
+        "seed": seed_poses[:, 2],
+        "rotation-synchronisation": rotation_synchronisation(graph),
+    }
+    candidates: dict[str, NDArray[np.float64]] = {}
+    details: dict = {"joint_correction": joint, "heading_objective": {}, "same_as": {}}
+    for name, guess in guesses.items():
+        turns = turns_from(graph, guess)
+        theta = system.solve(turns, anchor_theta)
+        details["heading_objective"][name] = system.objective(theta, turns)
+        twin = next((c for c, other in candidates.items() if _same_headings(theta, other)), None)
+        if twin is not None:
+            details["same_as"][name] = twin
+            continue
+        candidates[name] = theta
+    objective = details["heading_objective"]
+
+    def positioned(theta: NDArray[np.float64]) -> NDArray[np.float64]:
+        return poses_from(theta, linear_positions(graph, theta, anchor=0, anchor_xy=anchor_xy))
+
+    if not joint:
+        best = min(candidates, key=objective.get)
+        details["unwrapping"] = best
+        return LinearResult(positioned(candidates[best]), details, {})
+    pattern = pattern or PosePattern(graph, 0)
+    scored: dict[str, tuple[float, NDArray, NDArray]] = {}
+    for name, theta in candidates.items():
+        corrected = joint_heading_correction(graph, theta, 0, pattern)
+        poses = positioned(corrected)
+        scored[name] = (chi2(graph, poses), poses, corrected)
+    best = min(scored, key=lambda name: scored[name][0])
+    # The repair: integers read off the corrected headings, which saw the translations.
+    turns = turns_from(graph, scored[best][2])
+    theta = system.solve(turns, anchor_theta)
+    if not _same_headings(theta, candidates[best]):
+        objective["repaired"] = system.objective(theta, turns)
+        corrected = joint_heading_correction(graph, theta, 0, pattern)
+        poses = positioned(corrected)
+        scored["repaired"] = (chi2(graph, poses), poses, corrected)
+        if scored["repaired"][0] < scored[best][0]:
+            best = "repaired"
+    details["chi2"] = {name: value[0] for name, value in scored.items()}
+    details["unwrapping"] = best
+    alternatives = {name: value[1] for name, value in scored.items() if name != best}
+    return LinearResult(scored[best][1], details, alternatives)
+
+
+def refine_linear(
+    graph: PoseGraph,
+    poses: NDArray[np.float64],
+    gps: GpsMeasurements | None = None,
+    joint: bool = True,
+) -> NDArray[np.float64]:
+    """The linear stage from the seed's `poses` (`linear_stage`; with GPS, see below).
+
+    Without GPS keyframe 0 keeps its pose from `poses`. With GPS the headings come from the
+    chordal relaxation, which sees the fixes, and the positions take the fixes as priors
+    (the output frame is ENU).
     """
     if gps is None:
-        theta = linear_headings(graph, poses[:, 2], anchor=0)
-        xy = linear_positions(graph, theta, anchor=0, anchor_xy=poses[0, :2])
-    else:
-        theta = chordal_headings(graph, gps)
-        theta = theta + 2.0 * np.pi * np.round((poses[:, 2] - theta) / (2.0 * np.pi))
-        xy = linear_positions(graph, theta, anchor=None, gps=gps)
+        return linear_stage(graph, poses, joint).poses
+    theta = chordal_headings(graph, gps)
+    theta = theta + 2.0 * np.pi * np.round((poses[:, 2] - theta) / (2.0 * np.pi))
+    xy = linear_positions(graph, theta, anchor=None, gps=gps)
     return poses_from(theta, xy)
+
+
+def polish(
+    graph: PoseGraph,
+    start_poses: NDArray[np.float64],
+    tree: SpanningTree,
+    gps: GpsMeasurements | None = None,
+    other_starts: bool | None = None,
+    alternatives: dict[str, NDArray[np.float64]] | None = None,
+    pattern: PosePattern | None = None,
+) -> tuple[NDArray[np.float64], dict]:
+    """The "gauss-newton" stage: Levenberg-Marquardt from the linear answer, and when needed
+    from the other linear candidates and from chained odometry; the least χ² wins.
+
+    Which starts run: `other_starts=True` all, False only the linear answer, None (default)
+    the others only when the first answer fails the χ² test of the graph's own noise model
+    (`chi2_consistency`): a local minimum usually does, and chained odometry polished (what
+    GTSAM LM from odometry does) escapes some that a start elsewhere falls into.
+
+    Returns the winner's poses and what each start did (JSON-ready).
+    """
+    anchor = None if gps is not None else 0
+    pattern = pattern or PosePattern(graph, anchor)
+
+    def run(poses: NDArray[np.float64]) -> tuple[float, NDArray, LevenbergMarquardtReport]:
+        polished, report = levenberg_marquardt(graph, poses, anchor, gps=gps, pattern=pattern)
+        return report.chi2_end, polished, report
+
+    results = {"linear": run(start_poses)}
+    check = chi2_consistency(graph, results["linear"][1])
+    details: dict = {
+        "consistency": {
+            "chi2": check.chi2, "dof": check.dof, "chi2_bound": check.chi2_bound,
+            "max_edge_chi2": check.max_edge_chi2, "edge_bound": check.edge_bound,
+            "consistent": check.consistent,
+        },
+    }  # fmt: skip
+    if other_starts or (other_starts is None and not check.consistent):
+        starts = dict(alternatives or {})
+        chained = tree_poses(tree)
+        if gps is not None:  # the output frame is ENU: rigid alignment to the fixes
+            theta, t = align_to_fixes(chained[:, :2], gps)
+            chained = align_batch(chained, SE2.from_xy_theta(t[0], t[1], theta))
+        else:
+            chained = compose_batch(start_poses[0], chained)  # the linear answer's frame
+        starts["odometry"] = chained
+        for name, poses in starts.items():
+            results[name] = run(poses)
+    best = min(results, key=lambda name: results[name][0])
+    details["start"] = best
+    details["starts"] = {
+        name: {
+            "chi2": value[0],
+            "iterations": value[2].iterations,
+            "stop_reason": value[2].stop_reason,
+            "converged": value[2].converged,
+        }
+        for name, value in results.items()
+    }
+    return results[best][1], details
 
 
 def solve(
@@ -174,20 +336,27 @@ def solve(
     gps: GpsMeasurements | None = None,
     gps_options: GpsOptions | None = None,
     shape_solver: ShapeSolver = solve_shape,
+    joint_headings: bool = True,
+    other_starts: bool | None = None,
 ) -> Solution:
     """Solve a pose graph by the seed's linear method, then refine.
 
     Args:
         graph: the pose graph (validated by construction).
         refine: "none" (the seed alone), "linear" (default) or "gauss-newton".
-        eps: coincidence threshold in metres; None derives it from each predecessor
-            constraint's own uncertainty (3σ, DESIGN.md).
+        eps: coincidence threshold in metres; None: the significance test on each step's
+            own covariance, with a cap tied to the motion (`linslam.structure`, DESIGN.md).
         lambda_ratio: λ of the optional ratio rows for coincident-set headings (§6.2).
         prior: pose of the first keyframe in the output frame (default: identity).
         gps: GPS positions of keyframes in a local ENU frame (§4.2); the output is then in
             that frame. At least two fixed keyframes are needed to fix it.
         gps_options: settings of the GPS triangles.
         shape_solver: how the seed's system is solved (direct by default; see `solve_seed`).
+        joint_headings: the linear stage corrects its headings by the translations
+            (`linear_stage`); False: the decoupled stages, as the online back-end computes.
+        other_starts: the polish also starts from the other linear candidates and from
+            chained odometry: True always, False never, None (default) when its first
+            answer fails the χ² test of the graph's noise model (`polish`).
 
     Raises:
         GraphError: not connected or not localizable (names the keyframes).
@@ -197,6 +366,7 @@ def solve(
         raise InputError(f"refine must be one of {', '.join(REFINE_CHOICES)}, not {refine!r}")
     if eps is not None and not (np.isfinite(eps) and eps >= 0.0):
         raise InputError(f"eps must be a non-negative number of metres, not {eps!r}")
+    _check_representable(graph)
     if gps is not None:
         if prior is not None:
             raise InputError("give either a prior for the first keyframe or GPS, not both")
@@ -204,12 +374,12 @@ def solve(
             raise InputError(
                 f"GPS needs fixes at two or more keyframes to fix a frame, got {len(gps)}"
             )
-        if gps.keyframe.max() >= graph.num_nodes:
-            raise InputError(
-                f"a GPS fix refers to keyframe index {gps.keyframe.max()}, beyond the graph"
-            )
+        _check_gps_keyframes(gps, graph)
     options = gps_options or GpsOptions()
     stages: list[Stage] = []
+    pattern = PosePattern(graph, 0) if gps is None and refine != "none" else None
+    linear_details: dict = {}
+    alternatives: dict[str, NDArray[np.float64]] = {}
 
     def in_output_frame(p: NDArray[np.float64]) -> NDArray[np.float64]:
         return p if gps is not None else express_in_frame_of(p, 0)
@@ -221,6 +391,7 @@ def solve(
     def seed_and_linear(fixes: GpsMeasurements | None) -> NDArray[np.float64]:
         """The seed and the linear stage with the GPS fixes `fixes` (or without GPS)."""
         nonlocal seed_seconds, linear_seconds, seed, seed_poses, triangles, used
+        nonlocal linear_details, alternatives
         used = fixes
         start = time.perf_counter()
         triangles = None if fixes is None else gps_triangles(fixes, options)
@@ -233,7 +404,12 @@ def solve(
         if refine == "none":
             return seed_poses
         start = time.perf_counter()
-        poses = in_output_frame(refine_linear(graph, seed_poses, fixes))
+        if fixes is None:
+            result = linear_stage(graph, seed_poses, joint_headings, pattern)
+            poses, linear_details, alternatives = result.poses, result.details, result.alternatives
+        else:
+            poses = refine_linear(graph, seed_poses, fixes)
+        poses = in_output_frame(poses)
         linear_seconds += time.perf_counter() - start
         return poses
 
@@ -243,15 +419,23 @@ def solve(
         # With GPS, seed and linear stage repeat while the gate changes its mind about a fix.
         gate = options.gate_chi2 if refine != "none" else None
         poses, used_rejected = gate_fixes(gps, gate, options.gate_rounds, seed_and_linear)
-    stages.append(Stage("seed", seed_seconds, chi2(graph, seed_poses), seed_poses))
+    stages.append(
+        Stage("seed", seed_seconds, _check_finite("seed", chi2(graph, seed_poses)), seed_poses)
+    )
     if refine in ("linear", "gauss-newton"):
-        stages.append(Stage("linear", linear_seconds, chi2(graph, poses), poses))
+        value = _check_finite("linear", chi2(graph, poses))
+        stages.append(Stage("linear", linear_seconds, value, poses, details=linear_details))
     if refine == "gauss-newton":
         start = time.perf_counter()
-        poses, _ = gauss_newton(graph, poses, anchor=None if gps is not None else 0, gps=used)
+        poses, details = polish(graph, poses, seed.tree, used, other_starts, alternatives, pattern)
         poses = in_output_frame(poses)
         seconds = time.perf_counter() - start
-        stages.append(Stage("gauss-newton", seconds, chi2(graph, poses), poses))
+        kept = details["starts"][details["start"]]
+        value = _check_finite("gauss-newton", chi2(graph, poses))
+        stages.append(
+            Stage("gauss-newton", seconds, value, poses, kept["iterations"],
+                  kept["stop_reason"], details)
+        )  # fmt: skip
 
     frame = "enu" if gps is not None else "first-keyframe"
     if prior is not None:
@@ -265,4 +449,53 @@ def solve(
         frame=frame,
         gps_triangles=0 if triangles is None else len(triangles),
         gps_rejected=used_rejected,
+        coincidence=seed.reduced.coincidence,
     )
+
+
+#: χ² squares errors as large as the map (at most the sum of all translations) weighted by
+#: the information; beyond this product the squares, summed over the edges, leave double
+#: precision (≈ 1.8e308) and nothing downstream is a number any more.
+_LARGEST_WEIGHTED_EXTENT = 1e150
+
+
+def _check_representable(graph: PoseGraph) -> None:
+    """One clear error for graphs whose χ² cannot be computed in double precision."""
+    if graph.num_edges == 0:
+        return
+    lengths = np.hypot(graph.T_ik[:, 0], graph.T_ik[:, 1])
+    with np.errstate(over="ignore"):
+        extent = float(np.sum(lengths))
+    largest_information = float(np.abs(graph.information).max())
+    weighted = extent * math.sqrt(largest_information * graph.num_edges)
+    if not math.isfinite(weighted) or weighted > _LARGEST_WEIGHTED_EXTENT:
+        e = int(np.argmax(lengths))
+        raise InputError(
+            f"the constraints' translations (up to {lengths[e]:.3g} m, constraint "
+            f"{graph.node_ids[graph.edge_i[e]]} -> {graph.node_ids[graph.edge_k[e]]}) with "
+            f"information up to {largest_information:.3g} make χ² overflow double precision; "
+            "express the graph in sensible units (metres) or drop the broken constraints",
+            graph.source,
+            None if graph.edge_lines is None else int(graph.edge_lines[e]),
+        )
+
+
+def _check_finite(stage: str, value: float) -> float:
+    if not math.isfinite(value):
+        raise SolverError(
+            f"the {stage} stage gave a non-finite χ² ({value}); the graph's measurements or "
+            "information are too large or degenerate to solve in double precision"
+        )
+    return value
+
+
+def _check_gps_keyframes(gps: GpsMeasurements, graph: PoseGraph) -> None:
+    """One clear error for GPS fixes attached to keyframes the graph does not have."""
+    bad = np.flatnonzero((gps.keyframe < 0) | (gps.keyframe >= graph.num_nodes))
+    if len(bad):
+        index = int(gps.keyframe[bad[0]])
+        raise InputError(
+            f"GPS fix {int(bad[0])} refers to keyframe index {index}, beyond the graph (indices "
+            f"0..{graph.num_nodes - 1}, in keyframe order, not ids; {len(bad)} fixes out of "
+            "range): attach fixes by graph.index_of(id)"
+        )

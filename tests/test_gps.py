@@ -171,8 +171,10 @@ def test_gps_misuse_is_refused():
     with pytest.raises(InputError, match="two or more keyframes"):
         solve(graph, gps=one)
     two = GpsMeasurements.from_fixes([3, 40], [[0.0, 0.0], [5, 5]], 1.0)
-    with pytest.raises(InputError, match="beyond the graph"):
+    with pytest.raises(InputError, match=r"fix 1 refers to keyframe index 40, beyond the graph"):
         solve(graph, gps=two)
+    with pytest.raises(InputError, match=r"fix 0 is attached to keyframe index -2: .* start at 0"):
+        GpsMeasurements.from_fixes([-2, 4], [[0.0, 0.0], [5, 5]], 1.0)
     with pytest.raises(InputError, match="positive"):
         GpsMeasurements.from_fixes([3], [[0.0, 0.0]], 0.0)
 
