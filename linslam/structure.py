@@ -11,6 +11,7 @@ constraint is then re-expressed between the reference frames of its ends' sets, 
 
 from __future__ import annotations
 
+import bisect
 import heapq
 import math
 from dataclasses import dataclass
@@ -35,9 +36,6 @@ COINCIDENCE_CHI2 = -2.0 * math.log(0.01)
 COINCIDENCE_CAP_FRACTION = 0.5
 #: Keyframes closer than this (metres) always merge: exact coincidence has no direction.
 EPS_FLOOR_M = 1e-9
-#: The rule before the significance test (ε = 3σ of the largest axis); the online back-end
-#: still reads it until it calls `step_is_coincident`.
-EPS_SIGMAS = 3.0
 
 
 @dataclass(frozen=True)
@@ -173,6 +171,37 @@ def step_is_coincident(mahalanobis2: float, offset_m: float, cap_m: float) -> bo
         cap_m: `motion_cap` of the steps so far.
     """
     return offset_m < EPS_FLOOR_M or (mahalanobis2 < COINCIDENCE_CHI2 and offset_m <= cap_m)
+
+
+def step_mahalanobis2_scalar(T_ik, covariance) -> float:
+    """`step_mahalanobis2` of one constraint (`(3,)` pose, `(3, 3)` covariance), on floats."""
+    x, y, theta = float(T_ik[0]), float(T_ik[1]), float(T_ik[2])
+    c, s = math.cos(theta), math.sin(theta)
+    u0, u1 = c * x + s * y, -s * x + c * y
+    a, b, d = float(covariance[0, 0]), float(covariance[0, 1]), float(covariance[1, 1])
+    return (d * u0 * u0 - 2.0 * b * u0 * u1 + a * u1 * u1) / (a * d - b * b)
+
+
+class RunningMotionCap:
+    """`motion_cap` of the steps added so far, for callers that grow a graph step by step."""
+
+    def __init__(self) -> None:
+        self._significant: list[float] = []
+        self._insignificant: list[float] = []
+
+    def add(self, step_m: float, mahalanobis2: float) -> None:
+        bisect.insort(
+            self._significant if mahalanobis2 >= COINCIDENCE_CHI2 else self._insignificant, step_m
+        )
+
+    @property
+    def cap_m(self) -> float:
+        steps = self._significant or self._insignificant
+        if not steps:
+            return math.inf
+        middle = len(steps) // 2
+        median = steps[middle] if len(steps) % 2 else 0.5 * (steps[middle - 1] + steps[middle])
+        return COINCIDENCE_CAP_FRACTION * median
 
 
 def motion_cap(step_m: NDArray[np.float64], mahalanobis2: NDArray[np.float64]) -> float:
