@@ -131,7 +131,13 @@ from linslam.graph import EdgeKind, PoseGraph
 from linslam.online.gps import OnlineGps
 from linslam.online.growing import GrowingLaplacian, Rows
 from linslam.se2 import SE2, inverse_batch, wrap_angle
-from linslam.structure import EPS_FLOOR_M, EPS_SIGMAS, ReducedGraph, SpanningTree
+from linslam.structure import (
+    ReducedGraph,
+    RunningMotionCap,
+    SpanningTree,
+    step_is_coincident,
+    step_mahalanobis2_scalar,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -219,8 +225,8 @@ class OnlineBackEnd:
 
     Args:
         refine: "linear" (incremental, default), "none" (the seed) or "gauss-newton".
-        eps: coincidence threshold in metres; None: 3σ of each odometry constraint's
-            translation (floor 1e-9 m), as the batch.
+        eps: coincidence threshold in metres; None: the batch's significance test
+            (`linslam.structure.coincident_steps`), its cap from the steps so far.
         max_extra: constraints beyond the chain kept as a low-rank term before the factors
             are rebuilt.
         lag_tolerance: anisotropic translation information only: the lagged weights may
@@ -254,6 +260,7 @@ class OnlineBackEnd:
             raise InputError(f"eps must be a non-negative number of metres, not {eps!r}")
         self.refine = refine
         self.eps = eps
+        self._motion = RunningMotionCap()
         if not (np.isfinite(lag_tolerance) and lag_tolerance >= 0.0):
             raise InputError(f"lag_tolerance must be a fraction >= 0, not {lag_tolerance!r}")
         self.lag_tolerance = lag_tolerance
@@ -389,16 +396,20 @@ class OnlineBackEnd:
         self._headings.add_node(1.0 / self._w_theta.data[e])
         self._positions.add_node(self._position_winv(e, in_factor=True))
 
-        # Process 1 (§2.3): join the predecessor's coincident set, or open a new set.
-        # ε: EPS_SIGMAS σ of the translation, σ² the largest eigenvalue of its 2x2 covariance.
-        a, b, d = cov[0, 0], cov[0, 1], cov[1, 1]
-        sigma = math.sqrt(0.5 * (a + d) + math.hypot(0.5 * (a - d), b))
-        eps = max(EPS_SIGMAS * sigma, EPS_FLOOR_M) if self.eps is None else self.eps
+        # Process 1 (§2.3): join the predecessor's coincident set, or open a new set, by the
+        # batch's significance rule (linslam.structure), its cap from the steps so far.
+        T_first = _compose(self._T_first.data[prev], T_prev_new)
+        if self.eps is None:
+            d2 = step_mahalanobis2_scalar(T_ik, cov)
+            self._motion.add(math.hypot(tx, ty), d2)
+            joins = step_is_coincident(d2, math.hypot(T_first[0], T_first[1]), self._motion.cap_m)
+        else:
+            joins = math.hypot(tx, ty) < self.eps
         var_e = self._var.data[e]
-        if math.hypot(tx, ty) < eps:
+        if joins:
             g = int(self._group.data[prev])
             self._group.append(g)
-            self._T_first.append(_compose(self._T_first.data[prev], T_prev_new))
+            self._T_first.append(T_first)
             self._var_first.append(self._var_first.data[prev] + var_e)
         else:
             g = self._first_member.n
