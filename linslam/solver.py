@@ -241,7 +241,7 @@ def linear_stage(
         scored["repaired"] = (chi2(graph, poses), poses, corrected)
         if scored["repaired"][0] < scored[best][0]:
             best = "repaired"
-    details["chi2"] = {name: value[0] for name, value in scored.items()}
+    details["candidate_chi2"] = {name: value[0] for name, value in scored.items()}
     details["unwrapping"] = best
     alternatives = {name: value[1] for name, value in scored.items() if name != best}
     return LinearResult(scored[best][1], details, alternatives)
