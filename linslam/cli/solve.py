@@ -25,14 +25,53 @@ def solve_summary(graph, solution, read_seconds: float) -> dict:
         "edges": graph.num_edges,
         "coincident_sets": len(solution.coincident_sets),
         "coincident_keyframes": int(sum(len(s) for s in solution.coincident_sets)),
+        "coincidence": coincidence_summary(graph, solution),
         "scale": solution.scale,
         "chi2": solution.chi2,
         "seconds": solution.seconds,
         "read_seconds": read_seconds,
-        "stages": {
-            stage.name: {"seconds": stage.seconds, "chi2": stage.chi2} for stage in solution.stages
-        },
+        "stages": {stage.name: stage_summary(stage) for stage in solution.stages},
     }
+
+
+def stage_summary(stage) -> dict:
+    """χ² and seconds of a stage; iterations, stop reason and how it chose, where it did."""
+    summary = {"seconds": stage.seconds, "chi2": stage.chi2}
+    if stage.iterations is not None:
+        summary |= {"iterations": stage.iterations, "stop_reason": stage.stop_reason}
+    return stage.details | summary  # the stage's own χ² and seconds win over any detail
+
+
+def coincidence_summary(graph, solution) -> dict | None:
+    """The rule that formed the coincident sets (§2.3), and why each member joined."""
+    c = solution.coincidence
+    if c is None:
+        return None
+    ids = graph.node_ids
+    sets = [
+        {
+            "keyframes": [int(ids[j]) for j in members],
+            # Every member after the first joined because of these (the rule's inputs).
+            "joined": [
+                {
+                    "keyframe": int(ids[j]),
+                    "step_m": float(c.step_m[j]),
+                    "mahalanobis2": float(c.mahalanobis2[j]),
+                    "offset_m": float(c.offset_m[j]),
+                }
+                for j in members[1:]
+            ],
+        }  # fmt: skip
+        for members in solution.coincident_sets
+    ]
+    rule = (
+        f"step d² < {c.chi2_threshold:.4g} (χ²(2) 99%) and within {c.cap_m:.4g} m of the "
+        "set's first member"
+        if c.rule == "significance"
+        else f"step shorter than eps = {c.eps_m} m"
+    )
+    return {"rule": c.rule, "why": rule, "chi2_threshold": c.chi2_threshold,
+            "cap_m": c.cap_m, "eps_m": c.eps_m, "sets": sets}  # fmt: skip
 
 
 def outlier_summary(original, graph, solution, injected, rejection) -> dict:
