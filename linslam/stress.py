@@ -185,6 +185,7 @@ def stress_graph(
     ratio: float = 1e4,
     correlation: float = 0.95,
     world: World | None = None,
+    noise: bool = True,
 ) -> SyntheticGraph:
     """One graph of a stress family (`STRESS_FAMILIES`) and its ground truth.
 
@@ -196,8 +197,9 @@ def stress_graph(
     - "relabelled": the default world (spins in place) with ids that are not a chain;
     - "spread": the constant-density world (long loops), heading σ 0.05 rad.
 
-    `world` replaces the base world of "anisotropic", "heading-noise" and "broken-chain"
-    (a street grid by default) by another of `linslam.synthetic.WORLD_CHOICES`.
+    With `noise=False` the measurements stay exact (only the information changes), so the
+    truth is the optimum. `world` replaces the base world of "anisotropic", "heading-noise"
+    and "broken-chain" (a street grid by default) by another of `WORLD_CHOICES`.
     """
     if family not in STRESS_FAMILIES:
         raise InputError(f"family must be one of {', '.join(STRESS_FAMILIES)}, not {family!r}")
@@ -222,7 +224,14 @@ def stress_graph(
             info = anisotropic_information(base.graph.num_edges, rng, ratio=ratio)
         elif family == "heading-noise":
             info = with_heading_sigma(info, heading_sigma_rad)
-    graph = resample_measurements(base.graph, base.true_poses, rng, info)
+    if noise:
+        graph = resample_measurements(base.graph, base.true_poses, rng, info)
+    else:
+        g = base.graph
+        graph = PoseGraph.from_edges(
+            g.node_ids, g.node_ids[g.edge_i], g.node_ids[g.edge_k], g.T_ik, information=info,
+            kind=g.kind,
+        )  # fmt: skip
     if family == "broken-chain":
         graph = break_chain(graph, breaks, rng)
     graph = replace(graph, source=f"stress:{family}:{num_keyframes}:{seed}")
