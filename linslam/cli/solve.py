@@ -48,22 +48,15 @@ def coincidence_summary(graph, solution) -> dict | None:
     if c is None:
         return None
     ids = graph.node_ids
-    sets = [
-        {
-            "keyframes": [int(ids[j]) for j in members],
-            # Every member after the first joined because of these (the rule's inputs).
-            "joined": [
-                {
-                    "keyframe": int(ids[j]),
-                    "step_m": float(c.step_m[j]),
-                    "mahalanobis2": float(c.mahalanobis2[j]),
-                    "offset_m": float(c.offset_m[j]),
-                }
-                for j in members[1:]
-            ],
-        }  # fmt: skip
-        for members in solution.coincident_sets
-    ]
+    sets = []
+    for members in solution.coincident_sets:
+        # Every member after the first joined because of these (the rule's inputs).
+        joined = [
+            {"keyframe": int(ids[j]), "step_m": float(c.step_m[j]),
+             "mahalanobis2": float(c.mahalanobis2[j]), "offset_m": float(c.offset_m[j])}
+            for j in members[1:]
+        ]  # fmt: skip
+        sets.append({"keyframes": [int(ids[j]) for j in members], "joined": joined})
     rule = (
         f"step d² < {c.chi2_threshold:.4g} (χ²(2) 99%) and within {c.cap_m:.4g} m of the "
         "set's first member"
