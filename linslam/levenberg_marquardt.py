@@ -51,28 +51,31 @@ class LevenbergMarquardtReport:
     rejected_steps: int = 0
 
 
-def pose_jacobians(graph: PoseGraph, poses: NDArray) -> tuple[NDArray, NDArray, NDArray]:
-    """Errors `(M, 3)` and their Jacobians `(M, 3, 3)` w.r.t. the global `(x, y, θ)` of i and k."""
+def linearise(graph: PoseGraph, poses: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+    """Errors `(M, 3)` at `poses` and their Jacobians in `PosePattern.assemble`'s form:
+    `φ = -(θ_i + θ_m)` `(M,)` and `a = ∂t_e/∂θ_i` `(M, 2)`."""
     i, k = graph.edge_i, graph.edge_k
     e = edge_errors(graph, poses)
     th_i, th_m = poses[i, 2], graph.T_ik[:, 2]
     # t_e = R_mᵀ (R_iᵀ (t_k - t_i) - t_m), θ_e = θ_k - θ_i - θ_m.
     delta_t = rotate_batch(-th_i, poses[k, :2] - poses[i, :2])
-    a = -(th_i + th_m)
-    c, s = np.cos(a), np.sin(a)
-    RmRi = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # R_mᵀ R_iᵀ
     cm, sm = np.cos(th_m), np.sin(th_m)
     # ∂t_e/∂θ_i = -R_mᵀ S t_Δ, with S the 90° rotation: S t = (-t_y, t_x).
-    S_t = np.stack([-delta_t[:, 1], delta_t[:, 0]], -1)
-    d_theta_i = -np.stack([cm * S_t[:, 0] + sm * S_t[:, 1], -sm * S_t[:, 0] + cm * S_t[:, 1]], -1)
-    m = len(i)
+    S0, S1 = -delta_t[:, 1], delta_t[:, 0]
+    a = -np.column_stack([cm * S0 + sm * S1, -sm * S0 + cm * S1])
+    return e, -(th_i + th_m), a
+
+
+def pose_jacobians(graph: PoseGraph, poses: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+    """Errors `(M, 3)` and their Jacobians `(M, 3, 3)` w.r.t. the global `(x, y, θ)` of i and k."""
+    e, phi, a = linearise(graph, poses)
+    c, s = np.cos(phi), np.sin(phi)
+    m = len(e)
     J_k = np.zeros((m, 3, 3))
-    J_k[:, :2, :2] = RmRi
+    J_k[:, :2, :2] = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
     J_k[:, 2, 2] = 1.0
-    J_i = np.zeros((m, 3, 3))
-    J_i[:, :2, :2] = -RmRi
-    J_i[:, :2, 2] = d_theta_i
-    J_i[:, 2, 2] = -1.0
+    J_i = -J_k
+    J_i[:, :2, 2] = a
     return e, J_i, J_k
 
 
@@ -111,7 +114,6 @@ def levenberg_marquardt(
     """
     poses = np.array(poses, dtype=np.float64)
     info = graph.information
-    i, k = graph.edge_i, graph.edge_k
     pattern = pattern or PosePattern(graph, anchor)
 
     def cost(p: NDArray) -> float:
@@ -131,8 +133,8 @@ def levenberg_marquardt(
     stop = "max-iterations"
 
     def linearised(p):
-        e, J_i, J_k = pose_jacobians(graph, p)
-        blocks, g = pattern.assemble(J_i, J_k, info, e, i, k)
+        e, phi, a = linearise(graph, p)
+        blocks, g = pattern.assemble(phi, a, info, e)
         diagonal = pattern.hessian_diagonal(blocks)
         prior = np.zeros(pattern.num_free)
         if has_gps:  # priors p_i - enu_i: identity Jacobian on the position

@@ -2,11 +2,19 @@
 
 Every method that linearises g2o's error `e = (x, y, θ)` of `T_ik⁻¹ · T_i⁻¹ · T_k` around
 some point — the joint heading correction of the linear stage, Levenberg-Marquardt — solves
-`H δ = -g` with `H = Σ Jᵀ Ω J` and `g = Σ Jᵀ Ω e`, where each constraint's Jacobian has a
-3x3 block at each end. `PosePattern` holds the triplets of `H`'s lower triangle over the
-free unknowns (3x3 blocks of the graph's adjacency), computed once, so that every
-linearisation of a graph is assembled by a few vectorised products and factored on one
-symbolic analysis.
+`H δ = -g` with `H = Σ Jᵀ Ω J` and `g = Σ Jᵀ Ω e`. Both linearise the same way: with
+`P = diag(R(φ), 1)`, `φ = -(θ_i + θ_m)`, the Jacobians are `J_k = P` and
+`J_i = -P + u e₃ᵀ`, `u = (a, 0)` (`a`: how the translation error turns with `θ_i`), so
+every block of `H` is the information rotated once, `Ω' = Pᵀ Ω P`, plus rank-one terms
+in the heading:
+
+    H_kk = Ω',  H_ii = Ω' - v e₃ᵀ - e₃ vᵀ + s e₃ e₃ᵀ,  H_ik = -Ω' + e₃ vᵀ,
+    v = Pᵀ Ω u,  s = uᵀ Ω u,   g_k = Pᵀ Ω e,  g_i = -g_k + e₃ uᵀ Ω e,
+
+computed elementwise over the edges. `PosePattern` holds the lower triangle of `H` over
+the free unknowns as unique triplets in compressed-column order (3x3 blocks of the graph's
+adjacency), built once per graph, so that every linearisation is assembled by a few
+vectorised sums and factored on one symbolic analysis.
 """
 
 from __future__ import annotations
@@ -17,87 +25,189 @@ from numpy.typing import NDArray
 from linslam.graph import PoseGraph
 from linslam.sparse import SparseCholesky
 
-_BLOCK_ROW = np.repeat(np.arange(3), 3)
-_BLOCK_COL = np.tile(np.arange(3), 3)
+#: Every entry of a 3x3 block: (row, column) pairs.
+_FULL = tuple((r, c) for r in range(3) for c in range(3))
+
+
+def _lower_entries(d: int) -> tuple[tuple[int, int], ...]:
+    return tuple((r, c) for r in range(d) for c in range(r + 1))
+
+
+class BlockLayout:
+    """Unique lower-triangle triplets of a `d x d`-block matrix over a graph's keyframes.
+
+    One block per keyframe and one per pair of keyframes joined by constraints (parallel
+    constraints share it, stored at (larger index, smaller)); keyframe `anchor`'s unknowns
+    removed (None: none). Triplets are in compressed-column order, so a factor's values can
+    be replaced in place. Values come in as sums per keyframe (each entry of the lower
+    triangle of a diagonal block, `lower_entries` order) and per pair (every entry).
+    """
+
+    def __init__(self, graph: PoseGraph, anchor: int | None, d: int):
+        n = graph.num_nodes
+        i, k = graph.edge_i, graph.edge_k
+        self.d = d
+        self.lower_entries = _lower_entries(d)
+        node_free = np.arange(n) - (0 if anchor is None else (np.arange(n) > anchor))
+        if anchor is not None:
+            node_free[anchor] = -1
+        free_index = np.repeat(d * node_free, d) + np.tile(np.arange(d), n)
+        free_index[np.repeat(node_free < 0, d)] = -1
+        self.free_index = free_index
+        self.free = free_index >= 0
+        self.num_free = int(self.free.sum())
+        lo, hi = np.minimum(i, k), np.maximum(i, k)
+        pairs, self.edge_pair = np.unique(lo.astype(np.int64) * n + hi, return_inverse=True)
+        self.num_pairs = len(pairs)
+        self.k_is_hi = k == hi
+        pair_lo, pair_hi = pairs // n, pairs % n
+        free_nodes = np.flatnonzero(node_free >= 0)
+        free_pairs = np.flatnonzero((node_free[pair_lo] >= 0) & (node_free[pair_hi] >= 0))
+        self._free_nodes, self._free_pairs = free_nodes, free_pairs
+        # Compressed-column order, built directly (no sort): column `(j, c)` of keyframe j
+        # holds its own block's rows r >= c, then every pair (hi, j) by increasing hi (the
+        # pairs come sorted by (lo, hi) from np.unique), rows 0..d-1 each.
+        m_nodes, m_pairs = len(free_nodes), len(free_pairs)
+        lo_free = node_free[pair_lo[free_pairs]]  # column block of each kept pair, ascending
+        hi_free = node_free[pair_hi[free_pairs]]
+        per_node = np.bincount(lo_free, minlength=m_nodes)
+        first_pair = np.concatenate([[0], np.cumsum(per_node)[:-1]])
+        own = [d - c for c in range(d)]
+        column_length = np.array(own)[None, :] + d * per_node[:, None]  # (m_nodes, d)
+        column_start = np.concatenate([[0], np.cumsum(column_length.ravel())[:-1]])
+        column_start = column_start.reshape(m_nodes, d)
+        self.nnz = int(column_length.sum())
+        # Values arrive as [node parts (lower_entries order)] + [pair parts (r, c) order];
+        # `_order[t]` is the value index of triplet t.
+        slot = np.empty(len(self.lower_entries) * m_nodes + d * d * m_pairs, dtype=np.intp)
+        nodes = np.arange(m_nodes)
+        for part, (r, c) in enumerate(self.lower_entries):
+            slot[part * m_nodes + nodes] = column_start[nodes, c] + (r - c)
+        rank = np.arange(m_pairs) - first_pair[lo_free]  # position among its column's pairs
+        offset = len(self.lower_entries) * m_nodes
+        for r in range(d):
+            for c in range(d):
+                part = r * d + c
+                slot[offset + part * m_pairs + np.arange(m_pairs)] = (
+                    column_start[lo_free, c] + own[c] + d * rank + r
+                )
+        self._order = np.empty(self.nnz, dtype=np.intp)
+        self._order[slot] = np.arange(self.nnz)
+        rows = np.empty(self.nnz, dtype=np.intp)
+        cols = np.empty(self.nnz, dtype=np.intp)
+        for part, (r, c) in enumerate(self.lower_entries):
+            rows[slot[part * m_nodes + nodes]] = d * nodes + r
+            cols[slot[part * m_nodes + nodes]] = d * nodes + c
+        for r in range(d):
+            for c in range(d):
+                t = slot[offset + (r * d + c) * m_pairs + np.arange(m_pairs)]
+                rows[t] = d * hi_free + r
+                cols[t] = d * lo_free + c
+        self.rows, self.cols = rows, cols
+        self.diagonal_slot = np.empty(self.num_free, dtype=np.intp)
+        for r in range(d):
+            self.diagonal_slot[d * nodes + r] = column_start[nodes, r]
+
+    def sum_by_pair(self, value: NDArray[np.float64]) -> NDArray[np.float64]:
+        """`(num_pairs,)` per-constraint values summed over each pair's parallel constraints."""
+        return np.bincount(self.edge_pair, value, self.num_pairs)
+
+    def ordered(self, node_values, pair_values) -> NDArray[np.float64]:
+        """The triplets' values from per-keyframe and per-pair sums (see the class)."""
+        return np.concatenate(
+            [part[self._free_nodes] for part in node_values]
+            + [part[self._free_pairs] for part in pair_values]
+        )[self._order]
 
 
 class PosePattern:
-    """The lower-triangle triplets of `H` for a graph, keyframe `anchor` held fixed.
+    """The lower triangle of `H` for a graph, keyframe `anchor` held fixed.
 
     Unknowns are `(x, y, θ)` per keyframe in keyframe order, the anchor's three removed
     (None: every keyframe free, for callers with priors that fix the gauge).
     """
 
     def __init__(self, graph: PoseGraph, anchor: int | None = 0):
-        n = graph.num_nodes
-        i, k = graph.edge_i, graph.edge_k
-        self.num_nodes = n
-        free_index = np.arange(3 * n)
-        if anchor is not None:
-            free_index -= 3 * (free_index >= 3 * anchor)
-            free_index[3 * anchor : 3 * anchor + 3] = -1
-        self.free_index = free_index
-        self.free = free_index >= 0
-        self.num_free = int(self.free.sum())
-        pairs = ((i, i), (k, k), (i, k), (k, i))
-        rows = np.concatenate([(3 * a[:, None] + _BLOCK_ROW[None]).ravel() for a, _ in pairs])
-        cols = np.concatenate([(3 * b[:, None] + _BLOCK_COL[None]).ravel() for _, b in pairs])
-        rows, cols = free_index[rows], free_index[cols]
-        self.keep = (rows >= 0) & (cols >= 0) & (rows >= cols)
-        self.rows = rows[self.keep]
-        self.cols = cols[self.keep]
-        self.on_diagonal = self.rows == self.cols
-        diagonal = np.arange(self.num_free)
-        # The pattern always holds the whole diagonal (damping and priors are added there).
-        self.rows_all = np.concatenate([self.rows, diagonal])
-        self.cols_all = np.concatenate([self.cols, diagonal])
+        self.num_nodes = graph.num_nodes
+        self.edge_i, self.edge_k = graph.edge_i, graph.edge_k
+        self.blocks = BlockLayout(graph, anchor, 3)
+        self.free_index, self.free = self.blocks.free_index, self.blocks.free
+        self.num_free = self.blocks.num_free
         self._factor: SparseCholesky | None = None
 
     def assemble(
         self,
-        J_i: NDArray[np.float64],
-        J_k: NDArray[np.float64],
+        phi: NDArray[np.float64],
+        a: NDArray[np.float64],
         information: NDArray[np.float64],
         e: NDArray[np.float64],
-        edge_i: NDArray[np.intp],
-        edge_k: NDArray[np.intp],
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """The values of `H`'s kept triplets and the gradient `g` over the free unknowns.
+        """The values of `H`'s triplets and the gradient `g` over the free unknowns.
 
-        `J_i, J_k`: `(M, 3, 3)` Jacobians of each error w.r.t. its ends; `e`: `(M, 3)`.
+        Args:
+            phi: `(M,)` the rotation of each error's translation part, `J_k = diag(R(φ), 1)`.
+            a: `(M, 2)` the translation error's derivative w.r.t. `θ_i`.
+            information: `(M, 3, 3)`; e: `(M, 3)` the errors at the linearisation point.
         """
-        n = self.num_nodes
-        OJ_i = information @ J_i  # Ω J, (M, 3, 3)
-        OJ_k = information @ J_k
-        Ji_T, Jk_T = J_i.transpose(0, 2, 1), J_k.transpose(0, 2, 1)
-        blocks = np.concatenate(
-            [(Ji_T @ OJ_i).ravel(), (Jk_T @ OJ_k).ravel(), (Ji_T @ OJ_k).ravel(),
-             (Jk_T @ OJ_i).ravel()]
-        )[self.keep]  # fmt: skip
-        Oe = np.einsum("mij,mj->mi", information, e)
-        v_i = np.einsum("mji,mj->mi", J_i, Oe)
-        v_k = np.einsum("mji,mj->mi", J_k, Oe)
-        g_full = np.bincount(
-            np.concatenate([(3 * edge_i[:, None] + np.arange(3)).ravel(),
-                            (3 * edge_k[:, None] + np.arange(3)).ravel()]),
-            np.concatenate([v_i.ravel(), v_k.ravel()]),
-            3 * n,
-        )  # fmt: skip
-        return blocks, g_full[self.free]
+        n, i, k = self.num_nodes, self.edge_i, self.edge_k
+        c, s = np.cos(phi), np.sin(phi)
+        info = information
+        a00, a01, a11 = info[:, 0, 0], info[:, 0, 1], info[:, 1, 1]
+        b0, b1, w = info[:, 0, 2], info[:, 1, 2], info[:, 2, 2]
+        # Ω' = Pᵀ Ω P (symmetric): Qᵀ A Q, Qᵀ b, and w.
+        cc, ss, cs = c * c, s * s, c * s
+        r00 = cc * a00 + 2.0 * cs * a01 + ss * a11
+        r11 = ss * a00 - 2.0 * cs * a01 + cc * a11
+        r01 = -cs * a00 + (cc - ss) * a01 + cs * a11
+        q0, q1 = c * b0 + s * b1, -s * b0 + c * b1
+        # v = Pᵀ Ω u with u = (a, 0): (Qᵀ A a, bᵀ a); s = aᵀ A a.
+        Aa0, Aa1 = a00 * a[:, 0] + a01 * a[:, 1], a01 * a[:, 0] + a11 * a[:, 1]
+        v0, v1, v2 = c * Aa0 + s * Aa1, -s * Aa0 + c * Aa1, b0 * a[:, 0] + b1 * a[:, 1]
+        s_u = a[:, 0] * Aa0 + a[:, 1] * Aa1
+        R = ((r00, r01, q0), (r01, r11, q1), (q0, q1, w))  # Ω' by (row, column)
+        H_ii = {(0, 0): r00, (1, 0): r01, (2, 0): q0 - v0, (1, 1): r11, (2, 1): q1 - v1,
+                (2, 2): w - 2.0 * v2 + s_u}  # fmt: skip
+        node_values = [
+            np.bincount(i, H_ii[(r, c)], n) + np.bincount(k, R[r][c], n)
+            for r, c in self.blocks.lower_entries
+        ]
+        # The block at (hi, lo) is J_hiᵀ Ω J_lo: H_ki = -Ω' + v e₃ᵀ when k is hi, else H_ik
+        # = -Ω' + e₃ vᵀ. Row r, column c of it:
+        v = (v0, v1, v2)
+        pair_values = []
+        for r, col in _FULL:
+            base = -R[r][col]
+            value = np.where(
+                self.blocks.k_is_hi,
+                base + (v[r] if col == 2 else 0.0),
+                base + (v[col] if r == 2 else 0.0),
+            )
+            pair_values.append(self.blocks.sum_by_pair(value))
+        values = self.blocks.ordered(node_values, pair_values)
+        # g_k = Pᵀ Ω e, g_i = -g_k + e₃ aᵀ (Ω e)_{xy}.
+        Oe = np.einsum("mij,mj->mi", info, e)
+        g0, g1, g2 = c * Oe[:, 0] + s * Oe[:, 1], -s * Oe[:, 0] + c * Oe[:, 1], Oe[:, 2]
+        extra = a[:, 0] * Oe[:, 0] + a[:, 1] * Oe[:, 1]
+        g_full = np.concatenate(
+            [np.bincount(k, gk, n) - np.bincount(i, gk, n) for gk in (g0, g1, g2)]
+        ).reshape(3, n)
+        g_full[2] += np.bincount(i, extra, n)
+        return values, g_full.T.ravel()[self.free]
 
-    def hessian_diagonal(self, blocks: NDArray[np.float64]) -> NDArray[np.float64]:
+    def hessian_diagonal(self, values: NDArray[np.float64]) -> NDArray[np.float64]:
         """`(num_free,)` the diagonal of `H` from its triplet values."""
-        on = self.on_diagonal
-        return np.bincount(self.rows[on], blocks[on], self.num_free)
+        return values[self.blocks.diagonal_slot]
 
-    def factor(self, blocks: NDArray[np.float64], diagonal: NDArray[np.float64], what: str):
+    def factor(self, values: NDArray[np.float64], diagonal: NDArray[np.float64], what: str):
         """Factor `H + diag(diagonal)`, reusing the symbolic analysis of earlier calls."""
-        values = np.concatenate([blocks, diagonal])
+        values = values.copy()
+        values[self.blocks.diagonal_slot] += diagonal
         if self._factor is None:
-            self._factor = SparseCholesky(self.rows_all, self.cols_all, values, self.num_free, what)
+            rows, cols = self.blocks.rows, self.blocks.cols
+            self._factor = SparseCholesky(rows, cols, values, self.num_free, what)
         else:
             self._factor.what = what
-            self._factor.refactor(values)
+            self._factor.update_values(values)
         return self._factor
 
     def full_step(self, step_free: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -105,3 +215,57 @@ class PosePattern:
         step = np.zeros(3 * self.num_nodes)
         step[self.free] = step_free
         return step.reshape(self.num_nodes, 3)
+
+
+class PositionPattern:
+    """The positions-given-headings least squares of a graph, in one `BlockLayout` (2x2).
+
+    `solve(W, d)` minimises `Σ (p_k - p_i - d)ᵀ W (p_k - p_i - d)` over the positions, with
+    `(M, 2, 2)` world-frame weights `W` and `(M, 2)` expected offsets `d`; keyframe `anchor`
+    at the origin, or (anchor None) position priors fixing the gauge.
+    """
+
+    def __init__(self, graph: PoseGraph, anchor: int | None = 0):
+        self.num_nodes = graph.num_nodes
+        self.edge_i, self.edge_k = graph.edge_i, graph.edge_k
+        self.blocks = BlockLayout(graph, anchor, 2)
+        self._factor: SparseCholesky | None = None
+
+    def solve(
+        self,
+        W: NDArray[np.float64],
+        d: NDArray[np.float64],
+        prior_dofs: NDArray[np.intp] | None = None,
+        prior_weight: NDArray[np.float64] | None = None,
+        prior_value: NDArray[np.float64] | None = None,
+    ) -> NDArray[np.float64]:
+        """`(N, 2)` positions; priors `x[dof] ≈ value` with weights (dofs over all 2N)."""
+        n, i, k, blocks = self.num_nodes, self.edge_i, self.edge_k, self.blocks
+        w00, w01, w11 = W[:, 0, 0], W[:, 0, 1], W[:, 1, 1]
+        entry = {(0, 0): w00, (1, 0): w01, (0, 1): w01, (1, 1): w11}
+        node_values = [
+            np.bincount(i, entry[rc], n) + np.bincount(k, entry[rc], n)
+            for rc in blocks.lower_entries
+        ]
+        pair_values = [blocks.sum_by_pair(-entry[(r, c)]) for r in range(2) for c in range(2)]
+        values = blocks.ordered(node_values, pair_values)
+        Wd0, Wd1 = w00 * d[:, 0] + w01 * d[:, 1], w01 * d[:, 0] + w11 * d[:, 1]
+        g = np.column_stack(
+            [np.bincount(k, Wd0, n) - np.bincount(i, Wd0, n),
+             np.bincount(k, Wd1, n) - np.bincount(i, Wd1, n)]
+        ).ravel()  # fmt: skip
+        if prior_dofs is not None and len(prior_dofs):
+            g = g + np.bincount(prior_dofs, prior_weight * prior_value, 2 * n)
+            at = blocks.free_index[prior_dofs]
+            keep = at >= 0
+            np.add.at(values, blocks.diagonal_slot[at[keep]], prior_weight[keep])
+        xy = np.zeros(2 * n)
+        if blocks.num_free:
+            if self._factor is None:
+                self._factor = SparseCholesky(
+                    blocks.rows, blocks.cols, values, blocks.num_free, "position"
+                )
+            else:
+                self._factor.update_values(values)
+            xy[blocks.free] = self._factor.solve(g[blocks.free])
+        return xy.reshape(n, 2)

@@ -26,7 +26,7 @@ from numpy.typing import NDArray
 from linslam.gps import GpsMeasurements
 from linslam.graph import PoseGraph
 from linslam.levenberg_marquardt import LevenbergMarquardtReport, levenberg_marquardt
-from linslam.pose_system import PosePattern
+from linslam.pose_system import PosePattern, PositionPattern
 from linslam.se2 import compose_batch, inverse_batch, rotate_batch, wrap_angle
 from linslam.sparse import solve_normal
 from linslam.unwrapping import HeadingLaplacian, turns_from
@@ -68,31 +68,19 @@ def joint_heading_correction(
     Heading rows are wrapped: `theta` only needs to be right to well within π on every
     constraint, which the unwrapped least squares of `linear_headings` is.
     """
-    n, m = graph.num_nodes, graph.num_edges
-    if n == 1:
+    if graph.num_nodes == 1:
         return np.array(theta, dtype=np.float64)
     i, k = graph.edge_i, graph.edge_k
     t_m, th_m = graph.T_ik[:, :2], graph.T_ik[:, 2]
-    a = -(theta[i] + th_m)
-    c, s = np.cos(a), np.sin(a)
-    Q = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # R_mᵀ R(θ_i)ᵀ
     cm, sm = np.cos(th_m), np.sin(th_m)
-    # R_mᵀ S t_m and R_mᵀ t_m.
-    St = np.column_stack([-t_m[:, 1], t_m[:, 0]])
-    Rm_St = np.column_stack([cm * St[:, 0] + sm * St[:, 1], -sm * St[:, 0] + cm * St[:, 1]])
+    # R_mᵀ t_m and the derivative of the error by δ_i, -R_mᵀ S t_m (S t = (-t_y, t_x)).
     Rm_t = np.column_stack([cm * t_m[:, 0] + sm * t_m[:, 1], -sm * t_m[:, 0] + cm * t_m[:, 1]])
-    J_i = np.zeros((m, 3, 3))
-    J_i[:, :2, :2] = -Q
-    J_i[:, :2, 2] = -Rm_St
-    J_i[:, 2, 2] = -1.0
-    J_k = np.zeros((m, 3, 3))
-    J_k[:, :2, :2] = Q
-    J_k[:, 2, 2] = 1.0
+    a = np.column_stack([Rm_t[:, 1], -Rm_t[:, 0]])  # -R_mᵀ S t_m = -S R_mᵀ t_m
     # The error at p = 0, δ = 0 (the model is linear in p, so any p would do).
     e = np.column_stack([-Rm_t, wrap_angle(theta[k] - theta[i] - th_m)])
     pattern = pattern or PosePattern(graph, anchor)
-    blocks, g = pattern.assemble(J_i, J_k, graph.information, e, i, k)
-    factor = pattern.factor(blocks, np.zeros(pattern.num_free), "joint heading correction")
+    values, g = pattern.assemble(-(theta[i] + th_m), a, graph.information, e)
+    factor = pattern.factor(values, np.zeros(pattern.num_free), "joint heading correction")
     x = pattern.full_step(-factor.solve(g))
     return np.asarray(theta, dtype=np.float64) + np.arctan(x[:, 2])
 
@@ -158,53 +146,40 @@ def linear_positions(
     anchor: int | None = 0,
     anchor_xy: NDArray | None = None,
     gps: GpsMeasurements | None = None,
+    pattern: PositionPattern | None = None,
 ) -> NDArray[np.float64]:
     """`(N, 2)` positions by weighted linear least squares given the headings `theta`.
 
     GPS fixes, if given, enter as position priors `p_i ≈ enu_i` with information `I/σ²`;
     they fix the translation, so then no keyframe needs to be held (`anchor=None`).
+    `pattern` may be shared by solves of the same graph and anchor (one analysis).
     """
-    n = graph.num_nodes
-    i, k = graph.edge_i, graph.edge_k
-    _, info_t = _marginals(graph)
+    i = graph.edge_i
+    cov = graph.covariance()
+    # The translation block of the covariance, inverted (2x2 by the adjugate).
+    a, b, d = cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 1]
+    det = a * d - b * b
+    i00, i01, i11 = d / det, -b / det, a / det
     # g2o's error is `R_ikᵀ (R_iᵀ (p_k - p_i) - t_ik)`: its information lives in the frame
     # rotated by θ_i + θ_ik, so that is the rotation that carries it to the global frame.
-    c, s = np.cos(theta[i] + graph.T_ik[:, 2]), np.sin(theta[i] + graph.T_ik[:, 2])
-    R = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
-    W = R @ info_t @ R.transpose(0, 2, 1)  # information of p_k - p_i in the global frame
-    d = rotate_batch(theta[i], graph.T_ik[:, :2])  # expected p_k - p_i
-    # Block Laplacian: [W, -W; -W, W] on (i, k).
-    r = np.array([0, 0, 1, 1])
-    q = np.array([0, 1, 0, 1])
-    rows, cols, vals = [], [], []
-    for a_end, b_end, sign in ((i, i, 1.0), (k, k, 1.0), (i, k, -1.0), (k, i, -1.0)):
-        rows.append((2 * a_end[:, None] + r[None]).ravel())
-        cols.append((2 * b_end[:, None] + q[None]).ravel())
-        vals.append(sign * W.reshape(-1, 4).ravel())
-    H = sp.coo_matrix(
-        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(2 * n, 2 * n)
-    ).tocsc()
-    Wd = np.einsum("mij,mj->mi", W, d)
-    g = np.zeros(2 * n)
-    np.add.at(g, 2 * k, Wd[:, 0])
-    np.add.at(g, 2 * k + 1, Wd[:, 1])
-    np.add.at(g, 2 * i, -Wd[:, 0])
-    np.add.at(g, 2 * i + 1, -Wd[:, 1])
+    angle = theta[i] + graph.T_ik[:, 2]
+    c, s = np.cos(angle), np.sin(angle)
+    cc, ss, cs = c * c, s * s, c * s
+    W = np.empty((graph.num_edges, 2, 2))
+    W[:, 0, 0] = cc * i00 - 2.0 * cs * i01 + ss * i11  # R Λ Rᵀ
+    W[:, 1, 1] = ss * i00 + 2.0 * cs * i01 + cc * i11
+    W[:, 0, 1] = W[:, 1, 0] = cs * i00 + (cc - ss) * i01 - cs * i11
+    expected = rotate_batch(theta[i], graph.T_ik[:, :2])  # p_k - p_i
+    pattern = pattern or PositionPattern(graph, anchor)
     if gps is not None and len(gps):
-        w = gps.sigma_m**-2
+        w = np.tile(gps.sigma_m**-2, 2)
         dofs = np.concatenate([2 * gps.keyframe, 2 * gps.keyframe + 1])
-        H = H + sp.coo_matrix((np.tile(w, 2), (dofs, dofs)), shape=H.shape).tocsc()
-        g += np.bincount(dofs, np.concatenate([w * gps.enu_m[:, 0], w * gps.enu_m[:, 1]]), 2 * n)
-    free = np.ones(2 * n, dtype=bool)
-    xy = np.zeros(2 * n)
-    if anchor is not None:
-        xy0 = np.zeros(2) if anchor_xy is None else np.asarray(anchor_xy, dtype=np.float64)
-        free[[2 * anchor, 2 * anchor + 1]] = False
-        xy[~free] = xy0
-        g = g - H[:, ~free] @ xy0
-    if free.any():
-        xy[free] = solve_normal(H[free][:, free], g[free], "position")
-    return xy.reshape(n, 2)
+        values = np.concatenate([gps.enu_m[:, 0], gps.enu_m[:, 1]])
+        return pattern.solve(W, expected, dofs, w, values)
+    xy = pattern.solve(W, expected)
+    if anchor is not None and anchor_xy is not None:
+        xy = xy + np.asarray(anchor_xy, dtype=np.float64)  # the least squares is translation-free
+    return xy
 
 
 def poses_from(theta: NDArray[np.float64], xy: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -35,7 +35,7 @@ from linslam.gps import (
 from linslam.graph import PoseGraph
 from linslam.headings import seed_headings
 from linslam.levenberg_marquardt import LevenbergMarquardtReport, levenberg_marquardt
-from linslam.pose_system import PosePattern
+from linslam.pose_system import PosePattern, PositionPattern
 from linslam.refine import (
     chordal_headings,
     express_in_frame_of,
@@ -180,6 +180,7 @@ class LinearResult:
     poses: NDArray[np.float64]
     details: dict
     alternatives: dict[str, NDArray[np.float64]]
+    chi2: float
 
 
 def linear_stage(
@@ -200,15 +201,16 @@ def linear_stage(
     """
     anchor_xy, anchor_theta = seed_poses[0, :2], float(seed_poses[0, 2])
     system = HeadingLaplacian(graph, 0)
+    seed_theta = system.solve(turns_from(graph, seed_poses[:, 2]), anchor_theta)
     guesses = {
-        "seed": seed_poses[:, 2],
-        "rotation-synchronisation": rotation_synchronisation(graph),
+        "seed": seed_theta,
+        "rotation-synchronisation": rotation_synchronisation(graph, 0),
     }
     candidates: dict[str, NDArray[np.float64]] = {}
     details: dict = {"joint_correction": joint, "heading_objective": {}, "same_as": {}}
     for name, guess in guesses.items():
         turns = turns_from(graph, guess)
-        theta = system.solve(turns, anchor_theta)
+        theta = seed_theta if name == "seed" else system.solve(turns, anchor_theta)
         details["heading_objective"][name] = system.objective(theta, turns)
         twin = next((c for c, other in candidates.items() if _same_headings(theta, other)), None)
         if twin is not None:
@@ -217,13 +219,17 @@ def linear_stage(
         candidates[name] = theta
     objective = details["heading_objective"]
 
+    positions = PositionPattern(graph, 0)
+
     def positioned(theta: NDArray[np.float64]) -> NDArray[np.float64]:
-        return poses_from(theta, linear_positions(graph, theta, anchor=0, anchor_xy=anchor_xy))
+        xy = linear_positions(graph, theta, 0, anchor_xy, pattern=positions)
+        return poses_from(theta, xy)
 
     if not joint:
         best = min(candidates, key=objective.get)
         details["unwrapping"] = best
-        return LinearResult(positioned(candidates[best]), details, {})
+        poses = positioned(candidates[best])
+        return LinearResult(poses, details, {}, chi2(graph, poses))
     pattern = pattern or PosePattern(graph, 0)
     scored: dict[str, tuple[float, NDArray, NDArray]] = {}
     for name, theta in candidates.items():
@@ -244,7 +250,7 @@ def linear_stage(
     details["candidate_chi2"] = {name: value[0] for name, value in scored.items()}
     details["unwrapping"] = best
     alternatives = {name: value[1] for name, value in scored.items() if name != best}
-    return LinearResult(scored[best][1], details, alternatives)
+    return LinearResult(scored[best][1], details, alternatives, scored[best][0])
 
 
 def refine_linear(
@@ -380,6 +386,7 @@ def solve(
     pattern = PosePattern(graph, 0) if gps is None and refine != "none" else None
     linear_details: dict = {}
     alternatives: dict[str, NDArray[np.float64]] = {}
+    linear_chi2: float | None = None
 
     def in_output_frame(p: NDArray[np.float64]) -> NDArray[np.float64]:
         return p if gps is not None else express_in_frame_of(p, 0)
@@ -391,7 +398,7 @@ def solve(
     def seed_and_linear(fixes: GpsMeasurements | None) -> NDArray[np.float64]:
         """The seed and the linear stage with the GPS fixes `fixes` (or without GPS)."""
         nonlocal seed_seconds, linear_seconds, seed, seed_poses, triangles, used
-        nonlocal linear_details, alternatives
+        nonlocal linear_details, alternatives, linear_chi2
         used = fixes
         start = time.perf_counter()
         triangles = None if fixes is None else gps_triangles(fixes, options)
@@ -407,8 +414,10 @@ def solve(
         if fixes is None:
             result = linear_stage(graph, seed_poses, joint_headings, pattern)
             poses, linear_details, alternatives = result.poses, result.details, result.alternatives
+            linear_chi2 = result.chi2  # a rigid motion to the output frame keeps it
         else:
             poses = refine_linear(graph, seed_poses, fixes)
+            linear_chi2 = None
         poses = in_output_frame(poses)
         linear_seconds += time.perf_counter() - start
         return poses
@@ -423,7 +432,7 @@ def solve(
         Stage("seed", seed_seconds, _check_finite("seed", chi2(graph, seed_poses)), seed_poses)
     )
     if refine in ("linear", "gauss-newton"):
-        value = _check_finite("linear", chi2(graph, poses))
+        value = _check_finite("linear", chi2(graph, poses) if linear_chi2 is None else linear_chi2)
         stages.append(Stage("linear", linear_seconds, value, poses, details=linear_details))
     if refine == "gauss-newton":
         start = time.perf_counter()
