@@ -1,0 +1,115 @@
+"""The stress corpus: seeded, consistent graphs, and the back-end holding on every family.
+
+The large instances (10,000+ keyframes, the M3500-like family at full size) run in
+`python -m benchmarks.stress`; here each family is small enough for the timed suite. The
+optimum of each graph is linslam's Levenberg-Marquardt started at the ground truth (GTSAM,
+which the benchmark uses, is not a core dependency).
+"""
+
+import numpy as np
+import pytest
+
+from linslam import chi2, solve
+from linslam.levenberg_marquardt import levenberg_marquardt
+from linslam.refine import express_in_frame_of
+from linslam.se2 import wrap_angle
+from linslam.stress import (
+    STRESS_FAMILIES,
+    anisotropic_information,
+    break_chain,
+    correlated_information,
+    stress_graph,
+)
+
+SIZES = {"correlated": 500, "rotated": 500, "anisotropic": 800, "heading-noise": 800,
+         "broken-chain": 800, "relabelled": 600, "spread": 1500}  # fmt: skip
+
+
+def same_graph(a, b) -> bool:
+    return all(
+        np.array_equal(getattr(a, name), getattr(b, name))
+        for name in ("node_ids", "edge_i", "edge_k", "T_ik", "information", "kind")
+    )
+
+
+@pytest.mark.parametrize("family", STRESS_FAMILIES)
+def test_every_family_is_seeded_and_consistent_with_its_noise_model(family):
+    n = 300
+    a, b = stress_graph(family, n, seed=2), stress_graph(family, n, seed=2)
+    assert same_graph(a.graph, b.graph) and np.array_equal(a.true_poses, b.true_poses)
+    assert not same_graph(a.graph, stress_graph(family, n, seed=3).graph)
+    # Measurements drawn from the truth under the graph's own information: the truth's χ²
+    # is a χ²(3M) draw (mean 3M, σ √(6M)); 5σ bounds it for every seed.
+    m = a.graph.num_edges
+    assert abs(chi2(a.graph, a.true_poses) - 3 * m) < 5 * np.sqrt(6 * m)
+    exact = stress_graph(family, n, seed=2, noise=False)
+    assert chi2(exact.graph, exact.true_poses) < 1e-16 * m
+
+
+@pytest.mark.parametrize("family", STRESS_FAMILIES)
+def test_every_family_without_noise_is_solved_exactly(family):
+    sample = stress_graph(family, 300, seed=1, noise=False)
+    solution = solve(sample.graph, refine="linear")
+    truth = express_in_frame_of(sample.true_poses, 0)
+    extent = np.ptp(truth[:, :2], axis=0).max()
+    assert np.abs(solution.poses[:, :2] - truth[:, :2]).max() < 1e-8 * extent
+    assert np.abs(wrap_angle(solution.poses[:, 2] - truth[:, 2])).max() < 1e-8
+
+
+def test_the_information_transformations_have_the_shapes_asked_for():
+    rng = np.random.default_rng(0)
+    info = correlated_information(50, rng, sigma_weak_m=0.15, correlation=0.95)
+    cov = np.linalg.inv(info[:, :2, :2])
+    rho = cov[:, 0, 1] / np.sqrt(cov[:, 0, 0] * cov[:, 1, 1])
+    np.testing.assert_allclose(rho, 0.95)
+    np.testing.assert_allclose(np.sqrt(np.linalg.eigvalsh(cov)[:, 1]), 0.15)
+    aniso = np.linalg.eigvalsh(anisotropic_information(200, rng, ratio=1e4)[:, :2, :2])
+    ratio = aniso[:, 1] / aniso[:, 0]
+    assert ratio.max() == pytest.approx(1e4) and ratio.min() >= 1.0 - 1e-9
+
+
+def test_breaking_the_chain_keeps_the_graph_connected():
+    sample = stress_graph("broken-chain", 600, seed=0, breaks=7)
+    graph = sample.graph
+    consecutive = np.abs(graph.edge_k - graph.edge_i) == 1
+    chain = np.zeros(600, dtype=bool)
+    chain[np.maximum(graph.edge_i, graph.edge_k)[consecutive]] = True
+    assert np.sum(~chain[1:]) == 7  # seven keyframes without an edge to their predecessor
+    full = stress_graph("broken-chain", 600, seed=0, breaks=0).graph
+    assert full.num_edges - graph.num_edges == 7
+    assert break_chain(full, 10_000, np.random.default_rng(0)).num_edges < full.num_edges
+
+
+def optimum(sample) -> float:
+    polished, report = levenberg_marquardt(sample.graph, sample.true_poses)
+    assert report.converged
+    return chi2(sample.graph, polished)
+
+
+#: (family, options, linear bound): the bound sits within 3x of the measured excess over
+#: the optimum (the measured ratio in the comment), never above the issue's 1.5x. The
+#: "was" figures are the linear stage before issue 11, on the benchmark's larger graphs.
+CASES = [
+    ("correlated", {}, 1.0005),  # 1.00016 (the 3σ rule and the seed's integers: 2875x)
+    ("rotated", {}, 1.0002),  # 1.00007 (was 2230x)
+    ("anisotropic", {}, 1.006),  # 1.0019 (was 42x)
+    ("relabelled", {}, 1.00003),  # 1.00001 (was 30x)
+    ("broken-chain", {"breaks": 5}, 1.00001),  # 1.000002
+    ("spread", {}, 1.01),  # 1.0032 (was 1.69x at 2000 keyframes)
+    ("heading-noise", {"heading_sigma_rad": 0.1}, 1.035),  # 1.0112 (was 1.73x)
+    ("heading-noise", {"heading_sigma_rad": 0.3}, 1.5),  # 1.436: the issue's bound (was 10.6x)
+]
+
+
+CASE_IDS = [f"{family}{options.get('heading_sigma_rad', '')}" for family, options, _ in CASES]
+
+
+@pytest.mark.parametrize(("family", "options", "linear_bound"), CASES, ids=CASE_IDS)
+def test_linear_and_gauss_newton_hold_on_every_family(family, options, linear_bound):
+    sample = stress_graph(family, SIZES[family], seed=0, **options)
+    best = optimum(sample)
+    solution = solve(sample.graph, refine="gauss-newton")
+    stages = {stage.name: stage for stage in solution.stages}
+    assert stages["linear"].chi2 <= linear_bound * best
+    assert stages["gauss-newton"].chi2 <= 1.001 * best
+    assert stages["gauss-newton"].stop_reason == "converged"
