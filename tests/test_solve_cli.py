@@ -28,6 +28,18 @@ def test_json_has_the_documented_keys(graph_file, tmp_path, capsys):
     assert list(summary["stages"]) == ["seed", "linear", "gauss-newton"]
     assert summary["nodes"] == 80
     assert summary["chi2"] == summary["stages"]["gauss-newton"]["chi2"]
+    polish = summary["stages"]["gauss-newton"]
+    assert polish["stop_reason"] == "converged" and polish["iterations"] >= 1
+    assert polish["start"] == "linear" and "linear" in polish["starts"]
+    assert summary["stages"]["linear"]["unwrapping"] in ("seed", "rotation-synchronisation")
+    coincidence = summary["coincidence"]
+    assert coincidence["rule"] == "significance" and coincidence["cap_m"] > 0
+    assert len(coincidence["sets"]) == summary["coincident_sets"] > 0
+    for coincident in coincidence["sets"]:  # why each member joined: its step's figures
+        assert len(coincident["joined"]) == len(coincident["keyframes"]) - 1
+        for member in coincident["joined"]:
+            assert member["mahalanobis2"] < coincidence["chi2_threshold"]
+            assert member["offset_m"] <= coincidence["cap_m"]
     solved = read_g2o(out)
     assert solved.num_nodes == 80 and solved.initial_poses is not None
 
@@ -48,6 +60,10 @@ def test_summary_lists_every_stage(graph_file, capsys):
         ("VERTEX_SE2 0 0 0 0\nEDGE_SE2 0 3 1 0 0 1 0 0 1 0 1\n", "refers to keyframe 3"),
         ("EDGE_SE2 0 1 1 0 0 1 0 0 0 0 1\n", "not positive definite"),
         ("EDGE_SE2 0 1 1 0 0 1 0 0 1 0 1\nEDGE_SE2 4 5 1 0 0 1 0 0 1 0 1\n", "not connected"),
+        (
+            "EDGE_SE2 0 1 1e300 0 0 1 0 0 1 0 1\nEDGE_SE2 1 2 1e300 0 0 1 0 0 1 0 1\n",
+            "bad.g2o:1: the constraints' translations (up to 1e+300 m",
+        ),
     ],
 )
 def test_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys, text, message):

@@ -252,3 +252,49 @@ def test_kinds_default_to_odometry_between_consecutive_keyframes():
 def test_seed_result_chi2_is_zero_on_noise_free_data():
     sample = synthetic_graph(150, seed=9)
     assert chi2(sample.graph, solve_seed(sample.graph).poses) < 1e-12
+
+
+# --- the polish: starts, stop reasons, degenerate input (issue 11) ------------------------
+
+
+def test_a_polish_stuck_in_a_local_minimum_finds_out_and_takes_chained_odometry():
+    from linslam.solver import polish
+    from linslam.structure import grow_spanning_tree
+
+    graph = synthetic_graph(200, seed=11, noise=True, max_loops=80).graph
+    good = solve(graph, refine="gauss-newton")
+    twisted = good.poses.copy()
+    twisted[60:120, 2] = wrap_angle(twisted[60:120, 2] + np.pi)  # half a turn: a far basin
+    poses, details = polish(graph, twisted, grow_spanning_tree(graph))
+    assert not details["consistency"]["consistent"]  # measured: χ² 1.56e6 for 237 dof
+    assert details["start"] == "odometry"
+    assert chi2(graph, poses) == pytest.approx(good.chi2, rel=1e-9)
+    assert details["starts"]["linear"]["chi2"] > 1e3 * good.chi2
+    _, only = polish(graph, twisted, grow_spanning_tree(graph), other_starts=False)
+    assert list(only["starts"]) == ["linear"]
+
+
+def test_the_gauss_newton_stage_reports_its_start_iterations_and_stop_reason():
+    sample = synthetic_graph(150, seed=12, noise=True, max_loops=50)
+    stage = solve(sample.graph, refine="gauss-newton").stages[-1]
+    assert stage.stop_reason == "converged" and 1 <= stage.iterations <= 10
+    assert stage.details["start"] == "linear" and stage.details["consistency"]["consistent"]
+    forced = solve(sample.graph, refine="gauss-newton", other_starts=True).stages[-1]
+    assert set(forced.details["starts"]) == {"linear", "odometry"}
+    assert forced.chi2 == pytest.approx(stage.chi2, rel=1e-9)
+
+
+def test_overflowing_chi2_is_refused_in_one_line():
+    T = [[1e300, 0.0, 0.0], [1e300, 0.0, 0.5], [-1e300, 1e300, 0.1]]
+    graph = PoseGraph.from_edges(None, [0, 1, 2], [1, 2, 0], T, variance=1.0)
+    with pytest.raises(InputError, match=r"up to 1\.41e\+300 m.*overflow double precision"):
+        solve(graph)
+
+
+def test_gps_fixes_at_keyframes_the_graph_lacks_are_one_clear_error():
+    from linslam import GpsMeasurements
+
+    graph = synthetic_graph(30, seed=0).graph
+    gps = GpsMeasurements.from_fixes([3, 12, 30], [[0, 0], [5, 5], [9, 9]], 1.0)
+    with pytest.raises(InputError, match=r"keyframe index 30, beyond the graph \(indices 0\.\.29"):
+        solve(graph, gps=gps)
