@@ -149,7 +149,7 @@ def test_office_linslam_ate_is_at_most_half_of_odometry(office_folder):
 def test_office_final_estimate_is_the_online_back_end_and_equals_the_batch_solve(office):
     graph = office.solver_graph
     assert graph.num_nodes == len(office.estimates["linslam"])
-    batch = solve(graph, refine="linear").poses
+    batch = solve(graph, refine="linear", joint_headings=False).poses
     # the online back-end after the last keyframe agrees with the batch solution to < 1 mm
     assert absolute_trajectory_error(batch, office.estimates["linslam"], align=False) < 1e-3
 
