@@ -12,12 +12,17 @@ def solved(request):
     return request.param, solve(graph, refine="gauss-newton")
 
 
-def test_linear_stage_is_within_1_6x_of_the_optimum(solved):
+def test_linear_stage_is_within_1_6_percent_of_the_optimum(solved):
+    # Measured with the joint heading correction: intel 1.0053, manhattan 1.00004,
+    # city10000 1.00005, kitti_00 1.0004 (the decoupled stages: up to 1.444, kitti_00).
     name, solution = solved
     linear = next(s for s in solution.stages if s.name == "linear")
-    assert linear.chi2 <= 1.6 * REFERENCE_CHI2[name]
+    assert linear.chi2 <= 1.016 * REFERENCE_CHI2[name]
 
 
-def test_gauss_newton_reaches_the_optimum(solved):
+def test_gauss_newton_reaches_the_optimum_and_says_it_converged(solved):
     name, solution = solved
     assert solution.chi2 == pytest.approx(REFERENCE_CHI2[name], rel=1e-4)
+    polish = solution.stages[-1]
+    assert polish.stop_reason == "converged" and polish.details["start"] == "linear"
+    assert polish.details["consistency"]["consistent"]  # no restart needed on the dev graphs
