@@ -79,34 +79,26 @@ class BlockLayout:
         self.nnz = int(column_length.sum())
         # Values arrive as [node parts (lower_entries order)] + [pair parts (r, c) order];
         # `_order[t]` is the value index of triplet t.
-        slot = np.empty(len(self.lower_entries) * m_nodes + d * d * m_pairs, dtype=np.intp)
-        nodes = np.arange(m_nodes)
-        for part, (r, c) in enumerate(self.lower_entries):
-            slot[part * m_nodes + nodes] = column_start[nodes, c] + (r - c)
+        r_node = np.array([r for r, _ in self.lower_entries])
+        c_node = np.array([c for _, c in self.lower_entries])
+        node_slot = (column_start[:, c_node] + (r_node - c_node)).T  # (parts, m_nodes)
+        r_pair, c_pair = np.repeat(np.arange(d), d), np.tile(np.arange(d), d)
         rank = np.arange(m_pairs) - first_pair[lo_free]  # position among its column's pairs
-        offset = len(self.lower_entries) * m_nodes
-        for r in range(d):
-            for c in range(d):
-                part = r * d + c
-                slot[offset + part * m_pairs + np.arange(m_pairs)] = (
-                    column_start[lo_free, c] + own[c] + d * rank + r
-                )
+        pair_slot = (
+            column_start[lo_free][:, c_pair] + np.array(own)[c_pair] + (d * rank)[:, None] + r_pair
+        ).T  # (d·d, m_pairs)
+        slot = np.concatenate([node_slot.ravel(), pair_slot.ravel()])
         self._order = np.empty(self.nnz, dtype=np.intp)
         self._order[slot] = np.arange(self.nnz)
-        rows = np.empty(self.nnz, dtype=np.intp)
-        cols = np.empty(self.nnz, dtype=np.intp)
-        for part, (r, c) in enumerate(self.lower_entries):
-            rows[slot[part * m_nodes + nodes]] = d * nodes + r
-            cols[slot[part * m_nodes + nodes]] = d * nodes + c
-        for r in range(d):
-            for c in range(d):
-                t = slot[offset + (r * d + c) * m_pairs + np.arange(m_pairs)]
-                rows[t] = d * hi_free + r
-                cols[t] = d * lo_free + c
-        self.rows, self.cols = rows, cols
-        self.diagonal_slot = np.empty(self.num_free, dtype=np.intp)
-        for r in range(d):
-            self.diagonal_slot[d * nodes + r] = column_start[nodes, r]
+        nodes = np.arange(m_nodes)
+        rows = np.concatenate([(d * nodes + r_node[:, None]).ravel(),
+                               (d * hi_free + r_pair[:, None]).ravel()])  # fmt: skip
+        cols = np.concatenate([(d * nodes + c_node[:, None]).ravel(),
+                               (d * lo_free + c_pair[:, None]).ravel()])  # fmt: skip
+        self.rows = np.empty(self.nnz, dtype=np.intp)
+        self.cols = np.empty(self.nnz, dtype=np.intp)
+        self.rows[slot], self.cols[slot] = rows, cols
+        self.diagonal_slot = column_start[:, :].ravel()  # column (j, c) starts at entry (c, c)
 
     def sum_by_pair(self, value: NDArray[np.float64]) -> NDArray[np.float64]:
         """`(num_pairs,)` per-constraint values summed over each pair's parallel constraints."""
