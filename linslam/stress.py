@@ -195,7 +195,7 @@ def stress_graph(
     - "heading-noise": a street grid, heading σ `heading_sigma_rad` on every constraint;
     - "broken-chain": a street grid with `breaks` odometry constraints removed;
     - "relabelled": the default world (spins in place) with ids that are not a chain;
-    - "spread": the constant-density world (long loops), heading σ 0.05 rad.
+    - "spread": the constant-density world (long loops), its own noise model.
 
     With `noise=False` the measurements stay exact (only the information changes), so the
     truth is the optimum. `world` replaces the base world of "anisotropic", "heading-noise"
@@ -211,9 +211,9 @@ def stress_graph(
         info = correlated_information(
             base.graph.num_edges, rng, correlation=correlation, random_angle=family == "rotated"
         )
-    elif family == "spread":
+    elif family == "spread":  # `linslam synth --world spread`: its own noise model
         base = world_graph("spread", num_keyframes, seed, noise=False)
-        info = with_heading_sigma(base.graph.information, 0.05)
+        info = base.graph.information
     elif family == "relabelled":
         base = relabel_keyframes(world_graph("default", num_keyframes, seed, noise=False), rng)
         info = base.graph.information

@@ -95,7 +95,7 @@ CASES = [
     ("anisotropic", {}, 1.006),  # 1.0019 (was 42x)
     ("relabelled", {}, 1.00003),  # 1.00001 (was 30x)
     ("broken-chain", {"breaks": 5}, 1.00001),  # 1.000002
-    ("spread", {}, 1.01),  # 1.0032 (was 1.69x at 2000 keyframes)
+    ("spread", {}, 1.00003),  # 1.0000075 (was 7.5x at 10,000 keyframes)
     ("heading-noise", {"heading_sigma_rad": 0.1}, 1.035),  # 1.0112 (was 1.73x)
     ("heading-noise", {"heading_sigma_rad": 0.3}, 1.5),  # 1.436: the bound (was 10.6x)
 ]
