@@ -178,9 +178,14 @@ def levenberg_marquardt(
         poses, current = trial, value
         logger.debug("LM iteration %d: χ² %.9g, λ %.2g, ρ %.3f", iteration, current, damping, rho)
         small = gain <= relative_tolerance * current or current <= floor
+        # Nielsen's rule: shrink λ by up to 3x after a step the model predicted well (ρ ≈ 1),
+        # keep it after a poor one (ρ ≈ 0); the floor only keeps λ a number.
         damping = max(damping * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), 1e-15)
         growth = 2.0
         blocks, g, scale, prior = linearised(poses)
+        # A small gain means convergence only when the step was not held back: with λ ≤ 1
+        # (relative to H's diagonal) it is at least half the Gauss-Newton step; otherwise
+        # the undamped model must confirm that nothing more is to be gained.
         if small and (
             current <= floor
             or damping <= 1.0

@@ -168,7 +168,12 @@ def solve_seed(
 
 
 def _same_headings(a: NDArray[np.float64], b: NDArray[np.float64]) -> bool:
-    """Headings equal up to whole turns per keyframe (the same integers, up to a gauge)."""
+    """Headings equal up to whole turns per keyframe (the same integers, up to a gauge).
+
+    Solves on one factor with equivalent integers agree to round-off (~1e-12 rad); one
+    different integer moves a loop's headings by 2π over its length, ≫ 1e-6 rad for any
+    loop shorter than millions of edges.
+    """
     d = a - b
     return bool(np.max(np.abs(d - TWO_PI * np.round(d / TWO_PI)), initial=0.0) < 1e-6)
 
