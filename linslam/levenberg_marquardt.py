@@ -184,8 +184,8 @@ def levenberg_marquardt(
         growth = 2.0
         blocks, g, scale, prior = linearised(poses)
         # A small gain means convergence only when the step was not held back: with λ ≤ 1
-        # (relative to H's diagonal) it is at least half the Gauss-Newton step; otherwise
-        # the undamped model must confirm that nothing more is to be gained.
+        # the damping is at most H's own diagonal, a step of the Gauss-Newton step's order;
+        # otherwise the undamped model must confirm that nothing more is to be gained.
         if small and (
             current <= floor
             or damping <= 1.0
