@@ -102,7 +102,7 @@ def levenberg_marquardt(
     graph: PoseGraph,
     poses: NDArray[np.float64],
     anchor: int | None = 0,
-    max_iterations: int = 100,
+    max_iterations: int = 200,
     relative_tolerance: float = 1e-10,
     gps: GpsMeasurements | None = None,
     pattern: PosePattern | None = None,

@@ -23,6 +23,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
+from linslam.cost import chi2
 from linslam.gps import GpsMeasurements
 from linslam.graph import PoseGraph
 from linslam.levenberg_marquardt import LevenbergMarquardtReport, levenberg_marquardt
@@ -180,6 +181,54 @@ def linear_positions(
     if anchor is not None and anchor_xy is not None:
         xy = xy + np.asarray(anchor_xy, dtype=np.float64)  # the least squares is translation-free
     return xy
+
+
+#: A variable-projection pass that raises χ² is halved at most this often: a step along a
+#: descent direction that still raises χ² at an eighth of its length is no longer worth
+#: more than Levenberg-Marquardt's own damped steps, which take over.
+BACKTRACKS = 3
+
+
+def variable_projection(
+    graph: PoseGraph,
+    poses: NDArray[np.float64],
+    max_passes: int = 20,
+    relative_gain: float = 1e-3,
+    pattern: PosePattern | None = None,
+    positions: PositionPattern | None = None,
+) -> tuple[NDArray[np.float64], int]:
+    """Headings corrected again and again, positions re-solved exactly after each pass.
+
+    Given the headings, the positions are a linear least squares, so the problem separates:
+    Gauss-Newton on the headings alone, the positions projected out (variable projection,
+    Golub and Pereyra), here with `joint_heading_correction` as its step. It crosses long,
+    curved valleys of χ² (large heading noise) in a few passes where Levenberg-Marquardt on
+    all unknowns creeps for hundreds of iterations. A pass is kept only if it lowers χ²
+    (its heading step halved up to `BACKTRACKS` times until it does); passes stop when one
+    gains less than `relative_gain` of χ² (Levenberg-Marquardt then finishes the job) or
+    after `max_passes`. Keyframe 0 is held; returns the poses and the passes kept.
+    """
+    best = np.asarray(poses, dtype=np.float64)
+    best_chi2 = chi2(graph, best)
+    pattern = pattern or PosePattern(graph, 0)
+    positions = positions or PositionPattern(graph, 0)
+    kept = 0
+    for _ in range(max_passes):
+        step = joint_heading_correction(graph, best[:, 2], 0, pattern) - best[:, 2]
+        for halving in range(BACKTRACKS + 1):
+            theta = best[:, 2] + step * 0.5**halving
+            xy = linear_positions(graph, theta, 0, best[0, :2], pattern=positions)
+            candidate = poses_from(theta, xy)
+            value = chi2(graph, candidate)
+            if value < best_chi2:
+                break
+        else:
+            break
+        gain = best_chi2 - value
+        best, best_chi2, kept = candidate, value, kept + 1
+        if gain < relative_gain * value:
+            break
+    return best, kept
 
 
 def poses_from(theta: NDArray[np.float64], xy: NDArray[np.float64]) -> NDArray[np.float64]:

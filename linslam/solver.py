@@ -34,7 +34,8 @@ from linslam.gps import (
 )
 from linslam.graph import PoseGraph
 from linslam.headings import seed_headings
-from linslam.levenberg_marquardt import LevenbergMarquardtReport, levenberg_marquardt
+from linslam.levenberg_marquardt import LevenbergMarquardtReport as LMReport
+from linslam.levenberg_marquardt import levenberg_marquardt
 from linslam.pose_system import PosePattern, PositionPattern
 from linslam.refine import (
     chordal_headings,
@@ -42,6 +43,7 @@ from linslam.refine import (
     joint_heading_correction,
     linear_positions,
     poses_from,
+    variable_projection,
 )
 from linslam.scale import quartic_coefficients, scale_from_quartic
 from linslam.se2 import SE2, align_batch, compose_batch
@@ -288,7 +290,8 @@ def polish(
     pattern: PosePattern | None = None,
 ) -> tuple[NDArray[np.float64], dict]:
     """The "gauss-newton" stage: Levenberg-Marquardt from the linear answer, and when needed
-    from the other linear candidates and from chained odometry; the least χ² wins.
+    from the other linear candidates and from chained odometry; the least χ² wins. Without
+    GPS each start first takes the passes of `variable_projection` that lower χ².
 
     Which starts run: `other_starts=True` all, False only the linear answer, None (default)
     the others only when the first answer fails the χ² test of the graph's own noise model
@@ -299,12 +302,18 @@ def polish(
     """
     anchor = None if gps is not None else 0
     pattern = pattern or PosePattern(graph, anchor)
+    positions = PositionPattern(graph, 0) if gps is None else None
+    passes: dict[str, int] = {}
 
-    def run(poses: NDArray[np.float64]) -> tuple[float, NDArray, LevenbergMarquardtReport]:
+    def run(poses: NDArray[np.float64], name: str) -> tuple[float, NDArray, LMReport]:
+        if gps is None:  # the positions separate: cross the curved valleys first
+            poses, passes[name] = variable_projection(
+                graph, poses, pattern=pattern, positions=positions
+            )
         polished, report = levenberg_marquardt(graph, poses, anchor, gps=gps, pattern=pattern)
         return report.chi2_end, polished, report
 
-    results = {"linear": run(start_poses)}
+    results = {"linear": run(start_poses, "linear")}
     check = chi2_consistency(graph, results["linear"][1])
     details: dict = {
         "consistency": {
@@ -323,7 +332,7 @@ def polish(
             chained = compose_batch(start_poses[0], chained)  # the linear answer's frame
         starts["odometry"] = chained
         for name, poses in starts.items():
-            results[name] = run(poses)
+            results[name] = run(poses, name)
     best = min(results, key=lambda name: results[name][0])
     details["start"] = best
     details["starts"] = {
@@ -332,6 +341,7 @@ def polish(
             "iterations": value[2].iterations,
             "stop_reason": value[2].stop_reason,
             "converged": value[2].converged,
+            "variable_projection_passes": passes.get(name, 0),
         }
         for name, value in results.items()
     }

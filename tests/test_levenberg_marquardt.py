@@ -99,3 +99,20 @@ def test_damping_that_runs_out_is_reported_not_converged(monkeypatch):
     assert report.stop_reason == "damping-exhausted" and not report.converged
     assert report.rejected_steps == report.iterations >= 10  # λ grows by 2, 4, 8, ...
     assert np.array_equal(poses, start)
+
+
+def test_variable_projection_crosses_the_valley_that_levenberg_marquardt_creeps_along():
+    # Heading σ 0.3 rad: from the linear answer, Levenberg-Marquardt alone needed 739
+    # iterations on manhattan redrawn (a long curved valley); with the positions projected
+    # out, a few passes lower χ² by ≥ 1e-3 each and never raise it.
+    from linslam.refine import variable_projection
+    from linslam.solver import solve as solve_graph
+    from linslam.stress import stress_graph
+
+    sample = stress_graph("heading-noise", 800, seed=1, heading_sigma_rad=0.3)
+    linear = solve_graph(sample.graph, refine="linear")
+    poses, passes = variable_projection(sample.graph, linear.poses)
+    assert passes >= 2  # measured 5
+    assert chi2(sample.graph, poses) < 0.8 * linear.chi2  # measured 0.557
+    once, one = variable_projection(sample.graph, linear.poses, max_passes=1)
+    assert one == 1 and chi2(sample.graph, poses) <= chi2(sample.graph, once)
