@@ -8,6 +8,7 @@ which the benchmark uses, is not a core dependency).
 
 import numpy as np
 import pytest
+from test_synthetic import same_graph
 
 from linslam import chi2, solve
 from linslam.levenberg_marquardt import levenberg_marquardt
@@ -23,13 +24,6 @@ from linslam.stress import (
 
 SIZES = {"correlated": 500, "rotated": 500, "anisotropic": 800, "heading-noise": 800,
          "broken-chain": 800, "relabelled": 600, "spread": 1500}  # fmt: skip
-
-
-def same_graph(a, b) -> bool:
-    return all(
-        np.array_equal(getattr(a, name), getattr(b, name))
-        for name in ("node_ids", "edge_i", "edge_k", "T_ik", "information", "kind")
-    )
 
 
 @pytest.mark.parametrize("family", STRESS_FAMILIES)
