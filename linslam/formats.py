@@ -1,4 +1,4 @@
-"""File formats: g2o pose graphs (`VERTEX_SE2`, `EDGE_SE2`) and TUM trajectories.
+"""File formats: g2o pose graphs (`VERTEX_SE2`, `EDGE_SE2`, `FIX`) and TUM trajectories.
 
 Writers are atomic: they write a temporary file beside the target and rename it, so a
 failure never leaves a half-written output.
@@ -6,10 +6,13 @@ failure never leaves a half-written output.
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import os
+import re
 import tempfile
+import warnings
 from collections import Counter
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -20,7 +23,7 @@ from typing import TextIO
 import numpy as np
 from numpy.typing import NDArray
 
-from linslam.errors import InputError
+from linslam.errors import InputError, format_node_list
 from linslam.graph import PoseGraph
 
 logger = logging.getLogger(__name__)
@@ -56,31 +59,237 @@ def _int(token: str, path: Path, line: int, what: str) -> int:
         raise InputError(f"{what} is not an integer id: {token!r}", path, line) from None
 
 
+@dataclass
+class _Parsed:
+    """The numbers of a g2o file, before any validation of the graph."""
+
+    vertex_ids: NDArray[np.int64]
+    vertex_poses: NDArray[np.float64]  # (V, 3)
+    edge_i: NDArray[np.int64]
+    edge_k: NDArray[np.int64]
+    edge_values: NDArray[np.float64]  # (M, 9): x y θ and the upper-triangular information
+    edge_lines: NDArray[np.int64]
+    fixed: dict[int, int]  # fixed vertex id -> line of its first FIX
+
+
 def read_g2o(path: str | Path, report: G2oReadReport | None = None) -> PoseGraph:
     """Read a 2D g2o file into a validated `PoseGraph`.
 
     `VERTEX_SE2 id x y θ` and `EDGE_SE2 i k x y θ I11 I12 I13 I22 I23 I33` are read; other
     tags are skipped and counted (in `report`, and logged). A file of edges only is fine:
-    its keyframes are the ids the edges mention.
+    its keyframes are the ids the edges mention. `FIX id` holds that vertex at its
+    `VERTEX_SE2` pose: the answer's frame is chosen so that it sits there (the cost does
+    not depend on the frame, so this honours the FIX exactly). One fixed vertex at most.
+
+    A well-formed file is parsed by whole-file array operations (a 10^6-keyframe file in a
+    few seconds); anything unusual falls back to reading line by line, which gives the
+    exact message and line of the first problem.
 
     Raises:
         InputError: empty or unreadable file, malformed line (with its line number),
-            non-finite value, unknown or repeated vertex, bad information matrix.
+            non-finite value, unknown or repeated vertex, bad information matrix, a FIX of
+            several vertices or of one without a pose.
     """
     path = Path(path)
     report = report if report is not None else G2oReadReport()
     try:
-        text = path.read_text()
+        data = path.read_bytes()
     except OSError as error:
         raise InputError(f"cannot read the file: {error.strerror}", path) from None
+    skipped: Counter[str] = Counter()
+    parsed = _parse_fast(data, skipped)
+    if parsed is None:
+        skipped = Counter()
+        parsed = _parse_by_line(data, path, skipped)
+    report.skipped_tags.update(skipped)
+    if report.skipped:
+        logger.info(
+            "%s: skipped %d lines of unknown tags %s",
+            path,
+            report.skipped,
+            dict(report.skipped_tags),
+        )
+    if not len(parsed.vertex_ids) and not len(parsed.edge_i):
+        raise InputError("no VERTEX_SE2 or EDGE_SE2 lines: is this a 2D g2o file?", path)
+    if not len(parsed.edge_i):
+        raise InputError("no EDGE_SE2 constraints: nothing to solve", path)
+    fixed_id = _fixed_vertex(parsed, path)
+
+    u = parsed.edge_values[:, 3:]
+    info = np.zeros((len(u), 3, 3))
+    info[:, _UPPER[:, 0], _UPPER[:, 1]] = u
+    info[:, _UPPER[:, 1], _UPPER[:, 0]] = u
+    has_vertices = len(parsed.vertex_ids) > 0
+    return PoseGraph.from_edges(
+        parsed.vertex_ids if has_vertices else None,
+        parsed.edge_i,
+        parsed.edge_k,
+        parsed.edge_values[:, :3],
+        information=info,
+        initial_poses=parsed.vertex_poses if has_vertices else None,
+        edge_lines=parsed.edge_lines,
+        source=str(path),
+        fixed_id=fixed_id,
+    )
+
+
+def _fixed_vertex(parsed: _Parsed, path: Path) -> int | None:
+    """The one vertex FIX lines name, checked to have a pose; None without FIX lines."""
+    if not parsed.fixed:
+        return None
+    if len(parsed.fixed) > 1:
+        ids = sorted(parsed.fixed)
+        raise InputError(
+            f"FIX holds {len(ids)} vertices ({format_node_list(ids)}): linslam fixes the "
+            "frame by one keyframe and cannot hold several at given poses; keep one FIX",
+            path,
+            parsed.fixed[ids[1]],
+        )
+    [(node, line)] = parsed.fixed.items()
+    if node not in set(parsed.vertex_ids.tolist()):
+        raise InputError(
+            f"FIX {node}: vertex {node} has no VERTEX_SE2 line, so there is no pose to hold "
+            "it at; add the vertex or drop the FIX line",
+            path,
+            line,
+        )
+    return node
+
+
+# The fast path's lines: tag at column 0, integer ids, then the rest of the line, whose
+# values are counted by a sentinel (below). Anything else goes to the line-by-line reader.
+# Each pattern starts with the newline before the tag (the text gets one prepended): a
+# literal prefix lets the engine skip ahead, where `^` with MULTILINE tries every byte (10x).
+_EDGE_LINE = re.compile(rb"\nEDGE_SE2[ \t]+(-?\d+)[ \t]+(-?\d+)[ \t]([^\n]*)")
+_VERTEX_LINE = re.compile(rb"\nVERTEX_SE2[ \t]+(-?\d+)[ \t]([^\n]*)")
+_TAGS = {b"EDGE_SE2": 0, b"VERTEX_SE2": 1, b"FIX": 2}
+
+
+@contextmanager
+def _collector_paused() -> Iterator[None]:
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
+
+
+def _integers(fields: tuple[bytes, ...]) -> NDArray[np.int64] | None:
+    """The integers of `fields` (one each), or None if any does not parse."""
+    if not fields:
+        return np.zeros(0, dtype=np.int64)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", DeprecationWarning)
+            values = np.fromstring(b" ".join(fields), dtype=np.int64, sep=" ")
+    except (ValueError, DeprecationWarning):
+        return None
+    return values if len(values) == len(fields) else None
+
+
+def _floats(rests: tuple[bytes, ...], per_line: int) -> NDArray[np.float64] | None:
+    """`(len(rests), per_line)` finite floats, or None unless every line has exactly
+    `per_line` finite numbers.
+
+    The lines are parsed as one: a `nan` sentinel after each line must land in the last
+    column, so a line with too few or too many values shifts it and is caught.
+    """
+    if not rests:
+        return np.zeros((0, per_line))
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", DeprecationWarning)
+            values = np.fromstring(b" nan ".join(rests) + b" nan", dtype=np.float64, sep=" ")
+    except (ValueError, DeprecationWarning):
+        return None
+    if len(values) != (per_line + 1) * len(rests):
+        return None
+    values = values.reshape(len(rests), per_line + 1)
+    if not (np.all(np.isnan(values[:, -1])) and np.all(np.isfinite(values[:, :-1]))):
+        return None
+    return values[:, :-1]
+
+
+def _parse_fast(data: bytes, skipped: Counter[str]) -> _Parsed | None:
+    """Parse a well-formed file with array operations; None sends it to `_parse_by_line`."""
+    buf = np.frombuffer(data, dtype=np.uint8)
+    breaks = np.flatnonzero(buf == ord("\n"))
+    starts = np.concatenate([[0], breaks + 1])
+    ends = np.concatenate([breaks, [len(buf)]])
+    if len(starts) and starts[-1] == len(buf):  # the newline at the end of the last line
+        starts, ends = starts[:-1], ends[:-1]
+    width = 11
+    head = np.concatenate([buf, np.zeros(width, np.uint8)])[starts[:, None] + np.arange(width)]
+    head[np.arange(width)[None] >= (ends - starts)[:, None]] = 0
+    blank = (ends == starts) | ((ends - starts == 1) & (head[:, 0] == ord("\r")))
+    comment = head[:, 0] == ord("#")
+
+    def tagged(tag: bytes) -> NDArray[np.bool_]:
+        n = len(tag)
+        match = np.all(head[:, :n] == np.frombuffer(tag, np.uint8), axis=1)
+        return match & np.isin(head[:, n], (ord(" "), ord("\t")))
+
+    kind = np.full(len(starts), -1)
+    for tag, code in _TAGS.items():
+        kind[tagged(tag)] = code
+    other = np.flatnonzero((kind < 0) & ~blank & ~comment)
+    for line in other:  # unknown tags: few in any file; a known tag here means odd spacing
+        tokens = data[starts[line] : ends[line]].split()
+        if not tokens:
+            continue
+        if tokens[0].startswith(b"#") or tokens[0] in _TAGS:
+            return None
+        skipped[tokens[0].decode(errors="replace")] += 1
+
+    text = b"\n" + data
+    with _collector_paused():  # millions of tuples: the cyclic GC would rescan them all
+        edges = _EDGE_LINE.findall(text)
+        vertices = _VERTEX_LINE.findall(text)
+        del text
+        counts = np.bincount(kind[kind >= 0], minlength=3)
+        if (len(edges), len(vertices)) != tuple(counts[:2]):
+            return None  # a tagged line the patterns do not take: let the slow path say why
+        ei, ek, e_rest = zip(*edges, strict=True) if edges else ((), (), ())
+        del edges
+        vi, v_rest = zip(*vertices, strict=True) if vertices else ((), ())
+        del vertices
+    edge_i, edge_k, vertex_ids = _integers(ei), _integers(ek), _integers(vi)
+    edge_values, vertex_poses = _floats(e_rest, 9), _floats(v_rest, 3)
+    if any(p is None for p in (edge_i, edge_k, vertex_ids, edge_values, vertex_poses)):
+        return None
+    if len(np.unique(vertex_ids)) != len(vertex_ids):
+        return None  # a repeated vertex: the slow path names both lines
+    fixed: dict[int, int] = {}
+    for line in np.flatnonzero(kind == 2):
+        ids = _integers(tuple(data[starts[line] : ends[line]].split()[1:]))
+        if ids is None or not len(ids):
+            return None
+        for node in ids.tolist():
+            fixed.setdefault(node, int(line) + 1)
+    return _Parsed(
+        vertex_ids=vertex_ids,
+        vertex_poses=vertex_poses,
+        edge_i=edge_i,
+        edge_k=edge_k,
+        edge_values=edge_values,
+        edge_lines=np.flatnonzero(kind == 0) + 1,
+        fixed=fixed,
+    )
+
+
+def _parse_by_line(data: bytes, path: Path, skipped: Counter[str]) -> _Parsed:
+    """The reference reader, one line at a time: exact messages with line numbers."""
+    text = data.decode(errors="replace")
     vertex_ids: list[int] = []
-    vertex_poses: list[tuple[float, float, float]] = []
+    vertex_poses: list[tuple[float, ...]] = []
     vertex_lines: dict[int, int] = {}
     i_ids: list[int] = []
     k_ids: list[int] = []
-    measurements: list[tuple[float, float, float]] = []
-    upper: list[list[float]] = []
+    values: list[list[float]] = []
     lines: list[int] = []
+    fixed: dict[int, int] = {}
     for number, raw in enumerate(text.splitlines(), start=1):
         tokens = raw.split()
         if not tokens or tokens[0].startswith("#"):
@@ -113,36 +322,24 @@ def read_g2o(path: str | Path, report: G2oReadReport | None = None) -> PoseGraph
                 )
             i_ids.append(_int(tokens[1], path, number, "edge start"))
             k_ids.append(_int(tokens[2], path, number, "edge end"))
-            measurements.append(tuple(_float(t, path, number, "edge pose") for t in tokens[3:6]))
-            upper.append([_float(t, path, number, "information") for t in tokens[6:12]])
+            pose = [_float(t, path, number, "edge pose") for t in tokens[3:6]]
+            values.append(pose + [_float(t, path, number, "information") for t in tokens[6:12]])
             lines.append(number)
+        elif tag == "FIX":
+            if len(tokens) < 2:
+                raise InputError("FIX needs the id of a vertex", path, number)
+            for token in tokens[1:]:
+                fixed.setdefault(_int(token, path, number, "fixed vertex id"), number)
         else:
-            report.skipped_tags[tag] += 1
-    if report.skipped:
-        logger.info(
-            "%s: skipped %d lines of unknown tags %s",
-            path,
-            report.skipped,
-            dict(report.skipped_tags),
-        )
-    if not vertex_ids and not i_ids:
-        raise InputError("no VERTEX_SE2 or EDGE_SE2 lines: is this a 2D g2o file?", path)
-    if not i_ids:
-        raise InputError("no EDGE_SE2 constraints: nothing to solve", path)
-
-    info = np.zeros((len(upper), 3, 3))
-    u = np.asarray(upper, dtype=np.float64)
-    info[:, _UPPER[:, 0], _UPPER[:, 1]] = u
-    info[:, _UPPER[:, 1], _UPPER[:, 0]] = u
-    return PoseGraph.from_edges(
-        vertex_ids if vertex_ids else None,
-        i_ids,
-        k_ids,
-        measurements,
-        information=info,
-        initial_poses=vertex_poses if vertex_ids else None,
-        edge_lines=lines,
-        source=str(path),
+            skipped[tag] += 1
+    return _Parsed(
+        vertex_ids=np.asarray(vertex_ids, dtype=np.int64),
+        vertex_poses=np.asarray(vertex_poses, dtype=np.float64).reshape(-1, 3),
+        edge_i=np.asarray(i_ids, dtype=np.int64),
+        edge_k=np.asarray(k_ids, dtype=np.int64),
+        edge_values=np.asarray(values, dtype=np.float64).reshape(-1, 9),
+        edge_lines=np.asarray(lines, dtype=np.int64),
+        fixed=fixed,
     )
 
 
@@ -161,26 +358,71 @@ def atomic_write(path: str | Path, mode: str = "w") -> Iterator[TextIO]:
         raise
 
 
+#: Rows formatted at once by the writer: bounds its working memory (~0.5 KB a row).
+_ROWS_PER_CHUNK = 65536
+
+
+def _column_text(column: NDArray) -> NDArray[np.bytes_]:
+    """Every value's text as fixed-width bytes: integers exactly, floats as Python's
+    shortest round-trip `repr`. A float column formats each distinct value once (by bit
+    pattern, so -0.0 stays -0.0): information matrices repeat, and `repr` is the cost."""
+    if column.dtype.kind in "iu":
+        return column.astype("S20")
+    bits, where = np.unique(column.view(np.int64), return_inverse=True)
+    if 4 * len(bits) <= len(column):
+        return np.array(list(map(repr, bits.view(np.float64).tolist())), dtype="S")[where]
+    return np.array(list(map(repr, column.tolist())), dtype="S")
+
+
+def _format_rows(tag: bytes, columns: list[NDArray]) -> Iterator[bytes]:
+    """Lines `tag c0 c1 ...`, chunk by chunk, with no Python loop over rows: each field's
+    fixed-width text laid side by side with its separator, the padding NULs removed."""
+    for lo in range(0, len(columns[0]), _ROWS_PER_CHUNK):
+        texts = [_column_text(c[lo : lo + _ROWS_PER_CHUNK]) for c in columns]
+        rows = len(texts[0])
+        blocks = [np.broadcast_to(np.frombuffer(tag + b" ", np.uint8), (rows, len(tag) + 1))]
+        for n, text in enumerate(texts):
+            width = text.dtype.itemsize
+            block = np.empty((rows, width + 1), dtype=np.uint8)
+            block[:, :width] = np.frombuffer(text.tobytes(), np.uint8).reshape(rows, width)
+            block[:, width] = ord("\n") if n == len(texts) - 1 else ord(" ")
+            blocks.append(block)
+        text = np.hstack(blocks)
+        yield text[text != 0].tobytes()
+
+
 def format_g2o(graph: PoseGraph, poses: NDArray[np.float64] | None = None) -> str:
-    """The g2o text of a graph with `(N, 3)` vertex poses (default: its initial poses)."""
+    """The g2o text of a graph with `(N, 3)` vertex poses (default: its initial poses); a
+    fixed keyframe gets its FIX line. Floats are written to round-trip exactly."""
+    return _g2o_bytes(graph, poses).decode("ascii")
+
+
+def _g2o_bytes(graph: PoseGraph, poses: NDArray[np.float64] | None = None) -> bytes:
+    return b"".join(_g2o_chunks(graph, poses))
+
+
+def _g2o_chunks(graph: PoseGraph, poses: NDArray[np.float64] | None) -> Iterator[bytes]:
     poses = graph.initial_poses if poses is None else np.asarray(poses, dtype=np.float64)
-    out: list[str] = []
-    if poses is not None:
-        for node, (x, y, theta) in zip(graph.node_ids, poses, strict=True):
-            out.append(f"VERTEX_SE2 {node} {float(x)!r} {float(y)!r} {float(theta)!r}")
-    upper = graph.information[:, _UPPER[:, 0], _UPPER[:, 1]]
     ids = graph.node_ids
-    for i, k, T, u in zip(ids[graph.edge_i], ids[graph.edge_k], graph.T_ik, upper, strict=True):
-        values = " ".join(repr(float(v)) for v in (*T, *u))
-        out.append(f"EDGE_SE2 {i} {k} {values}")
-    return "\n".join(out) + "\n"
+    if poses is not None:
+        if poses.shape != (graph.num_nodes, 3):
+            raise ValueError(f"{poses.shape} poses for a graph of {graph.num_nodes} keyframes")
+        yield from _format_rows(b"VERTEX_SE2", [ids, *poses.T])
+    if graph.fixed_keyframe is not None:
+        yield b"FIX %d\n" % ids[graph.fixed_keyframe]
+    upper = graph.information[:, _UPPER[:, 0], _UPPER[:, 1]]
+    columns = [ids[graph.edge_i], ids[graph.edge_k], *graph.T_ik.T, *upper.T]
+    yield from _format_rows(b"EDGE_SE2", columns)
 
 
 def write_g2o(path: str | Path, graph: PoseGraph, poses: NDArray[np.float64] | None = None) -> None:
     """Write a graph (and `(N, 3)` vertex poses) as g2o, atomically. Floats round-trip exactly."""
-    text = format_g2o(graph, poses)
-    with atomic_write(path) as handle:
-        handle.write(text)
+    chunks = _g2o_chunks(graph, poses)
+    first = next(chunks, b"")  # a bad argument fails here, before any file exists
+    with atomic_write(path, "wb") as handle:
+        handle.write(first)
+        for chunk in chunks:
+            handle.write(chunk)
 
 
 # --- TUM trajectories: `t x y z qx qy qz qw` (evo's convention) ---------------------------

@@ -15,6 +15,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from linslam.errors import InputError, format_node_list
+from linslam.se2 import SE2, align_batch, compose_batch, inverse_batch
 
 
 def inverse_3x3(A: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -55,6 +56,8 @@ class PoseGraph:
         initial_poses: `(N, 3)` poses stored with the graph (g2o vertices), if any.
         edge_lines: `(M,)` line numbers in the source file (for messages), or None.
         source: the file the graph was read from, if any.
+        fixed_keyframe: index of the keyframe held at its initial pose (g2o's `FIX`): the
+            answer's frame is chosen to put it there. None: the first keyframe's frame.
     """
 
     node_ids: NDArray[np.int64]
@@ -66,6 +69,7 @@ class PoseGraph:
     initial_poses: NDArray[np.float64] | None = None
     edge_lines: NDArray[np.int64] | None = None
     source: str | None = None
+    fixed_keyframe: int | None = None
     _index: dict[int, int] = field(default_factory=dict, repr=False)
 
     # --- construction --------------------------------------------------------------------
@@ -83,6 +87,7 @@ class PoseGraph:
         initial_poses: ArrayLike | None = None,
         edge_lines: ArrayLike | None = None,
         source: str | None = None,
+        fixed_id: int | None = None,
     ) -> PoseGraph:
         """Build and validate a graph from constraints given by keyframe id.
 
@@ -96,6 +101,7 @@ class PoseGraph:
             kind: `(M,)` `EdgeKind`; default: odometry between consecutive keyframes, else loop.
             initial_poses: `(N, 3)` poses aligned with `node_ids` (sorted with them).
             edge_lines: `(M,)` source line numbers, used only in error messages.
+            fixed_id: the keyframe to hold at its initial pose (needs `initial_poses`).
         """
         i_ids = np.asarray(i_ids, dtype=np.int64).reshape(-1)
         k_ids = np.asarray(k_ids, dtype=np.int64).reshape(-1)
@@ -130,7 +136,16 @@ class PoseGraph:
             poses = np.asarray(initial_poses, dtype=np.float64).reshape(-1, 3)
             poses = poses if order is None else poses[order]
 
-        index = {int(n): a for a, n in enumerate(ids)}
+        index = dict(zip(ids.tolist(), range(len(ids)), strict=True))
+        fixed = None
+        if fixed_id is not None:
+            if poses is None or int(fixed_id) not in index:
+                raise InputError(
+                    f"keyframe {fixed_id} is to be held at its initial pose, but the graph "
+                    "has no such keyframe or no initial poses",
+                    source,
+                )
+            fixed = index[int(fixed_id)]
         i_idx = np.searchsorted(ids, i_ids)
         k_idx = np.searchsorted(ids, k_ids)
         if kind is None:
@@ -145,6 +160,7 @@ class PoseGraph:
             initial_poses=poses,
             edge_lines=lines,
             source=source,
+            fixed_keyframe=fixed,
             _index=index,
         )
         graph._validate(i_ids, k_ids)
@@ -275,7 +291,18 @@ class PoseGraph:
             ids[:limit], ids[self.edge_i[keep]], ids[self.edge_k[keep]], self.T_ik[keep],
             information=self.information[keep], kind=self.kind[keep],
             initial_poses=None if self.initial_poses is None else self.initial_poses[:limit],
+            fixed_id=None if self.fixed_keyframe is None or self.fixed_keyframe >= limit
+            else ids[self.fixed_keyframe],
         )  # fmt: skip
+
+    def held_at_fixed(self, poses: NDArray[np.float64]) -> NDArray[np.float64]:
+        """`(N, 3)` poses re-expressed in the frame that puts the fixed keyframe at its
+        initial pose (unchanged without one). The cost does not depend on the frame."""
+        if self.fixed_keyframe is None or self.initial_poses is None:
+            return poses
+        j = self.fixed_keyframe
+        T_new_old = compose_batch(self.initial_poses[j], inverse_batch(poses[j]))
+        return align_batch(poses, SE2.from_array(T_new_old))
 
     def with_initial_poses(self, poses: NDArray[np.float64]) -> PoseGraph:
         return replace(self, initial_poses=np.asarray(poses, dtype=np.float64).reshape(-1, 3))
