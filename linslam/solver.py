@@ -72,7 +72,8 @@ class Solution:
         stages: the stages run, in order ("seed", then "linear", then "gauss-newton").
         coincident_sets: keyframe indices of every coincident set of 2+ members (§2.3).
         scale: the scale `x` chosen by the quartic (§3).
-        frame: "enu" when GPS fixed the frame, else "first-keyframe" (or "prior").
+        frame: "enu" when GPS fixed the frame, else "first-keyframe" (or "prior", or "fixed"
+            when the graph holds a keyframe at its initial pose: g2o's FIX).
         gps_triangles: how many GPS triangles entered the similarity system (§4.2).
         gps_rejected: `(M,)` true for the fixes the GPS gate left out (multipath), or None.
     """
@@ -197,6 +198,11 @@ def solve(
         raise InputError(f"refine must be one of {', '.join(REFINE_CHOICES)}, not {refine!r}")
     if eps is not None and not (np.isfinite(eps) and eps >= 0.0):
         raise InputError(f"eps must be a non-negative number of metres, not {eps!r}")
+    if graph.fixed_keyframe is not None and (gps is not None or prior is not None):
+        raise InputError(
+            f"keyframe {graph.node_ids[graph.fixed_keyframe]} is held fixed (g2o FIX) and "
+            f"{'GPS' if gps is not None else 'a prior'} fixes the frame too; drop one of them"
+        )
     if gps is not None:
         if prior is not None:
             raise InputError("give either a prior for the first keyframe or GPS, not both")
@@ -257,6 +263,9 @@ def solve(
     if prior is not None:
         poses = align_batch(poses, prior)
         frame = "prior"
+    elif graph.fixed_keyframe is not None:  # g2o's FIX: the frame that holds it in place
+        poses = graph.held_at_fixed(poses)
+        frame = "fixed"
     return Solution(
         poses=poses,
         stages=tuple(stages),
