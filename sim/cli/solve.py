@@ -154,8 +154,8 @@ def _solve_online(graph, graph_path, output, refine, eps, as_json, read_seconds)
     from linslam.online import stream_graph
 
     result = stream_graph(graph, refine=refine, eps=eps)
-    if output is not None:
-        write_g2o(output, graph, result.poses)
+    if output is not None:  # a FIX line holds its keyframe where the file put it
+        write_g2o(output, graph, graph.held_at_fixed(result.poses))
     summary = {
         "file": graph.source,
         "nodes": graph.num_nodes,
