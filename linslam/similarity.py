@@ -24,7 +24,7 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from linslam.errors import GraphError, format_node_list
-from linslam.sparse import solve_normal
+from linslam.sparse import Ordering, SparseCholesky
 from linslam.structure import ReducedGraph
 
 
@@ -139,24 +139,73 @@ def build_similarity_system(
     return SimilaritySystem(L=L, weight=weight, num_groups=G)
 
 
-def solve_shape(system: SimilaritySystem) -> NDArray[np.complex128]:
+def solve_shape(system: SimilaritySystem, ordering: Ordering = "amd") -> NDArray[np.complex128]:
     """Set positions `φ` for the anchors `p_0 = 0`, `p_1 = 1` (so `p = x φ`, §3).
 
-    The free unknowns minimise `Σ w |L p|²`: normal equations `Aᴴ W A p_s = -Aᴴ W b`,
-    where `b` is the column of the anchor `p_1` (§4.3's weighted solution).
+    The free unknowns minimise `Σ w |L p|²` (§4.3's weighted solution). Each virtual node
+    `v_g` appears only in the rows its own set writes, so its block of the normal matrix is
+    diagonal: the virtual nodes are eliminated before factoring (`schur_normal_matrix`) and
+    only the positions are factored, half the unknowns. Exact: the same minimiser.
     """
     G = system.num_groups
-    if G == 1:
-        return np.zeros(1, dtype=complex)
-    L = system.L.tocsc()
-    free = np.ones(2 * G, dtype=bool)
-    free[[0, 2]] = False
-    A = L[:, free]
-    b = L[:, 2].toarray().ravel()
-    AhW = A.conj().T.multiply(system.weight[None, :]).tocsr()
-    normal = (AhW @ A).tocsc()
-    unknowns = solve_normal(normal, -(AhW @ b), "similarity (seed §2)")
-    p = np.zeros(2 * G, dtype=complex)
-    p[free] = unknowns
-    p[2] = 1.0
-    return p[0::2]
+    if G <= 2:
+        return np.arange(G, dtype=complex)  # only the anchors 0 and 1
+    rows, cols, values = schur_normal_matrix(system)
+    # Anchors p_0 = 0 and p_1 = 1 are the first two columns: the free part is S[2:, 2:] and
+    # its right-hand side -S[2:, 1] (p_0 contributes nothing).
+    free = (rows >= 2) & (cols >= 2)
+    anchor = (cols == 1) & (rows >= 2)
+    rhs = -np.bincount(rows[anchor] - 2, values[anchor].real, G - 2) - 1j * np.bincount(
+        rows[anchor] - 2, values[anchor].imag, G - 2
+    )
+    factor = SparseCholesky(
+        rows[free] - 2, cols[free] - 2, values[free], G - 2, "similarity (seed §2)",
+        ordering=ordering,
+    )  # fmt: skip
+    phi = np.empty(G, dtype=complex)
+    phi[0], phi[1] = 0.0, 1.0
+    phi[2:] = factor.solve(rhs)
+    return phi
+
+
+def schur_normal_matrix(
+    system: SimilaritySystem,
+) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.complex128]]:
+    """Lower-triangle triplets `(row ≥ col)` of the positions' normal matrix once the virtual
+    nodes are eliminated: `S = N_pp - N_pv D⁻¹ N_vp`, `D = diag(N_vv)`.
+
+    `N = Lᴴ W L` over `[p, v]`. A row of `L` holds at most one virtual node (its owner's, or
+    none for a GPS triangle), so `N_vv` is diagonal and positive (every set owns the row of
+    its defining constraint, whose ω is not 0). Eliminating `v_g` joins `p_g` and all its
+    neighbours: the pattern of `S` is the graph's two-hop neighbourhood, of about as many
+    non-zeros in `L` as the full system, with half the unknowns and none of the work on `v`.
+    """
+    G = system.num_groups
+    L = system.L.tocoo()
+    w = system.weight
+    is_v = L.col % 2 == 1
+    # Split every row into its virtual-node coefficient (a scalar per row) and its positions.
+    coef_v = np.zeros(L.shape[0], dtype=complex)
+    owner = np.full(L.shape[0], -1, dtype=np.intp)
+    coef_v[L.row[is_v]] = L.data[is_v]
+    owner[L.row[is_v]] = L.col[is_v] // 2
+    pr, pc, pv = L.row[~is_v], L.col[~is_v] // 2, L.data[~is_v]
+    Lp = sp.csr_matrix((pv, (pr, pc)), shape=(L.shape[0], G))  # duplicates summed
+    WLp = sp.csr_matrix(Lp.multiply(w[:, None]))
+    N_pp = (Lp.conj().T @ WLp).tocoo()
+    has_v = owner >= 0
+    D = np.bincount(owner[has_v], (w * np.abs(coef_v) ** 2)[has_v], G)
+    # N_vp[g, :] = Σ over g's rows of w conj(c_v) Lp[row, :]
+    B = (
+        sp.csr_matrix(
+            (w[has_v] * np.conj(coef_v[has_v]), (owner[has_v], np.flatnonzero(has_v))),
+            shape=(G, L.shape[0]),
+        )
+        @ Lp
+    )
+    correction = (B.conj().T @ sp.diags(1.0 / D) @ B).tocoo()
+    rows = np.concatenate([N_pp.row, correction.row])
+    cols = np.concatenate([N_pp.col, correction.col])
+    values = np.concatenate([N_pp.data, -correction.data])
+    lower = rows >= cols
+    return rows[lower], cols[lower], values[lower]

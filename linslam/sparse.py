@@ -1,19 +1,100 @@
 """Sparse Cholesky factorisation for every linear stage, in one place.
 
 All normal matrices here are symmetric (or Hermitian) positive definite. CHOLMOD (through
-cvxopt, whose wheels ship SuiteSparse) factors them with a supernodal Cholesky and a
-fill-reducing ordering; on city10000's similarity system it is ~30x faster than SuperLU's
-LU. The symbolic analysis can be kept and reused when only the values change (Gauss-Newton).
-Nothing here ever densifies.
+cvxopt, whose wheels ship SuiteSparse) factors them with a supernodal Cholesky after a
+fill-reducing ordering: its own AMD, or nested dissection by METIS (`pymetis`), passed in
+as a permutation. The symbolic analysis can be kept and reused when only the values change
+(Gauss-Newton). Nothing here ever densifies.
+
+`recorded_factorizations()` collects, for the code run inside it, what every factorisation
+cost (sizes, nnz(L), seconds): the benchmarks report it per stage.
 """
 
 from __future__ import annotations
+
+import contextvars
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from linslam.errors import SolverError
+
+Ordering = Literal["amd", "metis", "best"]
+
+
+@dataclass(frozen=True)
+class FactorizationRecord:
+    """What one factorisation cost: unknowns, non-zeros of the lower triangle of A and of
+    its factor L, the ordering, the seconds of ordering + analysis and of the numbers, and
+    the seconds spent counting nnz(L) (not part of any solve: subtract them from a stage)."""
+
+    what: str
+    size: int
+    nnz_lower: int
+    nnz_factor: int
+    ordering: str
+    analysis_seconds: float
+    numeric_seconds: float
+    counting_seconds: float
+
+
+_records: contextvars.ContextVar[list[FactorizationRecord] | None] = contextvars.ContextVar(
+    "linslam_factorization_records", default=None
+)
+
+
+@contextmanager
+def recorded_factorizations() -> Iterator[list[FactorizationRecord]]:
+    """Collect a `FactorizationRecord` of every `SparseCholesky` built inside the block.
+
+    Counting nnz(L) factors a second time and reads that factor back from CHOLMOD (a
+    transient copy of L), so it is done only here, never in a plain solve; its seconds are
+    recorded apart (`counting_seconds`), its memory is not.
+    """
+    records: list[FactorizationRecord] = []
+    token = _records.set(records)
+    try:
+        yield records
+    finally:
+        _records.reset(token)
+
+
+def _out_of_memory(what: str, size: int, nnz: int) -> SolverError:
+    return SolverError(
+        f"out of memory factoring the {what} system ({size:,} unknowns, {nnz:,} non-zeros in "
+        "its lower triangle); try a machine with more memory, or a graph with fewer "
+        "keyframes or fewer loop closures per place"
+    )
+
+
+def nested_dissection(rows: NDArray, cols: NDArray, size: int, block: int = 1) -> NDArray[np.int64]:
+    """A fill-reducing permutation of a `size x size` pattern (lower-triangle triplets) by
+    METIS's multilevel nested dissection, computed on the graph of `block x block` blocks
+    (positions are 2x2 blocks: ordering the keyframes' graph is 4x smaller and keeps each
+    keyframe's unknowns together)."""
+    import pymetis
+
+    r, c = np.asarray(rows, np.int64) // block, np.asarray(cols, np.int64) // block
+    off = r != c
+    m = size // block
+    adjacency = sp.coo_matrix(
+        (np.ones(2 * int(off.sum()), np.int8), (np.r_[r[off], c[off]], np.r_[c[off], r[off]])),
+        shape=(m, m),
+    ).tocsr()  # duplicates summed: one entry per neighbour
+    if adjacency.nnz == 0:
+        return np.arange(size, dtype=np.int64)
+    order, _ = pymetis.nested_dissection(
+        pymetis.CSRAdjacency(adjacency.indptr.astype(np.int64), adjacency.indices.astype(np.int64))
+    )
+    # np.int_ is C long, the only integer buffer format cvxopt takes (pymetis gives idx_t).
+    order = np.asarray(order).astype(np.int_)
+    return (block * order[:, None] + np.arange(block, dtype=np.int_)).ravel()
 
 
 def _cvxopt():
@@ -40,6 +121,12 @@ class SparseCholesky:
         simplicial: a simplicial (not supernodal) factor. Graph Laplacians of pose graphs have
             small supernodes; there a simplicial factor solves ~3x faster (city10000's heading
             system: 0.46 ms against 1.7 ms), which matters when one factor serves many solves.
+        ordering: "amd" (CHOLMOD's own), "metis" (nested dissection, `nested_dissection`),
+            "best" (both: CHOLMOD keeps the one of less fill), or a permutation of
+            `range(size)` to use as it is. AMD is the default: on the synthetic families
+            (bounded degree, planar-like) it measured within 10% of METIS's fill at a
+            fraction of its time up to 10^6 keyframes (docs/decisions.md).
+        block: unknowns per node for "metis" (2 for positions), see `nested_dissection`.
     """
 
     def __init__(
@@ -50,31 +137,82 @@ class SparseCholesky:
         size: int,
         what: str,
         simplicial: bool = False,
+        ordering: Ordering | NDArray = "amd",
+        block: int = 1,
     ):
         cvxopt = _cvxopt()
         self.what = what
         self.size = size
         self.is_complex = np.iscomplexobj(values)
-        self._rows = cvxopt.matrix(np.asarray(rows, dtype=np.int64))
-        self._cols = cvxopt.matrix(np.asarray(cols, dtype=np.int64))
-        matrix = self._matrix(values)
+        start = time.perf_counter()
+        try:
+            self._rows = cvxopt.matrix(np.asarray(rows, dtype=np.int64))
+            self._cols = cvxopt.matrix(np.asarray(cols, dtype=np.int64))
+            matrix = self._matrix(values)
+            if isinstance(ordering, str) and ordering in ("metis", "best"):
+                permutation = nested_dissection(rows, cols, size, block)
+            elif isinstance(ordering, str):
+                permutation = None
+            else:
+                permutation = np.asarray(ordering).astype(np.int_)
+        except MemoryError:
+            raise _out_of_memory(what, size, len(rows)) from None
         self._A = matrix  # kept for `update_values`
         self._ccs_of_triplet: NDArray | None = None
         if simplicial:
             cvxopt.cholmod.options["supernodal"] = 0
+        # Given a permutation, CHOLMOD by default also tries AMD and keeps the better:
+        # "best" wants that, a given order or "metis" wants the permutation alone.
+        best = isinstance(ordering, str) and ordering == "best"
+        cvxopt.cholmod.options["nmethods"] = 0 if permutation is None or best else 1
         try:
-            self._symbolic = cvxopt.cholmod.symbolic(matrix)
+            if permutation is None:
+                self._symbolic = cvxopt.cholmod.symbolic(matrix)
+            else:
+                self._symbolic = cvxopt.cholmod.symbolic(matrix, p=cvxopt.matrix(permutation))
         except (ArithmeticError, ValueError) as error:
             raise SolverError(f"cannot analyse the {what} system: {error}") from None
+        except MemoryError:
+            raise _out_of_memory(what, size, len(rows)) from None
         finally:
             cvxopt.cholmod.options["supernodal"] = 2
+            cvxopt.cholmod.options["nmethods"] = 0
+        analysed = time.perf_counter()
         self._numeric(matrix)
+        records = _records.get()
+        if records is not None:
+            factored = time.perf_counter()
+            # getfactor spoils the factor it reads (it turns it back into a symbolic one), so
+            # count on a second factorisation with the same ordering, then drop it.
+            if simplicial:
+                cvxopt.cholmod.options["supernodal"] = 0
+            cvxopt.cholmod.options["nmethods"] = 0 if permutation is None or best else 1
+            try:
+                p = {} if permutation is None else {"p": cvxopt.matrix(permutation)}
+                copy = cvxopt.cholmod.symbolic(matrix, **p)
+            finally:
+                cvxopt.cholmod.options["supernodal"] = 2
+                cvxopt.cholmod.options["nmethods"] = 0
+            cvxopt.cholmod.numeric(matrix, copy)
+            nnz_factor = len(cvxopt.cholmod.getfactor(copy).V)
+            del copy
+            label = ordering if isinstance(ordering, str) else "given"
+            records.append(
+                FactorizationRecord(
+                    what, size, len(rows), nnz_factor, label,
+                    analysed - start, factored - analysed, time.perf_counter() - factored,
+                )
+            )  # fmt: skip
 
     @staticmethod
-    def from_matrix(normal: sp.spmatrix, what: str) -> SparseCholesky:
+    def from_matrix(
+        normal: sp.spmatrix, what: str, ordering: Ordering | NDArray = "amd", block: int = 1
+    ) -> SparseCholesky:
         """From a scipy sparse matrix (only its lower triangle is read)."""
         lower = sp.tril(sp.coo_matrix(normal)).tocoo()
-        return SparseCholesky(lower.row, lower.col, lower.data, normal.shape[0], what)
+        return SparseCholesky(
+            lower.row, lower.col, lower.data, normal.shape[0], what, ordering=ordering, block=block
+        )
 
     def _matrix(self, values: NDArray):
         cvxopt = _cvxopt()
@@ -85,6 +223,8 @@ class SparseCholesky:
     def _numeric(self, matrix) -> None:
         try:
             _cvxopt().cholmod.numeric(matrix, self._symbolic)
+        except MemoryError:
+            raise _out_of_memory(self.what, self.size, len(self._rows)) from None
         except ArithmeticError:
             raise SolverError(
                 f"the {self.what} system is not positive definite (singular or indefinite); "
@@ -136,6 +276,12 @@ class SparseCholesky:
         _cvxopt().cholmod.solve(self._symbolic, buffer, nrhs=nrhs, ldB=ld, offsetB=offset)
 
 
-def solve_normal(normal: sp.spmatrix, rhs: NDArray, what: str) -> NDArray:
+def solve_normal(
+    normal: sp.spmatrix,
+    rhs: NDArray,
+    what: str,
+    ordering: Ordering | NDArray = "amd",
+    block: int = 1,
+) -> NDArray:
     """Solve `normal @ x = rhs` for a symmetric/Hermitian positive-definite `normal`."""
-    return SparseCholesky.from_matrix(normal, what).solve(rhs)
+    return SparseCholesky.from_matrix(normal, what, ordering, block).solve(rhs)

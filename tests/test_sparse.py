@@ -1,0 +1,113 @@
+"""Sparse Cholesky: every ordering gives the same answer, records count the factor, the
+seed's Schur-complement solve equals the full normal equations, and memory runs out in one line."""
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from linslam import SolverError
+from linslam.similarity import build_similarity_system, solve_shape
+from linslam.sparse import SparseCholesky, nested_dissection, recorded_factorizations
+from linslam.structure import grow_spanning_tree, merge_coincident
+from linslam.synthetic import world_graph
+
+
+def grid_laplacian(side: int, rng) -> sp.csc_matrix:
+    """A weighted 2D grid Laplacian plus a diagonal: SPD, with real fill to reduce."""
+    n = side * side
+    idx = np.arange(n).reshape(side, side)
+    i = np.concatenate([idx[:, :-1].ravel(), idx[:-1].ravel()])
+    k = np.concatenate([idx[:, 1:].ravel(), idx[1:].ravel()])
+    w = rng.uniform(0.5, 2.0, len(i))
+    A = sp.coo_matrix((w, (i, k)), shape=(n, n))
+    A = A + A.T
+    return (sp.diags(np.asarray(A.sum(axis=1)).ravel() + 0.1) - A).tocsc()
+
+
+@pytest.mark.parametrize("ordering", ["amd", "metis", "best", "given"])
+def test_every_ordering_solves_the_same_system(ordering):
+    rng = np.random.default_rng(0)
+    A = grid_laplacian(30, rng)
+    b = rng.normal(size=A.shape[0])
+    lower = sp.tril(A).tocoo()
+    chosen = rng.permutation(A.shape[0]) if ordering == "given" else ordering
+    factor = SparseCholesky(lower.row, lower.col, lower.data, A.shape[0], "test", ordering=chosen)
+    x = factor.solve(b)
+    assert np.abs(A @ x - b).max() < 2e-14 * np.abs(b).max()  # measured 5.4e-15 and 6.7e-15
+
+
+def test_nested_dissection_is_a_permutation_that_keeps_blocks_together():
+    A = grid_laplacian(12, np.random.default_rng(1))
+    H = sp.kron(A, np.ones((2, 2))).tocoo()  # 2x2 blocks per node, as positions are
+    lower = H.row >= H.col
+    perm = nested_dissection(H.row[lower], H.col[lower], H.shape[0], block=2)
+    assert np.array_equal(np.sort(perm), np.arange(H.shape[0]))
+    assert np.all(perm[1::2] == perm[0::2] + 1) and np.all(perm[0::2] % 2 == 0)
+
+
+def test_records_count_the_factor_and_leave_it_usable():
+    rng = np.random.default_rng(2)
+    A = grid_laplacian(40, rng)
+    lower = sp.tril(A).tocoo()
+    b = rng.normal(size=A.shape[0])
+    with recorded_factorizations() as records:
+        amd = SparseCholesky(lower.row, lower.col, lower.data, A.shape[0], "amd")
+        metis = SparseCholesky(
+            lower.row, lower.col, lower.data, A.shape[0], "metis", ordering="metis"
+        )
+    SparseCholesky(lower.row, lower.col, lower.data, A.shape[0], "outside")
+    assert [r.what for r in records] == ["amd", "metis"]
+    for record in records:
+        # A grid's factor fills in: nnz(L) exceeds the lower triangle's but stays ≪ n²/2.
+        assert lower.nnz < record.nnz_factor < A.shape[0] ** 2 / 20
+        assert record.analysis_seconds >= 0 and record.counting_seconds >= 0
+    # Nested dissection fills less than AMD on a square grid (1600 nodes: 36.4k against 37.4k).
+    assert records[1].nnz_factor < records[0].nnz_factor
+    for factor in (amd, metis):
+        assert np.abs(A @ factor.solve(b) - b).max() < 2e-14 * np.abs(b).max()
+
+
+def full_normal_solve(system):
+    """The seed's system solved over positions and virtual nodes together (the reference)."""
+    G = system.num_groups
+    L = system.L.tocsc()
+    free = np.ones(2 * G, dtype=bool)
+    free[[0, 2]] = False
+    A = L[:, free]
+    AhW = A.conj().T.multiply(system.weight[None, :]).tocsr()
+    lower = sp.tril((AhW @ A).tocoo()).tocoo()
+    factor = SparseCholesky(lower.row, lower.col, lower.data, lower.shape[0], "full")
+    p = np.zeros(2 * G, dtype=complex)
+    p[free] = factor.solve(-(AhW @ L[:, 2].toarray().ravel()))
+    p[2] = 1.0
+    return p[0::2]
+
+
+# Measured, relative to the largest position: default 9.3e-11 (AMD) and 7.7e-11 (METIS),
+# grid 5.2e-12 and 2.2e-12 (the conditioning of the seed's system, not the elimination).
+@pytest.mark.parametrize(("world", "tolerance"), [("default", 3e-10), ("grid", 2e-11)])
+def test_eliminating_the_virtual_nodes_gives_the_full_solution(world, tolerance):
+    sample = world_graph(world, 1500, seed=3, noise=True)
+    graph = sample.graph
+    reduced = merge_coincident(graph, grow_spanning_tree(graph))
+    system = build_similarity_system(reduced, graph.node_ids)
+    reference = full_normal_solve(system)
+    for ordering in ("amd", "metis"):
+        phi = solve_shape(system, ordering)
+        assert np.abs(phi - reference).max() < tolerance * np.abs(reference).max()
+
+
+def test_running_out_of_memory_is_one_line(monkeypatch):
+    import cvxopt.cholmod
+
+    def no_memory(*args, **kwargs):
+        raise MemoryError
+
+    monkeypatch.setattr(cvxopt.cholmod, "numeric", no_memory)
+    A = grid_laplacian(5, np.random.default_rng(3))
+    lower = sp.tril(A).tocoo()
+    with pytest.raises(SolverError) as error:
+        SparseCholesky(lower.row, lower.col, lower.data, A.shape[0], "position")
+    message = str(error.value)
+    assert "out of memory factoring the position system (25 unknowns" in message
+    assert "\n" not in message
