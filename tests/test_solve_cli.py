@@ -87,3 +87,19 @@ def test_injected_outliers_are_reported_and_caught(tmp_path, capsys):
 def test_usage_errors_exit_2_without_a_traceback(graph_file, capsys):
     assert main(["solve", str(graph_file), "--bogus"]) == 2
     assert "No such option" in capsys.readouterr().err
+
+
+def test_running_out_of_memory_is_one_line_and_writes_nothing(
+    graph_file, tmp_path, capsys, monkeypatch
+):
+    import cvxopt.cholmod
+
+    def no_memory(*args, **kwargs):
+        raise MemoryError
+
+    monkeypatch.setattr(cvxopt.cholmod, "numeric", no_memory)
+    out = tmp_path / "out.g2o"
+    assert main(["solve", str(graph_file), "-o", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("linslam: error: out of memory factoring the similarity (seed §2) system")
+    assert "\n" not in err and not out.exists()

@@ -45,6 +45,13 @@ def main(argv: list[str] | None = None) -> int:
     except (LinslamError, SimError) as error:
         print(f"linslam: error: {error}", file=sys.stderr)
         return 2
+    except MemoryError:  # outside a factorisation (which says more): still one line
+        print(
+            "linslam: error: out of memory; try a machine with more memory or a smaller "
+            "graph (a factorisation that runs out names its system and size)",
+            file=sys.stderr,
+        )
+        return 2
     except KeyboardInterrupt:
         print("linslam: interrupted", file=sys.stderr)
         return 130
