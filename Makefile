@@ -34,7 +34,7 @@ format: $(STAMP)
 	$(BIN)/ruff check --fix .
 
 ## slow measurements (tens of minutes): ratios against baselines measured in the same run
-BENCHMARKS := solve_speed online_stream online_gps outliers distributed sim_speed frontend_speed \
+BENCHMARKS := solve_speed scale online_stream online_gps outliers distributed sim_speed frontend_speed \
               pipeline_speed ablation_executors
 bench: $(STAMP)
 	@for b in $(BENCHMARKS); do echo "== benchmarks.$$b"; $(BIN)/python -m benchmarks.$$b || exit 1; done
