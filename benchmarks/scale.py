@@ -125,7 +125,7 @@ def _run_case(family: str, size: int, method: str, limit_s: float) -> dict:
             for r in records
         ]  # fmt: skip
     elif method == "gtsam_lm":
-        from sim.baselines import gtsam_lm_from_odometry
+        from sim.harness.baselines import gtsam_lm_from_odometry
 
         result = gtsam_lm_from_odometry(graph)
         out.update(seconds=result.seconds, build_s=result.build_seconds)
@@ -138,7 +138,7 @@ def _run_case(family: str, size: int, method: str, limit_s: float) -> dict:
             result = stream_graph(graph, refine="linear")
             final = result.poses
         else:
-            from sim.baselines import gtsam_isam2_stream
+            from sim.harness.baselines import gtsam_isam2_stream
 
             result = gtsam_isam2_stream(graph)
             final = result.poses
@@ -184,7 +184,7 @@ def _warm_up(method: str) -> None:
 
         solve(tiny, refine="gauss-newton")
     elif method == "gtsam_lm":
-        from sim.baselines import gtsam_lm_from_odometry
+        from sim.harness.baselines import gtsam_lm_from_odometry
 
         gtsam_lm_from_odometry(tiny)
     elif method == "online":
@@ -192,7 +192,7 @@ def _warm_up(method: str) -> None:
 
         stream_graph(tiny)
     elif method == "isam2":
-        from sim.baselines import gtsam_isam2_stream
+        from sim.harness.baselines import gtsam_isam2_stream
 
         gtsam_isam2_stream(tiny)
 

@@ -7,12 +7,9 @@ from typing import Annotated
 
 import typer
 
-from sim.cli import app
-
 _DEFAULT_WORLD = Path("worlds/office.yaml")
 
 
-@app.command()
 def run(
     world: Annotated[
         Path, typer.Argument(help="World file (default: the office, its ~100 s loop).")
@@ -45,8 +42,8 @@ def run(
     from rich.console import Console
     from rich.table import Table
 
-    from sim.config import load_world
-    from sim.experiment import METHODS, ExperimentConfig, default_run_dir, run_experiment
+    from sim.harness.experiment import METHODS, ExperimentConfig, default_run_dir, run_experiment
+    from sim.world.config import load_world
 
     # SIGTERM unwinds like Ctrl-C, so the temporary run folder is removed on the way out.
     def _terminate(signum, frame):
