@@ -407,7 +407,8 @@ def main(argv: list[str] | None = None) -> int:
                 limit = {"online": args.stream_limit_s, "isam2": args.stream_limit_s,
                          "distributed": args.distributed_s}.get(method, args.limit_s)  # fmt: skip
                 last = last_seconds.get(method)
-                if last is not None and last[1] * size / last[0] > limit:
+                capped = method == "distributed"  # its rounds are capped to fit the limit
+                if last is not None and not capped and last[1] * size / last[0] > limit:
                     # Even linear growth from the last size would pass the limit: skip it.
                     by_method[method] = {"error": f"not tried: > {limit:.0f} s predicted"}
                     stopped.add(method)

@@ -6,7 +6,7 @@ For each shared data set (../shared/data, skipped when absent) both methods run 
 times, alternating; the table gives medians. linslam's time is the whole `solve` call (every
 stage, file reading excluded); LM's time is GTSAM's `optimize()` alone (factor-graph building
 and chained odometry excluded, which favours LM), with its building time beside it. Target
-(the project's speed budget): linslam linear ≤ 1/4 of LM's time on city10000.
+(issue #15): linslam linear ≤ 0.15 of LM's time on city10000, aiming at 0.1.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import time
 from benchmarks.shared_data import shared_files
 
 FILES = ("city10000", "intel", "manhattan", "kitti_00")
-TARGET_FILE, TARGET_RATIO = "city10000", 0.25
+TARGET_FILE, TARGET_RATIO = "city10000", 0.15
 
 
 def main(argv: list[str] | None = None) -> int:

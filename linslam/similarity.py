@@ -61,6 +61,9 @@ class SimilaritySystem:
     L: sp.csr_matrix
     weight: NDArray[np.float64]
     num_groups: int
+    #: `L` as `build_similarity_system` lays it out: three entries a row, a constraint's
+    #: row as `[p_other, p_self, v_self]`, a triangle's as `[p_k, p_i, p_j]` (fast paths).
+    canonical: bool = False
 
 
 def virtual_directions(
@@ -134,9 +137,11 @@ def build_similarity_system(
         weight = np.concatenate([weight, triangles.weight])
 
     R = len(weight)
-    row = np.tile(np.arange(R), 3)
-    L = sp.csr_matrix((np.concatenate(vals_p), (row, np.concatenate(rows_p))), shape=(R, 2 * G))
-    return SimilaritySystem(L=L, weight=weight, num_groups=G)
+    # Three distinct columns a row: the compressed rows are laid out directly, no sort.
+    indices = np.column_stack(rows_p).ravel()
+    data = np.column_stack(vals_p).ravel()
+    L = sp.csr_matrix((data, indices, np.arange(0, 3 * R + 1, 3)), shape=(R, 2 * G))
+    return SimilaritySystem(L=L, weight=weight, num_groups=G, canonical=True)
 
 
 def solve_shape(system: SimilaritySystem, ordering: Ordering = "amd") -> NDArray[np.complex128]:
@@ -180,6 +185,8 @@ def schur_normal_matrix(
     neighbours: the pattern of `S` is the graph's two-hop neighbourhood, of about as many
     non-zeros in `L` as the full system, with half the unknowns and none of the work on `v`.
     """
+    if system.canonical:
+        return _schur_from_rows(system)
     G = system.num_groups
     L = system.L.tocoo()
     w = system.weight
@@ -209,3 +216,75 @@ def schur_normal_matrix(
     values = np.concatenate([N_pp.data, -correction.data])
     lower = rows >= cols
     return rows[lower], cols[lower], values[lower]
+
+
+def _lower(j1, j2, value):
+    """Triplets of `value` at `(j1, j2)` of a Hermitian matrix, moved to its lower triangle."""
+    swap = j1 < j2
+    return np.where(swap, j2, j1), np.where(swap, j1, j2), np.where(swap, np.conj(value), value)
+
+
+def _schur_from_rows(
+    system: SimilaritySystem,
+) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.complex128]]:
+    """`schur_normal_matrix` for a canonical `L`, from its rows' three entries directly.
+
+    `N_pp` gets each row's 2x2 (constraint) or 3x3 (triangle) outer product. Each set `g`'s
+    virtual-node column of `N` is `b_g = Σ_rows w conj(c_v) a_p`, supported on `p_g` and the
+    sets its rows reach; `b_g b_gᴴ / D_g` is subtracted pair by pair within each set's
+    support (bounded by the degree, so O(Σ degree²) triplets in all).
+    """
+    G = system.num_groups
+    R = system.L.shape[0]
+    cols = system.L.indices.reshape(R, 3)  # int32 for scipy: the // 2 below stays small
+    vals = system.L.data.reshape(R, 3)
+    w = system.weight
+    rows_out, cols_out, vals_out = [], [], []
+
+    def add(j1, j2, value):
+        r, c, v = _lower(j1, j2, value)
+        rows_out.append(r)
+        cols_out.append(c)
+        vals_out.append(v)
+
+    constraint = cols[:, 2] % 2 == 1  # the virtual node sits in the last slot
+    # N_pp: the p-entries of every row (a constraint's first two slots, a triangle's three);
+    # an off-diagonal pair gives one lower triplet (its mirror is the conjugate).
+    for x in range(3):
+        for y in range(x, 3):
+            r = np.flatnonzero(~constraint) if y == 2 else slice(None)
+            value = w[r] * np.conj(vals[r, x]) * vals[r, y]
+            add(cols[r, x] // 2, cols[r, y] // 2, value)
+    # The virtual nodes: D_g and b_g over {p_g} ∪ {p_other of g's rows}.
+    r = np.flatnonzero(constraint)
+    owner = cols[r, 2] // 2
+    coef = w[r] * np.conj(vals[r, 2])
+    D = np.bincount(owner, w[r] * np.abs(vals[r, 2]) ** 2, G)
+    at_self = coef * vals[r, 1]
+    b_self = np.bincount(owner, at_self.real, G) + 1j * np.bincount(owner, at_self.imag, G)
+    has = np.flatnonzero(D > 0)
+    group = np.concatenate([has, owner])
+    index = np.concatenate([has, cols[r, 0] // 2])
+    value = np.concatenate([b_self[has], coef * vals[r, 0]])
+    order = np.argsort(group, kind="stable")
+    group, index, value = group[order], index[order], value[order]
+    inv_D = np.zeros(G)
+    inv_D[has] = 1.0 / D[has]
+    end = np.searchsorted(group, group, side="right")  # one past each entry's group
+    scale = inv_D[group]
+    add(index, index, -(np.abs(value) ** 2) * scale)
+    first = np.arange(len(group))
+    k = 1
+    while True:
+        first = first[first + k < end[first]]
+        if not len(first):
+            break
+        second = first + k
+        # conj(b[j1]) b[j2] at (j1, j2), and its conjugate at (j2, j1): one lower triplet,
+        # or twice the real part when both land on the diagonal (parallel constraints).
+        v = -np.conj(value[first]) * value[second] * scale[first]
+        same = index[first] == index[second]
+        v = np.where(same, 2.0 * v.real, v)
+        add(index[first], index[second], v)
+        k += 1
+    return np.concatenate(rows_out), np.concatenate(cols_out), np.concatenate(vals_out)

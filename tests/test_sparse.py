@@ -111,3 +111,29 @@ def test_running_out_of_memory_is_one_line(monkeypatch):
     message = str(error.value)
     assert "out of memory factoring the position system (25 unknowns" in message
     assert "\n" not in message
+
+
+def test_the_row_by_row_schur_assembly_equals_the_sparse_products():
+    from dataclasses import replace
+
+    from linslam.similarity import Triangles, schur_normal_matrix
+
+    from linslam.synthetic import synthetic_graph
+
+    graph = synthetic_graph(600, seed=4, noise=True, parallel_edges=20, loop_radius_m=2.0).graph
+    reduced = merge_coincident(graph, grow_spanning_tree(graph))
+    rng = np.random.default_rng(0)
+    ijk = np.array([rng.choice(reduced.num_groups, 3, replace=False) for _ in range(50)])
+    omega = rng.normal(size=50) + 1j * rng.normal(size=50)
+    triangles = Triangles(ijk[:, 0], ijk[:, 1], ijk[:, 2], omega, rng.uniform(0.5, 2.0, 50))
+    system = build_similarity_system(reduced, graph.node_ids, triangles)
+    G = system.num_groups
+
+    def dense(triplets):
+        r, c, v = triplets
+        assert np.all(r >= c)
+        return sp.coo_matrix((v, (r, c)), shape=(G, G)).toarray()
+
+    fast = dense(schur_normal_matrix(system))
+    generic = dense(schur_normal_matrix(replace(system, canonical=False)))
+    assert np.abs(fast - generic).max() < 1e-14 * np.abs(generic).max()  # measured 2.5e-15
