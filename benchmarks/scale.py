@@ -3,7 +3,7 @@
     .venv/bin/python -m benchmarks.scale [--families grid spread default]
         [--sizes 1000 10000 100000 1000000] [--limit-s 600] [--gn-max 100000]
         [--online-max 100000] [--distributed-max 100000] [--stream-limit-s 600]
-        [--distributed-s 60] [--out docs/scale]
+        [--distributed-s 60] [--methods ...] [--out docs/scale] [--merge]
 
 For every family (`linslam.synthetic.world_graph`, seed 0, noisy) and size, each method
 runs in its own subprocess on the same seeded graph (so peak memory is its own, and a
@@ -247,7 +247,7 @@ def _seconds(method: str, result: dict) -> float | None:
         return stages["seed"]["seconds"] + stages.get("linear", {"seconds": 0.0})["seconds"]
     if method == "gauss_newton":
         return result["stages"]["gauss-newton"]["seconds"]
-    return result["seconds"]
+    return result.get("seconds")
 
 
 def exponent(n1: int, t1: float | None, n2: int, t2: float | None) -> float | None:
@@ -382,18 +382,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--default-max", type=int, default=100_000, help="default world up to")
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     parser.add_argument("--out", type=Path, default=Path("docs/scale"))
+    parser.add_argument(
+        "--merge", action="store_true",
+        help="start from OUT.json and replace only the figures of the methods run now",
+    )  # fmt: skip
     args = parser.parse_args(argv)
 
     results: dict = {}
+    if args.merge and args.out.with_suffix(".json").exists():
+        results = json.loads(args.out.with_suffix(".json").read_text())
     for family in args.families:
-        results[family] = {}
+        results.setdefault(family, {})
         stopped: set[str] = set()
         last_seconds: dict[str, tuple[int, float]] = {}
         for size in sorted(args.sizes):
             if family == "default" and size > args.default_max:
                 continue
-            by_method: dict = {}
-            results[family][str(size)] = by_method
+            by_method: dict = results[family].setdefault(str(size), {})
             for method in args.methods:
                 if method in ("online", "isam2") and size > args.online_max:
                     continue

@@ -117,7 +117,6 @@ def test_the_row_by_row_schur_assembly_equals_the_sparse_products():
     from dataclasses import replace
 
     from linslam.similarity import Triangles, schur_normal_matrix
-
     from linslam.synthetic import synthetic_graph
 
     graph = synthetic_graph(600, seed=4, noise=True, parallel_edges=20, loop_radius_m=2.0).graph
