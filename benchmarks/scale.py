@@ -106,8 +106,8 @@ def _run_case(family: str, size: int, method: str, limit_s: float) -> dict:
         counting = {"similarity": 0.0, "linear": 0.0, "gauss-newton": 0.0}
         for r in records:
             stage = (
-                "gauss-newton" if r.what == "Gauss-Newton"
-                else "linear" if r.what in ("heading", "position") else "similarity"
+                "gauss-newton" if r.what in ("Gauss-Newton", "Levenberg-Marquardt")
+                else "similarity" if r.what.startswith("similarity") else "linear"
             )  # fmt: skip
             counting[stage] += r.counting_seconds
         counting["seed"] = counting.pop("similarity")
