@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import stat
 import tempfile
 from collections import Counter
 from collections.abc import Iterator
@@ -70,9 +71,16 @@ def read_g2o(path: str | Path, report: G2oReadReport | None = None) -> PoseGraph
     path = Path(path)
     report = report if report is not None else G2oReadReport()
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
+    except IsADirectoryError:
+        raise InputError("is a folder, not a g2o file", path) from None
     except OSError as error:
         raise InputError(f"cannot read the file: {error.strerror}", path) from None
+    except UnicodeDecodeError as error:
+        raise InputError(
+            f"not a text g2o file (byte {error.start} is not UTF-8): give a 2D g2o pose graph",
+            path,
+        ) from None
     vertex_ids: list[int] = []
     vertex_poses: list[tuple[float, float, float]] = []
     vertex_lines: dict[int, int] = {}
@@ -148,17 +156,36 @@ def read_g2o(path: str | Path, report: G2oReadReport | None = None) -> PoseGraph
 
 @contextmanager
 def atomic_write(path: str | Path, mode: str = "w") -> Iterator[TextIO]:
-    """Open a temporary file beside `path`; rename it onto `path` only if the block succeeds."""
+    """Open a temporary file beside `path`; rename it onto `path` only if the block succeeds.
+
+    The file gets the mode a plain `open` would give it (0644 under umask 022), or, when it
+    replaces an existing file, that file's mode: temporary files are created private, and a
+    rename must not make a shared output unreadable or change an input's permissions.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    if path.is_dir():
+        raise IsADirectoryError(21, "is a folder; give a file name", str(path))
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, mode) as handle:
             yield handle
+        try:
+            file_mode = stat.S_IMODE(path.stat().st_mode)
+        except FileNotFoundError:
+            file_mode = 0o666 & ~current_umask()
+        os.chmod(tmp, file_mode)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def current_umask() -> int:
+    """The process's umask (read by setting it and putting it back at once)."""
+    umask = os.umask(0o022)
+    os.umask(umask)
+    return umask
 
 
 def format_g2o(graph: PoseGraph, poses: NDArray[np.float64] | None = None) -> str:
