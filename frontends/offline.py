@@ -23,6 +23,7 @@ import math
 import shutil
 import tempfile
 import time
+import zipfile
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,7 +36,7 @@ from numpy.typing import NDArray
 from frontends.config import FrontEndConfig
 from frontends.pipeline import BackEnd, FrontEnd, OdometryOnlyBackEnd
 from linslam.errors import InputError
-from linslam.formats import read_tum, write_g2o, write_tum
+from linslam.formats import current_umask, read_tum, write_g2o, write_tum
 from linslam.se2 import between_batch, compose_batch, wrap_angle
 
 logger = logging.getLogger(__name__)
@@ -73,7 +74,7 @@ def read_sensor_log(log_dir: str | Path) -> SensorLog:
             angles = np.asarray(npz["angles_rad"], dtype=np.float64)
     except KeyError as error:
         raise InputError(f"scans.npz lacks the array {error}", scans_path) from None
-    except (OSError, ValueError) as error:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as error:  # a corrupt archive
         raise InputError(f"cannot read scans.npz: {error}", scans_path) from None
     if ranges.ndim != 2 or ranges.shape != (len(t_s), len(angles)):
         raise InputError(
@@ -409,6 +410,7 @@ def write_outputs(result: OfflineResult, out_dir: str | Path, overwrite: bool = 
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     frontend = result.frontend
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    tmp.chmod(0o777 & ~current_umask())  # mkdtemp's folder is private; the outputs are not
     try:
         write_g2o(tmp / "graph.g2o", frontend.pose_graph())
         write_tum(
