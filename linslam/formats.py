@@ -11,6 +11,7 @@ import math
 import os
 import stat
 import tempfile
+import warnings
 from collections import Counter
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -246,11 +247,22 @@ def read_tum(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.float64]
     """Timestamps and `(N, 3)` planar poses of a TUM trajectory file."""
     path = Path(path)
     try:
-        rows = np.loadtxt(path, comments="#", ndmin=2)
-    except (OSError, ValueError) as error:
-        raise InputError(f"not a TUM trajectory: {error}", path) from None
+        with warnings.catch_warnings():  # an empty file is refused below, not warned about
+            warnings.simplefilter("ignore", UserWarning)
+            rows = np.loadtxt(path, comments="#", ndmin=2)
+    except (OSError, ValueError, UnicodeDecodeError) as error:
+        raise InputError(f"not a TUM trajectory: {' '.join(str(error).split())}", path) from None
+    if rows.size == 0:
+        raise InputError("the TUM trajectory holds no poses", path)
     if rows.shape[1] != 8:
         raise InputError(
             f"TUM rows need 8 columns (t x y z qx qy qz qw), found {rows.shape[1]}", path
+        )
+    bad = np.flatnonzero(~np.isfinite(rows).all(axis=1))
+    if bad.size:
+        raise InputError(
+            f"pose {bad[0] + 1} (of {len(rows)}) holds a non-finite value; every entry must "
+            "be a finite number",
+            path,
         )
     return tum_to_poses(rows)
