@@ -168,8 +168,10 @@ def load_frontend_config(path: str | Path | None) -> FrontEndConfig:
         data = yaml.safe_load(path.read_text()) or {}
     except OSError as error:
         raise InputError(f"cannot read the front-end config: {error.strerror}", path) from None
+    except UnicodeDecodeError as error:
+        raise InputError(f"not a text YAML file (byte {error.start} is not UTF-8)", path) from None
     except yaml.YAMLError as error:
-        raise InputError(f"not valid YAML: {error}", path) from None
+        raise InputError(f"not valid YAML: {' '.join(str(error).split())}", path) from None
     if not isinstance(data, dict):
         raise InputError("the front-end config must be a mapping of sections", path)
     try:

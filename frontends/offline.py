@@ -82,6 +82,17 @@ def read_sensor_log(log_dir: str | Path) -> SensorLog:
         )
     if len(t_s) == 0:
         raise InputError("the log holds no scans", scans_path)
+    # No-return beams are inf; NaN (or a non-finite time or angle) is a broken log.
+    broken = {
+        "t_s": ~np.isfinite(t_s),
+        "angles_rad": ~np.isfinite(angles),
+        "ranges_m": np.isnan(ranges).any(axis=1),
+    }
+    for name, bad in broken.items():
+        if bad.any():
+            raise InputError(f"{name}: NaN or non-finite at index {np.argmax(bad)}", scans_path)
+    if np.any(np.diff(t_s) <= 0):
+        raise InputError("t_s must increase from scan to scan", scans_path)
     wheel_t = wheel = truth_t = truth = None
     if (log_dir / "wheel_odometry.tum").is_file():
         wheel_t, wheel = read_tum(log_dir / "wheel_odometry.tum")
