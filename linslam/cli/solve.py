@@ -16,6 +16,28 @@ from typing import Annotated
 
 import typer
 
+#: `--add-outliers` at most this many times the graph's constraints: beyond it the false
+#: closures are nearly the whole graph, and the count only costs memory.
+MAX_OUTLIERS_PER_CONSTRAINT = 10
+
+
+def check_output_file(path: Path) -> None:
+    """Refuse an output path that cannot become a file (a folder, an unwritable place)."""
+    import os
+
+    from linslam.errors import InputError
+
+    if path.is_dir():
+        raise InputError("is a folder; give -o a file name", path)
+    parent = path.parent if str(path.parent) else Path(".")
+    existing = parent
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise InputError(f"{existing} is not a folder; -o cannot be written", path)
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise InputError(f"cannot write into {existing}: permission denied", path)
+
 
 def solve_summary(graph, solution, read_seconds: float) -> dict:
     """The JSON-ready summary of a solve (keys documented in the README)."""
@@ -57,7 +79,7 @@ def solve(
     graph_path: Annotated[Path, typer.Argument(metavar="IN.g2o", help="2D pose graph (g2o).")],
     output: Annotated[
         Path | None,
-        typer.Option("-o", "--output", metavar="OUT.g2o", help="Write the solved graph here."),
+        typer.Option("-o", "--out", metavar="OUT.g2o", help="Write the solved graph here."),
     ] = None,
     refine: Annotated[
         str, typer.Option(help="Stages after the seed: none, linear or gauss-newton.")
@@ -75,7 +97,7 @@ def solve(
     add_outliers: Annotated[
         int, typer.Option(min=0, metavar="N", help="Inject N random false loop closures first.")
     ] = 0,
-    seed: Annotated[int, typer.Option(help="Seed of the injected outliers.")] = 0,
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the injected outliers.")] = 0,
     reject_outliers: Annotated[
         bool, typer.Option("--reject-outliers", help="Test constraints by cycle consistency (§5).")
     ] = False,
@@ -91,12 +113,22 @@ def solve(
     from linslam import solve as solve_graph
     from linslam.formats import G2oReadReport, write_g2o
 
+    if output is not None:
+        check_output_file(output)  # before the work: a bad -o costs nothing
     start = time.perf_counter()
     report = G2oReadReport()
     graph = read_g2o(graph_path, report)
     read_seconds = time.perf_counter() - start
     original = graph
     injected = None
+    if add_outliers > MAX_OUTLIERS_PER_CONSTRAINT * graph.num_edges:
+        from linslam.errors import InputError
+
+        raise InputError(
+            f"--add-outliers {add_outliers}: at most {MAX_OUTLIERS_PER_CONSTRAINT} false "
+            f"closures per constraint of the graph ({graph.num_edges} constraints)",
+            graph_path,
+        )
     if add_outliers:
         from linslam.injection import inject_false_loops
 

@@ -7,11 +7,16 @@ from typing import Annotated
 
 import typer
 
+#: The largest graph `synth` writes: about 1 GB of g2o text, far past any benchmark here.
+MAX_KEYFRAMES = 10_000_000
+
 
 def synth(
     output: Annotated[Path, typer.Argument(metavar="OUT.g2o", help="Where to write the graph.")],
-    keyframes: Annotated[int, typer.Option(min=3, help="Number of keyframes.")] = 500,
-    seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
+    keyframes: Annotated[
+        int, typer.Option(min=3, max=MAX_KEYFRAMES, help="Number of keyframes.")
+    ] = 500,
+    seed: Annotated[int, typer.Option(min=0, help="Random seed.")] = 0,
     noise: Annotated[
         bool, typer.Option("--noise/--no-noise", help="Add measurement noise.")
     ] = True,
@@ -26,12 +31,15 @@ def synth(
     """A synthetic pose graph (linslam.synthetic's worlds); ground truth beside it (.tum)."""
     import numpy as np
 
+    from linslam.cli.solve import check_output_file
     from linslam.formats import write_g2o, write_tum
     from linslam.synthetic import world_graph
 
+    truth_path = output.with_suffix(".truth.tum")
+    for path in (output, truth_path):  # both or neither: check before writing either
+        check_output_file(path)
     sample = world_graph(world, keyframes, seed=seed, noise=noise)  # type: ignore[arg-type]
     write_g2o(output, sample.graph, sample.true_poses)
-    truth_path = output.with_suffix(".truth.tum")
     write_tum(truth_path, np.arange(keyframes, dtype=float), sample.true_poses)
     typer.echo(
         f"wrote {output} ({world} world, {sample.graph.num_nodes} keyframes, "
