@@ -3,10 +3,12 @@
     linslam ablate WORLD... --seeds N [--routes a,b] [--gps on,off] [--outliers on,off]
         [--false-loops 0,0.1] [--jobs K] [--executor local|ray] [--out DIR]
 
-Cells already in DIR are not redone (an interrupted sweep resumes); failed cells are
-reported and retried by the next run. Writes DIR/results.csv, results.md and results.png.
-Exit code 0 when every cell is done, 1 when some failed, 2 on bad arguments, 130 when
-interrupted (Ctrl-C or SIGTERM: running cells are ended, finished ones kept).
+Cells already in DIR are not redone (an interrupted sweep resumes) unless their resolved
+configuration changed (its hash is kept in each cell.json); failed cells are reported and
+retried by the next run. Writes DIR/results.csv, results.md and results.png. Exit code 0
+when every cell is done, 1 when some failed, 2 on bad arguments, 130 when interrupted
+(Ctrl-C or SIGTERM: running cells are ended, finished ones kept, the results marked
+partial with the missing cells named).
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ def ablate(
     worlds: Annotated[
         list[Path], typer.Argument(metavar="WORLD...", help="World files (worlds/*.yaml).")
     ],
-    seeds: Annotated[int, typer.Option(help="Seeds per configuration.")],
+    seeds: Annotated[int, typer.Option(min=1, help="Seeds per configuration.")],
     routes: Annotated[
         str | None,
         typer.Option(
@@ -45,14 +47,16 @@ def ablate(
         ),
     ] = "0",
     jobs: Annotated[
-        int | None, typer.Option(metavar="K", help="Parallel cells (default: all cores).")
+        int | None,
+        typer.Option(min=1, metavar="K", help="Parallel cells (default: all cores)."),
     ] = None,
     executor: Annotated[
         str, typer.Option(metavar="local|ray", help="Process pool, or Ray (RAY_ADDRESS).")
     ] = "local",
     out: Annotated[Path, typer.Option(metavar="DIR", help="Sweep folder.")] = Path("runs/ablate"),
     base_seed: Annotated[
-        int, typer.Option(help="Seed of the SeedSequence every cell's seed is spawned from.")
+        int,
+        typer.Option(min=0, help="Seed of the SeedSequence every cell's seed is spawned from."),
     ] = 0,
     refine: Annotated[
         str, typer.Option(help="linslam stages after the seed: none, linear or gauss-newton.")
@@ -60,10 +64,15 @@ def ablate(
     baselines: Annotated[
         bool, typer.Option(help="Also run the GTSAM baselines in every cell.")
     ] = True,
+    progress: Annotated[
+        bool,
+        typer.Option(
+            "--progress/--no-progress",
+            help="Progress on stderr (a bar on a terminal, a line per 10 % otherwise).",
+        ),
+    ] = True,
 ) -> None:
     """Run an ablation grid of experiments and summarise ATE per method and configuration."""
-    from tqdm import tqdm
-
     from linslam import REFINE_CHOICES
     from sim.harness.ablation import (
         AblationError,
@@ -74,6 +83,7 @@ def ablate(
         parse_switches,
         run_ablation,
     )
+    from sim.harness.progress import Progress
 
     if refine not in REFINE_CHOICES:
         raise AblationError(f"--refine must be one of {', '.join(REFINE_CHOICES)}, not {refine!r}")
@@ -88,17 +98,17 @@ def ablate(
         refine=refine,
         baselines=baselines,
     )
-    bars: list[tqdm] = []
+    bars: list[Progress] = []
 
     def start(to_run: int, done: int) -> None:
         if done:
             typer.echo(f"{done} cells already done in {out}; running the other {to_run}")
         if to_run:
-            bars.append(tqdm(total=to_run, unit="cell", desc="ablate"))
+            bars.append(Progress(to_run, "cell", "ablate", enabled=progress))
 
     def finished(outcome: CellOutcome) -> None:
         if not outcome.ok:
-            tqdm.write(f"cell {outcome.name} failed: {outcome.error}")
+            bars[0].write(f"cell {outcome.name} failed: {outcome.error}")
         bars[0].update(1)
 
     # SIGTERM (a scheduler, `timeout`) stops the sweep like Ctrl-C: running cells are ended,

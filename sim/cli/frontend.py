@@ -1,4 +1,4 @@
-"""`linslam frontend LOGDIR --out DIR`: run the front-end on a recorded log."""
+"""`linslam frontend LOGDIR`: run the front-end on a recorded log, offline."""
 
 from __future__ import annotations
 
@@ -7,59 +7,90 @@ from typing import Annotated
 
 import typer
 
+#: The files every front-end output folder holds (`frontends.offline.write_outputs`).
+FRONTEND_MARKERS = ("graph.g2o", "metrics.json", "frontend.yaml")
+
+#: Units of the front-end's metrics in the console table (the key's suffix otherwise says).
+_UNITS = {"_m": "m", "_s": "s", "_deg": "deg", "_pct": "%", "_per_100m": "deg/100 m"}
+
 
 def frontend(
     log_dir: Annotated[Path, typer.Argument(help="a log folder written by `linslam simulate`")],
-    out: Annotated[Path, typer.Option("--out", help="output folder (created; must be empty)")],
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            "--out",
+            metavar="DIR",
+            help="output folder, written whole or not at all (default: a new "
+            "runs/<log>-frontend-<date>-<time>/)",
+        ),
+    ] = None,
     config: Annotated[
         Path | None, typer.Option("--config", help="front-end YAML (default: built-in)")
     ] = None,
-    false_fraction: Annotated[
+    false_loops: Annotated[
         float | None,
-        typer.Option("--false-fraction", help="inject this fraction of false loop closures (§5)"),
+        typer.Option(
+            "--false-loops",
+            min=0.0,
+            max=1.0,
+            metavar="FRACTION",
+            help="fraction of verified closures with a false one injected (§5), in [0, 1]",
+        ),
     ] = None,
     seed: Annotated[
-        int | None, typer.Option("--seed", help="seed of the false-closure injection")
+        int | None, typer.Option("--seed", min=0, help="seed of the false-closure injection")
     ] = None,
     overwrite: Annotated[
-        bool, typer.Option("--overwrite/--no-overwrite", help="replace a non-empty --out")
+        bool,
+        typer.Option(
+            "--overwrite/--no-overwrite", help="replace --out if it holds a previous output"
+        ),
     ] = False,
-    progress: Annotated[bool, typer.Option("--progress/--no-progress")] = True,
+    progress: Annotated[
+        bool,
+        typer.Option(
+            "--progress/--no-progress",
+            help="progress on stderr (a bar on a terminal, a line per 10 % otherwise)",
+        ),
+    ] = True,
 ) -> None:
     """KISS-ICP odometry, keyframes and loop closures: writes graph.g2o, odometry.tum,
     loops.csv and metrics.json."""
-    from rich.console import Console
-    from rich.table import Table
-    from tqdm import tqdm
-
     from frontends.config import FalseLoopConfig, load_frontend_config
     from frontends.offline import process_log, read_sensor_log, write_outputs
+    from sim.cli.console import results_console
+    from sim.harness.outputs import check_output_folder, dated_folder
+    from sim.harness.progress import Progress
 
+    log = read_sensor_log(log_dir)  # refuses a missing or corrupt log before any work
+    out_dir = out if out is not None else dated_folder(f"{Path(log_dir).resolve().name}-frontend")
+    check_output_folder(
+        out_dir, overwrite=overwrite, markers=FRONTEND_MARKERS, kind="front-end output"
+    )
     cfg = load_frontend_config(config)
     if config is None:  # the built-in ranges follow the recorded lidar, as in `linslam run`
-        import numpy as np
-
-        scans_path = log_dir / "scans.npz"
-        if scans_path.is_file():
-            with np.load(scans_path) as npz:
-                if {"min_range_m", "max_range_m"} <= set(npz.files):
-                    cfg = cfg.for_sensor(float(npz["min_range_m"]), float(npz["max_range_m"]))
+        sensor = _recorded_ranges(log_dir)
+        if sensor is not None:
+            cfg = cfg.for_sensor(*sensor)
     updates = {}
-    if false_fraction is not None:
-        updates["fraction"] = false_fraction
+    if false_loops is not None:
+        updates["fraction"] = false_loops
     if seed is not None:
         updates["seed"] = seed
     if updates:
-        false_loops = FalseLoopConfig.model_validate({**cfg.false_loops.model_dump(), **updates})
-        cfg = cfg.model_copy(update={"false_loops": false_loops})
-    scans = len(read_sensor_log(log_dir).scan_times_s)
-    with tqdm(total=scans, unit="scan", disable=not progress) as bar:
+        injection = FalseLoopConfig.model_validate({**cfg.false_loops.model_dump(), **updates})
+        cfg = cfg.model_copy(update={"false_loops": injection})
+    with Progress(len(log.scan_times_s), "scan", f"front-end {log_dir}", enabled=progress) as bar:
         _, result = process_log(log_dir, cfg, on_scan=lambda _s: bar.update())
-    write_outputs(result, out, overwrite=overwrite)
+    write_outputs(result, out_dir, overwrite=overwrite)
+
+    from rich.table import Table
 
     table = Table(title=f"front-end on {log_dir}")
     table.add_column("metric")
     table.add_column("value", justify="right")
+    table.add_column("unit")
     shown = {k: v for k, v in result.metrics.items() if not isinstance(v, dict)}
     shown.update(
         {f"loops.{k}": v for k, v in result.metrics["loops"].items() if not isinstance(v, dict)}
@@ -68,6 +99,32 @@ def frontend(
         table.add_row(
             key,
             "-" if value is None else f"{value:.4g}" if isinstance(value, float) else str(value),
+            _unit(key),
         )
-    Console(stderr=True).print(table)
-    typer.echo(str(out))
+    results_console().print(table)
+    typer.echo(str(out_dir))
+
+
+def _unit(key: str) -> str:
+    for suffix, unit in _UNITS.items():
+        if key.endswith(suffix):
+            return unit
+    return ""
+
+
+def _recorded_ranges(log_dir: Path) -> tuple[float, float] | None:
+    """The lidar's (min, max) range recorded in the log's scans.npz, if it has them."""
+    import zipfile
+
+    import numpy as np
+
+    from linslam.errors import InputError
+
+    scans_path = Path(log_dir) / "scans.npz"
+    try:
+        with np.load(scans_path) as npz:
+            if not {"min_range_m", "max_range_m"} <= set(npz.files):
+                return None
+            return float(npz["min_range_m"]), float(npz["max_range_m"])
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as error:
+        raise InputError(f"cannot read the lidar's ranges: {error}", scans_path) from None

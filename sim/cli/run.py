@@ -1,4 +1,9 @@
-"""`linslam run [WORLD]`: the whole pipeline in the loop, one run folder out."""
+"""`linslam run [WORLD]`: the whole pipeline in the loop, one run folder out.
+
+Exit code 0 when the route was driven whole, 3 when the robot stopped before an obstacle
+(the run folder is still written whole, with `collision` in metrics.json and report.md),
+2 on bad input, 130 when interrupted (no folder is left behind).
+"""
 
 from __future__ import annotations
 
@@ -12,38 +17,62 @@ _DEFAULT_WORLD = Path("worlds/office.yaml")
 
 def run(
     world: Annotated[
-        Path, typer.Argument(help="World file (default: the office, its ~100 s loop).")
+        Path,
+        typer.Argument(
+            help="World file (default: the office; its `loop` route is 119.5 s simulated)."
+        ),
     ] = _DEFAULT_WORLD,
     route: Annotated[
         str | None, typer.Option(help="Route name (default: the world's first).")
     ] = None,
-    seed: Annotated[int, typer.Option(help="Seed of the simulator and of false closures.")] = 0,
+    seed: Annotated[
+        int, typer.Option(min=0, help="Seed of the simulator and of false closures.")
+    ] = 0,
     gps: Annotated[bool, typer.Option("--gps/--no-gps", help="GPS in the back-end.")] = True,
     outliers: Annotated[
         bool, typer.Option("--outliers/--no-outliers", help="The §5 outlier module.")
     ] = True,
     false_loops: Annotated[
-        float, typer.Option(help="Fraction of verified closures with a false one injected.")
+        float,
+        typer.Option(
+            min=0.0,
+            max=1.0,
+            metavar="FRACTION",
+            help="Fraction of verified closures with a false one injected (§5), in [0, 1].",
+        ),
     ] = 0.0,
     refine: Annotated[str, typer.Option(help="none | linear | gauss-newton")] = "linear",
     baselines: Annotated[
         bool, typer.Option("--baselines/--no-baselines", help="Odometry, GTSAM LM/iSAM2/LAGO.")
     ] = True,
     out: Annotated[
-        Path | None, typer.Option(help="Run folder (default runs/<world>-<route>-<seed>/).")
+        Path | None,
+        typer.Option(
+            metavar="DIR",
+            help="Run folder (default: a new runs/<world>-<route>-<seed>-<date>-<time>/).",
+        ),
     ] = None,
-    threads: Annotated[int, typer.Option(help="KISS-ICP and ray-casting threads.")] = 1,
-    progress: Annotated[bool, typer.Option("--progress/--no-progress")] = True,
+    overwrite: Annotated[
+        bool, typer.Option(help="Replace --out if it holds a previous run.")
+    ] = False,
+    threads: Annotated[int, typer.Option(min=1, help="KISS-ICP and ray-casting threads.")] = 1,
+    progress: Annotated[
+        bool,
+        typer.Option(
+            "--progress/--no-progress",
+            help="Progress on stderr (a bar on a terminal, a line per 10 % otherwise).",
+        ),
+    ] = True,
 ) -> None:
     """Simulate a route with KISS-ICP and linslam in the loop, run the baselines on the same
     graph, and write trajectories, graph, metrics, plots and report.md into one folder."""
     import signal
 
-    from rich.console import Console
-    from rich.table import Table
-
+    from linslam.cli import EXIT_COLLISION
+    from sim.cli.console import results_console
     from sim.harness.experiment import run_experiment
-    from sim.harness.run_data import METHODS, ExperimentConfig, default_run_dir
+    from sim.harness.run_data import ExperimentConfig, default_run_dir
+    from sim.harness.run_folder import check_replaceable
     from sim.world.config import load_world
 
     # SIGTERM unwinds like Ctrl-C, so the temporary run folder is removed on the way out.
@@ -63,31 +92,61 @@ def run(
     )
     config.validate()
     out_dir = out if out is not None else default_run_dir(config, load_world(world))
-    metrics = run_experiment(config, out_dir, progress=progress, threads=threads)
+    check_replaceable(out_dir, overwrite=overwrite)  # before the work, not after it
+    metrics = run_experiment(
+        config, out_dir, progress=progress, threads=threads, overwrite=overwrite
+    )
+    console = results_console()
+    console.print(results_table(metrics, seed))
+    loops = metrics["loops"]
+    console.print(
+        f"{metrics['keyframes']} keyframes, {metrics['coincident_sets']} coincident sets, "
+        f"loop closures: {loops['accepted']} of {loops['candidates']} candidates accepted, "
+        f"{loops['rejected_by_outliers']} flagged by the outlier module, "
+        f"{loops['false_injected']} injected ({loops['false_accepted']} false in the solver); "
+        f"real-time factor {metrics['realtime_factor']:.1f}x"
+    )
+    worse = metrics.get("worse_than_odometry") or []
+    if worse:
+        console.print(f"worse than odometry (ATE): {', '.join(worse)}")
+    collision = metrics.get("collision")
+    typer.echo(str(out_dir))
+    if collision:
+        typer.echo(
+            f"linslam run: the route stopped early at t = {collision['t_s']:.1f} s before "
+            f"hitting {collision['obstacle']}; the folder holds the run up to there",
+            err=True,
+        )
+        raise typer.Exit(EXIT_COLLISION)
+
+
+def results_table(metrics: dict, seed: int):
+    """The console's table of a run: ATE, ATE in ENU (GPS worlds) and RPE per method."""
+    from rich.table import Table
+
+    from sim.harness.run_data import METHODS
 
     table = Table(title=f"{metrics['world']}/{metrics['route']} seed {seed}")
     table.add_column("method")
     table.add_column("ATE [m]", justify="right")
     if "ate_enu_m" in metrics:
         table.add_column("ATE ENU [m]", justify="right")
-    table.add_column("RPE [m]", justify="right")
+    table.add_column("RPE trans [m]", justify="right")
+    table.add_column("RPE rot [deg]", justify="right")
+    table.add_column("χ² (g2o)", justify="right")
+    worse = set(metrics.get("worse_than_odometry") or [])
     for method in METHODS:
         if method not in metrics["ate_m"]:
             continue
-        row = [method, f"{metrics['ate_m'][method]:.4f}"]
+        name = f"{method} (worse than odometry)" if method in worse else method
+        row = [name, f"{metrics['ate_m'][method]:.4f}"]
         if "ate_enu_m" in metrics:
             enu = metrics["ate_enu_m"].get(method)
             row.append("-" if enu is None else f"{enu:.3f}")
-        row.append(f"{metrics['rpe'][method]['translation_m']['rmse']:.4f}")
+        rpe = metrics["rpe"][method]
+        row.append(f"{rpe['translation_m']['rmse']:.4f}")
+        row.append(f"{rpe['rotation_deg']['rmse']:.3f}")
+        chi2 = metrics.get("chi2", {}).get(method)
+        row.append("-" if chi2 is None else f"{chi2:.5g}")
         table.add_row(*row)
-    console = Console(stderr=True)
-    console.print(table)
-    loops = metrics["loops"]
-    console.print(
-        f"{metrics['keyframes']} keyframes, {metrics['coincident_sets']} coincident sets, "
-        f"loops: {loops['accepted']}/{loops['candidates']} accepted, "
-        f"{loops['rejected_by_outliers']} flagged, {loops['false_injected']} injected "
-        f"({loops['false_accepted']} false in the solver); "
-        f"real-time factor {metrics['realtime_factor']:.1f}x"
-    )
-    typer.echo(str(out_dir))
+    return table

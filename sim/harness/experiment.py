@@ -24,13 +24,15 @@ def run_experiment(
     *,
     progress: bool = True,
     threads: int | None = None,
+    overwrite: bool = False,
 ) -> dict[str, Any]:
     """Run the whole pipeline and write `out_dir` whole or not at all.
 
     Args:
         config: the experiment.
-        out_dir: the run folder; an existing previous run's folder there is replaced.
-        progress: a progress bar on stderr (simulated time, keyframes, loop closures).
+        out_dir: the run folder: new or empty, or a previous run's (replaced) with
+            `overwrite`.
+        progress: progress on stderr (simulated time, keyframes, loop closures).
         threads: threads of KISS-ICP and of the lidar's ray casting (default 1).
 
     Returns:
@@ -41,6 +43,6 @@ def run_experiment(
     """
     out_dir = Path(out_dir)
     config.validate()
-    check_replaceable(out_dir)
+    check_replaceable(out_dir, overwrite=overwrite)
     data = simulate_and_estimate(config, progress=progress, threads=threads)
-    return write_run(data, out_dir, threads=threads)
+    return write_run(data, out_dir, threads=threads, overwrite=overwrite)

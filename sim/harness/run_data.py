@@ -62,9 +62,11 @@ class ExperimentConfig:
 def default_run_dir(
     config: ExperimentConfig, world: WorldConfig, runs: Path = Path("runs")
 ) -> Path:
-    """`runs/<world>-<route>-<seed>/`."""
+    """A new `runs/<world>-<route>-<seed>-<date>-<time>/` (`sim.harness.outputs`)."""
+    from sim.harness.outputs import dated_folder
+
     route = world.default_route if config.route is None else config.route
-    return runs / f"{world.name}-{route}-{config.seed}"
+    return dated_folder(f"{world.name}-{route}-{config.seed}", runs)
 
 
 @dataclass
