@@ -121,7 +121,19 @@ def compute_metrics(data: RunData) -> dict[str, Any]:
     if "gtsam_error" in data.extra:
         metrics["gtsam_error"] = data.extra["gtsam_error"]
     metrics["collision"] = data.extra.get("collision")
+    metrics["worse_than_odometry"] = worse_than_odometry(metrics["ate_m"])
     return metrics
+
+
+def worse_than_odometry(ate_m: dict[str, float]) -> list[str]:
+    """The methods whose ATE exceeds odometry's: a back-end that made the map worse than
+    the dead reckoning it started from (a false closure let in, a failed solve)."""
+    odometry = ate_m.get("odometry")
+    if odometry is None or not math.isfinite(odometry):
+        return []
+    # above round-off: a method that returns the odometry itself (no closures) is not worse
+    limit = odometry * (1.0 + 1e-9)
+    return [m for m, ate in ate_m.items() if m != "odometry" and ate is not None and ate > limit]
 
 
 def georeference(poses: NDArray[np.float64], gps: GpsMeasurements) -> NDArray[np.float64]:

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import asdict
 from typing import Any
 
 import numpy as np
@@ -29,6 +28,7 @@ from linslam.online.gated import GatedBackEnd
 from linslam.outliers.options import OutlierOptions
 from linslam.solver import solve
 from sim.errors import SimError
+from sim.harness.progress import Progress
 from sim.harness.run_data import ExperimentConfig, RunData, RunTimings
 from sim.world.config import WorldConfig, load_world
 
@@ -110,7 +110,10 @@ def simulate_and_estimate(
     gps_world = bool(world.gps.enabled)  # fixes are collected for the evaluation
     gps_on = bool(config.gps and gps_world)  # ... and given to the back-end
     frontend_config = _frontend_config(config, world, threads)
-    backend = GatedBackEnd(config.refine, OutlierOptions() if config.outliers else None)
+    backend_options: dict[str, Any] = {}  # OnlineBackEnd's defaults: what the seed gives
+    backend = GatedBackEnd(
+        config.refine, OutlierOptions() if config.outliers else None, **backend_options
+    )
     frontend = FrontEnd(frontend_config, backend)
     attacher = _GpsAttacher(GPS_MAX_DT_S)
     timings = RunTimings()
@@ -124,7 +127,7 @@ def simulate_and_estimate(
     cpu_start = time.process_time()
     with Simulation(world, route=route, seed=config.seed) as sim:
         duration = sim.duration_s
-        bar = _progress_bar(duration, f"{world.name}/{route}", progress)
+        bar = Progress(round(duration, 1), "sim s", f"{world.name}/{route}", enabled=progress)
         try:
             for event in sim.run():
                 if isinstance(event, GroundTruth):
@@ -143,22 +146,19 @@ def simulate_and_estimate(
                             if gps_on:
                                 backend.add_gps(k, fix.lat_deg, fix.lon_deg, fix.sigma_m)
                     scan_s += time.perf_counter() - tic
-                    if bar is not None:
-                        bar.update(round(event.t_s, 1) - bar.n)
-                        if len(frontend.scan_times_s) % 10 == 0:
-                            bar.set_postfix(
-                                keyframes=len(frontend.keyframes),
-                                loops=len(frontend.closures),
-                                refresh=False,
-                            )
+                    if len(frontend.scan_times_s) % 10 == 0:
+                        bar.set_postfix(
+                            keyframes=len(frontend.keyframes), loops=len(frontend.closures)
+                        )
+                    bar.update_to(round(event.t_s, 1))
                 elif isinstance(event, GpsFix):
                     if gps_world:
                         attacher.pending.append(event)
                 else:
                     collision = event
         finally:
-            if bar is not None:
-                bar.close()
+            bar.close()
+    simulated_until = time.perf_counter()  # the rest of the loop's time is the back-end's
     if gps_world:
         times = [kf.t_s for kf in frontend.keyframes]
         for k, fix in attacher.on_end(times):
@@ -173,9 +173,9 @@ def simulate_and_estimate(
     timings.loop_closure_s = t.loop_closure_s
     timings.outliers_s = backend.timings.outliers_s
     timings.backend_s = backend.timings.solver_s
-    timings.simulation_s = timings.loop_wall_s - scan_s
+    timings.simulation_s = simulated_until - start - scan_s
     if collision is not None:
-        logger.warning(
+        logger.info(
             "the route stopped at t = %.1f s before hitting %s", collision.t_s, collision.obstacle
         )
 
@@ -209,7 +209,10 @@ def simulate_and_estimate(
         coincident = backend.solver.reduced_graph().coincident_sets()
     timings.final_solve_s = time.perf_counter() - start
 
-    extra: dict[str, Any] = {"collision": None if collision is None else asdict(collision)}
+    extra: dict[str, Any] = {
+        "collision": collision_record(collision),
+        "backend": resolved_backend_options(config.refine, backend_options, gps_used),
+    }
     if config.baselines:
         estimates.update(_run_baselines(solver_graph, timings, extra))
     else:
@@ -237,12 +240,45 @@ def simulate_and_estimate(
     )
 
 
-def _progress_bar(duration_s: float, name: str, enabled: bool):
-    if not enabled:
-        return None
-    from tqdm import tqdm
+def resolved_backend_options(
+    refine: str, options: dict[str, Any], gps_used: bool
+) -> dict[str, Any]:
+    """Every setting of the back-end of a run (for config.yaml): the online back-end's
+    options (its defaults, overridden by `options`) and the final GPS solve's."""
+    import inspect
+    from dataclasses import asdict
 
-    return tqdm(total=round(duration_s, 1), unit="sim s", desc=name, leave=False)
+    from linslam.gps import GpsOptions
+    from linslam.online.backend import OnlineBackEnd
+
+    online: dict[str, Any] = {}
+    for name, parameter in inspect.signature(OnlineBackEnd.__init__).parameters.items():
+        if name in ("self", "refine") or parameter.default is inspect.Parameter.empty:
+            continue
+        value = options.get(name, parameter.default)
+        online[name] = asdict(value) if hasattr(value, "__dataclass_fields__") else value
+    return {
+        "class": "linslam.online.GatedBackEnd",
+        "refine": refine,
+        "online": online,
+        "final_solve": (
+            {"gps": True, "gps_options": asdict(GpsOptions())}
+            if gps_used
+            else {"gps": False, "answer": "the online estimate"}
+        ),
+    }
+
+
+def collision_record(collision: Any) -> dict[str, Any] | None:
+    """The JSON-ready record of a `Collision` event (None when the route was driven whole):
+    when, where the robot stopped (x, y, θ in the world frame) and what it was about to hit."""
+    if collision is None:
+        return None
+    return {
+        "t_s": float(collision.t_s),
+        "pose": [float(v) for v in collision.pose],
+        "obstacle": str(collision.obstacle),
+    }
 
 
 def _gps_measurements(

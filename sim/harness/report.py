@@ -36,42 +36,109 @@ def _num(value: Any, digits: int = 4) -> str:
     return str(value)
 
 
+def _gps_setting(metrics: dict[str, Any], config: ExperimentConfig) -> str:
+    """What GPS did in this run, in words that are true for every case."""
+    fixes = metrics["gps_fixes"]
+    if not fixes["world_has_gps"]:
+        return "GPS: none (the world has no receiver, so `--gps` changes nothing)"
+    if not config.gps:
+        return (
+            "GPS off (the world's fixes serve only the ENU and georeferenced figures, "
+            "not the back-end)"
+        )
+    if fixes["used"]:
+        return (
+            f"GPS on ({fixes['given_to_backend']} fixes given to the back-end, "
+            f"{fixes['keyframes_with_fix']} keyframes with a fix)"
+        )
+    return (
+        f"GPS on, but not used: {fixes['keyframes_with_fix']} keyframes with a fix "
+        "(the back-end needs at least 2)"
+    )
+
+
+#: What every column of the accuracy table means (shown under it).
+COLUMN_DEFINITIONS = {
+    "ATE [m]": "translation RMSE of the keyframes after the best SE(2) alignment to ground "
+    "truth (evo's APE, no scale)",
+    "ATE ENU [m]": "the same without any alignment: each method's output as it is (only "
+    "linslam with GPS outputs the world's ENU frame; the others start at their first "
+    "keyframe)",
+    "ATE georef. [m]": "without alignment to ground truth, after a rigid fit of the "
+    "keyframes to their GPS fixes (what a user would do afterwards to georeference a map)",
+    "RPE trans RMSE [m]": "RMSE of the relative translation error between consecutive "
+    "keyframes (evo's RPE, Δ = 1 keyframe)",
+    "RPE rot RMSE [deg]": "the same for the relative rotation angle",
+    "χ² (g2o)": "g2o's cost of the method's poses on the graph the solver used (DESIGN.md)",
+}
+
+
 def render_report(metrics: dict[str, Any], config: ExperimentConfig, figures: list[str]) -> str:
     """The markdown text of `report.md`."""
     m = metrics
+    enu = m.get("ate_enu_m")
+    georef = m.get("ate_georeferenced_m")
+    columns = ["ATE [m]"]
+    columns += ["ATE ENU [m]"] if enu is not None else []
+    columns += ["ATE georef. [m]"] if georef is not None else []
+    columns += ["RPE trans RMSE [m]", "RPE rot RMSE [deg]", "χ² (g2o)"]
     lines = [
         f"# linslam run: {m['world']} / {m['route']} / seed {m['seed']}",
         "",
+    ]
+    collision = m.get("collision")
+    if collision:
+        x, y, theta = collision["pose"]
+        lines += [
+            f"**The route stopped early (collision):** at t = {_num(collision['t_s'])} s the "
+            f"robot halted at ({x:.2f} m, {y:.2f} m, {theta:.2f} rad) just before hitting "
+            f"`{collision['obstacle']}`; everything below covers the route up to there.",
+            "",
+        ]
+    worse = m.get("worse_than_odometry") or []
+    if worse:
+        names = ", ".join(_NAMES.get(w, w) for w in worse)
+        lines += [
+            f"**Worse than odometry:** {names} (ATE above odometry's "
+            f"{_num(m['ate_m']['odometry'])} m): the back-end made the map worse than dead "
+            "reckoning.",
+            "",
+        ]
+    lines += [
         f"{_num(m['simulated_s'])} s simulated, {m['keyframes']} keyframes from {m['scans']} "
         f"scans, {m['coincident_sets']} coincident sets ({m['coincident_keyframes']} keyframes), "
         f"real-time factor **{_num(m['realtime_factor'], 3)}x** wall, "
         f"{_num(m['realtime_factor_cpu'], 3)}x CPU (simulator, front-end and back-end in the "
         "loop).",
         "",
-        f"Settings: GPS {'on' if config.gps else 'off'} (used: {m['gps_fixes']['used']}), "
-        f"outlier module {'on' if config.outliers else 'off'}, false loops "
-        f"{config.false_loops:g}, refine `{config.refine}`.",
+        f"Settings: {_gps_setting(m, config)}; outlier module "
+        f"{'on' if config.outliers else 'off'}; false loops {config.false_loops:g} of the "
+        f"verified closures; refine `{config.refine}`.",
         "",
         "## Accuracy",
         "",
-        "| method | ATE [m] | ATE ENU [m] | ATE georef. [m] | RPE trans RMSE [m] "
-        "| RPE rot RMSE [deg] | χ² (g2o) |",
-        "|---|---:|---:|---:|---:|---:|---:|",
+        "| method | " + " | ".join(columns) + " |",
+        "|---|" + "---:|" * len(columns),
     ]
-    enu = m.get("ate_enu_m", {})
-    georef = m.get("ate_georeferenced_m", {})
     for method in METHODS:
         if method not in m["ate_m"]:
             continue
         rpe = m["rpe"][method]
-        lines.append(
-            f"| {_NAMES[method]} | {_num(m['ate_m'][method])} | {_num(enu.get(method))} | "
-            f"{_num(georef.get(method))} | "
-            f"{_num(rpe['translation_m']['rmse'])} | {_num(rpe['rotation_deg']['rmse'])} | "
-            f"{_num(m['chi2'].get(method))} |"
-        )
+        name = _NAMES[method] + (" (worse than odometry)" if method in worse else "")
+        cells = [_num(m["ate_m"][method])]
+        cells += [_num(enu.get(method))] if enu is not None else []
+        cells += [_num(georef.get(method))] if georef is not None else []
+        cells += [
+            _num(rpe["translation_m"]["rmse"]),
+            _num(rpe["rotation_deg"]["rmse"]),
+            _num(m["chi2"].get(method)),
+        ]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines += [""]
+    lines += [f"- {column}: {COLUMN_DEFINITIONS[column]}." for column in columns]
     if "gps_sigma_m" in m:
-        lines += ["", f"GPS σ: {_num(m['gps_sigma_m'])} m per axis."]
+        lines += [f"- GPS σ: {_num(m['gps_sigma_m'])} m per horizontal axis."]
+    lines += ["- Baselines ran on the graph the solver used."]
     loops = m["loops"]
     lines += [
         "",
@@ -83,6 +150,14 @@ def render_report(metrics: dict[str, Any], config: ExperimentConfig, figures: li
         f"| {loops['candidates']} | {loops['accepted']} | {loops['sent']} | "
         f"{loops['rejected_by_outliers']} | {loops['false_injected']} | "
         f"{loops['false_accepted']} | {loops['true_rejected']} |",
+        "",
+        "- candidates: keyframe pairs the front-end verified by registration; accepted: "
+        "passed its tests; sent: accepted plus injected false ones, given to the back-end.",
+        "- flagged: kept out of the solver by the outlier module (§5); false in the solver: "
+        "closures in the solver whose transform is off the ground truth's (or injected); "
+        "true flagged: true closures kept out.",
+        "- `loops.csv` lists every candidate with its scores and verdicts, and every "
+        "injected closure.",
         "",
         "## Time per module [s]",
         "",
@@ -97,12 +172,14 @@ def render_report(metrics: dict[str, Any], config: ExperimentConfig, figures: li
                 lines.append(f"| {key}: {name} | {_num(seconds, 3)} |")
         else:
             lines.append(f"| {key} | {_num(value, 3)} |")
-    lines += ["", "## Figures", ""]
-    lines += [f"![{name}]({name})" for name in figures]
     lines += [
         "",
-        "ATE: SE(2)-aligned translation RMSE at the keyframes (evo's APE); ENU: not aligned; "
-        "RPE: Δ = 1 keyframe (evo's RPE). Baselines ran on the graph the solver used.",
+        "in_loop_total: wall time of the loop (simulator, front-end, back-end); in_loop_cpu: "
+        "its process CPU time; the modules above it are parts of it.",
+        "",
+        "## Figures",
         "",
     ]
+    lines += [f"![{name}]({name})" for name in figures]
+    lines += [""]
     return "\n".join(lines)

@@ -4,7 +4,9 @@
     metrics.json           ATE/RPE per method, counts, timing (`sim.harness.evaluation`)
     report.md              a readable summary with the figures (`sim.harness.report`)
     graph.g2o              keyframes (odometry poses) and every constraint sent, flagged too
-    loops.csv              every closure sent: verdict, injected label, ground-truth error
+    loops.csv              every loop candidate with its scores and the front-end's verdict,
+                           every injected closure; the outlier module's verdict on those sent;
+                           ground-truth error and label
     ground_truth.tum, odometry.tum, linslam.tum, gtsam_lm.tum, isam2.tum, lago.tum
                            keyframe trajectories (each method in its own output frame)
     map.png, trajectories.png, loops.png, errors.png   (`sim.harness.plots`)
@@ -30,69 +32,108 @@ from typing import Any
 import numpy as np
 import yaml
 
-from linslam.errors import InputError
+from frontends.offline import LabelThresholds, loop_rows
 from linslam.formats import write_g2o, write_tum
-from linslam.outliers.options import OutlierOptions
-from linslam.se2 import between_batch
 from sim.harness import plots, report
-from sim.harness.evaluation import closure_labels, compute_metrics
+from sim.harness.evaluation import compute_metrics
 from sim.harness.loop import GPS_MAX_DT_S
+from sim.harness.outputs import check_output_folder
 from sim.harness.run_data import RunData
 
 
 def resolved_config(data: RunData, threads: int | None) -> dict[str, Any]:
+    """config.yaml: every setting that shaped the run, and the code that ran it."""
+    from linslam.version import code_version
+
+    outliers = data.backend.filter.options if data.backend.filter is not None else None
     return {
+        "code_version": code_version(),
         "experiment": {**asdict(data.config), "route": data.route},
         "threads": 1 if threads is None else threads,
         "gps_max_dt_s": GPS_MAX_DT_S,
         "frontend": data.frontend.config.model_dump(mode="json"),
-        "outliers": OutlierOptions().model_dump(mode="json") if data.config.outliers else None,
+        "backend": data.extra.get("backend"),
+        "outliers": None if outliers is None else outliers.model_dump(mode="json"),
         "world": data.world.model_dump(mode="json"),
     }
 
 
-def _loops_csv(data: RunData) -> str:
-    labels = closure_labels(data)
+#: loops.csv: the front-end's columns (`frontends.offline.loop_rows`: every candidate with
+#: its scores and the front-end's verdict, every injected closure, the ground-truth label),
+#: then the outlier module's verdict on each closure sent to the back-end.
+LOOP_COLUMNS = (
+    "i",
+    "k",
+    "t_i_s",
+    "t_k_s",
+    "source",
+    "verdict",
+    "sent",
+    "outlier_verdict",
+    "in_solver",
+    "outlier_reason",
+    "x",
+    "y",
+    "theta",
+    "prior_x",
+    "prior_y",
+    "prior_theta",
+    "distance_m",
+    "inlier_ratio",
+    "rmse_m",
+    "prior_translation_m",
+    "prior_rotation_deg",
+    "confidence",
+    "gt_x",
+    "gt_y",
+    "gt_theta",
+    "error_m",
+    "error_deg",
+    "true",
+)
+
+
+def loops_csv(data: RunData) -> str:
+    """The text of loops.csv: one row per verified candidate and per injected closure.
+
+    `verdict` is the front-end's (accepted, or the test that failed); `outlier_verdict`,
+    `in_solver` and `outlier_reason` the outlier module's on the closures sent (empty for
+    candidates the front-end refused); `true` the ground-truth label (injected: false).
+    """
+    frontend, backend = data.frontend, data.backend
+    rows = loop_rows(frontend, data.truth, LabelThresholds())
+    sent_of_candidate: dict[int, int] = {}
+    injected_sent: list[int] = []
+    for n, closure in enumerate(frontend.closures):
+        if closure.injected is None and closure.candidate is not None:
+            sent_of_candidate[closure.candidate] = n
+        elif closure.injected is not None:
+            injected_sent.append(n)
+    injected = iter(injected_sent)
+    candidate = 0
     buffer = io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(
-        [
-            "i",
-            "k",
-            "t_i_s",
-            "t_k_s",
-            "x",
-            "y",
-            "theta",
-            "injected",
-            "true",
-            "verdict",
-            "in_solver",
-            "gt_error_m",
-            "reason",
-        ]
-    )
-    times = data.keyframe_times_s
-    for sent, record, ok in zip(data.frontend.closures, data.backend.closures, labels, strict=True):
-        T = sent.T_ik.as_array()
-        gt = between_batch(data.truth[sent.i], data.truth[sent.k])
-        err = between_batch(gt, T)
-        writer.writerow(
-            [
-                sent.i,
-                sent.k,
-                f"{times[sent.i]:.3f}",
-                f"{times[sent.k]:.3f}",
-                *(f"{v:.6f}" for v in T),
-                sent.injected or "",
-                int(ok),
-                record.verdict.name.lower(),
-                int(record.in_solver),
-                f"{math.hypot(err[0], err[1]):.4f}",
-                record.reason,
-            ]
-        )
+    writer = csv.DictWriter(buffer, fieldnames=LOOP_COLUMNS, lineterminator="\n")
+    writer.writeheader()
+    for row in rows:
+        if row["source"] == "verified":
+            sent = sent_of_candidate.get(candidate)
+            candidate += 1
+        else:
+            sent = next(injected)
+            row["true"] = 0  # false by construction, however close it fell by chance
+        if sent is not None:
+            record = backend.closures[sent]
+            row["outlier_verdict"] = record.verdict.name.lower()
+            row["in_solver"] = int(record.in_solver)
+            row["outlier_reason"] = record.reason
+        writer.writerow({key: _csv_cell(row.get(key, "")) for key in LOOP_COLUMNS})
     return buffer.getvalue()
+
+
+def _csv_cell(value: Any) -> Any:
+    if isinstance(value, float | np.floating):
+        return f"{float(value):.6g}"
+    return value
 
 
 def write_run_folder(
@@ -100,7 +141,7 @@ def write_run_folder(
 ) -> None:
     """Write every output of a run into `folder` (an empty, temporary folder)."""
     write_g2o(folder / "graph.g2o", data.graph, data.frontend.keyframe_odometry_poses)
-    (folder / "loops.csv").write_text(_loops_csv(data))
+    (folder / "loops.csv").write_text(loops_csv(data))
     times = data.keyframe_times_s
     write_tum(folder / "ground_truth.tum", times, data.truth)
     for method, poses in data.estimates.items():
@@ -118,6 +159,10 @@ def _jsonable(value: Any) -> Any:
         return {str(k): _jsonable(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
         return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if isinstance(value, np.bool_):
+        return bool(value)
     if isinstance(value, np.integer):
         return int(value)
     if isinstance(value, np.floating | float):
@@ -156,28 +201,29 @@ def _make_readable(folder: Path) -> None:
         path.chmod(0o666 & ~umask)
 
 
-def check_replaceable(out_dir: Path) -> None:
-    """An existing output folder is replaced only if it is empty or a previous run's."""
-    if out_dir.exists() and not out_dir.is_dir():
-        raise InputError("the output path is a file; give a folder", out_dir)
-    previous_run = (out_dir / "metrics.json").is_file() and (out_dir / "config.yaml").is_file()
-    if out_dir.is_dir() and any(out_dir.iterdir()) and not previous_run:
-        raise InputError(
-            "the output folder exists and is not a previous run's (no metrics.json and "
-            "config.yaml); choose another --out or empty it",
-            out_dir,
-        )
+#: The files every run folder holds: what makes a folder "a previous run".
+RUN_MARKERS = ("metrics.json", "config.yaml")
 
 
-def write_run(data: RunData, out_dir: Path, *, threads: int | None = None) -> dict[str, Any]:
+def check_replaceable(out_dir: Path, *, overwrite: bool = False) -> None:
+    """May `out_dir` receive a run? (`sim.harness.outputs`: a new or empty folder, or a
+    previous run's with `overwrite`.) Raises `InputError` otherwise."""
+    check_output_folder(out_dir, overwrite=overwrite, markers=RUN_MARKERS, kind="run folder")
+
+
+def write_run(
+    data: RunData, out_dir: Path, *, threads: int | None = None, overwrite: bool = False
+) -> dict[str, Any]:
     """Evaluate a run and write its folder whole or not at all; returns `metrics.json`'s dict.
+
+    `out_dir` must be new or empty, or (with `overwrite`) a previous run's folder.
 
     The files go into a hidden temporary sibling (`.<name>.partial-<pid>-…`), renamed onto
     `out_dir` at the end; on any error, or Ctrl-C, it is removed. A partial folder left by a
     killed process is removed by the next run into the same parent.
     """
     out_dir = Path(out_dir)
-    check_replaceable(out_dir)
+    check_replaceable(out_dir, overwrite=overwrite)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     _remove_stale_partials(out_dir)
     start = time.perf_counter()
@@ -193,7 +239,7 @@ def write_run(data: RunData, out_dir: Path, *, threads: int | None = None) -> di
         metrics["timing_s"]["outputs"] = time.perf_counter() - start
         (tmp / "metrics.json").write_text(json.dumps(_jsonable(metrics), indent=2) + "\n")
         _make_readable(tmp)
-        check_replaceable(out_dir)
+        check_replaceable(out_dir, overwrite=overwrite)
         if out_dir.exists():
             old = Path(
                 tempfile.mkdtemp(
