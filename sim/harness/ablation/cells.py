@@ -7,6 +7,8 @@ a functools.partial of one) so that spawned workers and Ray tasks can load it.
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import json
 import time
 from collections.abc import Callable, Mapping
@@ -21,12 +23,49 @@ from sim.harness.metrics import absolute_trajectory_error
 CellFunction = Callable[[Cell, Path], Mapping[str, Any]]
 
 
-def run_experiment_cell(cell: Cell, out_dir: Path) -> dict[str, Any]:
-    """The default cell: the real experiment (simulator, KISS-ICP, linslam, baselines)."""
-    from sim.harness.experiment import run_experiment
+def cell_configuration(cell: Cell, function: CellFunction) -> dict[str, Any]:
+    """The resolved configuration a cell's result depends on: its parameters, the world as
+    loaded (defaults filled in, so an edited comment changes nothing), and for
+    the real experiment the front-end, outlier and back-end settings that follow from them.
+    Its hash (`configuration_sha256`) keys the cell's folder when a sweep resumes."""
+    inner = function.func if isinstance(function, functools.partial) else function
+    path = Path(cell.world)
+    stat = path.stat()
+    world = _load_world_cached(str(path), stat.st_mtime_ns, stat.st_size)
+    configuration: dict[str, Any] = {
+        "parameters": cell.parameters(),
+        "world": world.model_dump(mode="json"),
+    }
+    if inner is run_experiment_cell:
+        from linslam.outliers.options import OutlierOptions
+        from sim.harness.loop import _frontend_config, resolved_backend_options
+
+        config = _experiment_config(cell)
+        configuration["frontend"] = _frontend_config(config, world, 1).model_dump(mode="json")
+        outliers = OutlierOptions().model_dump(mode="json") if cell.outliers else None
+        configuration["outliers"] = outliers
+        configuration["backend"] = resolved_backend_options(cell.refine, {}, cell.gps)
+    return configuration
+
+
+@functools.lru_cache(maxsize=32)
+def _load_world_cached(path: str, mtime_ns: int, size: int):
+    """A world loaded once per sweep (keyed by its file's state: an edit loads it anew)."""
+    from sim.world.config import load_world
+
+    return load_world(path)
+
+
+def configuration_sha256(configuration: Mapping[str, Any]) -> str:
+    """SHA-256 of a configuration's canonical JSON (sorted keys)."""
+    text = json.dumps(configuration, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _experiment_config(cell: Cell):
     from sim.harness.run_data import ExperimentConfig
 
-    config = ExperimentConfig(
+    return ExperimentConfig(
         world=cell.world,
         route=cell.route,
         seed=cell.seed,
@@ -36,7 +75,13 @@ def run_experiment_cell(cell: Cell, out_dir: Path) -> dict[str, Any]:
         refine=cell.refine,
         baselines=cell.baselines,
     )
-    return run_experiment(config, out_dir, progress=False, threads=1)
+
+
+def run_experiment_cell(cell: Cell, out_dir: Path) -> dict[str, Any]:
+    """The default cell: the real experiment (simulator, KISS-ICP, linslam, baselines)."""
+    from sim.harness.experiment import run_experiment
+
+    return run_experiment(_experiment_config(cell), out_dir, progress=False, threads=1)
 
 
 def synthetic_cell(cell: Cell, out_dir: Path, num_keyframes: int = 80) -> dict[str, Any]:

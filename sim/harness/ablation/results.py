@@ -42,15 +42,7 @@ def collect_results(out_dir: str | Path, cells: Iterable[Cell]) -> list[dict[str
     out_dir = Path(out_dir)
     rows: list[dict[str, Any]] = []
     for cell in cells:
-        key = {
-            "world": cell.world_name,
-            "route": cell.route,
-            "seed_index": cell.seed_index,
-            "seed": cell.seed,
-            "gps": on_off(cell.gps),
-            "outliers": on_off(cell.outliers),
-            "false_loops": cell.false_loops,
-        }
+        key = _cell_key(cell)
         folder = cell_dir(out_dir, cell)
         if (folder / "metrics.json").is_file():
             metrics = json.loads((folder / "metrics.json").read_text())
@@ -62,6 +54,18 @@ def collect_results(out_dir: str | Path, cells: Iterable[Cell]) -> list[dict[str
             error = json.loads(error_file.read_text()).get("error")
             rows.append({**key, "method": "", "status": "failed", "error": error})
     return rows
+
+
+def _cell_key(cell: Cell) -> dict[str, Any]:
+    return {
+        "world": cell.world_name,
+        "route": cell.route,
+        "seed_index": cell.seed_index,
+        "seed": cell.seed,
+        "gps": on_off(cell.gps),
+        "outliers": on_off(cell.outliers),
+        "false_loops": cell.false_loops,
+    }
 
 
 def _metric_rows(
@@ -114,11 +118,17 @@ def _columns(rows: Sequence[Mapping[str, Any]]) -> list[str]:
 
 
 def write_results(
-    out_dir: str | Path, rows: Sequence[Mapping[str, Any]]
+    out_dir: str | Path, rows: Sequence[Mapping[str, Any]], missing: Sequence[Cell] = ()
 ) -> tuple[Path, Path, Path]:
-    """Write results.csv, results.md and results.png into `out_dir` (each whole or not at all)."""
+    """Write results.csv, results.md and results.png into `out_dir` (each whole or not at all).
+
+    `missing`: cells of the grid neither done nor failed (an interrupted sweep); the results
+    are then marked partial: a `missing` row per cell in results.csv, the list at the top of
+    results.md, "partial" in the figure's title.
+    """
     out_dir = Path(out_dir)
     csv_path, md_path, png_path = (out_dir / f"results.{ext}" for ext in ("csv", "md", "png"))
+    rows = [*rows, *({**_cell_key(c), "method": "", "status": "missing"} for c in missing)]
     columns = _columns(rows)
     with atomic_write(csv_path) as handle:
         writer = csv.DictWriter(handle, fieldnames=columns, lineterminator="\n")
@@ -126,8 +136,8 @@ def write_results(
         for row in rows:
             writer.writerow({c: _csv_value(row.get(c)) for c in columns})
     with atomic_write(md_path) as handle:
-        handle.write(results_markdown(rows))
-    _plot_results(rows, png_path)
+        handle.write(results_markdown(rows, [cell.name for cell in missing]))
+    _plot_results(rows, png_path, partial=bool(missing))
     return csv_path, md_path, png_path
 
 
@@ -170,11 +180,21 @@ def _summaries(
     }
 
 
-def results_markdown(rows: Sequence[Mapping[str, Any]]) -> str:
-    """Mean ± sample std (over seeds) of ATE per method and configuration, one table per world."""
-    lines = [
-        "# Ablation results",
-        "",
+def results_markdown(rows: Sequence[Mapping[str, Any]], missing: Sequence[str] = ()) -> str:
+    """Mean ± sample std (over seeds) of ATE per method and configuration, one table per world;
+    marked partial, with the missing cells named, when some were not run."""
+    rows = [row for row in rows if row.get("status") != "missing"]
+    lines = ["# Ablation results" + (" (PARTIAL)" if missing else ""), ""]
+    if missing:
+        lines += [
+            f"**Partial: {len(missing)} cells of the grid are missing** (the sweep was "
+            "interrupted; the next `linslam ablate` with the same arguments runs them). The "
+            "means below are over the cells that are done:",
+            "",
+            *(f"- `{name}`" for name in missing),
+            "",
+        ]
+    lines += [
         "ATE in metres: mean ± sample standard deviation over the n seeds of each "
         "configuration (the mean alone when n = 1).",
         "",
@@ -220,7 +240,7 @@ def _mean_std(mean: float, std: float, n: int) -> str:
     return f"{mean:.3f} ± {std:.3f}" if n > 1 else f"{mean:.3f}"  # no spread from one seed
 
 
-def _plot_results(rows: Sequence[Mapping[str, Any]], path: Path) -> None:
+def _plot_results(rows: Sequence[Mapping[str, Any]], path: Path, partial: bool = False) -> None:
     """Grouped bars: ATE per method for each configuration, error bars one sample std."""
     from matplotlib.figure import Figure  # no pyplot: its global state stays the caller's
 
@@ -251,7 +271,7 @@ def _plot_results(rows: Sequence[Mapping[str, Any]], path: Path) -> None:
         ]
         ax.set_xticks(x, labels, fontsize=8)
         ax.set_ylabel("ATE [m]")
-        ax.set_title(world)
+        ax.set_title(f"{world} (PARTIAL: cells missing)" if partial else world)
         means = [s[0] for c in configs.values() for s in c.values() if s[0] > 0]
         if means and max(means) / min(means) > 30:  # odometry can dwarf the back-ends
             ax.set_yscale("log")

@@ -14,7 +14,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from linslam.formats import atomic_write
-from sim.harness.ablation.cells import CellFunction, run_experiment_cell
+from sim.harness.ablation.cells import (
+    CellFunction,
+    cell_configuration,
+    configuration_sha256,
+    run_experiment_cell,
+)
 from sim.harness.ablation.executors import EXECUTORS, CellOutcome, Executor, run_local, run_ray
 from sim.harness.ablation.grid import AblationError, AblationGrid, Cell, cell_dir
 from sim.harness.ablation.results import collect_results, write_results
@@ -35,10 +40,12 @@ class AblationSummary:
     results_md: Path
     results_png: Path
     computed_names: tuple[str, ...] = field(default=())
+    stale: tuple[str, ...] = field(default=())  # done cells recomputed: configuration changed
 
 
 def is_done(out_dir: Path, cell: Cell) -> bool:
-    """A cell is done iff its folder holds metrics.json (folders appear whole)."""
+    """A cell's folder holds metrics.json (folders appear whole; `run_ablation` removes
+    those whose configuration changed before it runs anything)."""
     return (cell_dir(out_dir, cell) / "metrics.json").is_file()
 
 
@@ -81,7 +88,23 @@ def run_ablation(
         staging = out_dir / "cells" / ".staging"
         shutil.rmtree(staging, ignore_errors=True)  # leftovers of a killed sweep
         staging.mkdir(parents=True)
-        todo = [cell for cell in cells if not _check_done(out_dir, cell)]
+        hashes = {
+            cell.name: configuration_sha256(cell_configuration(cell, cell_function))
+            for cell in cells
+        }
+        stale = []
+        for cell in cells:
+            if _check_done(out_dir, cell, hashes[cell.name]) == "stale":
+                stale.append(cell.name)
+                shutil.rmtree(cell_dir(out_dir, cell))
+        if stale:
+            logger.warning(
+                "%d done cells were computed with another resolved configuration (a world "
+                "file or a default changed) and are computed again: %s",
+                len(stale),
+                ", ".join(stale),
+            )
+        todo = [cell for cell in cells if not is_done(out_dir, cell)]
         if on_start is not None:
             on_start(len(todo), len(cells) - len(todo))
         by_name = {cell.name: cell for cell in todo}
@@ -92,7 +115,7 @@ def run_ablation(
             # closing(): an interrupt in this loop still stops the pool or Ray at once.
             with contextlib.closing(run(cell_function, todo, jobs, staging)) as outcomes:
                 for outcome in outcomes:
-                    _record(out_dir, by_name[outcome.name], outcome)
+                    _record(out_dir, by_name[outcome.name], outcome, hashes[outcome.name])
                     if outcome.ok:
                         computed.append(outcome.name)
                     else:
@@ -103,7 +126,14 @@ def run_ablation(
         finally:
             shutil.rmtree(staging, ignore_errors=True)
             rows = collect_results(out_dir, cells)
-            paths = write_results(out_dir, rows)
+            # Cells neither done nor failed: an interrupted sweep. The results say so.
+            missing = [
+                cell
+                for cell in cells
+                if not is_done(out_dir, cell)
+                and not (out_dir / "errors" / f"{cell.name}.json").is_file()
+            ]
+            paths = write_results(out_dir, rows, missing=missing)
     return AblationSummary(
         out_dir=out_dir,
         cells=len(cells),
@@ -114,6 +144,7 @@ def run_ablation(
         results_md=paths[1],
         results_png=paths[2],
         computed_names=tuple(computed),
+        stale=tuple(stale),
     )
 
 
@@ -132,11 +163,13 @@ def _locked(out_dir: Path) -> Iterator[None]:
         yield
 
 
-def _check_done(out_dir: Path, cell: Cell) -> bool:
-    """Is the cell done? Refuses a done folder that was computed with other parameters."""
+def _check_done(out_dir: Path, cell: Cell, sha256: str) -> str:
+    """ "new" (no folder), "done" (computed with this configuration) or "stale" (computed
+    with another resolved configuration). Refuses a folder computed with other parameters
+    (explicit options: another sweep's folder) and a folder ablate did not write."""
     folder = cell_dir(out_dir, cell)
     if not folder.exists():
-        return False
+        return "new"
     if not (folder / "metrics.json").is_file():
         raise AblationError(
             f"{folder}: a cell folder without metrics.json (not written by ablate); delete it"
@@ -144,7 +177,7 @@ def _check_done(out_dir: Path, cell: Cell) -> bool:
     try:
         record = json.loads((folder / "cell.json").read_text())
         recorded = record["parameters"]
-    except (OSError, ValueError, KeyError):
+    except (OSError, ValueError, KeyError, TypeError):
         raise AblationError(
             f"{folder}/cell.json is missing or unreadable; delete the folder to recompute it"
         ) from None
@@ -155,17 +188,14 @@ def _check_done(out_dir: Path, cell: Cell) -> bool:
         raise AblationError(
             f"{folder} was computed with other settings ({detail}); use another --out"
         )
-    if record.get("world_sha256") not in (None, _world_sha256(cell.world)):
-        # Kept, not refused: an edited comment should not cost a sweep. Said, though.
-        logger.warning("%s: the world file changed since this cell was computed", folder)
-    return True
+    return "done" if record.get("configuration_sha256") == sha256 else "stale"
 
 
 def _world_sha256(path: str) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def _record(out_dir: Path, cell: Cell, outcome: CellOutcome) -> None:
+def _record(out_dir: Path, cell: Cell, outcome: CellOutcome, sha256: str) -> None:
     """Make a finished cell's folder appear whole, or keep its error for the results."""
     error_file = out_dir / "errors" / f"{cell.name}.json"
     if not outcome.ok:
@@ -181,10 +211,14 @@ def _record(out_dir: Path, cell: Cell, outcome: CellOutcome) -> None:
             )
         return
     run_dir = Path(outcome.run_dir or "")
+    from linslam.version import code_version
+
     record = {
         "parameters": cell.parameters(),
+        "configuration_sha256": sha256,
         "world_file": cell.world,
         "world_sha256": _world_sha256(cell.world),
+        "code_version": code_version(),
         "cell_seconds": outcome.seconds,
     }
     (run_dir / "cell.json").write_text(json.dumps(record, indent=2) + "\n")
