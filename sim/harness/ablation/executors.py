@@ -13,6 +13,7 @@ import logging
 import multiprocessing
 import os
 import re
+import signal
 import tempfile
 import time
 import traceback
@@ -99,8 +100,11 @@ def _execute_cell_packed(
 
 
 def _init_worker() -> None:
-    """Worker start-up: single-threaded libraries (the environment already says so)."""
+    """Worker start-up: single-threaded libraries (the environment already says so), and
+    Ctrl-C left to the driver: a terminal sends SIGINT to every process of the group, and
+    the driver ends its workers itself (each would otherwise print a traceback)."""
     os.environ.update(SINGLE_THREAD_ENV)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 @contextlib.contextmanager
