@@ -22,9 +22,12 @@ install: $(STAMP)
 run: $(STAMP)
 	$(BIN)/linslam run
 
-## the whole test suite (what CI runs)
+## the whole test suite (what CI runs), on both cores of the 2-core machines it is timed on:
+## pytest-xdist workers, each test file in one worker, so a file's module fixtures (a simulated
+## run) are computed once. `make test TEST_WORKERS=4` on a bigger machine; 0 runs serially.
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+import evo.core.metrics as evo_metrics
+import evo.core.trajectory as evo_trajectory
 import numpy as np
 import pytest
 
@@ -15,9 +17,6 @@ from sim.harness.metrics import (
     rigid_alignment,
     translation_errors,
 )
-
-evo_metrics = pytest.importorskip("evo.core.metrics")
-evo_trajectory = pytest.importorskip("evo.core.trajectory")
 
 
 def _random_walk(rng: np.random.Generator, n: int) -> np.ndarray:
