@@ -175,7 +175,14 @@ def test_an_interrupted_sweep_keeps_its_finished_cells_and_resumes(tmp_path):
         run_ablation(grid, out, jobs=1, cell_function=stopping)
     done = sorted(p.name for p in (out / "cells").iterdir())
     assert done == sorted(names[:2])  # one worker, grid order: the cells before the stop
-    assert {r["status"] for r in read_csv(out / "results.csv")} == {"ok"}
+    rows = read_csv(out / "results.csv")
+    missing = {(r["seed_index"], r["outliers"]) for r in rows if r["status"] == "missing"}
+    assert missing == {("1", "on"), ("1", "off")}  # the cells not run, named
+    assert {r["status"] for r in rows} == {"ok", "missing"}
+    results_md = (out / "results.md").read_text()
+    assert results_md.startswith("# Ablation results (PARTIAL)")
+    assert all(f"- `{name}`" in results_md for name in names[2:])
+    assert not any(f"- `{name}`" in results_md for name in names[:2])
     log.unlink()
     summary = run_ablation(
         grid, out, jobs=1, cell_function=functools.partial(counting_cell, str(log), frozenset())
@@ -192,15 +199,25 @@ def test_a_done_cell_computed_with_other_settings_is_refused(tmp_path):
         run_ablation(other, tmp_path, jobs=1, cell_function=probing_cell)
 
 
-def test_an_edited_world_file_keeps_its_done_cells_with_a_warning(tmp_path, caplog):
+def test_resume_is_keyed_by_the_resolved_configuration_not_the_world_files_text(tmp_path, caplog):
     world = tmp_path / "campus.yaml"
     shutil.copy(CAMPUS, world)
     grid = AblationGrid(worlds=(str(world),), seeds=1, gps=(False,))
     run_ablation(grid, tmp_path / "sweep", jobs=1, cell_function=probing_cell)
+    # A comment changes the file, not the world: the cell stays done.
     world.write_text(world.read_text() + "# a comment\n")
     summary = run_ablation(grid, tmp_path / "sweep", jobs=1, cell_function=probing_cell)
-    assert (summary.skipped, summary.computed) == (1, 0)
-    assert "the world file changed" in caplog.text
+    assert (summary.skipped, summary.computed, summary.stale) == (1, 0, ())
+    # A changed value is another world: the stale cell is computed again, and said so.
+    text = world.read_text()
+    assert "sigma_m: 2.0" in text
+    world.write_text(text.replace("sigma_m: 2.0", "sigma_m: 2.5", 1))
+    summary = run_ablation(grid, tmp_path / "sweep", jobs=1, cell_function=probing_cell)
+    assert (summary.skipped, summary.computed) == (0, 1)
+    assert summary.stale == summary.computed_names
+    assert "another resolved configuration" in caplog.text
+    record = json.loads((cell_dir(tmp_path / "sweep", grid.cells()[0]) / "cell.json").read_text())
+    assert len(record["configuration_sha256"]) == 64 and record["code_version"]["package"]
 
 
 def test_results_hold_every_cell_and_method_and_their_mean_and_std(tmp_path):
@@ -252,7 +269,8 @@ def _numbers(path: Path) -> list[dict[str, str]]:
 
 
 def test_ray_tasks_give_the_same_numbers_as_the_local_pool(tmp_path, monkeypatch):
-    cloudpickle = pytest.importorskip("ray.cloudpickle")
+    import ray.cloudpickle as cloudpickle  # the [ray] extra: `make install` installs it
+
     monkeypatch.delenv("RAY_ADDRESS", raising=False)  # a local Ray, loopback only
     grid = AblationGrid(
         worlds=(CAMPUS,), seeds=2, gps=(True, False), outliers=(True, False), false_loops=(0.2,)
@@ -284,10 +302,10 @@ def test_ray_tasks_give_the_same_numbers_as_the_local_pool(tmp_path, monkeypatch
         (["--seeds", "1", "--gps", "on,maybe"], "--gps: 'maybe' is not on or off"),
         (["--seeds", "1", "--false-loops", "0,lots"], "--false-loops: 'lots' is not a number"),
         (["--seeds", "1", "--false-loops", "1.5"], "--false-loops: 1.5 is not a fraction"),
-        (["--seeds", "0"], "--seeds must be a whole number >= 1"),
+        (["--seeds", "0"], "'--seeds': Input should be greater than or equal to 1"),
         (["--seeds", "1", "--routes", "loop,,tour"], "--routes: expected a comma-separated"),
         (["--seeds", "1", "--routes", "moon"], "--routes: no world defines moon"),
-        (["--seeds", "1", "--jobs", "0"], "--jobs must be a whole number >= 1"),
+        (["--seeds", "1", "--jobs", "0"], "'--jobs': Input should be greater than or equal to 1"),
         (["--seeds", "1", "--executor", "slurm"], "--executor must be one of local, ray"),
         (["--seeds", "1", "--refine", "magic"], "--refine must be one of"),
     ],

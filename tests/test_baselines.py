@@ -3,19 +3,16 @@
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
+from shared_data import data_file
 
 from linslam.cost import chi2
 from linslam.errors import GraphError
 from linslam.graph import PoseGraph
 from linslam.se2 import SE2, align_batch, between_batch, compose_batch, wrap_angle
 from sim.harness import baselines
-
-DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
-INTEL = DATA / "intel.g2o"
 
 
 def _random_information(rng: np.random.Generator, m: int) -> np.ndarray:
@@ -257,24 +254,26 @@ def test_isam2_stream_refuses_an_unknown_factorization(noisy):
 
 @pytest.fixture(scope="module")
 def intel():
-    if not INTEL.exists():
-        pytest.skip(f"{INTEL} is absent (the shared data sets live in ../shared/data)")
     from linslam.formats import read_g2o
 
-    return read_g2o(INTEL)
+    return read_g2o(data_file("intel"))
 
 
 INTEL_G2O_OPTIMUM = 45.0047  # DESIGN.md: g2o χ² at g2o's own optimum
 
 
 def test_lm_from_odometry_reaches_gtsams_optimum_on_intel(intel):
+    from linslam.solver import solve
+
     result = baselines.gtsam_lm_from_odometry(intel)
     costs = baselines.costs_of(intel, result.poses)
-    # Measured: GTSAM's own error 22.5021165 at its optimum, whose g2o χ² is 45.0048263 —
-    # a hair above g2o's optimum 45.0047 because GTSAM minimises Log residuals, not g2o's.
-    assert costs.gtsam_error == pytest.approx(22.5021165, rel=1e-6)
-    assert costs.chi2 == pytest.approx(45.0048263, rel=1e-6)
-    assert INTEL_G2O_OPTIMUM < costs.chi2 < INTEL_G2O_OPTIMUM * (1 + 1e-5)
+    g2o_optimum = baselines.costs_of(intel, solve(intel, refine="gauss-newton").poses)
+    # Each optimum is the better one on its own cost: GTSAM's minimises Log residuals, so it
+    # scores a hair above g2o's optimum in g2o's χ² (measured 45.00483 against 45.00470,
+    # 3e-6 relative; bound 1e-5), and at most g2o's optimum in GTSAM's error.
+    assert g2o_optimum.chi2 < costs.chi2 < INTEL_G2O_OPTIMUM * (1 + 1e-5)
+    assert costs.gtsam_error <= g2o_optimum.gtsam_error * (1 + 1e-12)
+    assert result.gtsam_error == pytest.approx(costs.gtsam_error, rel=1e-12)
 
 
 def test_lago_lands_near_the_optimum_on_intel(intel):
@@ -301,12 +300,9 @@ def test_gtsam_baselines_refuse_a_disconnected_graph_before_calling_gtsam():
 
 
 def test_isam2_stream_falls_back_to_qr_where_cholesky_finds_manhattan_indeterminate():
-    path = DATA / "manhattan.g2o"
-    if not path.exists():
-        pytest.skip(f"{path} is absent (the shared data sets live in ../shared/data)")
     from linslam.formats import read_g2o
 
-    full = read_g2o(path)
+    full = read_g2o(data_file("manhattan"))
     # Cholesky fails at keyframe 727 (measured); the first 800 keyframes keep the test short.
     keep = (full.edge_i < 800) & (full.edge_k < 800)
     graph = PoseGraph.from_edges(

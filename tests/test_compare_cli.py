@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from shared_data import REFERENCE_CHI2, data_file
 
 from linslam.cost import chi2
 from linslam.formats import write_g2o
@@ -13,8 +14,6 @@ from linslam.graph import PoseGraph
 from linslam.se2 import between_batch, compose_batch, wrap_angle
 from sim.cli import main
 from sim.cli.compare import METHODS, compare_file
-
-INTEL = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "intel.g2o"
 
 
 def _write_noisy_loop_graph(path: Path, seed: int = 2) -> PoseGraph:
@@ -53,8 +52,12 @@ def test_compare_prints_one_markdown_row_per_file_with_every_methods_columns(tmp
     row = dict(zip(header, rows[0], strict=True))
     assert row["file"] == "loop.g2o" and row["N"] == "30" and row["M"] == str(graph.num_edges)
     for key, title in METHODS:
-        assert float(row[f"{title} χ²"]) >= 0 and float(row[f"{title} s"]) >= 0
+        # noisy measurements: no method fits them exactly; every method took some time
+        assert float(row[f"{title} χ²"]) > 0 and float(row[f"{title} s"]) > 0
         assert (f"{title} GTSAM err" in row) == key.startswith("gtsam")
+    # the stages refine: each at most the one before (χ² of the seed, linear, Gauss-Newton)
+    stages = [float(row[f"linslam {stage} χ²"]) for stage in ("none", "linear", "gauss-newton")]
+    assert stages[0] >= stages[1] >= stages[2]
     # An unknown file has no reference optimum, hence no ratio columns.
     assert "χ²_opt" not in header and not any(c.endswith("/opt") for c in header)
     # Small noise: LM reaches the optimum from either start, far below the seed's χ².
@@ -85,15 +88,21 @@ def test_compare_refuses_an_unreadable_file_with_one_line(tmp_path, capsys):
 
 
 def test_compare_on_intel_shows_ratios_to_the_reference_optimum(capsys):
-    if not INTEL.exists():
-        pytest.skip(f"{INTEL} is absent (the shared data sets live in ../shared/data)")
-    assert main(["compare", str(INTEL), "--markdown"]) == 0
+    intel = data_file("intel")
+    assert main(["compare", str(intel), "--markdown"]) == 0
     header, rows = _markdown_rows(capsys.readouterr().out)
     row = dict(zip(header, rows[0], strict=True))
-    assert row["χ²_opt"] == "45.0047"
-    # GTSAM's optimum scores 45.00483 in g2o χ² (see test_baselines), ratio 1.000003.
-    assert float(row["GTSAM LM from odometry /opt"]) == pytest.approx(1.000003, abs=1e-6)
-    assert float(row["GTSAM LM from odometry GTSAM err"]) == pytest.approx(22.5021, rel=1e-5)
+    assert float(row["χ²_opt"]) == REFERENCE_CHI2["intel"]
+    # GTSAM LM reaches GTSAM's optimum, which scores a hair above g2o's in g2o χ² (it
+    # minimises Log residuals): measured ratio 1.000003, bound 1e-5 (~3x).
+    ratio = float(row["GTSAM LM from odometry /opt"])
+    assert 1.0 < ratio < 1.0 + 1e-5
+    assert float(row["linslam gauss-newton /opt"]) < ratio  # g2o's own optimum, reached
+    # The same optimum of GTSAM's own error from two starts (odometry, linslam's answer):
+    # measured equal in all 7 digits the table shows; bound one unit of the 7th (rel 1e-6).
+    from_odometry = float(row["GTSAM LM from odometry GTSAM err"])
+    from_linslam = float(row["GTSAM LM from linslam linear GTSAM err"])
+    assert from_odometry == pytest.approx(from_linslam, rel=1e-6)
 
 
 def test_compare_marks_failed_methods_prints_the_table_and_exits_non_zero(tmp_path, capsys):

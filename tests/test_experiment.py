@@ -7,6 +7,7 @@ and the tests read the same run.
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import signal
@@ -87,7 +88,28 @@ def test_office_run_folder_holds_every_output_and_they_read_back(office, office_
     config = yaml.safe_load((out / "config.yaml").read_text())
     assert config["experiment"]["route"] == "loop"
     assert config["world"]["name"] == "office"
-    assert "frontend" in config and "outliers" in config
+    # every option that shaped the run, and the code that ran it
+    assert config["frontend"]["loop_closure"]["radius_m"] > 0
+    assert config["outliers"]["iqr_k"] == 1.5
+    backend = config["backend"]
+    assert backend["refine"] == "linear" and backend["online"]["lag_tolerance"] == 0.2
+    assert backend["final_solve"]["gps"] is False  # the office has no GPS
+    assert config["code_version"]["package"] and "git" in config["code_version"]
+    # loops.csv: every candidate the front-end verified, with its scores and verdicts
+    with (out / "loops.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    verified = [r for r in rows if r["source"] == "verified"]
+    assert len(verified) == metrics["loops"]["candidates"]
+    assert sum(r["verdict"] == "accepted" for r in verified) == metrics["loops"]["accepted"]
+    assert {r["verdict"] for r in verified} - {"accepted"}  # refused ones are listed too
+    sent = [r for r in rows if r["sent"] == "1"]
+    assert len(sent) == metrics["loops"]["sent"]
+    assert {r["outlier_verdict"] for r in sent} <= {"admitted", "rejected", "pending"}
+    assert all(r["outlier_verdict"] == "" for r in rows if r["sent"] == "0")
+    # the verdicts agree with the scores beside them: accepted ones passed the inlier test
+    least = config["frontend"]["loop_closure"]["min_inlier_ratio"]
+    assert all(float(r["inlier_ratio"]) >= least for r in verified if r["verdict"] == "accepted")
+    assert all(float(r["inlier_ratio"]) < least for r in verified if r["verdict"] == "inliers")
     report = (out / "report.md").read_text()
     assert "![map.png](map.png)" in report and "linslam" in report
     for png in ("map.png", "trajectories.png", "loops.png", "errors.png"):
@@ -106,8 +128,10 @@ def test_office_metrics_have_the_issue_keys(office_folder):
         "false_injected",
         "false_accepted",
     } <= set(m["loops"])
-    for module in ("simulation", "odometry", "loop_closure", "outliers", "backend"):
-        assert m["timing_s"][module] >= 0.0
+    modules = ("simulation", "odometry", "loop_closure", "outliers", "backend")
+    assert all(m["timing_s"][module] > 0.0 for module in modules)
+    # the modules are parts of the loop's wall time (simulation: the loop's time outside them)
+    assert sum(m["timing_s"][module] for module in modules) <= m["timing_s"]["in_loop_total"]
     assert set(m["timing_s"]["baselines"]) == {"odometry", "gtsam_lm", "isam2", "lago"}
     assert m["realtime_factor"] > 1.0
     assert m["gps_fixes"]["world_has_gps"] is False and "ate_enu_m" not in m
@@ -116,17 +140,17 @@ def test_office_metrics_have_the_issue_keys(office_folder):
 
 def test_office_loop_closes_loops_and_merges_in_place_turns(office_folder):
     _, m = office_folder
-    assert m["loops"]["accepted"] >= 50
+    assert m["loops"]["accepted"] >= 0.9 * m["loops"]["candidates"]  # measured 285 of 292
     assert m["loops"]["false_accepted"] == 0
-    assert m["loops"]["rejected_by_outliers"] <= 0.05 * m["loops"]["sent"]
+    assert m["loops"]["rejected_by_outliers"] <= 0.01 * m["loops"]["sent"]  # measured 0
     # the 360° turn in the room and the 180° turn at the east end (§2.3)
     assert m["coincident_sets"] >= 2
 
 
-def test_office_linslam_is_within_1_5x_of_gtsam_lm_on_the_same_graph(office_folder):
+def test_office_linslam_is_as_accurate_as_gtsam_lm_on_the_same_graph(office_folder):
     _, m = office_folder
     ate = m["ate_m"]
-    assert ate["linslam"] <= 1.5 * ate["gtsam_lm"]
+    assert ate["linslam"] <= 1.0125 * ate["gtsam_lm"]  # measured 1.0041x (0.03953 / 0.03937 m)
     assert ate["linslam"] < 0.05  # centimetre level on a 95 m loop
     # same graph, near the same optimum: the loop closures' covariances are anisotropic (from
     # their registration's geometry), which the linear stages' scalar weights (§4.3) only
@@ -139,16 +163,17 @@ def test_office_linslam_ate_is_at_most_half_of_odometry(office_folder):
     drifts (its local map forgets what it left behind) and the loop closures have work to do."""
     _, m = office_folder
     assert m["ate_m"]["odometry"] > 0.03  # it drifts: centimetres, not millimetres
-    assert m["ate_m"]["linslam"] <= 0.5 * m["ate_m"]["odometry"]
-    assert m["ate_m"]["linslam"] <= 1.5 * m["ate_m"]["gtsam_lm"]
+    assert m["ate_m"]["linslam"] <= 0.5 * m["ate_m"]["odometry"]  # measured 0.36x
+    assert m["worse_than_odometry"] == []
 
 
 def test_office_final_estimate_is_the_online_back_end_and_equals_the_batch_solve(office):
     graph = office.solver_graph
     assert graph.num_nodes == len(office.estimates["linslam"])
     batch = solve(graph, refine="linear").poses
-    # the online back-end after the last keyframe agrees with the batch solution to < 1 mm
-    assert absolute_trajectory_error(batch, office.estimates["linslam"], align=False) < 1e-3
+    # the online back-end after the last keyframe agrees with the batch solution: measured
+    # 6.6e-6 m RMSE (5.6e-7 of the 26 m extent at worst), bound 2e-5 m
+    assert absolute_trajectory_error(batch, office.estimates["linslam"], align=False) < 2e-5
 
 
 # --- false loops and the outlier module ---------------------------------------------------------
@@ -173,53 +198,22 @@ def test_false_loops_with_outlier_module_on_stay_within_1_2x_of_the_clean_run(
 ):
     _, clean = office_folder
     m = false_loops_gated
-    assert m["loops"]["false_injected"] >= 10
-    assert m["loops"]["false_accepted"] <= 1
-    assert m["ate_m"]["linslam"] <= 1.2 * clean["ate_m"]["linslam"]
+    assert m["loops"]["false_injected"] >= 10  # measured 31
+    assert m["loops"]["false_accepted"] <= 1  # measured 0: all 31 rejected
+    # measured 0.0387 m against the clean run's 0.0395 (0.98x): false closures kept out
+    assert m["ate_m"]["linslam"] <= 1.02 * clean["ate_m"]["linslam"]
 
 
 def test_false_loops_without_outlier_module_wreck_the_map(office_folder, false_loops_ungated):
     _, clean = office_folder
     m = false_loops_ungated
-    assert m["loops"]["false_injected"] >= 3
+    assert m["loops"]["false_injected"] >= 3  # measured 7
     assert m["loops"]["rejected_by_outliers"] == 0
     assert m["loops"]["false_accepted"] >= m["loops"]["false_injected"]
-    assert m["ate_m"]["linslam"] > 10.0 * clean["ate_m"]["linslam"]
-    assert m["ate_m"]["linslam"] > 0.5  # metres: visibly worse
-
-
-# --- campus: GPS ---------------------------------------------------------------------------------
-
-
-@pytest.fixture(scope="module")
-def campus_gps():
-    return compute_metrics(_run(ExperimentConfig(CAMPUS, route="short", baselines=False)))
-
-
-@pytest.fixture(scope="module")
-def campus_no_gps():
-    return compute_metrics(
-        _run(ExperimentConfig(CAMPUS, route="short", gps=False, baselines=False))
-    )
-
-
-def test_campus_with_gps_is_in_enu_within_the_gps_sigma(campus_gps):
-    m = campus_gps
-    assert m["gps_fixes"]["used"] is True
-    assert m["gps_fixes"]["keyframes_with_fix"] >= 50
-    assert m["ate_enu_m"]["linslam"] <= m["gps_sigma_m"]
-    # the fixes do not bend the map: centimetres after alignment
-    assert m["ate_m"]["linslam"] < 0.15
-
-
-def test_campus_without_gps_is_not_georeferenced(campus_gps, campus_no_gps):
-    m = campus_no_gps
-    assert m["gps_fixes"]["used"] is False and m["gps_fixes"]["given_to_backend"] == 0
-    # the back-end's output is in its first keyframe's frame, 28 m from the ENU origin
-    assert m["ate_enu_m"]["linslam"] > 5.0 * campus_gps["ate_enu_m"]["linslam"]
-    assert m["ate_enu_m"]["linslam"] > m["gps_sigma_m"]
-    # fitted to the same fixes afterwards, it is georeferenced as well as with GPS inside
-    assert m["ate_georeferenced_m"]["linslam"] <= m["gps_sigma_m"]
+    # measured 6.59 m against the clean run's 0.0395 m (167x): metres, visibly wrong
+    assert m["ate_m"]["linslam"] > 50.0 * clean["ate_m"]["linslam"]
+    assert m["ate_m"]["linslam"] > 2.0
+    assert "linslam" in m["worse_than_odometry"]  # and flagged as such
 
 
 # --- folders: whole or not at all ----------------------------------------------------------------
@@ -242,7 +236,7 @@ def test_a_crash_while_writing_leaves_no_folder_and_keeps_the_previous_run(
     out, metrics = office_folder
     before = sorted(p.name for p in out.iterdir())
     with pytest.raises(RuntimeError, match="disk full"):
-        write_run(office, out)
+        write_run(office, out, overwrite=True)
     assert sorted(p.name for p in out.iterdir()) == before
     assert json.loads((out / "metrics.json").read_text()) == metrics
     assert not [p for p in out.parent.iterdir() if ".partial-" in p.name]
@@ -251,12 +245,19 @@ def test_a_crash_while_writing_leaves_no_folder_and_keeps_the_previous_run(
 _CLI = "import sys; from sim.cli import main; sys.exit(main(sys.argv[1:]))"
 
 
+def _default_sigint() -> None:
+    # A shell starts background jobs with SIGINT ignored, and a child inherits that: give
+    # the run the Ctrl-C a user's terminal would deliver.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _start_run(world: Path, out: Path) -> subprocess.Popen:
     return subprocess.Popen(
         [sys.executable, "-c", _CLI, "run", str(world), "--out", str(out), "--no-progress"],
         cwd=ROOT,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
+        preexec_fn=_default_sigint,
     )
 
 
@@ -300,20 +301,29 @@ def test_a_run_killed_hard_leaves_only_a_hidden_partial_that_the_next_run_remove
 # --- the command line and bad input --------------------------------------------------------------
 
 
-def test_linslam_run_writes_the_default_folder_and_is_deterministic(
+def test_linslam_run_writes_a_new_dated_folder_each_time_and_is_deterministic(
     box_world, tmp_path, monkeypatch, capsys
 ):
     monkeypatch.chdir(tmp_path)
-    assert main(["run", str(box_world), "--no-progress", "--no-baselines", "--seed", "3"]) == 0
-    folder = tmp_path / "runs" / "box-short-3"
-    assert capsys.readouterr().out.strip().endswith(str(Path("runs") / "box-short-3"))
-    first = json.loads((folder / "metrics.json").read_text())
+    argv = ["run", str(box_world), "--no-progress", "--no-baselines", "--seed", "3"]
+    assert main(argv) == 0
+    first_dir = Path(capsys.readouterr().out.strip().splitlines()[-1])
+    assert first_dir.parent == Path("runs") and first_dir.name.startswith("box-short-3-")
+    first = json.loads((tmp_path / first_dir / "metrics.json").read_text())
     assert set(first["ate_m"]) == {"odometry", "linslam"}
-    # again into the same folder: replaced, same numbers (timings aside)
-    assert main(["run", str(box_world), "--no-progress", "--no-baselines", "--seed", "3"]) == 0
-    second = json.loads((folder / "metrics.json").read_text())
+    # again (`make run` twice): a second folder beside the first, same numbers (timings aside)
+    assert main(argv) == 0
+    second_dir = Path(capsys.readouterr().out.strip().splitlines()[-1])
+    assert second_dir != first_dir and (tmp_path / first_dir / "metrics.json").is_file()
+    second = json.loads((tmp_path / second_dir / "metrics.json").read_text())
     assert second["ate_m"] == first["ate_m"] and second["rpe"] == first["rpe"]
     assert second["loops"] == first["loops"] and second["keyframes"] == first["keyframes"]
+    # into an explicit previous run: refused before any work, replaced with --overwrite
+    assert main([*argv, "--out", str(first_dir)]) == 2
+    assert "pass --overwrite" in capsys.readouterr().err
+    assert main([*argv, "--out", str(first_dir), "--overwrite"]) == 0
+    third = json.loads((tmp_path / first_dir / "metrics.json").read_text())
+    assert third["ate_m"] == first["ate_m"]
 
 
 def test_bad_input_is_one_line_and_exit_code_2(box_world, tmp_path, capsys):

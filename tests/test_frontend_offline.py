@@ -30,7 +30,7 @@ def log_dir(tmp_path_factory):
 def outputs(log_dir, tmp_path_factory):
     out = tmp_path_factory.mktemp("fe") / "run"
     code = main(
-        ["frontend", str(log_dir), "--out", str(out), "--no-progress", "--false-fraction", "0.2"]
+        ["frontend", str(log_dir), "--out", str(out), "--no-progress", "--false-loops", "0.2"]
     )
     assert code == 0
     return out
@@ -102,11 +102,19 @@ def test_frontend_refuses_a_folder_that_is_not_a_log_with_one_line(tmp_path, cap
     assert not (tmp_path / "out").exists()
 
 
-def test_frontend_refuses_to_overwrite_a_non_empty_output(log_dir, outputs, capsys):
+def test_frontend_refuses_to_overwrite_a_previous_output_without_overwrite(
+    log_dir, outputs, capsys, monkeypatch
+):
+    import frontends.offline
+
+    def not_now(*_args, **_kwargs):
+        raise AssertionError("the front-end ran before the output folder was checked")
+
+    monkeypatch.setattr(frontends.offline, "process_log", not_now)
     before = (outputs / "metrics.json").read_text()
     code = main(["frontend", str(log_dir), "--out", str(outputs), "--no-progress"])
     assert code == 2
-    assert "not empty" in capsys.readouterr().err
+    assert "holds a previous front-end output; pass --overwrite" in capsys.readouterr().err
     assert (outputs / "metrics.json").read_text() == before
 
 

@@ -163,6 +163,29 @@ def test_gps_bounds_the_drift_of_a_1km_loop(seed):
     assert error_on < rmse_aligned(without.poses, truth)
 
 
+def test_gps_triangles_help_the_seed_stage_where_odometry_drifts_far_beyond_the_gps_noise():
+    """§4.2 on the seed stage alone (refine="none"): the triangles are the only way GPS
+    shapes the seed's answer (without them the fixes only place it in ENU).
+
+    1 km loop, 5 % scale drift and 2 mrad of heading bias per 2 m step, fixes σ 1 m every
+    10 m. Measured RMSE in ENU: 42.1 m without triangles, 3.05 m with both kinds (0.072x),
+    5.2 m with the wide ones alone (0.12x). Where drift is small against the GPS noise the
+    triangles cost accuracy instead (1 % drift, σ 3 m: 6.6 m without, 37.7 m with), and the
+    consecutive triangles alone are worse in every case measured (docs/decisions.md).
+    """
+    rng = np.random.default_rng(3)
+    truth = loop_1km()
+    graph = drifting_odometry(truth, rng, scale=1.05, heading_bias_rad=2e-3)
+    gps = fixes(truth, rng, every=5, sigma_m=1.0)
+    no_triangles = GpsOptions(consecutive=False, wide=False)
+    off = solve(graph, refine="none", gps=gps, gps_options=no_triangles)
+    both = solve(graph, refine="none", gps=gps)
+    wide = solve(graph, refine="none", gps=gps, gps_options=GpsOptions(consecutive=False))
+    assert off.gps_triangles == 0 and both.gps_triangles > 0
+    assert rmse(both.poses, truth) < 0.2 * rmse(off.poses, truth)  # measured 0.072
+    assert rmse(wide.poses, truth) < 0.35 * rmse(off.poses, truth)  # measured 0.12
+
+
 def test_gps_misuse_is_refused():
     rng = np.random.default_rng(4)
     truth = random_trajectory(30, rng)

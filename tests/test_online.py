@@ -313,8 +313,11 @@ def test_cli_online_json_reports_stream_timings(tmp_path, capsys):
     summary = json.loads(capsys.readouterr().out)
     assert summary["nodes"] == 60 and summary["seconds"] > 0
     assert set(summary["update_ms"]) == {"median", "p99", "max"}
-    assert summary["chi2"] == pytest.approx(solve(read_g2o(path)).chi2, rel=1e-6)
-    assert 0.0 <= summary["lag_bound_max"] <= 0.1  # isotropic: no lag at all
+    # the stream's final estimate is the batch solve: measured 1.3e-14 relative in χ²
+    assert summary["chi2"] == pytest.approx(solve(read_g2o(path)).chi2, rel=1e-12)
+    # isotropic translation information: the weights do not depend on the headings, so
+    # nothing lags (measured exactly 0)
+    assert summary["lag_bound_max"] == 0.0
 
 
 def stream_graph_into(backend: OnlineBackEnd, graph: PoseGraph) -> None:

@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pydantic
 import pytest
+from shared_data import data_file
 
 from linslam import EdgeKind, InputError, PoseGraph, read_g2o
 from linslam.injection import inject_false_loops
@@ -24,8 +23,6 @@ from linslam.outliers import (
     variance_thresholds,
 )
 from linslam.se2 import between_batch, compose_batch
-
-DATA = Path(__file__).resolve().parent.parent.parent / "shared" / "data"
 
 SIGMA_XY_M, SIGMA_THETA_RAD = 0.05, 0.01
 INFORMATION = np.diag([1 / SIGMA_XY_M**2, 1 / SIGMA_XY_M**2, 1 / SIGMA_THETA_RAD**2])
@@ -361,13 +358,46 @@ def test_online_refuses_bad_input():
 
 @pytest.mark.parametrize("name", ["intel", "manhattan"])
 def test_ten_percent_injected_loops_on_real_data_meet_the_targets(name):
-    path = DATA / f"{name}.g2o"
-    if not path.exists():
-        pytest.skip(f"{path} is absent (the shared data sets live in ../shared/data)")
-    graph = read_g2o(path)
+    graph = read_g2o(data_file(name))
     n_loops = int(np.sum(graph.kind == EdgeKind.LOOP))
     for seed in (0, 1):
         spoiled, injected = inject_false_loops(graph, round(0.1 * n_loops), seed)
         scores = evaluate_rejection(detect_outliers(spoiled), injected)
         assert scores["recall"] >= 0.95, scores
         assert scores["precision"] >= 0.9, scores
+
+
+# --- §5: paths through constraints of low prior outlier probability come first -------------
+
+
+def test_alternative_paths_through_low_prior_constraints_come_first_even_with_more_hops():
+    import math
+
+    from linslam.outliers.paths import CON, NONE, RUN, SupportGraph
+
+    # A chain of 21 keyframes whose runs are at most 2 keyframes long: the chain alone needs
+    # 10 hops from 0 to 20, beyond max_hops = 3, so only constraints make alternatives.
+    options = OutlierOptions(max_run_keyframes=2, max_alternatives=1)
+    sg = SupportGraph(options)
+    step, cov = np.array([1.0, 0.0, 0.0]), np.eye(3) * 1e-4
+    sg.append_node(None, None)
+    for _ in range(20):
+        sg.append_node(step, cov)
+    cost = {p: -math.log1p(-p) for p in options.prior_probabilities}  # 0.1, 0.2, 0.3
+    T = np.array([20.0, 0.0, 0.0])
+    tested = sg.append_edge(0, 20, T, cov, cost[0.2], True)
+    # one hop, prior 0.3 (cost 0.357) against three hops through prior-0.1 constraints:
+    # 0 -> 10 -> 18 and a run 18 -> 20 (cost 3 x 0.105 = 0.316)
+    risky = sg.append_edge(0, 20, T, cov, cost[0.3], True)
+    first = sg.append_edge(0, 10, np.array([10.0, 0.0, 0.0]), cov, cost[0.1], True)
+    second = sg.append_edge(10, 18, np.array([8.0, 0.0, 0.0]), cov, cost[0.1], True)
+    sg.build_csr()
+    paths, owner = sg.candidate_paths(np.array([tested]))
+    assert owner.tolist() == [0]  # max_alternatives = 1: the best path only
+    hops = [tuple(hop) for hop in paths[0].tolist()]
+    assert hops == [(CON, first, 0), (CON, second, 0), (RUN, 18, 20)]
+    # With room for two, the one-hop risky constraint comes second.
+    sg.options = OutlierOptions(max_run_keyframes=2, max_alternatives=2)
+    paths, _ = sg.candidate_paths(np.array([tested]))
+    assert tuple(paths[1][1]) == (CON, risky, 0)  # the parallel constraint, no runs around it
+    assert paths[1][0][0] == paths[1][2][0] == NONE

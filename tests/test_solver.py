@@ -205,6 +205,32 @@ def test_ratio_rows_keep_middle_members_exact_on_noise_free_spins():
     assert pose_errors(solution.poses, sample.true_poses)[1] < 1e-8
 
 
+def test_ratio_rows_matter_on_noisy_spins_and_a_moderate_lambda_helps():
+    """§6.2's λ rows on noisy data, where λ changes the answer (noise-free, any λ is exact).
+
+    Error: the middle members' headings relative to their set's first member, RMSE over the
+    coincident sets of 12 noisy 200-keyframe graphs. Measured: 0.02647 rad at λ = 0, 0.02501
+    at λ = 1 (5.5 % lower), 0.0420 at λ = 10 (the rows then outweigh the measurements). The
+    seed's rows help little: a modest gain, and only near λ = 1.
+    """
+
+    def middle_heading_rmse(lambda_ratio: float) -> float:
+        errors = []
+        for seed in range(12):
+            sample = synthetic_graph(200, seed=seed, noise=True)
+            solution = solve(sample.graph, refine="none", lambda_ratio=lambda_ratio)
+            for members in solution.coincident_sets:
+                if len(members) > 2:
+                    est = solution.poses[members, 2] - solution.poses[members[0], 2]
+                    true = sample.true_poses[members, 2] - sample.true_poses[members[0], 2]
+                    errors.extend(wrap_angle(est - true)[1:-1])
+        return float(np.sqrt(np.mean(np.square(errors))))
+
+    without, moderate, heavy = (middle_heading_rmse(lam) for lam in (0.0, 1.0, 10.0))
+    assert moderate < 0.98 * without  # measured 0.945
+    assert heavy > 1.3 * without  # measured 1.59
+
+
 def test_explicit_eps_merges_more_keyframes():
     sample = synthetic_graph(200, seed=8)
     few = solve(sample.graph, refine="none").coincident_sets

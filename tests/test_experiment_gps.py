@@ -1,0 +1,53 @@
+"""End to end with GPS: `run_experiment` on the campus world's short route, with GPS in the
+back-end and without (headless, fixed seed). A file of its own, so that `make test`'s
+workers share the simulated runs evenly (each file's fixtures run in one worker)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from sim.harness.evaluation import compute_metrics
+from sim.harness.loop import simulate_and_estimate
+from sim.harness.run_data import ExperimentConfig
+
+CAMPUS = str(Path(__file__).resolve().parents[1] / "worlds" / "campus.yaml")
+
+
+def _run(config: ExperimentConfig):
+    return simulate_and_estimate(config, progress=False, threads=1)
+
+
+@pytest.fixture(scope="module")
+def campus_gps():
+    return compute_metrics(_run(ExperimentConfig(CAMPUS, route="short", baselines=False)))
+
+
+@pytest.fixture(scope="module")
+def campus_no_gps():
+    return compute_metrics(
+        _run(ExperimentConfig(CAMPUS, route="short", gps=False, baselines=False))
+    )
+
+
+def test_campus_with_gps_is_in_enu_within_the_gps_sigma(campus_gps):
+    m = campus_gps
+    assert m["gps_fixes"]["used"] is True
+    assert m["gps_fixes"]["keyframes_with_fix"] >= 50  # measured 93
+    # measured 0.446 m in ENU with fixes of σ 2 m: well inside one σ
+    assert m["ate_enu_m"]["linslam"] <= 0.5 * m["gps_sigma_m"]
+    # the fixes do not bend the map: centimetres after alignment (measured 0.0186 m)
+    assert m["ate_m"]["linslam"] < 0.05
+
+
+def test_campus_without_gps_is_not_georeferenced(campus_gps, campus_no_gps):
+    m = campus_no_gps
+    assert m["gps_fixes"]["used"] is False and m["gps_fixes"]["given_to_backend"] == 0
+    # the back-end's output is in its first keyframe's frame, 28 m from the ENU origin
+    # (measured 28.45 m against 0.446 m with GPS: 64x)
+    assert m["ate_enu_m"]["linslam"] > 20.0 * campus_gps["ate_enu_m"]["linslam"]
+    assert m["ate_enu_m"]["linslam"] > 5.0 * m["gps_sigma_m"]
+    # fitted to the same fixes afterwards, it is georeferenced as well as with GPS inside
+    # (measured 0.378 m, σ 2 m)
+    assert m["ate_georeferenced_m"]["linslam"] <= 0.6 * m["gps_sigma_m"]
