@@ -444,7 +444,8 @@ def write_outputs(result: OfflineResult, out_dir: str | Path, overwrite: bool = 
     return out_dir
 
 
-_LOOP_COLUMNS = (
+#: The columns of loops.csv, in order (`linslam run` adds the outlier module's verdicts).
+LOOP_COLUMNS = (
     "i",
     "k",
     "t_i_s",
@@ -475,14 +476,15 @@ _LOOP_COLUMNS = (
 
 def _csv_text(rows: list[dict[str, Any]]) -> str:
     buffer = io.StringIO()
-    writer = csv.DictWriter(buffer, fieldnames=_LOOP_COLUMNS, lineterminator="\n")
+    writer = csv.DictWriter(buffer, fieldnames=LOOP_COLUMNS, lineterminator="\n")
     writer.writeheader()
     for row in rows:
-        writer.writerow({key: _cell(row.get(key, "")) for key in _LOOP_COLUMNS})
+        writer.writerow({key: csv_cell(row.get(key, "")) for key in LOOP_COLUMNS})
     return buffer.getvalue()
 
 
-def _cell(value: Any) -> Any:
+def csv_cell(value: Any) -> Any:
+    """A loops.csv cell: floats with 6 significant digits."""
     if isinstance(value, float | np.floating):
         return f"{float(value):.6g}"
     return value
