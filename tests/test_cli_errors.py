@@ -221,6 +221,13 @@ def test_a_run_into_a_wall_writes_its_folder_and_exits_3(wall_world, tmp_path, c
     assert set(files_under(out).values()) == {0o644}
     assert stat.S_IMODE(out.stat().st_mode) == 0o755
     assert [p.name for p in tmp_path.iterdir()] == ["run"]
+    # `simulate` the same: its log written whole, the collision in summary.json, exit 3
+    log = tmp_path / "log"
+    code, stdout, err = cli(["simulate", wall_world, "--out", log, "--no-progress"], capsys)
+    assert code == 3, err
+    assert "STOPPED" in stdout
+    summary = json.loads((log / "summary.json").read_text())
+    assert summary["collision"]["obstacle"] == "walls[1]"
 
 
 def test_ctrl_c_prints_one_line_and_exits_130(graph_file, capsys, monkeypatch):

@@ -52,12 +52,16 @@ def test_compare_prints_one_markdown_row_per_file_with_every_methods_columns(tmp
     row = dict(zip(header, rows[0], strict=True))
     assert row["file"] == "loop.g2o" and row["N"] == "30" and row["M"] == str(graph.num_edges)
     for key, title in METHODS:
-        # noisy measurements: no method fits them exactly; every method took some time
-        assert float(row[f"{title} χ²"]) > 0 and float(row[f"{title} s"]) > 0
+        assert float(row[f"{title} χ²"]) > 0  # noisy measurements: no method fits them exactly
+        float(row[f"{title} s"])  # a number (to the millisecond: "0.000" for a fast one)
         assert (f"{title} GTSAM err" in row) == key.startswith("gtsam")
-    # the stages refine: each at most the one before (χ² of the seed, linear, Gauss-Newton)
-    stages = [float(row[f"linslam {stage} χ²"]) for stage in ("none", "linear", "gauss-newton")]
-    assert stages[0] >= stages[1] >= stages[2]
+    # the stages refine (χ² of the seed, linear, Gauss-Newton each at most the one before)
+    # and linslam's times are cumulative (what refine=<stage> costs)
+    stages = ("none", "linear", "gauss-newton")
+    chi2s = [float(row[f"linslam {stage} χ²"]) for stage in stages]
+    assert chi2s[0] >= chi2s[1] >= chi2s[2]
+    seconds = [float(row[f"linslam {stage} s"]) for stage in stages]
+    assert seconds == sorted(seconds)
     # An unknown file has no reference optimum, hence no ratio columns.
     assert "χ²_opt" not in header and not any(c.endswith("/opt") for c in header)
     # Small noise: LM reaches the optimum from either start, far below the seed's χ².

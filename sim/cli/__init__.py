@@ -3,8 +3,10 @@
 One module per command, each a plain function that `linslam.cli.make_app` registers.
 `solve` and `synth` need the core dependencies only; `run`, `simulate`, `frontend` and
 `ablate` need the `sim` extra, `compare` the `baselines` one: without it a command says in
-one line which extra to install. Known errors (`LinslamError`, `SimError`) become one line
-on stderr and exit code 2; anything else is a bug and keeps its traceback.
+one line which extra to install. Exit codes follow `linslam.cli`'s rule: 0 done, 1 some
+ablation cells failed, 2 one line on stderr for a known error (`LinslamError`, `SimError`, a
+usage or OS error), 3 a collision ended the route early, 130 interrupted; anything else is
+a bug and keeps its traceback.
 """
 
 from __future__ import annotations

@@ -20,6 +20,8 @@ from typing import Annotated
 
 import typer
 
+from sim.cli.console import ProgressOption
+
 
 def _interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt
@@ -64,13 +66,7 @@ def ablate(
     baselines: Annotated[
         bool, typer.Option(help="Also run the GTSAM baselines in every cell.")
     ] = True,
-    progress: Annotated[
-        bool,
-        typer.Option(
-            "--progress/--no-progress",
-            help="Progress on stderr (a bar on a terminal, a line per 10 % otherwise).",
-        ),
-    ] = True,
+    progress: ProgressOption = True,
 ) -> None:
     """Run an ablation grid of experiments and summarise ATE per method and configuration."""
     from linslam import REFINE_CHOICES

@@ -7,6 +7,8 @@ from typing import Annotated
 
 import typer
 
+from sim.cli.console import ProgressOption
+
 #: The files every front-end output folder holds (`frontends.offline.write_outputs`).
 FRONTEND_MARKERS = ("graph.g2o", "metrics.json", "frontend.yaml")
 
@@ -47,13 +49,7 @@ def frontend(
             "--overwrite/--no-overwrite", help="replace --out if it holds a previous output"
         ),
     ] = False,
-    progress: Annotated[
-        bool,
-        typer.Option(
-            "--progress/--no-progress",
-            help="progress on stderr (a bar on a terminal, a line per 10 % otherwise)",
-        ),
-    ] = True,
+    progress: ProgressOption = True,
 ) -> None:
     """KISS-ICP odometry, keyframes and loop closures: writes graph.g2o, odometry.tum,
     loops.csv and metrics.json."""

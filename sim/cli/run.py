@@ -12,6 +12,8 @@ from typing import Annotated
 
 import typer
 
+from sim.cli.console import ProgressOption
+
 _DEFAULT_WORLD = Path("worlds/office.yaml")
 
 
@@ -56,13 +58,7 @@ def run(
         bool, typer.Option(help="Replace --out if it holds a previous run.")
     ] = False,
     threads: Annotated[int, typer.Option(min=1, help="KISS-ICP and ray-casting threads.")] = 1,
-    progress: Annotated[
-        bool,
-        typer.Option(
-            "--progress/--no-progress",
-            help="Progress on stderr (a bar on a terminal, a line per 10 % otherwise).",
-        ),
-    ] = True,
+    progress: ProgressOption = True,
 ) -> None:
     """Simulate a route with KISS-ICP and linslam in the loop, run the baselines on the same
     graph, and write trajectories, graph, metrics, plots and report.md into one folder."""

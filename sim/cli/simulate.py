@@ -12,6 +12,8 @@ from typing import Annotated
 
 import typer
 
+from sim.cli.console import ProgressOption
+
 #: The files every log folder holds (`sim.world.recording`).
 LOG_MARKERS = ("scans.npz", "summary.json")
 
@@ -32,13 +34,7 @@ def simulate(
     overwrite: Annotated[
         bool, typer.Option(help="Replace --out if it holds a previous log.")
     ] = False,
-    progress: Annotated[
-        bool,
-        typer.Option(
-            "--progress/--no-progress",
-            help="Progress on stderr (a bar on a terminal, a line per 10 % otherwise).",
-        ),
-    ] = True,
+    progress: ProgressOption = True,
 ) -> None:
     """Run a route headless: scans, GPS, wheel odometry and ground truth into one folder."""
     import signal

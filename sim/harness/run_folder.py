@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from frontends.offline import LabelThresholds, loop_rows
+from frontends.offline import LOOP_COLUMNS, LabelThresholds, csv_cell, loop_rows
 from linslam.formats import write_g2o, write_tum
 from sim.harness import plots, report
 from sim.harness.evaluation import compute_metrics
@@ -61,36 +61,7 @@ def resolved_config(data: RunData, threads: int | None) -> dict[str, Any]:
 #: loops.csv: the front-end's columns (`frontends.offline.loop_rows`: every candidate with
 #: its scores and the front-end's verdict, every injected closure, the ground-truth label),
 #: then the outlier module's verdict on each closure sent to the back-end.
-LOOP_COLUMNS = (
-    "i",
-    "k",
-    "t_i_s",
-    "t_k_s",
-    "source",
-    "verdict",
-    "sent",
-    "outlier_verdict",
-    "in_solver",
-    "outlier_reason",
-    "x",
-    "y",
-    "theta",
-    "prior_x",
-    "prior_y",
-    "prior_theta",
-    "distance_m",
-    "inlier_ratio",
-    "rmse_m",
-    "prior_translation_m",
-    "prior_rotation_deg",
-    "confidence",
-    "gt_x",
-    "gt_y",
-    "gt_theta",
-    "error_m",
-    "error_deg",
-    "true",
-)
+RUN_LOOP_COLUMNS = (*LOOP_COLUMNS, "outlier_verdict", "in_solver", "outlier_reason")
 
 
 def loops_csv(data: RunData) -> str:
@@ -112,7 +83,7 @@ def loops_csv(data: RunData) -> str:
     injected = iter(injected_sent)
     candidate = 0
     buffer = io.StringIO()
-    writer = csv.DictWriter(buffer, fieldnames=LOOP_COLUMNS, lineterminator="\n")
+    writer = csv.DictWriter(buffer, fieldnames=RUN_LOOP_COLUMNS, lineterminator="\n")
     writer.writeheader()
     for row in rows:
         if row["source"] == "verified":
@@ -126,14 +97,8 @@ def loops_csv(data: RunData) -> str:
             row["outlier_verdict"] = record.verdict.name.lower()
             row["in_solver"] = int(record.in_solver)
             row["outlier_reason"] = record.reason
-        writer.writerow({key: _csv_cell(row.get(key, "")) for key in LOOP_COLUMNS})
+        writer.writerow({key: csv_cell(row.get(key, "")) for key in RUN_LOOP_COLUMNS})
     return buffer.getvalue()
-
-
-def _csv_cell(value: Any) -> Any:
-    if isinstance(value, float | np.floating):
-        return f"{float(value):.6g}"
-    return value
 
 
 def write_run_folder(
