@@ -1,4 +1,5 @@
-"""`linslam frontend LOGDIR`: run the front-end on a recorded log, offline."""
+"""`linslam frontend LOG`: run the front-end on a recorded log (a log folder written by
+`linslam simulate` or `linslam import`, or a CARMEN .log/.log.gz)."""
 
 from __future__ import annotations
 
@@ -17,7 +18,9 @@ _UNITS = {"_m": "m", "_s": "s", "_deg": "deg", "_pct": "%", "_per_100m": "deg/10
 
 
 def frontend(
-    log_dir: Annotated[Path, typer.Argument(help="a log folder written by `linslam simulate`")],
+    log_dir: Annotated[
+        Path, typer.Argument(help="a log folder (`linslam simulate`/`import`) or a CARMEN log")
+    ],
     out: Annotated[
         Path | None,
         typer.Option(
@@ -28,7 +31,8 @@ def frontend(
         ),
     ] = None,
     config: Annotated[
-        Path | None, typer.Option("--config", help="front-end YAML (default: built-in)")
+        Path | None,
+        typer.Option("--config", help="front-end YAML: overrides only what it names"),
     ] = None,
     false_loops: Annotated[
         float | None,
@@ -53,32 +57,35 @@ def frontend(
 ) -> None:
     """KISS-ICP odometry, keyframes and loop closures: writes graph.g2o, odometry.tum,
     loops.csv and metrics.json."""
-    from frontends.config import FalseLoopConfig, load_frontend_config
-    from frontends.offline import process_log, read_sensor_log, write_outputs
+    from frontends.config import read_frontend_overrides
+    from frontends.offline import evaluate_log, write_outputs
+    from frontends.recorded import read_recorded_log
+    from frontends.sensor_profile import frontend_config_for_log
     from sim.cli.console import results_console
     from sim.harness.outputs import check_output_folder, dated_folder
     from sim.harness.progress import Progress
 
-    log = read_sensor_log(log_dir)  # refuses a missing or corrupt log before any work
-    out_dir = out if out is not None else dated_folder(f"{Path(log_dir).resolve().name}-frontend")
+    log = read_recorded_log(log_dir)  # refuses a missing or corrupt log before any work
+    name = Path(log_dir).resolve().name.removesuffix(".gz").removesuffix(".log")
+    out_dir = out if out is not None else dated_folder(f"{name}-frontend")
     check_output_folder(
         out_dir, overwrite=overwrite, markers=FRONTEND_MARKERS, kind="front-end output"
     )
-    cfg = load_frontend_config(config)
-    if config is None:  # the built-in ranges follow the recorded lidar, as in `linslam run`
-        sensor = _recorded_ranges(log_dir)
-        if sensor is not None:
-            cfg = cfg.for_sensor(*sensor)
-    updates = {}
+    overrides = read_frontend_overrides(config) if config is not None else {}
+    injection = {}
     if false_loops is not None:
-        updates["fraction"] = false_loops
+        injection["fraction"] = false_loops
     if seed is not None:
-        updates["seed"] = seed
-    if updates:
-        injection = FalseLoopConfig.model_validate({**cfg.false_loops.model_dump(), **updates})
-        cfg = cfg.model_copy(update={"false_loops": injection})
-    with Progress(len(log.scan_times_s), "scan", f"front-end {log_dir}", enabled=progress) as bar:
-        _, result = process_log(log_dir, cfg, on_scan=lambda _s: bar.update())
+        injection["seed"] = seed
+    if injection:
+        overrides = {
+            **overrides,
+            "false_loops": {**overrides.get("false_loops", {}), **injection},
+        }
+    # the sensor's values (its ranges, or those derived from the log) stay unless named
+    cfg, _ = frontend_config_for_log(log, overrides)
+    with Progress(log.scans, "scan", f"front-end {log_dir}", enabled=progress) as bar:
+        result = evaluate_log(log, cfg, on_scan=lambda _s: bar.update())
     write_outputs(result, out_dir, overwrite=overwrite)
 
     from rich.table import Table
@@ -106,21 +113,3 @@ def _unit(key: str) -> str:
         if key.endswith(suffix):
             return unit
     return ""
-
-
-def _recorded_ranges(log_dir: Path) -> tuple[float, float] | None:
-    """The lidar's (min, max) range recorded in the log's scans.npz, if it has them."""
-    import zipfile
-
-    import numpy as np
-
-    from linslam.errors import InputError
-
-    scans_path = Path(log_dir) / "scans.npz"
-    try:
-        with np.load(scans_path) as npz:
-            if not {"min_range_m", "max_range_m"} <= set(npz.files):
-                return None
-            return float(npz["min_range_m"]), float(npz["max_range_m"])
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as error:
-        raise InputError(f"cannot read the lidar's ranges: {error}", scans_path) from None
