@@ -237,8 +237,10 @@ def test_ctrl_c_prints_one_line_and_exits_130(graph_file, capsys, monkeypatch):
     def interrupted(*_args, **_kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(linslam.formats, "read_g2o", interrupted)
+    # the package's lazy name first: it resolves to linslam.formats' function, which must
+    # still be the real one when monkeypatch records what to put back
     monkeypatch.setattr(linslam, "read_g2o", interrupted, raising=False)
+    monkeypatch.setattr(linslam.formats, "read_g2o", interrupted)
     code, _, err = cli(["solve", graph_file], capsys)
     assert code == 130
     assert err.strip() == "linslam: interrupted"
