@@ -37,7 +37,7 @@ from frontends.log_folder import read_log_folder
 from frontends.pipeline import BackEnd, FrontEnd, OdometryOnlyBackEnd
 from frontends.sensor_log import SensorLog, interpolate_poses
 from linslam.errors import InputError
-from linslam.formats import write_g2o, write_tum
+from linslam.formats import current_umask, write_g2o, write_tum
 from linslam.se2 import between_batch, compose_batch
 
 logger = logging.getLogger(__name__)
@@ -350,6 +350,7 @@ def write_outputs(result: OfflineResult, out_dir: str | Path, overwrite: bool = 
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     frontend = result.frontend
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    tmp.chmod(0o777 & ~current_umask())  # mkdtemp's folder is private; the outputs are not
     try:
         write_g2o(tmp / "graph.g2o", frontend.pose_graph())
         write_tum(
@@ -372,7 +373,8 @@ def write_outputs(result: OfflineResult, out_dir: str | Path, overwrite: bool = 
     return out_dir
 
 
-_LOOP_COLUMNS = (
+#: The columns of loops.csv, in order (`linslam run` adds the outlier module's verdicts).
+LOOP_COLUMNS = (
     "i",
     "k",
     "t_i_s",
@@ -403,14 +405,15 @@ _LOOP_COLUMNS = (
 
 def _csv_text(rows: list[dict[str, Any]]) -> str:
     buffer = io.StringIO()
-    writer = csv.DictWriter(buffer, fieldnames=_LOOP_COLUMNS, lineterminator="\n")
+    writer = csv.DictWriter(buffer, fieldnames=LOOP_COLUMNS, lineterminator="\n")
     writer.writeheader()
     for row in rows:
-        writer.writerow({key: _cell(row.get(key, "")) for key in _LOOP_COLUMNS})
+        writer.writerow({key: csv_cell(row.get(key, "")) for key in LOOP_COLUMNS})
     return buffer.getvalue()
 
 
-def _cell(value: Any) -> Any:
+def csv_cell(value: Any) -> Any:
+    """A loops.csv cell: floats with 6 significant digits."""
     if isinstance(value, float | np.floating):
         return f"{float(value):.6g}"
     return value

@@ -11,6 +11,7 @@ import logging
 import math
 import os
 import re
+import stat
 import tempfile
 import warnings
 from collections import Counter
@@ -94,11 +95,14 @@ def read_g2o(path: str | Path, report: G2oReadReport | None = None) -> PoseGraph
     report = report if report is not None else G2oReadReport()
     try:
         data = path.read_bytes()
+    except IsADirectoryError:
+        raise InputError("is a folder, not a g2o file", path) from None
     except OSError as error:
         raise InputError(f"cannot read the file: {error.strerror}", path) from None
     skipped: Counter[str] = Counter()
     parsed = _parse_fast(data, skipped)
-    if parsed is None:
+    if parsed is None or not (len(parsed.vertex_ids) or len(parsed.edge_i)):
+        # Nothing parsed fast: the line reader says why (binary, no 2D tags, a bad line).
         skipped = Counter()
         parsed = _parse_by_line(data, path, skipped)
     report.skipped_tags.update(skipped)
@@ -281,7 +285,13 @@ def _parse_fast(data: bytes, skipped: Counter[str]) -> _Parsed | None:
 
 def _parse_by_line(data: bytes, path: Path, skipped: Counter[str]) -> _Parsed:
     """The reference reader, one line at a time: exact messages with line numbers."""
-    text = data.decode(errors="replace")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as error:
+        raise InputError(
+            f"not a text g2o file (byte {error.start} is not UTF-8): give a 2D g2o pose graph",
+            path,
+        ) from None
     vertex_ids: list[int] = []
     vertex_poses: list[tuple[float, ...]] = []
     vertex_lines: dict[int, int] = {}
@@ -345,13 +355,25 @@ def _parse_by_line(data: bytes, path: Path, skipped: Counter[str]) -> _Parsed:
 
 @contextmanager
 def atomic_write(path: str | Path, mode: str = "w") -> Iterator[TextIO]:
-    """Open a temporary file beside `path`; rename it onto `path` only if the block succeeds."""
+    """Open a temporary file beside `path`; rename it onto `path` only if the block succeeds.
+
+    The file gets the mode a plain `open` would give it (0644 under umask 022), or, when it
+    replaces an existing file, that file's mode: temporary files are created private, and a
+    rename must not make a shared output unreadable or change an input's permissions.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    if path.is_dir():
+        raise IsADirectoryError(21, "is a folder; give a file name", str(path))
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, mode) as handle:
             yield handle
+        try:
+            file_mode = stat.S_IMODE(path.stat().st_mode)
+        except FileNotFoundError:
+            file_mode = 0o666 & ~current_umask()
+        os.chmod(tmp, file_mode)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -389,6 +411,13 @@ def _format_rows(tag: bytes, columns: list[NDArray]) -> Iterator[bytes]:
             blocks.append(block)
         text = np.hstack(blocks)
         yield text[text != 0].tobytes()
+
+
+def current_umask() -> int:
+    """The process's umask (read by setting it and putting it back at once)."""
+    umask = os.umask(0o022)
+    os.umask(umask)
+    return umask
 
 
 def format_g2o(graph: PoseGraph, poses: NDArray[np.float64] | None = None) -> str:
@@ -461,11 +490,22 @@ def read_tum(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.float64]
     """Timestamps and `(N, 3)` planar poses of a TUM trajectory file."""
     path = Path(path)
     try:
-        rows = np.loadtxt(path, comments="#", ndmin=2)
-    except (OSError, ValueError) as error:
-        raise InputError(f"not a TUM trajectory: {error}", path) from None
+        with warnings.catch_warnings():  # an empty file is refused below, not warned about
+            warnings.simplefilter("ignore", UserWarning)
+            rows = np.loadtxt(path, comments="#", ndmin=2)
+    except (OSError, ValueError, UnicodeDecodeError) as error:
+        raise InputError(f"not a TUM trajectory: {' '.join(str(error).split())}", path) from None
+    if rows.size == 0:
+        raise InputError("the TUM trajectory holds no poses", path)
     if rows.shape[1] != 8:
         raise InputError(
             f"TUM rows need 8 columns (t x y z qx qy qz qw), found {rows.shape[1]}", path
+        )
+    bad = np.flatnonzero(~np.isfinite(rows).all(axis=1))
+    if bad.size:
+        raise InputError(
+            f"pose {bad[0] + 1} (of {len(rows)}) holds a non-finite value; every entry must "
+            "be a finite number",
+            path,
         )
     return tum_to_poses(rows)

@@ -7,11 +7,16 @@ from typing import Annotated
 
 import typer
 
+#: The largest graph `synth` writes: about 1 GB of g2o text, far past any benchmark here.
+MAX_KEYFRAMES = 10_000_000
+
 
 def synth(
     output: Annotated[Path, typer.Argument(metavar="OUT.g2o", help="Where to write the graph.")],
-    keyframes: Annotated[int, typer.Option(min=3, help="Number of keyframes.")] = 500,
-    seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
+    keyframes: Annotated[
+        int, typer.Option(min=3, max=MAX_KEYFRAMES, help="Number of keyframes.")
+    ] = 500,
+    seed: Annotated[int, typer.Option(min=0, help="Random seed.")] = 0,
     noise: Annotated[
         bool, typer.Option("--noise/--no-noise", help="Add measurement noise.")
     ] = True,
@@ -47,10 +52,14 @@ def synth(
 ) -> None:
     """A synthetic pose graph (linslam.synthetic's worlds, or a linslam.stress family);
     ground truth beside it (.tum, stamped with the keyframe ids)."""
+    from linslam.cli.solve import check_output_file
     from linslam.formats import write_g2o, write_tum
     from linslam.stress import stress_graph
     from linslam.synthetic import world_graph
 
+    truth_path = output.with_suffix(".truth.tum")
+    for path in (output, truth_path):  # both or neither: check before writing either
+        check_output_file(path)
     if stress is None:
         world = world or "default"
         sample = world_graph(world, keyframes, seed=seed, noise=noise)  # type: ignore[arg-type]
@@ -62,7 +71,6 @@ def synth(
         )  # fmt: skip
         what = f"{stress} stress graph"
     write_g2o(output, sample.graph, sample.true_poses)
-    truth_path = output.with_suffix(".truth.tum")
     write_tum(truth_path, sample.graph.node_ids.astype(float), sample.true_poses)
     typer.echo(
         f"wrote {output} ({what}, {sample.graph.num_nodes} keyframes, "
