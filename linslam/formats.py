@@ -99,6 +99,7 @@ def read_g2o(path: str | Path, report: G2oReadReport | None = None) -> PoseGraph
         raise InputError("is a folder, not a g2o file", path) from None
     except OSError as error:
         raise InputError(f"cannot read the file: {error.strerror}", path) from None
+    _check_utf8(data, path)
     skipped: Counter[str] = Counter()
     parsed = _parse_fast(data, skipped)
     if parsed is None or not (len(parsed.vertex_ids) or len(parsed.edge_i)):
@@ -283,15 +284,22 @@ def _parse_fast(data: bytes, skipped: Counter[str]) -> _Parsed | None:
     )
 
 
-def _parse_by_line(data: bytes, path: Path, skipped: Counter[str]) -> _Parsed:
-    """The reference reader, one line at a time: exact messages with line numbers."""
+def _check_utf8(data: bytes, path: Path) -> None:
+    """Refuse a binary or non-UTF-8 file in one line (decoded only if it is not ASCII)."""
+    if not np.any(np.frombuffer(data, dtype=np.uint8) >= 0x80):
+        return
     try:
-        text = data.decode("utf-8")
+        data.decode("utf-8")
     except UnicodeDecodeError as error:
         raise InputError(
             f"not a text g2o file (byte {error.start} is not UTF-8): give a 2D g2o pose graph",
             path,
         ) from None
+
+
+def _parse_by_line(data: bytes, path: Path, skipped: Counter[str]) -> _Parsed:
+    """The reference reader, one line at a time: exact messages with line numbers."""
+    text = data.decode("utf-8")  # checked by `_check_utf8`
     vertex_ids: list[int] = []
     vertex_poses: list[tuple[float, ...]] = []
     vertex_lines: dict[int, int] = {}

@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -277,11 +278,18 @@ def _kill_while_writing(process: subprocess.Popen, parent: Path, sig: int) -> bo
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_a_run_terminated_while_writing_leaves_nothing(box_world, tmp_path, sig):
     out = tmp_path / "run"
-    process = _start_run(box_world, out)
-    caught = _kill_while_writing(process, tmp_path, sig)
-    assert caught, "the run finished before it could be interrupted"
-    assert process.returncode != 0
-    assert list(tmp_path.iterdir()) == []
+    # The signal can land after the last rename (the writing takes ~0.1 s): then the run
+    # is complete and whole, and it is tried again until one is interrupted mid-write.
+    for _ in range(4):
+        process = _start_run(box_world, out)
+        assert _kill_while_writing(process, tmp_path, sig), "the run ended before writing"
+        if process.returncode != 0:
+            assert list(tmp_path.iterdir()) == []  # interrupted: nothing, not even a partial
+            return
+        assert [p.name for p in tmp_path.iterdir()] == ["run"]  # finished first: whole
+        assert (out / "metrics.json").is_file()
+        shutil.rmtree(out)
+    pytest.fail("every run finished writing before the signal landed")
 
 
 def test_a_run_killed_hard_leaves_only_a_hidden_partial_that_the_next_run_removes(
