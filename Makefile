@@ -22,9 +22,12 @@ install: $(STAMP)
 run: $(STAMP)
 	$(BIN)/linslam run
 
-## the whole test suite (what CI runs)
+## the whole test suite (what CI runs), on both cores of the 2-core machines it is timed on:
+## pytest-xdist workers, each test file in one worker, so a file's module fixtures (a simulated
+## run) are computed once. `make test TEST_WORKERS=4` on a bigger machine; 0 runs serially.
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
@@ -35,8 +38,8 @@ format: $(STAMP)
 	$(BIN)/ruff check --fix .
 
 ## slow measurements (tens of minutes): ratios against baselines measured in the same run
-BENCHMARKS := cli_startup solve_speed online_stream online_gps outliers distributed sim_speed frontend_speed \
-              pipeline_speed ablation_executors carmen
+BENCHMARKS := cli_startup solve_speed stress scale online_stream online_gps outliers distributed \
+              sim_speed frontend_speed pipeline_speed ablation_executors carmen
 bench: $(STAMP)
 	@for b in $(BENCHMARKS); do echo "== benchmarks.$$b"; $(BIN)/python -m benchmarks.$$b || exit 1; done
 

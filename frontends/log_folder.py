@@ -13,13 +13,14 @@ from __future__ import annotations
 
 import shutil
 import tempfile
+import zipfile
 from pathlib import Path
 
 import numpy as np
 
 from frontends.sensor_log import SensorLog
 from linslam.errors import InputError
-from linslam.formats import read_tum, write_tum
+from linslam.formats import current_umask, read_tum, write_tum
 
 
 def read_log_folder(log_dir: str | Path) -> SensorLog:
@@ -43,7 +44,7 @@ def read_log_folder(log_dir: str | Path) -> SensorLog:
             max_range = float(npz["max_range_m"]) if "max_range_m" in npz.files else None
     except KeyError as error:
         raise InputError(f"scans.npz lacks the array {error}", scans_path) from None
-    except (OSError, ValueError) as error:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as error:  # a corrupt archive
         raise InputError(f"cannot read scans.npz: {error}", scans_path) from None
     if ranges.ndim != 2 or ranges.shape != (len(t_s), len(angles)):
         raise InputError(
@@ -51,6 +52,15 @@ def read_log_folder(log_dir: str | Path) -> SensorLog:
         )
     if len(t_s) == 0:
         raise InputError("the log holds no scans", scans_path)
+    # No-return beams are inf; NaN (or a non-finite time or angle) is a broken log.
+    broken = {
+        "t_s": ~np.isfinite(t_s),
+        "angles_rad": ~np.isfinite(angles),
+        "ranges_m": np.isnan(ranges).any(axis=1),
+    }
+    for name, bad in broken.items():
+        if bad.any():
+            raise InputError(f"{name}: NaN or non-finite at index {np.argmax(bad)}", scans_path)
     if not np.all(np.diff(t_s) > 0):
         raise InputError("scan times t_s are not strictly increasing", scans_path)
     wheel_t = wheel = truth_t = truth = None
@@ -104,7 +114,7 @@ def write_log_folder(log: SensorLog, out_dir: str | Path, overwrite: bool = Fals
             write_tum(tmp / "ground_truth.tum", log.truth_times_s, log.truth_poses)
         if log.warnings:
             (tmp / "import_warnings.txt").write_text("\n".join(log.warnings) + "\n")
-        tmp.chmod(0o755)
+        tmp.chmod(0o777 & ~current_umask())  # mkdtemp's folder is private; the log is not
         if out_dir.exists():
             shutil.rmtree(out_dir)
         tmp.rename(out_dir)

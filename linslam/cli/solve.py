@@ -16,6 +16,28 @@ from typing import Annotated
 
 import typer
 
+#: `--add-outliers` at most this many times the graph's constraints: beyond it the false
+#: closures are nearly the whole graph, and the count only costs memory.
+MAX_OUTLIERS_PER_CONSTRAINT = 10
+
+
+def check_output_file(path: Path) -> None:
+    """Refuse an output path that cannot become a file (a folder, an unwritable place)."""
+    import os
+
+    from linslam.errors import InputError
+
+    if path.is_dir():
+        raise InputError("is a folder; give -o a file name", path)
+    parent = path.parent if str(path.parent) else Path(".")
+    existing = parent
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise InputError(f"{existing} is not a folder; -o cannot be written", path)
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise InputError(f"cannot write into {existing}: permission denied", path)
+
 
 def solve_summary(graph, solution, read_seconds: float) -> dict:
     """The JSON-ready summary of a solve (keys documented in the README)."""
@@ -25,14 +47,46 @@ def solve_summary(graph, solution, read_seconds: float) -> dict:
         "edges": graph.num_edges,
         "coincident_sets": len(solution.coincident_sets),
         "coincident_keyframes": int(sum(len(s) for s in solution.coincident_sets)),
+        "coincidence": coincidence_summary(graph, solution),
         "scale": solution.scale,
         "chi2": solution.chi2,
         "seconds": solution.seconds,
         "read_seconds": read_seconds,
-        "stages": {
-            stage.name: {"seconds": stage.seconds, "chi2": stage.chi2} for stage in solution.stages
-        },
+        "stages": {stage.name: stage_summary(stage) for stage in solution.stages},
     }
+
+
+def stage_summary(stage) -> dict:
+    """χ² and seconds of a stage; iterations, stop reason and how it chose, where it did."""
+    summary = {"seconds": stage.seconds, "chi2": stage.chi2}
+    if stage.iterations is not None:
+        summary |= {"iterations": stage.iterations, "stop_reason": stage.stop_reason}
+    return stage.details | summary  # the stage's own χ² and seconds win over any detail
+
+
+def coincidence_summary(graph, solution) -> dict | None:
+    """The rule that formed the coincident sets (§2.3), and why each member joined."""
+    c = solution.coincidence
+    if c is None:
+        return None
+    ids = graph.node_ids
+    sets = []
+    for members in solution.coincident_sets:
+        # Every member after the first joined because of these (the rule's inputs).
+        joined = [
+            {"keyframe": int(ids[j]), "step_m": float(c.step_m[j]),
+             "mahalanobis2": float(c.mahalanobis2[j]), "offset_m": float(c.offset_m[j])}
+            for j in members[1:]
+        ]  # fmt: skip
+        sets.append({"keyframes": [int(ids[j]) for j in members], "joined": joined})
+    rule = (
+        f"step d² < {c.chi2_threshold:.4g} (χ²(2) 99%) and within {c.cap_m:.4g} m of the "
+        "set's first member"
+        if c.rule == "significance"
+        else f"step shorter than eps = {c.eps_m} m"
+    )
+    return {"rule": c.rule, "why": rule, "chi2_threshold": c.chi2_threshold,
+            "cap_m": c.cap_m, "eps_m": c.eps_m, "sets": sets}  # fmt: skip
 
 
 def outlier_summary(original, graph, solution, injected, rejection) -> dict:
@@ -57,7 +111,7 @@ def solve(
     graph_path: Annotated[Path, typer.Argument(metavar="IN.g2o", help="2D pose graph (g2o).")],
     output: Annotated[
         Path | None,
-        typer.Option("-o", "--output", metavar="OUT.g2o", help="Write the solved graph here."),
+        typer.Option("-o", "--out", metavar="OUT.g2o", help="Write the solved graph here."),
     ] = None,
     refine: Annotated[
         str, typer.Option(help="Stages after the seed: none, linear or gauss-newton.")
@@ -75,7 +129,7 @@ def solve(
     add_outliers: Annotated[
         int, typer.Option(min=0, metavar="N", help="Inject N random false loop closures first.")
     ] = 0,
-    seed: Annotated[int, typer.Option(help="Seed of the injected outliers.")] = 0,
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the injected outliers.")] = 0,
     reject_outliers: Annotated[
         bool, typer.Option("--reject-outliers", help="Test constraints by cycle consistency (§5).")
     ] = False,
@@ -91,12 +145,22 @@ def solve(
     from linslam import solve as solve_graph
     from linslam.formats import G2oReadReport, write_g2o
 
+    if output is not None:
+        check_output_file(output)  # before the work: a bad -o costs nothing
     start = time.perf_counter()
     report = G2oReadReport()
     graph = read_g2o(graph_path, report)
     read_seconds = time.perf_counter() - start
     original = graph
     injected = None
+    if add_outliers > MAX_OUTLIERS_PER_CONSTRAINT * graph.num_edges:
+        from linslam.errors import InputError
+
+        raise InputError(
+            f"--add-outliers {add_outliers}: at most {MAX_OUTLIERS_PER_CONSTRAINT} false "
+            f"closures per constraint of the graph ({graph.num_edges} constraints)",
+            graph_path,
+        )
     if add_outliers:
         from linslam.injection import inject_false_loops
 
@@ -151,8 +215,8 @@ def _solve_online(graph, graph_path, output, refine, eps, as_json, read_seconds)
     from linslam.online import stream_graph
 
     result = stream_graph(graph, refine=refine, eps=eps)
-    if output is not None:
-        write_g2o(output, graph, result.poses)
+    if output is not None:  # a FIX line holds its keyframe where the file put it
+        write_g2o(output, graph, graph.held_at_fixed(result.poses))
     summary = {
         "file": graph.source,
         "nodes": graph.num_nodes,

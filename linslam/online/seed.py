@@ -1,9 +1,10 @@
 """The seed's Processes 1 and 2 as data arrive: coincident sets and similarity rows (§2).
 
 Every keyframe's predecessor is the previous keyframe (the chain). On arrival a keyframe
-closer than `ε` to its predecessor joins the predecessor's coincident set and adds no
-position unknown (and no virtual node); otherwise it opens a set whose virtual node is
-defined there and then by its odometry constraint (§2.3). Every constraint is re-expressed
+whose step is not significant (the batch's rule, `linslam.structure`) joins the
+predecessor's coincident set and adds no position unknown (and no virtual node); otherwise
+it opens a set whose virtual node is defined there and then by its odometry constraint
+(§2.3). Every constraint is re-expressed
 between its ends' sets and appends its two similar-triangle rows, one at each end's set
 (DESIGN.md's Process 1 reading). Nothing proportional to the graph is rebuilt per call;
 `estimate` solves the seed's system from these buffers when asked.
@@ -21,7 +22,13 @@ from linslam.errors import GraphError
 from linslam.online.arrivals import Arrivals
 from linslam.rows import Rows
 from linslam.se2 import compose_pose, inverse_batch, inverse_pose
-from linslam.structure import EPS_FLOOR_M, EPS_SIGMAS, ReducedGraph, SpanningTree
+from linslam.structure import (
+    ReducedGraph,
+    RunningMotionCap,
+    SpanningTree,
+    step_is_coincident,
+    step_mahalanobis2_scalar,
+)
 
 
 class SeedSystem:
@@ -29,13 +36,14 @@ class SeedSystem:
 
     Args:
         arrivals: the keyframes and constraints (shared with the other stages).
-        eps: coincidence threshold in metres; None: `EPS_SIGMAS` σ of each odometry
-            constraint's translation (floor `EPS_FLOOR_M`), as the batch.
+        eps: coincidence threshold in metres; None: the batch's significance test
+            (`linslam.structure.coincident_steps`), its cap from the steps so far.
     """
 
     def __init__(self, arrivals: Arrivals, eps: float | None) -> None:
         self.arrivals = arrivals
         self.eps = eps
+        self._motion = RunningMotionCap()
         self.var = Rows()  # the seed's single variance per constraint (§4.3)
         # Keyframes.
         self.group = Rows(dtype=np.intp)  # coincident set (§2.3)
@@ -78,15 +86,22 @@ class SeedSystem:
     def add_keyframe(self, n: int, e: int, T_prev_new, cov: NDArray) -> None:
         """Process 1 (§2.3): keyframe `n` joins its predecessor's set, or opens a new one."""
         prev = n - 1
-        # ε: EPS_SIGMAS σ of the translation, σ² the largest eigenvalue of its 2x2 covariance.
-        a, b, d = cov[0, 0], cov[0, 1], cov[1, 1]
-        sigma = math.sqrt(0.5 * (a + d) + math.hypot(0.5 * (a - d), b))
-        eps = max(EPS_SIGMAS * sigma, EPS_FLOOR_M) if self.eps is None else self.eps
+        # The batch's significance rule (linslam.structure) on the stored constraint `e`,
+        # whose covariance is `cov`, with the cap of the steps so far.
+        T_first = compose_pose(self.T_first.data[prev], T_prev_new)
+        step = math.hypot(float(T_prev_new[0]), float(T_prev_new[1]))
+        if self.eps is None:
+            d2 = step_mahalanobis2_scalar(self.arrivals.T.data[e], cov)
+            self._motion.add(step, d2)
+            offset = math.hypot(T_first[0], T_first[1])
+            joins = step_is_coincident(d2, offset, self._motion.cap_m)
+        else:
+            joins = step < self.eps
         var_e = self.var.data[e]
-        if math.hypot(float(T_prev_new[0]), float(T_prev_new[1])) < eps:
+        if joins:
             g = int(self.group.data[prev])
             self.group.append(g)
-            self.T_first.append(compose_pose(self.T_first.data[prev], T_prev_new))
+            self.T_first.append(T_first)
             self.var_first.append(self.var_first.data[prev] + var_e)
         else:
             g = self.first_member.n

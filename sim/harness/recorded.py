@@ -26,6 +26,7 @@ from linslam.online.gated import GatedBackEnd
 from linslam.outliers.options import OutlierOptions
 from sim.harness.evaluation import step_errors
 from sim.harness.loop import finish_run, loop_timings
+from sim.harness.progress import Progress
 from sim.harness.run_data import ExperimentConfig, RunData, RunTimings
 
 #: A corrected log's reference is itself a SLAM estimate, jittering ~0.3° per scan (measured
@@ -63,16 +64,15 @@ def estimate_log(
         "seed": int(config.seed),
     }
     frontend_config, profile = frontend_config_for_log(log, overrides)
-    backend = GatedBackEnd(config.refine, OutlierOptions() if config.outliers else None)
+    backend_options: dict[str, Any] = {}  # OnlineBackEnd's defaults, as a simulated run's
+    backend = GatedBackEnd(
+        config.refine, OutlierOptions() if config.outliers else None, **backend_options
+    )
     frontend = FrontEnd(frontend_config, backend)
     wheel = log.wheel_at_scans()
     timings = RunTimings()
 
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=log.scans, unit="scan", desc=log.name or path.name, leave=False)
+    bar = Progress(log.scans, "scan", log.name or path.name, enabled=progress)
     pipeline_s = 0.0
     start = time.perf_counter()
     cpu_start = time.process_time()
@@ -124,6 +124,7 @@ def estimate_log(
         route="log",
         duration_s=duration,
         truth=truth,
+        backend_options=backend_options,
         extra=extra,
         # a simulation's log folder carries its exact ground truth: the simulated labels
         label_thresholds=RECORDED_LABELS if is_carmen_path(path) else LabelThresholds(),

@@ -70,12 +70,15 @@ class ExperimentConfig:
 def default_run_dir(
     config: ExperimentConfig, world: WorldConfig | None, runs: Path = Path("runs")
 ) -> Path:
-    """`runs/<world>-<route>-<seed>/`, or `runs/<log name>-<seed>/` for a recorded log."""
+    """A new `runs/<world>-<route>-<seed>-<date>-<time>/` (`sim.harness.outputs`), or
+    `runs/<log name>-<seed>-<date>-<time>/` for a recorded log (`world` None)."""
+    from sim.harness.outputs import dated_folder
+
     if world is None:
         name = Path(str(config.log)).name.removesuffix(".gz").removesuffix(".log")
-        return runs / f"{name}-{config.seed}"
+        return dated_folder(f"{name}-{config.seed}", runs)
     route = world.default_route if config.route is None else config.route
-    return runs / f"{world.name}-{route}-{config.seed}"
+    return dated_folder(f"{world.name}-{route}-{config.seed}", runs)
 
 
 @dataclass
