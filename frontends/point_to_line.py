@@ -19,12 +19,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from linslam.se2 import SE2
+
+#: Added to H before each Gauss-Newton step: far below any information a few inliers give,
+#: it only keeps a degenerate H solvable.
+_DAMPING = 1e-9 * np.eye(3)
 
 
 @dataclass(frozen=True)
@@ -75,14 +80,15 @@ class LineAlignment:
     inliers: int
     converged: bool
 
-    @property
+    @cached_property
     def usable(self) -> bool:
-        """Enough inliers for a pose and a full-rank information matrix."""
-        return (
-            self.inliers >= 10
-            and math.isfinite(self.residual_sigma_m)
-            and bool(np.linalg.matrix_rank(self.information) == 3)
-        )
+        """Enough inliers for a pose and a full-rank information matrix (numpy's
+        `matrix_rank` rule: the smallest eigenvalue of the symmetric H above 3·ε times the
+        largest; eigenvalues, not an SVD, since H is symmetric)."""
+        if self.inliers < 10 or not math.isfinite(self.residual_sigma_m):
+            return False
+        eigenvalues = np.linalg.eigvalsh(self.information)
+        return bool(eigenvalues[0] > 3 * np.finfo(np.float64).eps * eigenvalues[-1])
 
     def covariance(self, scale: float = 1.0) -> NDArray[np.float64]:
         """`scale · σ_r² · H⁻¹` (pseudo-inverse where H is singular)."""
@@ -132,7 +138,7 @@ def align_point_to_line(
         g = Jw.T @ r
         sigma = math.sqrt(float(w @ (r * r)) / float(w.sum()))
         try:
-            delta = -np.linalg.solve(H + 1e-9 * np.eye(3), g)
+            delta = -np.linalg.solve(H + _DAMPING, g)
         except np.linalg.LinAlgError:
             break
         # T · exp(δ) with the small-step SE(2) exponential, as SE2.from_xy_theta composes
