@@ -15,8 +15,10 @@ LAGO on the graph the solver used. Reported per log:
   reference revisits (a keyframe within 1 m and 30° of an earlier one that is at least 5 m of
   travel behind) closed by an admitted true closure. These thresholds are fixed, independent
   of the search settings;
-- scans per second of the in-loop pipeline (front-end, outlier module, online back-end) and
-  of the whole run with the baselines, both measured in this process.
+- scans per second of the in-loop pipeline (front-end, outlier module, online back-end), by
+  wall and by process CPU time (the pipeline runs on one thread: on an idle machine the two
+  agree; the 1-minute load average is reported beside them), and of the whole run with the
+  baselines, measured in this process.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -60,9 +63,14 @@ def run_log(name: str, out_dir: Path | None = None, say=print) -> dict[str, Any]
     solver_graph = data.solver_graph
     estimates = {m: data.estimates[m] for m in ("linslam", "odometry", "gtsam_lm", "lago")}
     seconds = {"loop": data.timings.loop_wall_s, **data.timings.baselines_s}
-    # the linslam stages as batch solves of the same graph: the seed's method alone, and the
-    # Gauss-Newton polish (the online estimate is the default `linear` stage)
-    for method, refine in (("linslam_seed", "none"), ("linslam_gn", "gauss-newton")):
+    # the linslam stages as batch solves of the same graph: the seed's method alone, the
+    # batch `linear` stage (the online estimate is the online form of that stage) and the
+    # Gauss-Newton polish
+    for method, refine in (
+        ("linslam_seed", "none"),
+        ("linslam_linear_batch", "linear"),
+        ("linslam_gn", "gauss-newton"),
+    ):
         tic = time.perf_counter()
         try:
             estimates[method] = solve(solver_graph, refine=refine).poses
@@ -116,6 +124,8 @@ def run_log(name: str, out_dir: Path | None = None, say=print) -> dict[str, Any]
         "scans_per_s_loop": log.scans / data.timings.loop_wall_s,
         "scans_per_s_loop_cpu": log.scans / data.timings.loop_cpu_s,
         "scans_per_s_total": log.scans / sum(seconds.values()),
+        # other processes share the machine: its 1-minute load when this log finished
+        "load_average": os.getloadavg()[0],
         "seconds": seconds,
         "timing_s": {
             "odometry": frontend.timings.odometry_s,
@@ -139,10 +149,11 @@ def run_log(name: str, out_dir: Path | None = None, say=print) -> dict[str, Any]
 def markdown(results: list[dict[str, Any]]) -> str:
     lines = [
         "| log | scans | odometry step heading median / p95 [°] | wheel step heading median [°] "
-        "| ATE odometry | ATE linslam seed | ATE linslam linear (online) | ATE linslam GN "
+        "| ATE odometry | ATE linslam seed | ATE linslam linear (online) "
+        "| ATE linslam linear (batch) | ATE linslam GN "
         "| ATE GTSAM LM | ATE LAGO | RPE linslam [m] | loops admitted / false | recall "
-        "| scans/s (loop) |",
-        "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|",
+        "| scans/s in the loop, wall / CPU (load) |",
+        "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|",
     ]
     for r in results:
         a, lo = r["ate_m"], r["loops"]
@@ -151,9 +162,11 @@ def markdown(results: list[dict[str, Any]]) -> str:
             f"{r['odometry_steps']['heading_p95_deg']:.2f} | "
             f"{r['wheel_steps']['heading_median_deg']:.3f} | {a['odometry']:.3f} | "
             f"{a.get('linslam_seed', math.nan):.3f} | **{a['linslam']:.3f}** | "
+            f"{a.get('linslam_linear_batch', math.nan):.3f} | "
             f"{a.get('linslam_gn', math.nan):.3f} | {a['gtsam_lm']:.3f} | {a['lago']:.3f} | "
             f"{r['rpe_m']['linslam']:.4f} | {lo['admitted']} / {lo['false_admitted']} | "
-            f"{lo['closed_revisits']}/{lo['revisits']} | {r['scans_per_s_loop']:.0f} |"
+            f"{lo['closed_revisits']}/{lo['revisits']} | {r['scans_per_s_loop']:.0f} / "
+            f"{r['scans_per_s_loop_cpu']:.0f} ({r['load_average']:.1f}) |"
         )
     return "\n".join(lines)
 
