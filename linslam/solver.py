@@ -168,7 +168,7 @@ def refine_linear(
 def solve(
     graph: PoseGraph,
     refine: Refine = "linear",
-    eps: float | None = None,
+    eps: float | NDArray[np.float64] | None = None,
     lambda_ratio: float = 0.0,
     prior: SE2 | None = None,
     gps: GpsMeasurements | None = None,
@@ -180,7 +180,8 @@ def solve(
     Args:
         graph: the pose graph (validated by construction).
         refine: "none" (the seed alone), "linear" (default) or "gauss-newton".
-        eps: coincidence threshold in metres; None derives it from each predecessor
+        eps: coincidence threshold in metres, one for all or `(N,)` per keyframe (e.g. to
+            merge what an online back-end merged); None derives it from each predecessor
             constraint's own uncertainty (3σ, DESIGN.md).
         lambda_ratio: λ of the optional ratio rows for coincident-set headings (§6.2).
         prior: pose of the first keyframe in the output frame (default: identity).
@@ -195,8 +196,12 @@ def solve(
     """
     if refine not in REFINE_CHOICES:
         raise InputError(f"refine must be one of {', '.join(REFINE_CHOICES)}, not {refine!r}")
-    if eps is not None and not (np.isfinite(eps) and eps >= 0.0):
-        raise InputError(f"eps must be a non-negative number of metres, not {eps!r}")
+    if eps is not None:
+        eps_m = np.asarray(eps, dtype=np.float64)
+        if eps_m.ndim > 1 or (eps_m.ndim == 1 and len(eps_m) != graph.num_nodes):
+            raise InputError(f"eps is one number or one per keyframe ({graph.num_nodes})")
+        if not (np.all(np.isfinite(eps_m)) and np.all(eps_m >= 0.0)):
+            raise InputError(f"eps must be non-negative numbers of metres, not {eps!r}")
     if gps is not None:
         if prior is not None:
             raise InputError("give either a prior for the first keyframe or GPS, not both")
