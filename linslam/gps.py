@@ -176,6 +176,7 @@ def gate_fixes(
     gate_chi2: float | None,
     rounds: int,
     solve_with: Callable[[GpsMeasurements], NDArray[np.float64]],
+    rejected: NDArray[np.bool_] | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
     """The GPS gate (multipath): solve with the fixes, leave out every fix whose χ² against
     the answer exceeds `gate_chi2`, and solve again (a fix may come back), until the set
@@ -183,9 +184,12 @@ def gate_fixes(
 
     `solve_with(used)` returns `(N, 3)` poses solved with the fixes `used`. Returns the last
     poses and the mask of the fixes they were solved without. `gate_chi2=None`: one solve
-    with every fix.
+    with every fix. `rejected`: the verdicts to start from (default: every fix in); an
+    online caller passes its last ones, so that a settled gate costs one solve.
     """
-    rejected = np.zeros(len(gps), dtype=bool)
+    rejected = np.zeros(len(gps), dtype=bool) if rejected is None else np.array(rejected, bool)
+    if gate_chi2 is None or np.sum(~rejected) < 2:
+        rejected[:] = False
     for _ in range(1 if gate_chi2 is None else max(1, rounds)):
         used_rejected = rejected.copy()
         poses = solve_with(gps.subset(~used_rejected))
