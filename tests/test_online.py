@@ -9,6 +9,7 @@ from shared_data import data_file
 from streams import feed_keyframes
 
 from linslam import SE2, GraphError, InputError, PoseGraph, chi2, read_g2o, solve
+from linslam.gps import GpsOptions
 from linslam.online import OnlineBackEnd, OnlineStats, stream_graph
 from linslam.refine import express_in_frame_of
 from linslam.se2 import between_batch, wrap_angle
@@ -360,10 +361,15 @@ def test_with_gps_the_online_estimate_is_the_batch_gps_solve_in_enu():
         for f in np.flatnonzero(fix_keyframes == n):
             backend.add_gps(n, lat[f], lon[f], 0.5)
     online = backend.estimate()
-    gps, _ = GpsMeasurements.from_geodetic(fix_keyframes, lat, lon, 0.5, origin=origin)
+    # a planar robot's fixes are taken at the origin's altitude (`OnlineBackEnd.add_gps`)
+    alt = np.full(len(lat), origin.alt_m)
+    gps, _ = GpsMeasurements.from_geodetic(fix_keyframes, lat, lon, 0.5, alt, origin=origin)
     batch = solve(backend.graph(), gps=gps).poses
     assert np.abs(online - batch).max() < 1e-9
     assert np.sqrt(np.mean(np.sum((online[:, :2] - truth[:, :2]) ** 2, axis=1))) < 1.0
+
+
+NO_GATE = GpsOptions(gate_chi2=None)
 
 
 def test_with_gps_every_estimate_is_the_batch_gps_solve_without_refactorising_each_time():
@@ -381,28 +387,40 @@ def test_with_gps_every_estimate_is_the_batch_gps_solve_without_refactorising_ea
     enu[spoiled] += 30.0  # multipath, claimed 0.5 m: the gate must leave them out
     lat, lon, _ = pymap3d.enu2geodetic(enu[:, 0], enu[:, 1], 0.0, *vars(origin).values())
     backend = OnlineBackEnd(gps_origin=origin)
-    checked = 0
+    checked = changed = constraints = 0
     for n in feed_keyframes(backend, g):
         for f in np.flatnonzero(fix_keyframes == n):
             backend.add_gps(n, lat[f], lon[f], 0.5)
+        # a keyframe that brings a fix or a closure needs a solve; one that only extends
+        # the chain does not
+        changed += n > 1 and (n in fix_keyframes or backend.num_constraints > constraints + 1)
+        constraints = backend.num_constraints
         online = backend.estimate()
         if n % 40 == 39:
-            batch = solve(backend.graph(), gps=backend.gps_measurements())
+            # The online gate starts from its last verdicts and stops where they hold (every
+            # fix admitted passes, every one left out fails, unless fewer than two would
+            # pass: then all are kept); the estimate is the batch solve with the fixes it
+            # admitted.
+            gps, rejected = backend.gps_measurements(), backend.gps_rejected
+            batch = solve(backend.graph(), gps=gps.subset(~rejected), gps_options=NO_GATE)
             assert np.abs(online - batch.poses).max() < 1e-8, n
-            assert np.array_equal(backend.gps_rejected, batch.gps_rejected), n
+            fails = gps.chi2_of(online) > GpsOptions().gate_chi2
+            assert np.array_equal(fails if np.sum(~fails) >= 2 else fails & False, rejected), n
             checked += 1
     assert checked == 5
     assert set(np.flatnonzero(backend.gps_rejected)) >= set(spoiled.tolist())
     stats = backend.gps_stats
-    # Incremental: PCG warm-started on kept factors, refactorised a small fraction of times.
-    assert stats.solves >= 2 * (g.num_nodes - 4) and stats.refactorisations < stats.solves / 5
+    # Incremental: solves (two stages per round of the gate) only where something beyond the
+    # chain arrived, PCG warm-started on kept factors, refactorised a small fraction of times.
+    assert changed <= stats.solves / 2 <= GpsOptions().gate_rounds * changed
+    assert stats.refactorisations < stats.solves / 5
 
 
 def test_with_gps_a_stalling_stale_factor_is_replaced_and_the_estimate_stays_exact(monkeypatch):
-    import linslam.online.gps as online_gps
+    import linslam.online.chain as chain
 
-    monkeypatch.setattr(online_gps, "MAX_ITERATIONS", 10**6)  # never refactor for slowness
-    monkeypatch.setattr(online_gps, "STALL_ITERATIONS", 2)  # but give up after 2 iterations
+    monkeypatch.setattr(chain, "MAX_ITERATIONS", 10**6)  # never refactor for slowness
+    monkeypatch.setattr(chain, "STALL_ITERATIONS", 2)  # but give up after 2 iterations
     sample = synthetic_graph(80, seed=23, noise=True, max_loops=20)
     g = sample.graph
     backend = OnlineBackEnd(gps_origin=None)

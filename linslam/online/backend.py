@@ -10,8 +10,9 @@
 - with GPS fixes at two or more keyframes, the estimate in ENU: the batch's linear GPS
   stages and gate, incrementally (`gps.OnlineGps`).
 
-`refine="none"` (the seed) and `"gauss-newton"` are computed from the buffers when
-`estimate()` is called, with the batch stages (not incrementally). Keyframes are numbered
+`refine="none"` (the seed) is solved incrementally too (`seed.SeedSystem.estimate`: the
+similarity system on a kept factor, new sets placed along the chain); `"gauss-newton"` is
+the batch polish of the graph so far, computed when `estimate()` is called. Keyframes are numbered
 `0..N-1` in arrival order (what `add_keyframe` returns); constraints are given with their
 3x3 covariance over `(x, y, θ)`.
 """
@@ -25,7 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from linslam.errors import InputError
-from linslam.gps import GeodeticOrigin, GpsMeasurements, GpsOptions
+from linslam.gps import GeodeticOrigin, GpsMeasurements, GpsOptions, geodetic_to_enu
 from linslam.graph import EdgeKind, PoseGraph, check_spd_3x3
 from linslam.online.arrivals import Arrivals
 from linslam.online.gps import OnlineGps
@@ -36,6 +37,7 @@ from linslam.online.linear import (
     OnlineStats,
 )
 from linslam.online.seed import SeedSystem
+from linslam.rows import Rows
 from linslam.se2 import SE2, check_pose, wrap_angle
 from linslam.structure import ReducedGraph, SpanningTree
 
@@ -113,6 +115,9 @@ class OnlineBackEnd:
         )  # fmt: skip
         self.stats: OnlineStats = self._linear.stats
         self.gps_fixes: list[GpsFix] = []
+        self._gps_keyframes: set[int] = set()
+        self._gps_enu = Rows((2,))  # ENU of every fix, converted once
+        self._gps_cache: tuple[int, GpsMeasurements] | None = None
         self.gps_origin = gps_origin
         self.gps_options = gps_options
         self._gps_estimate: tuple[tuple[int, int, int], NDArray] | None = None
@@ -193,7 +198,8 @@ class OnlineBackEnd:
 
     def add_gps(self, keyframe: int, lat_deg: float, lon_deg: float, sigma_m: float) -> None:
         """A GPS fix of a keyframe (§4.2). Once two keyframes have fixes, estimates are in the
-        local ENU frame about `gps_origin` (else the first fix)."""
+        local ENU frame about `gps_origin` (else the first fix). A planar robot's fixes are
+        taken at the origin's altitude."""
         if not 0 <= int(keyframe) < self.num_keyframes:
             raise InputError(f"GPS fix for keyframe {keyframe}, which does not exist yet")
         if not (np.isfinite(lat_deg) and np.isfinite(lon_deg) and np.isfinite(sigma_m)):
@@ -201,6 +207,7 @@ class OnlineBackEnd:
         if sigma_m <= 0.0:
             raise InputError(f"GPS fix of keyframe {keyframe}: sigma_m must be positive")
         self.gps_fixes.append(GpsFix(int(keyframe), float(lat_deg), float(lon_deg), float(sigma_m)))
+        self._gps_keyframes.add(int(keyframe))
 
     # --- the estimate ----------------------------------------------------------------------
 
@@ -214,32 +221,45 @@ class OnlineBackEnd:
         """
         if self.num_keyframes == 0:
             return np.zeros((0, 3))
-        if len({fix.keyframe for fix in self.gps_fixes}) >= 2:
+        if len(self._gps_keyframes) >= 2:
             return self._estimate_with_gps()
         if self.refine != "linear":
             return self._batch_stage_estimate()
         return self._linear.estimate(exact)
 
     def gps_measurements(self) -> GpsMeasurements | None:
-        """The fixes so far in ENU (repeated fixes of a keyframe fused), or None."""
+        """The fixes so far in ENU (repeated fixes of a keyframe fused), or None.
+
+        Each fix is converted to ENU once (the origin stays put once chosen); the fused set
+        is kept until another fix arrives."""
         if not self.gps_fixes:
             return None
         fixes = self.gps_fixes
-        gps, origin = GpsMeasurements.from_geodetic(
-            [f.keyframe for f in fixes],
-            [f.lat_deg for f in fixes],
-            [f.lon_deg for f in fixes],
-            [f.sigma_m for f in fixes],
-            origin=self.gps_origin,
+        if self._gps_cache is not None and self._gps_cache[0] == len(fixes):
+            return self._gps_cache[1]
+        if self.gps_origin is None:
+            first = fixes[0]
+            self.gps_origin = GeodeticOrigin(first.lat_deg, first.lon_deg, 0.0)
+        done = self._gps_enu.n
+        if done < len(fixes):
+            new = fixes[done:]
+            enu = geodetic_to_enu(
+                [f.lat_deg for f in new], [f.lon_deg for f in new],
+                np.full(len(new), self.gps_origin.alt_m), self.gps_origin,
+            )  # fmt: skip
+            for row in enu:
+                self._gps_enu.append(row)
+        gps = GpsMeasurements.from_fixes(
+            [f.keyframe for f in fixes], self._gps_enu.view, [f.sigma_m for f in fixes]
         )
-        self.gps_origin = origin  # the frame stays put once chosen
+        self._gps_cache = (len(fixes), gps)
         return gps
 
     def _estimate_with_gps(self) -> NDArray:
-        """With GPS the estimate is in ENU: the batch's linear GPS stages and gate (§4.2),
-        incrementally (`linslam.online.gps`: warm-started PCG on factors refreshed only when
-        it slows down). `refine="none"` and `"gauss-newton"` solve the graph so far in batch.
-        Cached until something arrives."""
+        """With GPS the estimate is in ENU. `refine="linear"`: the batch's linear GPS stages
+        and gate (§4.2), incrementally (`linslam.online.gps`); `"none"`: the seed with the
+        §4.2 triangles, incrementally (`linslam.online.seed`), aligned to the fixes;
+        `"gauss-newton"` solves the graph so far in batch. Cached until something arrives."""
         key = (self.num_keyframes, self.num_constraints, len(self.gps_fixes))
         if self._gps_estimate is not None and self._gps_estimate[0] == key:
             return self._gps_estimate[1].copy()
@@ -252,6 +272,9 @@ class OnlineBackEnd:
                 a.chain_edge.view, gps,
             )  # fmt: skip
             poses[:, 2] = wrap_angle(poses[:, 2])
+        elif self.refine == "none":  # the seed has no gate: every fix
+            poses = self._seed.estimate(gps, self.gps_options)
+            self.gps_rejected = np.zeros(len(gps), dtype=bool)
         else:
             from linslam.solver import solve
 
@@ -297,8 +320,14 @@ class OnlineBackEnd:
         return self._seed.similarity_system()
 
     def seed_estimate(self) -> NDArray[np.float64]:
-        """The seed's poses (§2-§6) from the online buffers (solved afresh when called)."""
+        """The seed's poses (§2-§6), keyframe 0 at identity, solved incrementally on the
+        online buffers (`linslam.online.seed`)."""
         return self._seed.estimate()
+
+    @property
+    def seed_stats(self):
+        """The work of the incremental seed solve (`linslam.online.chain.SolveStats`)."""
+        return self._seed.stats
 
     def graph(self) -> PoseGraph:
         """The pose graph so far (keyframe ids 0..N-1, constraints in arrival order)."""

@@ -10,112 +10,31 @@ With GPS the batch's linear stages are (`linslam.solver.refine_linear`, DESIGN.m
 3. the gate: a fix whose χ² against the answer exceeds `gate_chi2` is left out and the two
    stages repeat (at most `gate_rounds` rounds).
 
-Online, each stage is one sparse SPD system that only grows. It is solved by conjugate
-gradients warm-started at the last solution (a new keyframe starts from its predecessor
-composed with its odometry, which already satisfies its own constraint), preconditioned
-by the Cholesky factor of the system at its last refactorisation, block-diagonal (Jacobi)
-on the keyframes added since. When PCG needs more than `max_iterations`, the stage
-refactorises (amortised), so no keyframe rebuilds the system by itself. PCG runs to
-round-off, so the estimate is the batch GPS solve's (tests: 1e-9).
+Online, each stage is one sparse SPD system that only grows, solved by conjugate gradients
+on `linslam.online.chain.GrowingSystem`: warm-started at the last solution (a new keyframe
+starts from its predecessor composed with its odometry, which already satisfies its own
+constraint), preconditioned by the factor of the system at its last refactorisation with
+the keyframes added since eliminated exactly as a pendant chain. PCG runs to round-off, so
+the estimate is the batch GPS solve's (tests: 1e-9). Two shortcuts keep most keyframes
+cheap: when only keyframes attached by odometry arrived since the last solve, and no fix,
+the last solution extended by composition is the answer (no solve at all); and the gate
+starts from its last verdicts, so a settled gate costs one round.
 """
 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from linslam.gps import GpsMeasurements, GpsOptions, gate_fixes
-from linslam.online.pcg import preconditioned_cg
-from linslam.sparse import SparseCholesky
+from linslam.online.chain import Chain, GrowingSystem, SolveStats, bincount, normal_triplets
+from linslam.online.linear import _inverse_weight_blocks
 
 logger = logging.getLogger(__name__)
 
-#: Relative preconditioned residual at which PCG stops (round-off).
-PCG_TOLERANCE = 1e-13
-#: PCG iterations beyond which a stage refactorises before its next solve.
-MAX_ITERATIONS = 25
-#: PCG iterations after which a solve gives up on the stale factor, refactorises and resumes
-#: (the fresh factor is of the very system, so PCG then ends in an iteration or two).
-STALL_ITERATIONS = 200
-
-
-@dataclass
-class GpsStats:
-    """Work done by the incremental GPS stages."""
-
-    solves: int = 0
-    pcg_iterations: int = 0
-    refactorisations: int = 0
-
-
-class _Stage:
-    """One growing SPD system `H x = b` solved by warm-started, preconditioned CG.
-
-    Unknowns are complex, `q` per keyframe; `apply(x)` gives `H x` (`(n, q)` complex),
-    `blocks()` the `(n, q, q)` diagonal blocks of `H`, `matrix()` `H` itself (sparse, real
-    or complex Hermitian over the `q n` unknowns, keyframe-major). `real_linear`: `H` is
-    real-linear in the real and imaginary parts rather than complex-linear (positions with
-    anisotropic information); then the system is the real one over `(Re, Im)` pairs.
-    """
-
-    def __init__(self, what: str, real_linear: bool) -> None:
-        self.what = what
-        self.real_linear = real_linear
-        self.factor: SparseCholesky | None = None
-        self.n_factor = 0
-        self.refactor_next = True
-
-    def _to_real(self, x: NDArray) -> NDArray:
-        return np.stack([x.real, x.imag], axis=-1).reshape(len(x), -1)
-
-    def _from_real(self, v: NDArray) -> NDArray:
-        v = v.reshape(len(v), -1, 2)
-        return v[..., 0] + 1j * v[..., 1]
-
-    def solve(self, apply, blocks, matrix, b: NDArray, x0: NDArray, stats: GpsStats) -> NDArray:
-        x = x0.copy()
-        for _ in range(2):  # a stale factor that stalls PCG is replaced, and PCG resumes
-            if self.refactor_next or self.factor is None:
-                stats.refactorisations += 1
-                self.factor = SparseCholesky.from_matrix(matrix(), self.what)
-                self.n_factor = len(b)
-                self.refactor_next = False
-            x, converged, iterations = self._pcg(apply, blocks, b, x)
-            stats.pcg_iterations += iterations
-            self.refactor_next = iterations > MAX_ITERATIONS or not converged
-            if converged:
-                break
-        else:
-            logger.warning("the %s system did not converge to round-off; the estimate is "
-                           "approximate (is the graph nearly degenerate?)", self.what)  # fmt: skip
-        stats.solves += 1
-        return x
-
-    def _pcg(self, apply, blocks, b: NDArray, x: NDArray) -> tuple[NDArray, bool, int]:
-        nf = self.n_factor
-        D = blocks()[nf:]
-        D_inv = np.linalg.inv(D) if len(D) else D
-
-        def precondition(r: NDArray) -> NDArray:
-            z = np.empty_like(r)
-            if self.real_linear:
-                old = self.factor.solve(self._to_real(r[:nf]).ravel())
-                z[:nf] = self._from_real(old.reshape(nf, -1))
-                if len(D):
-                    new = np.einsum("nab,nb->na", D_inv, self._to_real(r[nf:]))
-                    z[nf:] = self._from_real(new)
-            else:
-                z[:nf] = self.factor.solve(r[:nf].ravel()).reshape(nf, -1)
-                if len(D):
-                    z[nf:] = np.einsum("nab,nb->na", D_inv, r[nf:])
-            return z
-
-        scale = max(float(np.vdot(b, precondition(b)).real), 1e-300)
-        return preconditioned_cg(apply, precondition, b, x, PCG_TOLERANCE, STALL_ITERATIONS, scale)
+GpsStats = SolveStats  # the work of the incremental GPS stages
 
 
 class OnlineGps:
@@ -128,10 +47,14 @@ class OnlineGps:
     def __init__(self, options: GpsOptions | None = None) -> None:
         self.options = options or GpsOptions()
         self.stats = GpsStats()
-        self._chordal = _Stage("online chordal (GPS)", real_linear=False)
-        self._positions = _Stage("online position (GPS)", real_linear=True)
+        self._chordal = GrowingSystem("online chordal (GPS)", q=2)
+        self._positions = GrowingSystem("online position (GPS)", q=1, real_linear=True)
         self._pr: NDArray | None = None  # (n, 2) complex: p, r of the last chordal solve
         self._p: NDArray | None = None  # (n,) complex: positions of the last solve
+        # What the last solve saw: keyframes, constraints, the fixes and the gate's verdicts.
+        self._solved: tuple[int, int] = (0, 0)
+        self._solved_gps: GpsMeasurements | None = None
+        self._rejected = np.zeros(0, dtype=bool)  # per keyframe: its fix was gated out
 
     def estimate(
         self,
@@ -158,6 +81,8 @@ class OnlineGps:
         t = T[:, 0] + 1j * T[:, 1]
         rho = np.exp(1j * T[:, 2])
         pr0 = self._extend_chordal(n, ei, ek, t, rho, chain_edge)
+        if self._only_pendants_since_last_solve(n, len(ei), chain_edge, gps):
+            return self._propagated(n, ek, t, chain_edge, pr0), self._verdicts(gps)
 
         def both_stages(used: GpsMeasurements) -> NDArray:
             nonlocal pr0
@@ -166,15 +91,61 @@ class OnlineGps:
             g = np.zeros(n, dtype=complex)
             enu = used.enu_m[:, 0] + 1j * used.enu_m[:, 1]
             np.add.at(g, used.keyframe, used.sigma_m**-2 * enu)
-            pr = self._solve_chordal(n, ei, ek, t, rho, w_t, w_th, w_g, g, pr0)
+            pr = self._solve_chordal(n, ei, ek, t, rho, w_t, w_th, w_g, g, pr0, chain_edge)
             theta = np.angle(pr[:, 1])
-            p = self._solve_positions(n, ei, ek, t, mu, kappa, theta, w_g, g, pr[:, 0])
+            p = self._solve_positions(n, ei, ek, t, mu, kappa, theta, w_g, g, pr[:, 0], chain_edge)
             pr0 = self._pr = pr  # the next round and the next call start here
             self._p = p
             return np.column_stack([p.real, p.imag, theta])
 
         options = self.options
-        return gate_fixes(gps, options.gate_chi2, options.gate_rounds, both_stages)
+        poses, rejected = gate_fixes(
+            gps, options.gate_chi2, options.gate_rounds, both_stages, self._verdicts(gps)
+        )
+        self._solved, self._solved_gps = (n, len(ei)), gps
+        self._rejected = np.zeros(n, dtype=bool)
+        self._rejected[gps.keyframe] = rejected
+        return poses, rejected
+
+    def _verdicts(self, gps: GpsMeasurements) -> NDArray[np.bool_]:
+        """The gate's last verdict of every fix (a new one: in), where the gate starts."""
+        known = gps.keyframe < len(self._rejected)
+        verdicts = np.zeros(len(gps), dtype=bool)
+        verdicts[known] = self._rejected[gps.keyframe[known]]
+        return verdicts
+
+    def _only_pendants_since_last_solve(self, n, m, chain_edge, gps) -> bool:
+        """Only keyframes attached by their odometry alone arrived since the last solve, and
+        no fix: the last solution, extended by composition, is then the least-squares one
+        (each new keyframe's only row is satisfied exactly), and the gate's verdicts stand
+        (no old residual moved)."""
+        n0, m0 = self._solved
+        old = self._solved_gps
+        if old is None or n0 == 0 or m - m0 != n - n0 or len(old) != len(gps):
+            return False
+        if n > n0 and chain_edge[n0:n].min() < m0:
+            return False
+        return (
+            np.array_equal(old.keyframe, gps.keyframe)
+            and np.array_equal(old.enu_m, gps.enu_m)
+            and np.array_equal(old.sigma_m, gps.sigma_m)
+        )
+
+    def _propagated(self, n, ek, t, chain_edge, pr) -> NDArray:
+        """`(N, 3)` poses: the last solve's, new keyframes by composition in both stages."""
+        n0 = len(self._p)
+        p = np.empty(n, dtype=complex)
+        p[:n0] = self._p
+        theta = np.angle(pr[:, 1])
+        for j in range(n0, n):  # the positions stage: p_j - p_i = e^{iθ_i} t along the chain
+            e = chain_edge[j]
+            if ek[e] == j:
+                p[j] = p[j - 1] + np.exp(1j * theta[j - 1]) * t[e]
+            else:
+                p[j] = p[j - 1] - np.exp(1j * theta[j]) * t[e]
+        self._pr, self._p = pr, p
+        self._solved = (n, self._solved[1] + n - n0)
+        return np.column_stack([p.real, p.imag, theta])
 
     # --- stage 1: chordal -------------------------------------------------------------------
 
@@ -194,46 +165,60 @@ class OnlineGps:
                 pr[j] = (pr[j - 1, 0] - t[e] * r_j, r_j)
         return pr
 
-    def _solve_chordal(self, n, ei, ek, t, rho, w_t, w_th, w_g, g, pr0) -> NDArray:
+    def _solve_chordal(self, n, ei, ek, t, rho, w_t, w_th, w_g, g, pr0, chain_edge) -> NDArray:
         def apply(x: NDArray) -> NDArray:
             P, R = x[:, 0], x[:, 1]
             a = w_t * (P[ek] - P[ei] - t * R[ei])
             b = w_th * (R[ek] - rho * R[ei])
             out = np.zeros((n, 2), dtype=complex)
-            out[:, 0] = _bincount(ek, a, n) - _bincount(ei, a, n) + w_g * P
-            out[:, 1] = _bincount(ek, b, n) - _bincount(ei, np.conj(t) * a + np.conj(rho) * b, n)
+            out[:, 0] = bincount(ek, a, n) - bincount(ei, a, n) + w_g * P
+            out[:, 1] = bincount(ek, b, n) - bincount(ei, np.conj(t) * a + np.conj(rho) * b, n)
             return out
 
-        def blocks() -> NDArray:
-            D = np.zeros((n, 2, 2), dtype=complex)
-            D[:, 0, 0] = _bincount(ek, w_t, n) + _bincount(ei, w_t, n) + w_g
-            D[:, 1, 1] = _bincount(ek, w_th, n) + _bincount(ei, w_t * np.abs(t) ** 2 + w_th, n)
-            cross = _bincount(ei, w_t * t, n)  # H[p_i, r_i] = w_t t
-            D[:, 0, 1] = cross
-            D[:, 1, 0] = np.conj(cross)
-            return D
+        def chain(nf: int) -> Chain:
+            j = np.arange(nf, n)
+            e = chain_edge[nf:n]
+            forward = ek[e] == j  # stored j-1 -> j; else j -> j-1 (see `_Chain`)
+            te, re_ = t[e], rho[e]
+            W_inv = np.zeros((len(e), 2, 2), dtype=complex)
+            # forward: W = diag(w_t, w_θ); backward: W = Dᴴ diag(w_t, w_θ) D with
+            # D = -[[1, t], [0, ρ]], whose inverse is [[|t|² w_t + w_θ, -w_t t], [.., w_t]]
+            # over w_t w_θ
+            wt, wth = w_t[e], w_th[e]
+            W_inv[:, 0, 0] = np.where(forward, 1.0 / wt, (np.abs(te) ** 2 * wt + wth) / (wt * wth))
+            W_inv[:, 1, 1] = np.where(forward, 1.0 / wth, 1.0 / wth)
+            W_inv[:, 0, 1] = np.where(forward, 0.0, -te / wth)
+            W_inv[:, 1, 0] = np.conj(W_inv[:, 0, 1])
+            c = np.where(forward, te, -te / re_)
+            d = np.where(forward, re_, 1.0 / re_)
+            return Chain(W_inv, c, d)
 
-        def matrix() -> sp.csc_matrix:
+        def matrix():
             # Rows a (position) and b (heading vector) of every constraint, and the fixes.
             m = len(ei)
-            rows = np.concatenate(
-                [np.arange(m)] * 3 + [m + np.arange(m)] * 2 + [2 * m + np.arange(n)]
+            zero = np.zeros(m, dtype=np.intp)
+            columns = np.concatenate([
+                np.column_stack([2 * ek, 2 * ei, 2 * ei + 1]),
+                np.column_stack([2 * ek + 1, 2 * ei + 1, zero - 1]),
+            ])  # fmt: skip
+            values = np.concatenate([
+                np.column_stack([np.ones(m), -np.ones(m), -t]),
+                np.column_stack([np.ones(m), -rho, np.zeros(m)]),
+            ])  # fmt: skip
+            rows, cols, vals = normal_triplets(
+                columns, values.astype(complex), np.concatenate([w_t, w_th])
             )
-            cols = np.concatenate(
-                [2 * ek, 2 * ei, 2 * ei + 1, 2 * ek + 1, 2 * ei + 1, 2 * np.arange(n)]
-            )
-            vals = np.concatenate([np.ones(m), -np.ones(m), -t, np.ones(m), -rho, np.ones(n)])
-            weights = np.concatenate([w_t, w_th, w_g])
-            J = sp.csr_matrix((vals, (rows, cols)), shape=(2 * m + n, 2 * n))
-            return (J.conj().T.multiply(weights[None, :]) @ J).tocsc()
+            fixed = np.arange(n)
+            return (np.concatenate([rows, 2 * fixed]), np.concatenate([cols, 2 * fixed]),
+                    np.concatenate([vals, w_g.astype(complex)]))  # fmt: skip
 
         b = np.zeros((n, 2), dtype=complex)
         b[:, 0] = g
-        return self._chordal.solve(apply, blocks, matrix, b, pr0, self.stats)
+        return self._chordal.solve(apply, matrix, chain, b, pr0, self.stats)
 
     # --- stage 2: positions given the headings ----------------------------------------------
 
-    def _solve_positions(self, n, ei, ek, t, mu, kappa, theta, w_g, g, p0) -> NDArray:
+    def _solve_positions(self, n, ei, ek, t, mu, kappa, theta, w_g, g, p0, chain_edge) -> NDArray:
         rotation = np.exp(1j * theta)
         d = rotation[ei] * t
         z = (rotation * rotation)[ei] * kappa  # W_e = μ I + [[Re z, Im z], [Im z, -Re z]]
@@ -244,55 +229,33 @@ class OnlineGps:
         def apply(x: NDArray) -> NDArray:
             p = x[:, 0]
             f = weighted(p[ek] - p[ei])
-            return (_bincount(ek, f, n) - _bincount(ei, f, n) + w_g * p)[:, None]
+            return (bincount(ek, f, n) - bincount(ei, f, n) + w_g * p)[:, None]
 
-        def blocks() -> NDArray:
-            # 2x2 real blocks over (Re, Im): Σ W_e at both ends + w_g I.
-            a = mu + z.real
-            c = mu - z.real
-            off = z.imag
-            D = np.zeros((n, 2, 2))
-            for end in (ei, ek):
-                D[:, 0, 0] += np.bincount(end, a, n)
-                D[:, 1, 1] += np.bincount(end, c, n)
-                D[:, 0, 1] += np.bincount(end, off, n)
-            D[:, 1, 0] = D[:, 0, 1]
-            D[:, 0, 0] += w_g
-            D[:, 1, 1] += w_g
-            return D
+        def chain(nf: int) -> Chain:
+            e = chain_edge[nf:n]  # either direction: the same weight on p_j - p_{j-1}
+            return Chain(_inverse_weight_blocks(mu[e], z[e]))
 
-        def matrix() -> sp.csc_matrix:
+        def matrix():
             m = len(ei)
             W = np.empty((m, 2, 2))
             W[:, 0, 0], W[:, 1, 1] = mu + z.real, mu - z.real
             W[:, 0, 1] = W[:, 1, 0] = z.imag
             r_, c_ = np.meshgrid(np.arange(2), np.arange(2), indexing="ij")
             rows, cols, vals = [], [], []
-            for a_end, b_end, sign in (
-                (ei, ei, 1.0),
-                (ek, ek, 1.0),
-                (ei, ek, -1.0),
-                (ek, ei, -1.0),
-            ):
+            for a_end, b_end, sign in ((ei, ei, 1.0), (ek, ek, 1.0), (ek, ei, -1.0)):
                 rows.append((2 * a_end[:, None] + r_.ravel()).ravel())
                 cols.append((2 * b_end[:, None] + c_.ravel()).ravel())
                 vals.append(sign * W.reshape(m, 4).ravel())
+            rows, cols, vals = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
+            # the (k, i) block and its transpose (i, k): whichever lies below the diagonal
+            rows, cols = np.maximum(rows, cols), np.minimum(rows, cols)
+            # the diagonal blocks (i, i), (k, k) give both off-diagonal entries: keep one
+            keep = np.ones(len(rows), dtype=bool)
+            keep[: 2 * 4 * m] = np.tile([True, False, True, True], 2 * m)
             dofs = np.arange(2 * n)
-            rows.append(dofs)
-            cols.append(dofs)
-            vals.append(np.repeat(w_g, 2))
-            return sp.csc_matrix(
-                (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                shape=(2 * n, 2 * n),
-            )
+            return (np.concatenate([rows[keep], dofs]), np.concatenate([cols[keep], dofs]),
+                    np.concatenate([vals[keep], np.repeat(w_g, 2)]))  # fmt: skip
 
-        b = (_bincount(ek, weighted(d), n) - _bincount(ei, weighted(d), n) + g)[:, None]
+        b = (bincount(ek, weighted(d), n) - bincount(ei, weighted(d), n) + g)[:, None]
         start = p0 if self._p is None else np.concatenate([self._p, p0[len(self._p) :]])
-        return self._positions.solve(apply, blocks, matrix, b, start[:, None], self.stats)[:, 0]
-
-
-def _bincount(index: NDArray, weights: NDArray, n: int) -> NDArray:
-    """`np.bincount` for real or complex weights."""
-    if np.iscomplexobj(weights):
-        return np.bincount(index, weights.real, n) + 1j * np.bincount(index, weights.imag, n)
-    return np.bincount(index, weights, n)
+        return self._positions.solve(apply, matrix, chain, b, start[:, None], self.stats)[:, 0]
