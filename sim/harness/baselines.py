@@ -1,7 +1,10 @@
 """Baselines run on the same pose graph as linslam: chained odometry and GTSAM (LM, LAGO, iSAM2).
 
 Every baseline takes a `linslam.graph.PoseGraph` and returns `(N, 3)` poses in keyframe order,
-expressed in the frame of the first keyframe (identity there), with its timing.
+expressed in the frame of the first keyframe (identity there), with its timing. With GPS,
+`gtsam_lm_gps` and `gtsam_isam2_stream(..., gps=...)` add one translation prior per fix
+(`PoseTranslationPrior2D`: the keyframe's position in ENU, isotropic with the fix's σ, the
+prior linslam's refinement stages use) and answer in ENU, without a prior on keyframe 0.
 
 GTSAM conventions used here (checked against GTSAM's source and by `tests/test_baselines.py`):
 
@@ -31,6 +34,7 @@ from numpy.typing import NDArray
 
 from linslam.cost import chi2
 from linslam.errors import GraphError, format_node_list
+from linslam.gps import GpsMeasurements, align_to_fixes
 from linslam.graph import PoseGraph
 from linslam.online import StreamResult
 from linslam.se2 import SE2, align_batch, compose_batch, inverse_batch, rotate_batch, wrap_angle
@@ -320,6 +324,64 @@ def gtsam_lm_from_odometry(graph: PoseGraph, **lm_options) -> BaselineResult:
     )
 
 
+def _gps_priors(gps: GpsMeasurements, fixes: NDArray[np.intp] | None = None):
+    """One `PoseTranslationPrior2D` per fix (those indexed by `fixes`, else all): the
+    keyframe's ENU position, isotropic with the fix's σ. -> `gtsam.NonlinearFactorGraph`"""
+    import gtsam
+
+    factors = gtsam.NonlinearFactorGraph()
+    for f in range(len(gps)) if fixes is None else fixes:
+        noise = gtsam.noiseModel.Isotropic.Sigma(2, float(gps.sigma_m[f]))
+        factors.add(gtsam.PoseTranslationPrior2D(int(gps.keyframe[f]), gps.enu_m[f], noise))
+    return factors
+
+
+def aligned_to_fixes(poses: NDArray[np.float64], gps: GpsMeasurements) -> NDArray[np.float64]:
+    """`(N, 3)` poses moved by the rigid motion that best fits their keyframes to the fixes."""
+    theta, t = align_to_fixes(poses[:, :2], gps)
+    return align_batch(poses, SE2.from_xy_theta(float(t[0]), float(t[1]), theta))
+
+
+def gtsam_lm_gps(
+    graph: PoseGraph,
+    gps: GpsMeasurements,
+    *,
+    relative_error_tol: float = LM_RELATIVE_ERROR_TOL,
+    absolute_error_tol: float = LM_ABSOLUTE_ERROR_TOL,
+    max_iterations: int = LM_MAX_ITERATIONS,
+) -> BaselineResult:
+    """GTSAM LM on the graph plus a translation prior per GPS fix (`_gps_priors`), started
+    from chained odometry moved rigidly onto the fixes; the fixes fix the frame (ENU), so
+    keyframe 0 has no prior. `gtsam_error` is over the between factors only, as elsewhere.
+    """
+    import gtsam
+
+    if len(gps) < 2:
+        raise GraphError(f"GTSAM LM with GPS needs fixes at two or more keyframes, not {len(gps)}")
+    require_connected(graph)
+    start = time.perf_counter()
+    between = _between_factors(graph)
+    factors = gtsam.NonlinearFactorGraph(between)
+    factors.push_back(_gps_priors(gps))
+    values = _values_of(aligned_to_fixes(odometry_poses(graph), gps))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(relative_error_tol)
+    params.setAbsoluteErrorTol(absolute_error_tol)
+    params.setMaxIterations(max_iterations)
+    optimizer = gtsam.LevenbergMarquardtOptimizer(factors, values, params)
+    built = time.perf_counter()
+    result = optimizer.optimize()
+    done = time.perf_counter()
+    return BaselineResult(
+        name="gtsam-lm-gps",
+        poses=_poses_of(result, graph.num_nodes),
+        seconds=done - built,
+        build_seconds=built - start,
+        iterations=int(optimizer.iterations()),
+        gtsam_error=float(between.error(result)),
+    )
+
+
 # --- GTSAM LAGO ---------------------------------------------------------------------------
 
 
@@ -389,12 +451,19 @@ def gtsam_isam2_stream(
     factorization: Factorization = "auto",
     checkpoint: Checkpoint | None = None,
     checkpoint_every: int = 0,
+    gps: GpsMeasurements | None = None,
 ) -> Isam2StreamResult:
     """Feed keyframes to GTSAM iSAM2 one by one, one `update` per keyframe.
 
     Each constraint enters with the later of its two keyframes. The new keyframe's initial
     guess is its earlier neighbour's current estimate composed with their constraint
     (the odometry one when it exists). After each update the newest pose is read back.
+
+    With `gps`, each fix enters with its keyframe as a translation prior (`_gps_priors`).
+    Until fixes at two keyframes fix the frame, keyframe 0 is held at identity; when the
+    second arrives, iSAM2 starts afresh on everything so far, without that prior, from its
+    estimate moved rigidly onto the fixes (a one-off batch, counted in that keyframe's
+    update), and goes on in ENU: the final poses are in ENU.
 
     Args:
         factorization: "cholesky", "qr", or "auto": Cholesky, and when GTSAM reports an
@@ -410,7 +479,7 @@ def gtsam_isam2_stream(
     """
     if factorization not in ("cholesky", "qr", "auto"):
         raise ValueError(f"factorization must be cholesky, qr or auto, not {factorization!r}")
-    checkpoints = (checkpoint, checkpoint_every)
+    checkpoints = (checkpoint, checkpoint_every, gps)
     if factorization != "auto":
         return _stream(graph, factorization, *checkpoints)
     try:
@@ -455,11 +524,17 @@ def _arrivals(graph: PoseGraph) -> _Arrivals:
 
 
 def _stream(
-    graph: PoseGraph, factorization: str, checkpoint: Checkpoint | None, every: int
+    graph: PoseGraph,
+    factorization: str,
+    checkpoint: Checkpoint | None,
+    every: int,
+    gps: GpsMeasurements | None = None,
 ) -> Isam2StreamResult:
     import gtsam
 
     n = graph.num_nodes
+    fix_at = {} if gps is None else {int(k): f for f, k in enumerate(gps.keyframe)}
+    in_enu = False  # the GPS fixes fix the frame (two or more keyframes with a fix so far)
     arrivals = _arrivals(graph)
     T_rev = inverse_batch(graph.T_ik)
     noises = [gtsam.noiseModel.Gaussian.Information(info) for info in graph.information]
@@ -489,9 +564,14 @@ def _stream(
         for e in arrivals.edges_at[k]:
             i, j = int(graph.edge_i[e]), int(graph.edge_k[e])
             factors.add(gtsam.BetweenFactorPose2(i, j, gtsam.Pose2(*graph.T_ik[e]), noises[e]))
+        if in_enu and k in fix_at:
+            factors.push_back(_gps_priors(gps, [fix_at[k]]))
         tic = time.perf_counter()
         try:
             isam.update(factors, values)
+            if not in_enu and gps is not None and np.sum(gps.keyframe <= k) >= 2:
+                isam, estimate[: k + 1] = _restart_in_enu(graph, gps, isam, params, k)
+                in_enu = True
             pose = isam.calculateEstimatePose2(k)
         except RuntimeError as error:
             if "indetermin" in str(error).lower():  # 4.3: "Indeterminate", older: "Indeterminant"
@@ -504,11 +584,12 @@ def _stream(
         newest[k] = estimate[k] = (pose.x(), pose.y(), pose.theta())
         if checkpoint is not None and every > 0 and (k + 1) % every == 0:
             tic = time.perf_counter()
-            checkpoint(k, _in_first_frame(_poses_of(isam.calculateEstimate(), k + 1)))
+            whole = _poses_of(isam.calculateEstimate(), k + 1)
+            checkpoint(k, whole if in_enu else _in_first_frame(whole))
             paused += time.perf_counter() - tic
     final = _poses_of(isam.calculateEstimate(), n)
     seconds = time.perf_counter() - start - paused
-    poses = _in_first_frame(final)
+    poses = final if in_enu else _in_first_frame(final)
     return Isam2StreamResult(
         poses=poses,
         newest_poses=newest,
@@ -517,4 +598,21 @@ def _stream(
         chi2=chi2(graph, poses),
         factorization=factorization,
         gtsam_error=gtsam_error(graph, poses),
+        name="gtsam-isam2" if gps is None else "gtsam-isam2-gps",
     )
+
+
+def _restart_in_enu(graph: PoseGraph, gps: GpsMeasurements, isam, params, k: int):
+    """A fresh iSAM2 on keyframes `0..k`: every between factor among them and the fixes so
+    far, no prior on keyframe 0, started from `isam`'s estimate moved onto the fixes.
+    Returns it and that start `(k+1, 3)`."""
+    import gtsam
+
+    so_far = gps.subset(gps.keyframe <= k)
+    start = aligned_to_fixes(_poses_of(isam.calculateEstimate(), k + 1), so_far)
+    among = graph.with_edges(np.maximum(graph.edge_i, graph.edge_k) <= k)
+    factors = gtsam.NonlinearFactorGraph(_between_factors(among))
+    factors.push_back(_gps_priors(so_far))
+    fresh = gtsam.ISAM2(params)
+    fresh.update(factors, _values_of(start))
+    return fresh, start

@@ -9,7 +9,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from frontends.offline import LabelThresholds
-from linslam.cost import chi2
+from linslam.cost import chi2, edge_chi2
 from linslam.gps import GpsMeasurements, align_to_fixes
 from linslam.outliers.options import Verdict
 from linslam.se2 import SE2, align_batch, between_batch
@@ -94,10 +94,19 @@ def compute_metrics(data: RunData) -> dict[str, Any]:
         "used": data.gps_used,
         "given_to_backend": len(data.backend.gps),
         "keyframes_with_fix": 0 if data.gps is None else len(data.gps),
-        "in_solver": "final batch solve (OnlineBackEnd stores fixes, linear stages do not use them)"
-        if data.gps_used
-        else "none",
+        "in_solver": GPS_IN_SOLVER[data.config.refine] if data.gps_used else "none",
     }
+    if "gps_stages" in data.extra:
+        stages = data.extra["gps_stages"]
+        metrics["gps_fixes"].update(
+            triangles=stages["triangles"],
+            rejected_by_gate=stages["online_rejected"],
+            rejected_by_gate_per_stage=stages["rejected"],
+            in_gps_baselines="the fixes the linear stage's gate admitted on the final graph",
+        )
+    metrics["nees"] = constraint_nees(data)
+    if "update_ms" in data.extra:
+        metrics["backend_latency_ms"] = latency_summary(data.extra["update_ms"])
     t = data.timings
     loop = {
         "simulation": t.simulation_s,
@@ -122,6 +131,60 @@ def compute_metrics(data: RunData) -> dict[str, Any]:
         metrics["gtsam_error"] = data.extra["gtsam_error"]
     metrics["collision"] = data.extra.get("collision")
     return metrics
+
+
+#: What the online estimate does with GPS fixes, per refine (`metrics.json`'s
+#: `gps_fixes.in_solver`).
+GPS_IN_SOLVER = {
+    "none": "online seed: §4.2 triangles (Processes 3-4) among fixed keyframes in the "
+    "similarity system, then a rigid alignment to the fixes (ENU)",
+    "linear": "online linear stage: chordal headings and positions with a prior per fix "
+    "(σ of the fix), multipath gated (χ² test), incremental after every keyframe",
+    "gauss-newton": "online Gauss-Newton: the linear stage's answer polished on g2o's χ² "
+    "plus the fixes' priors (the maximum-likelihood estimate), multipath gated",
+}
+
+
+def constraint_nees(data: RunData) -> dict[str, Any]:
+    """Mean NEES/3 of the odometry and of the loop-closure constraints against ground truth:
+    `eᵀ Ω e / 3`, `e` g2o's error of the constraint at the true poses (1 when the front-end's
+    covariances are honest). Loops: the true closures the solver used (a false one measures
+    the outlier module, not the covariance)."""
+    graph = data.graph  # the odometry chain first, then every closure sent, in order
+    nees = edge_chi2(graph, data.truth) / 3.0
+    n_odometry = len(data.frontend.odometry_constraints)
+    odometry = np.arange(graph.num_edges) < n_odometry
+    loops = ~odometry
+    loops[n_odometry:] &= data.solver_mask[n_odometry:] & np.array(closure_labels(data), bool)
+    return {
+        "odometry": float(np.mean(nees[odometry])) if odometry.any() else None,
+        "loops": float(np.mean(nees[loops])) if loops.any() else None,
+        "constraints": {"odometry": n_odometry, "loops": int(loops.sum())},
+    }
+
+
+def latency_summary(update_ms: dict[str, NDArray[np.float64]]) -> dict[str, Any]:
+    """Per-keyframe back-end latency (ms) of each streamed method, and linslam's ratios to
+    iSAM2's (without and with GPS) measured in the same run."""
+    out: dict[str, Any] = {
+        method: {
+            "median": float(np.median(ms)),
+            "p99": float(np.percentile(ms, 99)),
+            "max": float(np.max(ms)),
+            "total_s": float(np.sum(ms) / 1e3),
+        }
+        for method, ms in update_ms.items()
+        if len(ms)
+    }
+    if "linslam" in out:
+        for other in ("isam2", "isam2_gps"):
+            if other in out:
+                out[f"linslam_over_{other}"] = {
+                    key: out["linslam"][key] / out[other][key]
+                    for key in ("median", "p99", "total_s")
+                    if out[other][key] > 0
+                }
+    return out
 
 
 def georeference(poses: NDArray[np.float64], gps: GpsMeasurements) -> NDArray[np.float64]:

@@ -4,10 +4,11 @@
 (KISS-ICP odometry, keyframes, loop closures); each keyframe and each loop closure goes at
 once to `linslam.online.GatedBackEnd`, whose current estimate is what the loop-closure
 search uses. GPS fixes are attached to the keyframe nearest in time (within
-`GPS_MAX_DT_S`) as they arrive and handed to the back-end; the final linslam answer with
-GPS is the batch GPS solve of the graph the back-end holds (the same computation; without
-GPS it is the online estimate). The baselines run on the same final graph: the
-constraints the solver used.
+`GPS_MAX_DT_S`) as they arrive and handed to the back-end, whose estimates are then in the
+world's ENU frame. `linslam` is the online estimate after the last keyframe; each stage of
+`linslam.solve` is then solved on the final graph (`sim.harness.stages`), and the
+baselines run on the same graph: the constraints the solver used (with GPS, GTSAM also
+with the fixes the GPS gate admitted).
 """
 
 from __future__ import annotations
@@ -27,9 +28,9 @@ from linslam.gps import GeodeticOrigin, GpsMeasurements, geodetic_to_enu
 from linslam.graph import PoseGraph
 from linslam.online.gated import GatedBackEnd
 from linslam.outliers.options import OutlierOptions
-from linslam.solver import solve
 from sim.errors import SimError
 from sim.harness.run_data import ExperimentConfig, RunData, RunTimings
+from sim.harness.stages import stage_estimates
 from sim.world.config import WorldConfig, load_world
 
 logger = logging.getLogger(__name__)
@@ -110,7 +111,12 @@ def simulate_and_estimate(
     gps_world = bool(world.gps.enabled)  # fixes are collected for the evaluation
     gps_on = bool(config.gps and gps_world)  # ... and given to the back-end
     frontend_config = _frontend_config(config, world, threads)
-    backend = GatedBackEnd(config.refine, OutlierOptions() if config.outliers else None)
+    origin = world.gps_origin
+    backend = GatedBackEnd(
+        config.refine,
+        OutlierOptions() if config.outliers else None,
+        gps_origin=GeodeticOrigin(origin.lat_deg, origin.lon_deg, origin.alt_m),
+    )
     frontend = FrontEnd(frontend_config, backend)
     attacher = _GpsAttacher(GPS_MAX_DT_S)
     timings = RunTimings()
@@ -120,6 +126,7 @@ def simulate_and_estimate(
     wheel: NDArray[np.float64] | None = None
     collision = None
     scan_s = 0.0
+    solver_s_at_keyframe: list[float] = []  # the back-end's seconds so far, at each keyframe
     start = time.perf_counter()
     cpu_start = time.process_time()
     with Simulation(world, route=route, seed=config.seed) as sim:
@@ -137,6 +144,8 @@ def simulate_and_estimate(
                     result = frontend.process_scan(
                         event.t_s, event.ranges_m, event.angles_rad, wheel
                     )
+                    if result.keyframe is not None:
+                        solver_s_at_keyframe.append(backend.timings.solver_s)
                     if result.keyframe is not None and gps_world:
                         times = [kf.t_s for kf in frontend.keyframes]
                         for k, fix in attacher.on_keyframe(times):
@@ -189,29 +198,43 @@ def simulate_and_estimate(
 
     keyframe_times = frontend.keyframe_times_s
     truth = interpolate_poses(np.array(truth_t), np.array(truth_pose), keyframe_times)
-    origin = world.gps_origin
     gps = _gps_measurements(
         [(k, f.lat_deg, f.lon_deg, f.sigma_m) for k, f in attacher.attached],
         GeodeticOrigin(origin.lat_deg, origin.lon_deg, origin.alt_m),
     )
 
-    estimates: dict[str, NDArray[np.float64]] = {}
-    enu_frame: set[str] = set()
-    start = time.perf_counter()
+    estimates: dict[str, NDArray[np.float64]] = {"linslam": online}
     gps_used = gps_on and gps is not None and len(gps) >= 2
-    if gps_used:
-        solution = solve(solver_graph, refine=config.refine, gps=gps)
-        estimates["linslam"] = solution.poses
-        coincident = list(solution.coincident_sets)
-        enu_frame.add("linslam")
-    else:
-        estimates["linslam"] = online
-        coincident = backend.solver.reduced_graph().coincident_sets()
+    enu_frame: set[str] = {"linslam"} if gps_used else set()
+    reduced = backend.solver.reduced_graph()
+    coincident = reduced.coincident_sets()
+    start = time.perf_counter()
+    stages = stage_estimates(solver_graph, reduced.group, gps if gps_used else None)
     timings.final_solve_s = time.perf_counter() - start
-
+    estimates.update(stages.poses)
     extra: dict[str, Any] = {"collision": None if collision is None else asdict(collision)}
+    admitted = None
+    if gps_used:
+        enu_frame.update(stages.poses)
+        rejected = stages.gps_rejected["linslam_linear"]
+        admitted = gps if rejected is None else gps.subset(~rejected)
+        extra["gps_stages"] = {
+            "triangles": stages.gps_triangles,
+            "rejected": {
+                m: 0 if r is None else int(r.sum()) for m, r in stages.gps_rejected.items()
+            },
+            "online_rejected": int(np.sum(backend.solver.gps_rejected))
+            if backend.solver.gps_rejected is not None
+            else 0,
+        }
+    extra["stage_seconds"] = stages.seconds
+    # the back-end's time per keyframe: its arrival, the estimate the front-end reads, and the
+    # closures found with it (GPS fixes attached to it enter with the next one's estimate)
+    extra["update_ms"] = {"linslam": 1e3 * np.diff(solver_s_at_keyframe, prepend=0.0)}
     if config.baselines:
-        estimates.update(_run_baselines(solver_graph, timings, extra))
+        estimates.update(_run_baselines(solver_graph, timings, extra, admitted))
+        if admitted is not None:
+            enu_frame.update(("gtsam_lm_gps", "isam2_gps"))
     else:
         from sim.harness.baselines import odometry_poses
 
@@ -256,22 +279,36 @@ def _gps_measurements(
 
 
 def _run_baselines(
-    graph: PoseGraph, timings: RunTimings, extra: dict[str, Any]
+    graph: PoseGraph,
+    timings: RunTimings,
+    extra: dict[str, Any],
+    gps: GpsMeasurements | None = None,
 ) -> dict[str, NDArray[np.float64]]:
+    """Odometry and GTSAM on the final graph; with `gps` (the fixes linslam's gate admitted)
+    also GTSAM LM and iSAM2 with a translation prior per fix."""
+    from functools import partial
+
     from sim.harness.baselines import (
         gtsam_isam2_stream,
         gtsam_lago,
         gtsam_lm_from_odometry,
+        gtsam_lm_gps,
         odometry_baseline,
     )
 
-    out: dict[str, NDArray[np.float64]] = {}
-    for name, method in (
+    methods = [
         ("odometry", odometry_baseline),
         ("gtsam_lm", gtsam_lm_from_odometry),
         ("isam2", gtsam_isam2_stream),
         ("lago", gtsam_lago),
-    ):
+    ]
+    if gps is not None:
+        methods += [
+            ("gtsam_lm_gps", partial(gtsam_lm_gps, gps=gps)),
+            ("isam2_gps", partial(gtsam_isam2_stream, gps=gps)),
+        ]
+    out: dict[str, NDArray[np.float64]] = {}
+    for name, method in methods:
         start = time.perf_counter()
         result = method(graph)
         timings.baselines_s[name] = time.perf_counter() - start
@@ -279,4 +316,7 @@ def _run_baselines(
         gtsam_error = getattr(result, "gtsam_error", None)
         if gtsam_error is not None:
             extra.setdefault("gtsam_error", {})[name] = gtsam_error
+        update_ms = getattr(result, "update_ms", None)
+        if update_ms is not None:  # iSAM2: its per-keyframe latency, beside linslam's
+            extra.setdefault("update_ms", {})[name] = update_ms
     return out

@@ -4,7 +4,8 @@
     trajectories.png  ground truth, odometry, linslam and each baseline; GPS fixes
     loops.png         loop-closure edges: admitted, flagged by the outlier module, injected
                       false ones (distinct styles); coincident sets (§2.3)
-    errors.png        translation error over time, per method
+    errors.png        translation error over time, per method (linslam online and each of its
+                      stages on the final graph, the baselines; with GPS, GTSAM + GPS)
 
 Estimates without GPS live in their first keyframe's frame; for the figures they are moved
 onto the ground truth by the same SE(2) alignment as the ATE. With GPS, linslam is drawn as
@@ -38,7 +39,19 @@ STYLE = {
         "linewidth": 1.2,
         "label": "LAGO",
     },
+    "linslam_seed": {"color": "tab:cyan", "linestyle": "--", "linewidth": 1.0, "label": "seed"},
+    "linslam_linear": {"color": "navy", "linestyle": ":", "linewidth": 1.2, "label": "linear"},
+    "linslam_gauss_newton": {
+        "color": "tab:brown",
+        "linestyle": "-.",
+        "linewidth": 1.0,
+        "label": "Gauss-Newton",
+    },
+    "gtsam_lm_gps": {"color": "tab:red", "linestyle": "-.", "linewidth": 1.2, "label": "LM + GPS"},
+    "isam2_gps": {"color": "olive", "linestyle": ":", "linewidth": 1.4, "label": "iSAM2 + GPS"},
 }
+#: Methods whose unaligned (ENU) error errors.png also draws, when they are in ENU.
+ENU_ERROR_METHODS = ("linslam", "gtsam_lm_gps")
 
 
 def _subplots(figsize: tuple[float, float]):
@@ -183,7 +196,7 @@ def _error_figure(data: RunData) -> object:
         errors = translation_errors(data.truth, data.estimates[method])
         style["label"] = f"{style['label']} (aligned)"
         ax.plot(t, errors, **style)
-        if method in data.enu_frame:
+        if method in data.enu_frame and method in ENU_ERROR_METHODS:
             enu = translation_errors(data.truth, data.estimates[method], align=False)
             ax.plot(
                 t,

@@ -11,6 +11,11 @@ Definitions used in the tables (also in `sim.harness.metrics`):
   to their GPS fixes (what a user without GPS in the back-end would do afterwards).
 - RPE: evo's RPE, translation part and rotation angle, Δ = 1 keyframe, consecutive pairs.
 - χ²: g2o's cost of each method's poses on the graph the solver used (DESIGN.md).
+- linslam is the online estimate with the configured refine; linslam seed / linear /
+  Gauss-Newton are those stages solved in batch on the final graph with the same coincident
+  sets (and fixes); "GTSAM … + GPS" adds a translation prior per GPS fix (same σ).
+- NEES/3: mean normalised squared error of the odometry and loop-closure constraints at the
+  true poses, over 3 (1 when the front-end's covariances are honest).
 """
 
 from __future__ import annotations
@@ -21,10 +26,15 @@ from sim.harness.run_data import METHODS, ExperimentConfig
 
 _NAMES = {
     "odometry": "odometry only",
-    "linslam": "linslam",
+    "linslam": "linslam (online)",
+    "linslam_seed": "linslam seed (§2-§6)",
+    "linslam_linear": "linslam linear",
+    "linslam_gauss_newton": "linslam Gauss-Newton",
     "gtsam_lm": "GTSAM LM (from odometry)",
     "isam2": "GTSAM iSAM2 (online)",
     "lago": "GTSAM LAGO",
+    "gtsam_lm_gps": "GTSAM LM + GPS",
+    "isam2_gps": "GTSAM iSAM2 + GPS (online)",
 }
 
 
@@ -70,8 +80,12 @@ def render_report(metrics: dict[str, Any], config: ExperimentConfig, figures: li
             f"{_num(rpe['translation_m']['rmse'])} | {_num(rpe['rotation_deg']['rmse'])} | "
             f"{_num(m['chi2'].get(method))} |"
         )
+    lines += _worse_than_odometry(m)
     if "gps_sigma_m" in m:
         lines += ["", f"GPS σ: {_num(m['gps_sigma_m'])} m per axis."]
+        lines += _gps_lines(m)
+    lines += _nees_lines(m)
+    lines += _latency_lines(m)
     loops = m["loops"]
     lines += [
         "",
@@ -106,3 +120,90 @@ def render_report(metrics: dict[str, Any], config: ExperimentConfig, figures: li
         "",
     ]
     return "\n".join(lines)
+
+
+def _worse_than_odometry(m: dict[str, Any]) -> list[str]:
+    """A plain sentence for every linslam estimate whose ATE is worse than odometry's."""
+    ate = m["ate_m"]
+    odometry = ate.get("odometry")
+    if odometry is None:
+        return []
+    worse = [
+        f"{_NAMES[method]} {_num(ate[method], 3)} m ({_num(ate[method] / odometry, 3)}x)"
+        for method in METHODS
+        if method.startswith("linslam") and ate.get(method) is not None
+        and odometry > 0 and ate[method] > odometry
+    ]  # fmt: skip
+    if not worse:
+        return []
+    return [
+        "",
+        f"**Worse than odometry alone** (ATE {_num(odometry, 3)} m): " + "; ".join(worse) + ".",
+    ]
+
+
+def _gps_lines(m: dict[str, Any]) -> list[str]:
+    """linslam against GTSAM with the same GPS factors, aligned and in ENU."""
+    ate, enu = m["ate_m"], m.get("ate_enu_m", {})
+    reference = ate.get("gtsam_lm_gps")
+    if reference is None or not enu.get("gtsam_lm_gps"):
+        return []
+    lines = ["", "Against GTSAM LM with the same GPS factors (ratios; 1 = as good):", ""]
+    lines += ["| method | ATE / LM+GPS | ATE ENU / LM+GPS |", "|---|---:|---:|"]
+    for method in METHODS:
+        if method.startswith("linslam") and method in ate and enu.get(method) is not None:
+            lines.append(
+                f"| {_NAMES[method]} | {_num(ate[method] / reference, 3)} | "
+                f"{_num(enu[method] / enu['gtsam_lm_gps'], 3)} |"
+            )
+    gps = m["gps_fixes"]
+    if "triangles" in gps:
+        lines += [
+            "",
+            f"GPS in the solver: {gps['in_solver']}; {gps['triangles']} §4.2 triangles in "
+            f"the seed, {gps['rejected_by_gate']} fixes gated out online.",
+        ]
+    return lines
+
+
+def _nees_lines(m: dict[str, Any]) -> list[str]:
+    nees = m.get("nees")
+    if not nees:
+        return []
+    count = nees["constraints"]
+    return [
+        "",
+        f"Front-end covariances against ground truth, mean NEES/3 (1 = honest): odometry "
+        f"{_num(nees['odometry'], 3)} ({count['odometry']} constraints), loop closures "
+        f"{_num(nees['loops'], 3)} ({count['loops']} true closures in the solver).",
+    ]
+
+
+def _latency_lines(m: dict[str, Any]) -> list[str]:
+    latency = m.get("backend_latency_ms")
+    if not latency:
+        return []
+    lines = [
+        "",
+        "## Back-end latency per keyframe [ms]",
+        "",
+        "linslam in the loop (its arrival, the estimate the front-end reads, the closures found "
+        "with it); iSAM2 streamed on the final graph (one update per keyframe, newest pose read "
+        "back). Same run, same machine.",
+        "",
+        "| method | median | p99 | max | total [s] |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for method, row in latency.items():
+        if method.startswith("linslam_over_"):
+            continue
+        lines.append(
+            f"| {_NAMES.get(method, method)} | {_num(row['median'], 3)} | {_num(row['p99'], 3)} "
+            f"| {_num(row['max'], 3)} | {_num(row['total_s'], 3)} |"
+        )
+    for key, ratios in latency.items():
+        if key.startswith("linslam_over_"):
+            other = _NAMES[key.removeprefix("linslam_over_")]
+            text = ", ".join(f"{name} {_num(value, 3)}" for name, value in ratios.items())
+            lines.append(f"\nlinslam / {other}: {text}.")
+    return lines

@@ -22,8 +22,13 @@ from linslam.online.gated import GatedBackEnd
 from linslam.solver import REFINE_CHOICES
 from sim.world.config import WorldConfig
 
-#: Methods in `metrics.json`, in the order reports show them.
-METHODS = ("odometry", "linslam", "gtsam_lm", "isam2", "lago")
+#: Methods in `metrics.json`, in the order reports show them: `linslam` is the online
+#: estimate (configured refine), `linslam_<stage>` each stage solved on the final graph,
+#: `*_gps` GTSAM with a translation prior per GPS fix (runs with GPS only).
+METHODS = (
+    "odometry", "linslam", "linslam_seed", "linslam_linear", "linslam_gauss_newton",
+    "gtsam_lm", "isam2", "lago", "gtsam_lm_gps", "isam2_gps",
+)  # fmt: skip
 
 
 @dataclass(frozen=True)
