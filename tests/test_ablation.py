@@ -84,6 +84,18 @@ def test_grid_expands_worlds_routes_seeds_and_switches_in_order():
     assert all(Path(c.world).is_absolute() for c in cells)
 
 
+def test_refine_is_an_axis_and_the_default_stage_keeps_its_folder_names():
+    grid = AblationGrid(worlds=(CAMPUS,), seeds=1, refine=("none", "linear", "gauss-newton"))
+    cells = grid.cells()
+    assert [c.refine for c in cells] == ["none", "linear", "gauss-newton"]
+    assert [c.name.rsplit(".", 1)[-1] for c in cells] == [
+        "refine-none", "false-loops-0", "refine-gauss-newton",
+    ]  # fmt: skip
+    assert len({c.seed for c in cells}) == 1  # one simulated run per seed index
+    with pytest.raises(AblationError, match="--refine: 'exact' is not one of"):
+        AblationGrid(worlds=(CAMPUS,), seeds=1, refine=("linear", "exact"))
+
+
 def test_a_world_without_gps_sweeps_only_gps_off():
     cells = AblationGrid(worlds=(OFFICE, CAMPUS), seeds=1, gps=(True, False)).cells()
     assert {c.gps for c in cells if c.world_name == "office"} == {False}
@@ -230,7 +242,7 @@ def test_results_hold_every_cell_and_method_and_their_mean_and_std(tmp_path):
     line = next(
         line
         for line in summary.results_md.read_text().splitlines()
-        if line.startswith("| long_loop | on | off | 0.2 | 3 |")
+        if line.startswith("| long_loop | on | off | 0.2 | linear | 3 |")
     )
     assert f"{np.mean(gps_on):.3f} ± {np.std(gps_on, ddof=1):.3f}" in line
     assert "## campus: ate_enu_m" in summary.results_md.read_text()
@@ -318,11 +330,13 @@ def test_ablate_on_the_office_shows_what_the_outlier_module_is_worth(tmp_path, c
     assert main(arguments) == 0
     rows = read_csv(out / "results.csv")
     ate = {(r["outliers"], r["method"]): float(r["ate_m"]) for r in rows}
-    assert set(ate) == {(o, m) for o in ("on", "off") for m in ("odometry", "linslam")}
+    stages = ("linslam_seed", "linslam_linear", "linslam_gauss_newton")  # every run has them
+    methods = ("odometry", "linslam", *stages)
+    assert set(ate) == {(o, m) for o in ("on", "off") for m in methods}
     assert ate["on", "linslam"] < 0.1  # metres: the false closures were kept out
     assert ate["off", "linslam"] > 10 * ate["on", "linslam"]
     assert {r["loops.false_injected"] for r in rows} != {"0"}
-    assert "| loop | off | on | 0.2 | 1 |" in (out / "results.md").read_text()
+    assert "| loop | off | on | 0.2 | linear | 1 |" in (out / "results.md").read_text()
     grid = AblationGrid(worlds=(OFFICE,), seeds=1, outliers=(True, False), false_loops=(0.2,))
     for cell in grid.cells():
         assert (cell_dir(out, cell) / "linslam.tum").is_file()  # the runner's whole folder

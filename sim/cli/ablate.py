@@ -1,7 +1,8 @@
 """`linslam ablate`: sweep worlds × routes × seeds × switches, resumable, in parallel.
 
     linslam ablate WORLD... --seeds N [--routes a,b] [--gps on,off] [--outliers on,off]
-        [--false-loops 0,0.1] [--jobs K] [--executor local|ray] [--out DIR]
+        [--false-loops 0,0.1] [--refine none,linear,gauss-newton] [--jobs K]
+        [--executor local|ray] [--out DIR]
 
 Cells already in DIR are not redone (an interrupted sweep resumes); failed cells are
 reported and retried by the next run. Writes DIR/results.csv, results.md and results.png.
@@ -55,7 +56,11 @@ def ablate(
         int, typer.Option(help="Seed of the SeedSequence every cell's seed is spawned from.")
     ] = 0,
     refine: Annotated[
-        str, typer.Option(help="linslam stages after the seed: none, linear or gauss-newton.")
+        str,
+        typer.Option(
+            metavar="A,B",
+            help="linslam stages to sweep: none (the seed), linear, gauss-newton.",
+        ),
     ] = "linear",
     baselines: Annotated[
         bool, typer.Option(help="Also run the GTSAM baselines in every cell.")
@@ -75,8 +80,12 @@ def ablate(
         run_ablation,
     )
 
-    if refine not in REFINE_CHOICES:
-        raise AblationError(f"--refine must be one of {', '.join(REFINE_CHOICES)}, not {refine!r}")
+    stages = parse_names(refine, "--refine")
+    for stage in stages:
+        if stage not in REFINE_CHOICES:
+            raise AblationError(
+                f"--refine must be one of {', '.join(REFINE_CHOICES)}, not {stage!r}"
+            )
     grid = AblationGrid(
         worlds=tuple(str(w) for w in worlds),
         seeds=seeds,
@@ -85,7 +94,7 @@ def ablate(
         outliers=parse_switches(outliers, "--outliers"),
         false_loops=parse_fractions(false_loops, "--false-loops"),
         base_seed=base_seed,
-        refine=refine,
+        refine=stages,
         baselines=baselines,
     )
     bars: list[tqdm] = []

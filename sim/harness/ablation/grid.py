@@ -55,6 +55,8 @@ class Cell:
                 f"gps-{on_off(self.gps)}",
                 f"outliers-{on_off(self.outliers)}",
                 f"false-loops-{format_fraction(self.false_loops)}",
+                # the default stage adds nothing: folders of sweeps without the axis stay valid
+                *([] if self.refine == "linear" else [f"refine-{self.refine}"]),
             ]
         )
 
@@ -84,7 +86,9 @@ class AblationGrid:
         gps, outliers: the switch values to sweep.
         false_loops: fractions of verified loop closures turned false on purpose, in [0, 1].
         base_seed: seed of the `SeedSequence` that every cell's seed is spawned from.
-        refine, baselines: passed to every experiment unchanged.
+        refine: the linslam stages to sweep ("none", "linear", "gauss-newton"): the online
+            estimate's refine, which also steers the loop-closure search.
+        baselines: passed to every experiment unchanged.
     """
 
     worlds: tuple[str, ...]
@@ -94,10 +98,20 @@ class AblationGrid:
     outliers: tuple[bool, ...] = (True,)
     false_loops: tuple[float, ...] = (0.0,)
     base_seed: int = 0
-    refine: str = "linear"
+    refine: tuple[str, ...] = ("linear",)
     baselines: bool = True
 
     def __post_init__(self) -> None:
+        from linslam.solver import REFINE_CHOICES
+
+        if isinstance(self.refine, str):  # one stage, as the single-valued option once was
+            object.__setattr__(self, "refine", (self.refine,))
+        for stage in self.refine:
+            if stage not in REFINE_CHOICES:
+                raise AblationError(
+                    f"--refine: {stage!r} is not one of {', '.join(REFINE_CHOICES)} "
+                    "(example: --refine none,linear,gauss-newton)"
+                )
         if not self.worlds:
             raise AblationError("give at least one world file")
         if not (isinstance(self.seeds, int) and self.seeds >= 1):
@@ -109,6 +123,7 @@ class AblationGrid:
             ("--gps", self.gps),
             ("--outliers", self.outliers),
             ("--false-loops", self.false_loops),
+            ("--refine", self.refine),
             ("WORLD", self.worlds),
         ):
             if values is None:
@@ -129,7 +144,7 @@ class AblationGrid:
         return [int(child.generate_state(1, np.uint32)[0]) for child in children]
 
     def cells(self) -> list[Cell]:
-        """Every cell, in grid order (world, route, seed, gps, outliers, false_loops).
+        """Every cell, in grid order (world, route, seed, gps, outliers, false_loops, refine).
 
         Raises:
             AblationError: an unreadable world, unknown routes, two worlds of one name.
@@ -175,7 +190,7 @@ class AblationGrid:
                     for gps in gps_values:
                         for outliers in self.outliers:
                             for fraction in self.false_loops:
-                                cells.append(
+                                cells.extend(
                                     Cell(
                                         world=path,
                                         world_name=world.name,
@@ -185,9 +200,10 @@ class AblationGrid:
                                         gps=gps,
                                         outliers=outliers,
                                         false_loops=float(fraction),
-                                        refine=self.refine,
+                                        refine=stage,
                                         baselines=self.baselines,
                                     )
+                                    for stage in self.refine
                                 )
         cell_names = [cell.name for cell in cells]
         if len(set(cell_names)) != len(cell_names):

@@ -21,7 +21,9 @@ from sim.harness.ablation.grid import Cell, cell_dir, format_fraction, on_off
 
 TIMING_COLUMN_PREFIXES: tuple[str, ...] = ("timing_s", "realtime_factor", "cell_seconds")
 
-_KEY_COLUMNS = ("world", "route", "seed_index", "seed", "gps", "outliers", "false_loops")
+_KEY_COLUMNS = (
+    "world", "route", "seed_index", "seed", "gps", "outliers", "false_loops", "refine",
+)  # fmt: skip
 
 # The ATE figures summarised in results.md, when the cells have them (see sim.harness.evaluation).
 ATE_METRICS: dict[str, str] = {
@@ -50,6 +52,7 @@ def collect_results(out_dir: str | Path, cells: Iterable[Cell]) -> list[dict[str
             "gps": on_off(cell.gps),
             "outliers": on_off(cell.outliers),
             "false_loops": cell.false_loops,
+            "refine": cell.refine,
         }
         folder = cell_dir(out_dir, cell)
         if (folder / "metrics.json").is_file():
@@ -139,8 +142,9 @@ def _csv_value(value: Any) -> Any:
     return value
 
 
-def _configuration(row: Mapping[str, Any]) -> tuple[str, str, str, float]:
-    return (row["route"], row["gps"], row["outliers"], float(row["false_loops"]))
+def _configuration(row: Mapping[str, Any]) -> tuple[str, str, str, float, str]:
+    refine = row.get("refine") or "linear"  # rows of sweeps from before the axis
+    return (row["route"], row["gps"], row["outliers"], float(row["false_loops"]), refine)
 
 
 def _summaries(
@@ -190,17 +194,16 @@ def results_markdown(rows: Sequence[Mapping[str, Any]]) -> str:
             configs = summaries[world]
             methods = list(dict.fromkeys(m for c in configs.values() for m in c))
             lines += [f"## {world}: {metric}", ""]
-            header = ["route", "gps", "outliers", "false loops", "n", *methods]
+            header = ["route", "gps", "outliers", "false loops", "refine", "n", *methods]
             lines.append("| " + " | ".join(header) + " |")
-            lines.append("|" + "|".join(["---"] * 4 + ["--:"] * (1 + len(methods))) + "|")
+            lines.append("|" + "|".join(["---"] * 5 + ["--:"] * (1 + len(methods))) + "|")
             for config, by_method in configs.items():
                 n = max(count for _, _, count in by_method.values())
                 cells = [_mean_std(*by_method[m]) if m in by_method else "—" for m in methods]
-                route, gps, outliers, fraction = config
+                route, gps, outliers, fraction, refine = config
                 lines.append(
-                    f"| {route} | {gps} | {outliers} | {format_fraction(fraction)} | {n} | "
-                    + " | ".join(cells)
-                    + " |"
+                    f"| {route} | {gps} | {outliers} | {format_fraction(fraction)} | {refine} "
+                    f"| {n} | " + " | ".join(cells) + " |"
                 )
             lines.append("")
     failed = [row for row in rows if row.get("status") == "failed"]
@@ -209,7 +212,8 @@ def results_markdown(rows: Sequence[Mapping[str, Any]]) -> str:
         for row in failed:
             lines.append(
                 f"- {row['world']} {row['route']} seed {row['seed_index']} gps {row['gps']} "
-                f"outliers {row['outliers']} false loops {format_fraction(row['false_loops'])}: "
+                f"outliers {row['outliers']} false loops {format_fraction(row['false_loops'])} "
+                f"refine {row.get('refine', 'linear')}: "
                 f"{row.get('error')}"
             )
         lines.append("")
@@ -244,10 +248,12 @@ def _plot_results(rows: Sequence[Mapping[str, Any]], path: Path) -> None:
                 label=method,
             )
         routes = {c[0] for c in configs}
+        stages = {c[4] for c in configs}
         labels = [
             (f"{route}\n" if len(routes) > 1 else "")
             + f"gps {gps}\noutliers {outliers}\nfalse loops {format_fraction(fraction)}"
-            for route, gps, outliers, fraction in configs
+            + (f"\nrefine {refine}" if len(stages) > 1 else "")
+            for route, gps, outliers, fraction, refine in configs
         ]
         ax.set_xticks(x, labels, fontsize=8)
         ax.set_ylabel("ATE [m]")
