@@ -323,3 +323,72 @@ def test_isam2_stream_falls_back_to_qr_where_cholesky_finds_manhattan_indetermin
     # Measured GTSAM error 380.0 against batch LM's 346.6: on manhattan iSAM2's lazy
     # relinearisation (threshold 0.1) stops ~10% above the batch optimum.
     assert batch.gtsam_error < stream.gtsam_error < 1.2 * batch.gtsam_error
+
+
+# --- GTSAM with GPS -----------------------------------------------------------------------
+
+
+def _fixes(truth: np.ndarray, every: int, sigma: float, rng: np.random.Generator | None):
+    from linslam.gps import GpsMeasurements
+
+    keyframes = np.arange(0, len(truth), every)
+    enu = truth[keyframes, :2]
+    if rng is not None:
+        enu = enu + rng.normal(0.0, sigma, enu.shape)
+    return GpsMeasurements(keyframes, enu, np.full(len(keyframes), sigma))
+
+
+def test_gtsam_with_gps_recovers_the_noise_free_truth_in_enu():
+    rng = np.random.default_rng(7)
+    truth = _truth(rng, 40)  # first pose away from identity: the fixes set the frame
+    graph = _graph(rng, truth)
+    gps = _fixes(truth, 4, 0.5, None)
+    for result in (
+        baselines.gtsam_lm_gps(graph, gps),
+        baselines.gtsam_isam2_stream(graph, gps=gps),
+    ):
+        assert _pose_error(result.poses, truth) < 1e-9, result.name  # measured ~1e-14
+
+
+def test_gtsam_lm_with_gps_solves_linslams_problem_each_on_its_own_cost(noisy_with_truth):
+    """The same maximum-likelihood problem (odometry, closures, one translation prior per fix
+    with its σ): each optimum is the other's up to the cost definitions (Pose2 logarithm or
+    g2o's error, DESIGN.md): each scores best on its own, linslam's polish started at
+    GTSAM's answer ends at its own, and both are as far from the truth; iSAM2 with GPS ends
+    near LM with GPS."""
+    from linslam import solve
+    from linslam.gps import GpsOptions
+    from linslam.refine import gauss_newton, gps_chi2
+
+    rng = np.random.default_rng(3)
+    graph, truth = noisy_with_truth
+    truth = align_batch(truth, SE2(40.0, -25.0, 1.1))  # ENU away from the first keyframe
+    gps = _fixes(truth, 3, 0.5, rng)
+    lm = baselines.gtsam_lm_gps(graph, gps).poses
+    isam = baselines.gtsam_isam2_stream(graph, gps=gps).poses
+    ours = solve(graph, refine="gauss-newton", gps=gps, gps_options=GpsOptions(gate_chi2=None))
+
+    def g2o_cost(p):
+        return chi2(graph, p) + gps_chi2(gps, p)
+
+    def gtsam_cost(p):
+        factors = baselines._between_factors(graph)
+        factors.push_back(baselines._gps_priors(gps))
+        return factors.error(baselines._values_of(p))
+
+    assert g2o_cost(ours.poses) < g2o_cost(lm) and gtsam_cost(lm) < gtsam_cost(ours.poses)
+    polished, _ = gauss_newton(graph, lm, anchor=None, gps=gps, max_iterations=200)
+    assert np.abs(polished[:, :2] - ours.poses[:, :2]).max() < 1e-4  # measured 4.6e-6 m
+
+    def ate(p):
+        return np.sqrt(np.mean(np.sum((p[:, :2] - truth[:, :2]) ** 2, axis=1)))
+
+    assert ate(lm) < 0.3  # metres: the fixes (σ 0.5 m) put it in ENU; measured 0.247
+    assert abs(ate(ours.poses) - ate(lm)) < 0.1 * ate(lm)
+    assert np.abs(isam[:, :2] - lm[:, :2]).max() < 0.1 * ate(lm)  # measured 3 %
+
+
+def test_gtsam_lm_with_gps_refuses_fewer_than_two_fixes(noisy_with_truth):
+    graph, truth = noisy_with_truth
+    with pytest.raises(GraphError, match="two or more keyframes"):
+        baselines.gtsam_lm_gps(graph, _fixes(truth[:1], 4, 0.5, None))

@@ -35,6 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
 WORLDS = ROOT / "worlds"
 OFFICE = str(WORLDS / "office.yaml")
 CAMPUS = str(WORLDS / "campus.yaml")
+STAGES = ("linslam_seed", "linslam_linear", "linslam_gauss_newton")
 
 
 def _run(config: ExperimentConfig):
@@ -70,12 +71,12 @@ def test_office_run_folder_holds_every_output_and_they_read_back(office, office_
     out, metrics = office_folder
     names = {p.name for p in out.iterdir()}
     expected = {"config.yaml", "metrics.json", "report.md", "graph.g2o", "loops.csv"}
-    expected |= {"ground_truth.tum"} | {f"{m}.tum" for m in METHODS}
+    expected |= {"ground_truth.tum"} | {f"{m}.tum" for m in metrics["ate_m"]}
     expected |= {"map.png", "trajectories.png", "loops.png", "errors.png"}
     assert expected <= names
     assert not [p for p in out.parent.iterdir() if ".partial-" in p.name]
     n = metrics["keyframes"]
-    for name in ("ground_truth", *METHODS):
+    for name in ("ground_truth", *metrics["ate_m"]):
         times, poses = read_tum(out / f"{name}.tum")
         assert poses.shape == (n, 3)
         np.testing.assert_allclose(times, office.keyframe_times_s, atol=1e-6)
@@ -96,8 +97,9 @@ def test_office_run_folder_holds_every_output_and_they_read_back(office, office_
 
 def test_office_metrics_have_the_issue_keys(office_folder):
     _, m = office_folder
-    assert set(m["ate_m"]) == set(METHODS)
-    assert set(m["rpe"]) == set(METHODS)
+    without_gps = set(METHODS) - {"gtsam_lm_gps", "isam2_gps"}  # the office has no GPS
+    assert set(m["ate_m"]) == without_gps
+    assert set(m["rpe"]) == without_gps
     assert m["rpe"]["linslam"]["delta_keyframes"] == 1
     assert {
         "candidates",
@@ -141,6 +143,36 @@ def test_office_linslam_ate_is_at_most_half_of_odometry(office_folder):
     assert m["ate_m"]["odometry"] > 0.03  # it drifts: centimetres, not millimetres
     assert m["ate_m"]["linslam"] <= 0.5 * m["ate_m"]["odometry"]
     assert m["ate_m"]["linslam"] <= 1.5 * m["ate_m"]["gtsam_lm"]
+
+
+def test_every_stage_is_a_method_and_the_report_says_where_one_is_worse_than_odometry(
+    office, office_folder
+):
+    out, m = office_folder
+    for stage in STAGES:
+        assert m["ate_m"][stage] > 0.0 and stage in m["rpe"] and stage in m["chi2"]
+    # the linear stage on the final graph is what the online back-end converged to
+    assert abs(m["ate_m"]["linslam_linear"] - m["ate_m"]["linslam"]) < 1e-3
+    assert m["chi2"]["linslam_gauss_newton"] <= m["chi2"]["linslam_linear"]
+    report = (out / "report.md").read_text()
+    worse = [s for s in STAGES if m["ate_m"][s] > m["ate_m"]["odometry"]]
+    assert ("Worse than odometry alone" in report) == bool(worse)
+    for stage in worse:
+        assert f"{m['ate_m'][stage]:.3g} m" in report
+
+
+def test_office_metrics_hold_the_front_ends_nees_and_the_back_ends_latency(office_folder):
+    _, m = office_folder
+    nees = m["nees"]
+    assert nees["constraints"]["odometry"] == m["keyframes"] - 1
+    assert (
+        0 < nees["constraints"]["loops"] <= m["loops"]["sent"] - m["loops"]["rejected_by_outliers"]
+    )
+    assert 0.0 < nees["odometry"] < 100.0 and 0.0 < nees["loops"] < 100.0
+    latency = m["backend_latency_ms"]
+    assert {"linslam", "isam2", "linslam_over_isam2"} <= set(latency)
+    assert latency["linslam"]["total_s"] <= m["timing_s"]["backend"] + 1e-6
+    assert latency["linslam"]["median"] <= latency["linslam"]["p99"] <= latency["linslam"]["max"]
 
 
 def test_office_final_estimate_is_the_online_back_end_and_equals_the_batch_solve(office):
@@ -193,7 +225,7 @@ def test_false_loops_without_outlier_module_wreck_the_map(office_folder, false_l
 
 @pytest.fixture(scope="module")
 def campus_gps():
-    return compute_metrics(_run(ExperimentConfig(CAMPUS, route="short", baselines=False)))
+    return compute_metrics(_run(ExperimentConfig(CAMPUS, route="short")))
 
 
 @pytest.fixture(scope="module")
@@ -210,6 +242,35 @@ def test_campus_with_gps_is_in_enu_within_the_gps_sigma(campus_gps):
     assert m["ate_enu_m"]["linslam"] <= m["gps_sigma_m"]
     # the fixes do not bend the map: centimetres after alignment
     assert m["ate_m"]["linslam"] < 0.15
+
+
+def test_campus_with_gps_is_the_maximum_likelihood_estimate_of_gtsam_with_the_same_fixes(
+    campus_gps,
+):
+    m = campus_gps
+    ate, enu = m["ate_m"], m["ate_enu_m"]
+    for method in ("gtsam_lm_gps", "isam2_gps", "linslam_gauss_newton"):
+        assert enu[method] <= m["gps_sigma_m"]  # in ENU
+    # the issue's bounds; measured 1.00x and 1.00x on this run
+    assert ate["linslam"] <= 1.2 * ate["gtsam_lm_gps"]
+    assert enu["linslam"] <= 1.1 * enu["gtsam_lm_gps"]
+    assert m["gps_fixes"]["in_gps_baselines"].startswith("the fixes the linear stage's gate")
+    assert (
+        "isam2_gps" in m["backend_latency_ms"]
+        and "linslam_over_isam2_gps" in m["backend_latency_ms"]
+    )
+
+
+def test_the_gps_switch_changes_every_stage(campus_gps, campus_no_gps):
+    """GPS on: the seed takes the §4.2 triangles and aligns to the fixes, the refinement
+    stages the fixes as priors; each stage's output is then in ENU, and off it is not."""
+    on, off = campus_gps, campus_no_gps
+    assert on["gps_fixes"]["triangles"] > 0
+    # the seed's own error is metres (its similarity relaxation shrinks the map), so GPS
+    # moves it less than the refinement stages, which it puts within the GPS σ
+    assert off["ate_enu_m"]["linslam_seed"] > on["ate_enu_m"]["linslam_seed"]
+    for stage in ("linslam_linear", "linslam_gauss_newton"):
+        assert off["ate_enu_m"][stage] > 5.0 * on["ate_enu_m"][stage], stage
 
 
 def test_campus_without_gps_is_not_georeferenced(campus_gps, campus_no_gps):
@@ -308,7 +369,7 @@ def test_linslam_run_writes_the_default_folder_and_is_deterministic(
     folder = tmp_path / "runs" / "box-short-3"
     assert capsys.readouterr().out.strip().endswith(str(Path("runs") / "box-short-3"))
     first = json.loads((folder / "metrics.json").read_text())
-    assert set(first["ate_m"]) == {"odometry", "linslam"}
+    assert set(first["ate_m"]) == {"odometry", "linslam", *STAGES}  # linslam's, no baselines
     # again into the same folder: replaced, same numbers (timings aside)
     assert main(["run", str(box_world), "--no-progress", "--no-baselines", "--seed", "3"]) == 0
     second = json.loads((folder / "metrics.json").read_text())
