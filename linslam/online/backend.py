@@ -115,8 +115,11 @@ class OnlineBackEnd:
         )  # fmt: skip
         self.stats: OnlineStats = self._linear.stats
         self.gps_fixes: list[GpsFix] = []
+        # Every fix as it arrived, in ENU: keyframe, east/north, σ.
+        self._gps_keyframe = Rows(dtype=np.intp)
+        self._gps_enu = Rows((2,))
+        self._gps_sigma = Rows()
         self._gps_keyframes: set[int] = set()
-        self._gps_enu = Rows((2,))  # ENU of every fix, converted once
         self._gps_cache: tuple[int, GpsMeasurements] | None = None
         self.gps_origin = gps_origin
         self.gps_options = gps_options
@@ -200,14 +203,33 @@ class OnlineBackEnd:
         """A GPS fix of a keyframe (§4.2). Once two keyframes have fixes, estimates are in the
         local ENU frame about `gps_origin` (else the first fix). A planar robot's fixes are
         taken at the origin's altitude."""
+        self._check_fix(keyframe, (lat_deg, lon_deg), sigma_m)
+        if self.gps_origin is None:
+            self.gps_origin = GeodeticOrigin(float(lat_deg), float(lon_deg), 0.0)
+        east_north = geodetic_to_enu(lat_deg, lon_deg, self.gps_origin.alt_m, self.gps_origin)
+        self.gps_fixes.append(GpsFix(int(keyframe), float(lat_deg), float(lon_deg), float(sigma_m)))
+        self._append_fix(int(keyframe), east_north[0], float(sigma_m))
+
+    def add_gps_enu(self, keyframe: int, east_m: float, north_m: float, sigma_m: float) -> None:
+        """A GPS fix already in the caller's local ENU frame (east, north in metres): for
+        fixes that come without geodetic coordinates (a g2o graph with positions). Do not
+        mix with `add_gps` unless `gps_origin` is that frame's origin."""
+        self._check_fix(keyframe, (east_m, north_m), sigma_m)
+        self._append_fix(int(keyframe), np.array([east_m, north_m], dtype=np.float64), sigma_m)
+
+    def _check_fix(self, keyframe: int, where: tuple[float, float], sigma_m: float) -> None:
         if not 0 <= int(keyframe) < self.num_keyframes:
             raise InputError(f"GPS fix for keyframe {keyframe}, which does not exist yet")
-        if not (np.isfinite(lat_deg) and np.isfinite(lon_deg) and np.isfinite(sigma_m)):
+        if not (np.all(np.isfinite(where)) and np.isfinite(sigma_m)):
             raise InputError(f"GPS fix of keyframe {keyframe} is not finite")
         if sigma_m <= 0.0:
             raise InputError(f"GPS fix of keyframe {keyframe}: sigma_m must be positive")
-        self.gps_fixes.append(GpsFix(int(keyframe), float(lat_deg), float(lon_deg), float(sigma_m)))
-        self._gps_keyframes.add(int(keyframe))
+
+    def _append_fix(self, keyframe: int, east_north: NDArray, sigma_m: float) -> None:
+        self._gps_keyframe.append(keyframe)
+        self._gps_enu.append(east_north)
+        self._gps_sigma.append(float(sigma_m))
+        self._gps_keyframes.add(keyframe)
 
     # --- the estimate ----------------------------------------------------------------------
 
@@ -228,39 +250,24 @@ class OnlineBackEnd:
         return self._linear.estimate(exact)
 
     def gps_measurements(self) -> GpsMeasurements | None:
-        """The fixes so far in ENU (repeated fixes of a keyframe fused), or None.
-
-        Each fix is converted to ENU once (the origin stays put once chosen); the fused set
-        is kept until another fix arrives."""
-        if not self.gps_fixes:
+        """The fixes so far in ENU (repeated fixes of a keyframe fused), or None; kept until
+        another fix arrives (each fix was converted to ENU once, on arrival)."""
+        count = self._gps_keyframe.n
+        if count == 0:
             return None
-        fixes = self.gps_fixes
-        if self._gps_cache is not None and self._gps_cache[0] == len(fixes):
-            return self._gps_cache[1]
-        if self.gps_origin is None:
-            first = fixes[0]
-            self.gps_origin = GeodeticOrigin(first.lat_deg, first.lon_deg, 0.0)
-        done = self._gps_enu.n
-        if done < len(fixes):
-            new = fixes[done:]
-            enu = geodetic_to_enu(
-                [f.lat_deg for f in new], [f.lon_deg for f in new],
-                np.full(len(new), self.gps_origin.alt_m), self.gps_origin,
-            )  # fmt: skip
-            for row in enu:
-                self._gps_enu.append(row)
-        gps = GpsMeasurements.from_fixes(
-            [f.keyframe for f in fixes], self._gps_enu.view, [f.sigma_m for f in fixes]
-        )
-        self._gps_cache = (len(fixes), gps)
-        return gps
+        if self._gps_cache is None or self._gps_cache[0] != count:
+            gps = GpsMeasurements.from_fixes(
+                self._gps_keyframe.view, self._gps_enu.view, self._gps_sigma.view
+            )
+            self._gps_cache = (count, gps)
+        return self._gps_cache[1]
 
     def _estimate_with_gps(self) -> NDArray:
         """With GPS the estimate is in ENU. `refine="linear"`: the batch's linear GPS stages
         and gate (§4.2), incrementally (`linslam.online.gps`); `"none"`: the seed with the
         §4.2 triangles, incrementally (`linslam.online.seed`), aligned to the fixes;
         `"gauss-newton"` solves the graph so far in batch. Cached until something arrives."""
-        key = (self.num_keyframes, self.num_constraints, len(self.gps_fixes))
+        key = (self.num_keyframes, self.num_constraints, self._gps_keyframe.n)
         if self._gps_estimate is not None and self._gps_estimate[0] == key:
             return self._gps_estimate[1].copy()
         gps = self.gps_measurements()
@@ -296,9 +303,9 @@ class OnlineBackEnd:
         from linslam.refine import express_in_frame_of, gauss_newton
         from linslam.solver import refine_linear
 
-        graph = self.graph()
         poses = self.seed_estimate()
         if self.refine == "gauss-newton":
+            graph = self.graph()
             poses = express_in_frame_of(refine_linear(graph, poses), 0)
             poses, _ = gauss_newton(graph, poses, anchor=0)
             poses = express_in_frame_of(poses, 0)

@@ -238,7 +238,7 @@ class SeedSystem:
         from linslam.refine import express_in_frame_of, poses_from
         from linslam.scale import quartic_coefficients, scale_from_quartic
 
-        graph = self.arrivals.graph()
+        graph = _ArrivedGraph(self.arrivals, self.var)
         tree, reduced = self.spanning_tree(), self.reduced_graph()
         phi = self.shape(self._triangles_for(gps, options))
         inter = reduced.inter
@@ -384,3 +384,18 @@ class SeedSystem:
         W_inv[:, 1, 0] = np.conj(W_inv[:, 0, 1])
         W_inv[:, 1, 1] = (w1 + w2) / det
         return Chain(W_inv, o1, -o1 / o2)
+
+
+class _ArrivedGraph:
+    """What `seed_headings` reads of a pose graph (ends, measurements, the seed's variance
+    per constraint), as views of the buffers: the constraints were checked on arrival, so
+    no `PoseGraph` is built (and validated) per estimate."""
+
+    def __init__(self, arrivals: Arrivals, variance: Rows) -> None:
+        self.num_nodes = arrivals.num_keyframes
+        self.edge_i, self.edge_k, self.T_ik = arrivals.ei.view, arrivals.ek.view, arrivals.T.view
+        self._variance = variance.view
+
+    def translation_variance(self) -> NDArray[np.float64]:
+        """The seed's variance of every constraint: the mean of its x and y variances."""
+        return self._variance

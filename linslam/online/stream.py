@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 
 from linslam.cost import chi2
 from linslam.errors import GraphError, format_node_list
+from linslam.gps import GpsMeasurements
 from linslam.graph import EdgeKind, PoseGraph
 from linslam.online.backend import OnlineBackEnd
 from linslam.online.linear import OnlineStats
@@ -91,10 +92,14 @@ def stream_graph(
     eps: float | None = None,
     checkpoint: Callable[[int, NDArray[np.float64]], None] | None = None,
     checkpoint_every: int = 0,
+    gps: GpsMeasurements | None = None,
     **options,
 ) -> StreamResult:
     """Stream a graph keyframe by keyframe (each constraint as soon as both ends exist),
     reading the whole estimate back after every keyframe; the last one is `exact`.
+
+    `gps`: fixes in ENU, each given with its keyframe (`add_gps_enu`); the estimates are in
+    ENU once two keyframes have one.
 
     With `checkpoint_every = K > 0`, `checkpoint(k, poses)` is called after every K-th
     keyframe `k` with that keyframe's estimate (its time is left out of `seconds`).
@@ -109,6 +114,9 @@ def stream_graph(
     T_inv = inverse_batch(T_all)
     kinds = graph.kind
     update_ms = np.zeros(n)
+    fixes_at = [[] for _ in range(n)]
+    for f, k in enumerate([] if gps is None else gps.keyframe.tolist()):
+        fixes_at[k].append(f)
     paused = 0.0
     start = time.perf_counter()
     for j in range(n):
@@ -126,6 +134,9 @@ def stream_graph(
                 int(graph.edge_i[e]), int(graph.edge_k[e]), T_all[e], info[e], cov[e],
                 EdgeKind(int(kinds[e])),
             )  # fmt: skip
+        for f in fixes_at[j]:
+            east, north = gps.enu_m[f]
+            backend.add_gps_enu(j, float(east), float(north), float(gps.sigma_m[f]))
         poses = backend.estimate(exact=j == n - 1)
         update_ms[j] = 1e3 * (time.perf_counter() - tic)
         if checkpoint is not None and checkpoint_every > 0 and (j + 1) % checkpoint_every == 0:
