@@ -136,10 +136,18 @@ def _worse_than_odometry(m: dict[str, Any]) -> list[str]:
     ]  # fmt: skip
     if not worse:
         return []
-    return [
+    lines = [
         "",
         f"**Worse than odometry alone** (ATE {_num(odometry, 3)} m): " + "; ".join(worse) + ".",
     ]
+    reference = ate.get("gtsam_lm_gps")
+    if reference is not None and reference > odometry:
+        lines[-1] += (
+            f" GTSAM LM with the same GPS factors is too ({_num(reference, 3)} m): with GPS "
+            "the maximum-likelihood answer for these covariances is worse than odometry, "
+            "see the NEES below."
+        )
+    return lines
 
 
 def _gps_lines(m: dict[str, Any]) -> list[str]:
