@@ -36,7 +36,7 @@ format: $(STAMP)
 
 ## slow measurements (tens of minutes): ratios against baselines measured in the same run
 BENCHMARKS := cli_startup solve_speed online_stream online_gps outliers distributed sim_speed frontend_speed \
-              pipeline_speed ablation_executors
+              pipeline_speed ablation_executors backend_latency
 bench: $(STAMP)
 	@for b in $(BENCHMARKS); do echo "== benchmarks.$$b"; $(BIN)/python -m benchmarks.$$b || exit 1; done
 
