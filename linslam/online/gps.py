@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 
 from linslam.gps import GpsMeasurements, GpsOptions, gate_fixes
 from linslam.online.chain import Chain, GrowingSystem, SolveStats, bincount, normal_triplets
-from linslam.online.linear import _inverse_weight_blocks
+from linslam.online.linear import inverse_weight_blocks
 
 logger = logging.getLogger(__name__)
 
@@ -233,7 +233,7 @@ class OnlineGps:
 
         def chain(nf: int) -> Chain:
             e = chain_edge[nf:n]  # either direction: the same weight on p_j - p_{j-1}
-            return Chain(_inverse_weight_blocks(mu[e], z[e]))
+            return Chain(inverse_weight_blocks(mu[e], z[e]))
 
         def matrix():
             m = len(ei)

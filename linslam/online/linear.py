@@ -397,7 +397,7 @@ class IncrementalLinear:
         else:
             mu = self._mu.view
             weights = _weight_blocks(mu, z)
-            winv = np.concatenate([np.eye(2)[None], _inverse_weight_blocks(mu[chain], z[chain])])
+            winv = np.concatenate([np.eye(2)[None], inverse_weight_blocks(mu[chain], z[chain])])
             self._z_lag.data[:m] = self._z_base.data[:m] = z
         self._in_factor.data[:m] = True
         self._term.data[:m] = -1
@@ -408,7 +408,7 @@ class IncrementalLinear:
         """Anisotropic weights rotated to the current headings, same symbolic analysis."""
         m = self._arrivals.num_constraints
         self.stats.position_reweights += 1
-        W, W_inv = _weight_blocks(self._mu.view, z), _inverse_weight_blocks(self._mu.view, z)
+        W, W_inv = _weight_blocks(self._mu.view, z), inverse_weight_blocks(self._mu.view, z)
         chain_winv = np.concatenate([np.eye(2)[None], W_inv[chain]])
         self._positions.reweight(W, chain_winv, W_inv)  # drops the corrections
         self._z_lag.data[:m] = self._z_base.data[:m] = z
@@ -442,7 +442,7 @@ class IncrementalLinear:
         factorisation; a new term costs one solve for its columns)."""
         self.stats.position_corrections += len(edges)
         mu = self._mu.data[edges]
-        W_inv = _inverse_weight_blocks(mu, z)
+        W_inv = inverse_weight_blocks(mu, z)
         # ΔW = [[Re Δz, Im Δz], [Im Δz, -Re Δz]] (μ cancels), whose inverse is ΔW / |Δz|².
         # |Δz| is tiny only if the constraint came back to where M has it; its correction
         # is then switched off (C⁻¹ huge).
@@ -507,14 +507,14 @@ def _weight_blocks(mu, z) -> NDArray:
     return W
 
 
-def _inverse_weight_blocks(mu, z) -> NDArray:
+def inverse_weight_blocks(mu, z) -> NDArray:
     """Inverses of `_weight_blocks(μ, z)`: `(μ I - Z) / (μ² - |z|²)`."""
     mu = np.asarray(mu, dtype=np.float64)
     return _weight_blocks(mu, -np.asarray(z)) / (mu * mu - np.abs(z) ** 2)[..., None, None]
 
 
 def _inverse_weight_block(mu: float, z: complex) -> NDArray:
-    """`_inverse_weight_blocks` of one constraint, by scalar arithmetic (no array overhead)."""
+    """`inverse_weight_blocks` of one constraint, by scalar arithmetic (no array overhead)."""
     zr, zi = z.real, z.imag
     det = mu * mu - zr * zr - zi * zi
     return np.array([[(mu - zr) / det, -zi / det], [-zi / det, (mu + zr) / det]])

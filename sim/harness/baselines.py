@@ -292,11 +292,31 @@ def gtsam_levenberg_marquardt(
     if initial.shape != (graph.num_nodes, 3):
         raise GraphError(f"{len(initial)} initial poses for {graph.num_nodes} keyframes")
     require_connected(graph)
+    gauge = gtsam.NonlinearFactorGraph()
+    gauge.add(_prior_on_first())
+    tolerances = (relative_error_tol, absolute_error_tol, max_iterations)
+    result = _levenberg_marquardt(graph, gauge, _in_first_frame(initial), name, *tolerances)
+    return replace(result, poses=_in_first_frame(result.poses))
+
+
+def _levenberg_marquardt(
+    graph: PoseGraph,
+    extra,  # gtsam.NonlinearFactorGraph: priors beside the between factors
+    initial: NDArray[np.float64],
+    name: str,
+    relative_error_tol: float,
+    absolute_error_tol: float,
+    max_iterations: int,
+) -> BaselineResult:
+    """GTSAM LM on the between factors of `graph` and the factors `extra`, from `initial`;
+    `gtsam_error` over the between factors alone."""
+    import gtsam
+
     start = time.perf_counter()
     between = _between_factors(graph)
     factors = gtsam.NonlinearFactorGraph(between)
-    factors.add(_prior_on_first())
-    values = _values_of(_in_first_frame(initial))
+    factors.push_back(extra)
+    values = _values_of(initial)
     params = gtsam.LevenbergMarquardtParams()
     params.setRelativeErrorTol(relative_error_tol)
     params.setAbsoluteErrorTol(absolute_error_tol)
@@ -305,11 +325,10 @@ def gtsam_levenberg_marquardt(
     built = time.perf_counter()
     result = optimizer.optimize()
     done = time.perf_counter()
-    poses = _poses_of(result, graph.num_nodes)
     logger.info("%s: %d iterations, %.3f s", name, optimizer.iterations(), done - built)
     return BaselineResult(
         name=name,
-        poses=_in_first_frame(poses),
+        poses=_poses_of(result, graph.num_nodes),
         seconds=done - built,
         build_seconds=built - start,
         iterations=int(optimizer.iterations()),
@@ -354,32 +373,13 @@ def gtsam_lm_gps(
     from chained odometry moved rigidly onto the fixes; the fixes fix the frame (ENU), so
     keyframe 0 has no prior. `gtsam_error` is over the between factors only, as elsewhere.
     """
-    import gtsam
 
     if len(gps) < 2:
         raise GraphError(f"GTSAM LM with GPS needs fixes at two or more keyframes, not {len(gps)}")
     require_connected(graph)
-    start = time.perf_counter()
-    between = _between_factors(graph)
-    factors = gtsam.NonlinearFactorGraph(between)
-    factors.push_back(_gps_priors(gps))
-    values = _values_of(aligned_to_fixes(odometry_poses(graph), gps))
-    params = gtsam.LevenbergMarquardtParams()
-    params.setRelativeErrorTol(relative_error_tol)
-    params.setAbsoluteErrorTol(absolute_error_tol)
-    params.setMaxIterations(max_iterations)
-    optimizer = gtsam.LevenbergMarquardtOptimizer(factors, values, params)
-    built = time.perf_counter()
-    result = optimizer.optimize()
-    done = time.perf_counter()
-    return BaselineResult(
-        name="gtsam-lm-gps",
-        poses=_poses_of(result, graph.num_nodes),
-        seconds=done - built,
-        build_seconds=built - start,
-        iterations=int(optimizer.iterations()),
-        gtsam_error=float(between.error(result)),
-    )
+    start = aligned_to_fixes(odometry_poses(graph), gps)
+    tolerances = (relative_error_tol, absolute_error_tol, max_iterations)
+    return _levenberg_marquardt(graph, _gps_priors(gps), start, "gtsam-lm-gps", *tolerances)
 
 
 # --- GTSAM LAGO ---------------------------------------------------------------------------
