@@ -2,8 +2,9 @@
 
 `make_app(commands)` builds the typer app from plain command functions; `main` runs it
 with the CLI's error rule: known errors (`LinslamError`, plus the classes a caller adds)
-become one line on stderr and exit code 2; a missing optional dependency becomes one line
-naming the extra to install (exit code 2); anything else is a bug and keeps its traceback.
+and running out of memory become one line on stderr and exit code 2; a missing optional
+dependency becomes one line naming the extra to install (exit code 2); anything else is a
+bug and keeps its traceback.
 
 The `linslam` console script (`sim.cli`) is these two commands plus the harness's; a
 checkout with the core dependencies alone runs them as `python -m linslam`. Heavy imports
@@ -83,6 +84,13 @@ def main(
         return code if isinstance(code, int) else (0 if code is None else 1)
     except (LinslamError, *known_errors) as error:
         print(f"linslam: error: {error}", file=sys.stderr)
+        return 2
+    except MemoryError:  # outside a factorisation (which says more): still one line
+        print(
+            "linslam: error: out of memory; try a machine with more memory or a smaller "
+            "graph (a factorisation that runs out names its system and size)",
+            file=sys.stderr,
+        )
         return 2
     except ModuleNotFoundError as error:
         message = missing_extra_message(error, extras or {})
