@@ -21,7 +21,8 @@ def _run(config: ExperimentConfig):
 
 @pytest.fixture(scope="module")
 def campus_gps():
-    return compute_metrics(_run(ExperimentConfig(CAMPUS, route="short", baselines=False)))
+    # with the baselines: GTSAM LM and iSAM2 with the same GPS factors are the references
+    return compute_metrics(_run(ExperimentConfig(CAMPUS, route="short")))
 
 
 @pytest.fixture(scope="module")
@@ -39,6 +40,35 @@ def test_campus_with_gps_is_in_enu_within_the_gps_sigma(campus_gps):
     assert m["ate_enu_m"]["linslam"] <= 0.5 * m["gps_sigma_m"]
     # the fixes do not bend the map: centimetres after alignment (measured 0.0186 m)
     assert m["ate_m"]["linslam"] < 0.05
+
+
+def test_campus_with_gps_is_the_maximum_likelihood_estimate_of_gtsam_with_the_same_fixes(
+    campus_gps,
+):
+    m = campus_gps
+    ate, enu = m["ate_m"], m["ate_enu_m"]
+    for method in ("gtsam_lm_gps", "isam2_gps", "linslam_gauss_newton"):
+        assert enu[method] <= m["gps_sigma_m"]  # in ENU
+    # the issue's bounds; measured 1.00x and 1.00x on this run
+    assert ate["linslam"] <= 1.2 * ate["gtsam_lm_gps"]
+    assert enu["linslam"] <= 1.1 * enu["gtsam_lm_gps"]
+    assert m["gps_fixes"]["in_gps_baselines"].startswith("the fixes the linear stage's gate")
+    assert (
+        "isam2_gps" in m["backend_latency_ms"]
+        and "linslam_over_isam2_gps" in m["backend_latency_ms"]
+    )
+
+
+def test_the_gps_switch_changes_every_stage(campus_gps, campus_no_gps):
+    """GPS on: the seed takes the §4.2 triangles and aligns to the fixes, the refinement
+    stages the fixes as priors; each stage's output is then in ENU, and off it is not."""
+    on, off = campus_gps, campus_no_gps
+    assert on["gps_fixes"]["triangles"] > 0
+    # the seed's own error is metres (its similarity relaxation shrinks the map), so GPS
+    # moves it less than the refinement stages, which it puts within the GPS σ
+    assert off["ate_enu_m"]["linslam_seed"] > on["ate_enu_m"]["linslam_seed"]
+    for stage in ("linslam_linear", "linslam_gauss_newton"):
+        assert off["ate_enu_m"][stage] > 5.0 * on["ate_enu_m"][stage], stage
 
 
 def test_campus_without_gps_is_not_georeferenced(campus_gps, campus_no_gps):

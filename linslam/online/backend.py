@@ -10,8 +10,9 @@
 - with GPS fixes at two or more keyframes, the estimate in ENU: the batch's linear GPS
   stages and gate, incrementally (`gps.OnlineGps`).
 
-`refine="none"` (the seed) and `"gauss-newton"` are computed from the buffers when
-`estimate()` is called, with the batch stages (not incrementally). Keyframes are numbered
+`refine="none"` (the seed) is solved incrementally too (`seed.SeedSystem.estimate`: the
+similarity system on a kept factor, new sets placed along the chain); `"gauss-newton"` is
+the batch polish of the graph so far, computed when `estimate()` is called. Keyframes are numbered
 `0..N-1` in arrival order (what `add_keyframe` returns); constraints are given with their
 3x3 covariance over `(x, y, θ)`.
 """
@@ -25,7 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from linslam.errors import InputError
-from linslam.gps import GeodeticOrigin, GpsMeasurements, GpsOptions
+from linslam.gps import GeodeticOrigin, GpsMeasurements, GpsOptions, geodetic_to_enu
 from linslam.graph import EdgeKind, PoseGraph, check_spd_3x3
 from linslam.online.arrivals import Arrivals
 from linslam.online.gps import OnlineGps
@@ -36,6 +37,7 @@ from linslam.online.linear import (
     OnlineStats,
 )
 from linslam.online.seed import SeedSystem
+from linslam.rows import Rows
 from linslam.se2 import SE2, check_pose, wrap_angle
 from linslam.structure import ReducedGraph, SpanningTree
 
@@ -113,6 +115,12 @@ class OnlineBackEnd:
         )  # fmt: skip
         self.stats: OnlineStats = self._linear.stats
         self.gps_fixes: list[GpsFix] = []
+        # Every fix as it arrived, in ENU: keyframe, east/north, σ.
+        self._gps_keyframe = Rows(dtype=np.intp)
+        self._gps_enu = Rows((2,))
+        self._gps_sigma = Rows()
+        self._gps_keyframes: set[int] = set()
+        self._gps_cache: tuple[int, GpsMeasurements] | None = None
         self.gps_origin = gps_origin
         self.gps_options = gps_options
         self._gps_estimate: tuple[tuple[int, int, int], NDArray] | None = None
@@ -193,14 +201,35 @@ class OnlineBackEnd:
 
     def add_gps(self, keyframe: int, lat_deg: float, lon_deg: float, sigma_m: float) -> None:
         """A GPS fix of a keyframe (§4.2). Once two keyframes have fixes, estimates are in the
-        local ENU frame about `gps_origin` (else the first fix)."""
+        local ENU frame about `gps_origin` (else the first fix). A planar robot's fixes are
+        taken at the origin's altitude."""
+        self._check_fix(keyframe, (lat_deg, lon_deg), sigma_m)
+        if self.gps_origin is None:
+            self.gps_origin = GeodeticOrigin(float(lat_deg), float(lon_deg), 0.0)
+        east_north = geodetic_to_enu(lat_deg, lon_deg, self.gps_origin.alt_m, self.gps_origin)
+        self.gps_fixes.append(GpsFix(int(keyframe), float(lat_deg), float(lon_deg), float(sigma_m)))
+        self._append_fix(int(keyframe), east_north[0], float(sigma_m))
+
+    def add_gps_enu(self, keyframe: int, east_m: float, north_m: float, sigma_m: float) -> None:
+        """A GPS fix already in the caller's local ENU frame (east, north in metres): for
+        fixes that come without geodetic coordinates (a g2o graph with positions). Do not
+        mix with `add_gps` unless `gps_origin` is that frame's origin."""
+        self._check_fix(keyframe, (east_m, north_m), sigma_m)
+        self._append_fix(int(keyframe), np.array([east_m, north_m], dtype=np.float64), sigma_m)
+
+    def _check_fix(self, keyframe: int, where: tuple[float, float], sigma_m: float) -> None:
         if not 0 <= int(keyframe) < self.num_keyframes:
             raise InputError(f"GPS fix for keyframe {keyframe}, which does not exist yet")
-        if not (np.isfinite(lat_deg) and np.isfinite(lon_deg) and np.isfinite(sigma_m)):
+        if not (np.all(np.isfinite(where)) and np.isfinite(sigma_m)):
             raise InputError(f"GPS fix of keyframe {keyframe} is not finite")
         if sigma_m <= 0.0:
             raise InputError(f"GPS fix of keyframe {keyframe}: sigma_m must be positive")
-        self.gps_fixes.append(GpsFix(int(keyframe), float(lat_deg), float(lon_deg), float(sigma_m)))
+
+    def _append_fix(self, keyframe: int, east_north: NDArray, sigma_m: float) -> None:
+        self._gps_keyframe.append(keyframe)
+        self._gps_enu.append(east_north)
+        self._gps_sigma.append(float(sigma_m))
+        self._gps_keyframes.add(keyframe)
 
     # --- the estimate ----------------------------------------------------------------------
 
@@ -214,33 +243,31 @@ class OnlineBackEnd:
         """
         if self.num_keyframes == 0:
             return np.zeros((0, 3))
-        if len({fix.keyframe for fix in self.gps_fixes}) >= 2:
+        if len(self._gps_keyframes) >= 2:
             return self._estimate_with_gps()
         if self.refine != "linear":
             return self._batch_stage_estimate()
         return self._linear.estimate(exact)
 
     def gps_measurements(self) -> GpsMeasurements | None:
-        """The fixes so far in ENU (repeated fixes of a keyframe fused), or None."""
-        if not self.gps_fixes:
+        """The fixes so far in ENU (repeated fixes of a keyframe fused), or None; kept until
+        another fix arrives (each fix was converted to ENU once, on arrival)."""
+        count = self._gps_keyframe.n
+        if count == 0:
             return None
-        fixes = self.gps_fixes
-        gps, origin = GpsMeasurements.from_geodetic(
-            [f.keyframe for f in fixes],
-            [f.lat_deg for f in fixes],
-            [f.lon_deg for f in fixes],
-            [f.sigma_m for f in fixes],
-            origin=self.gps_origin,
-        )
-        self.gps_origin = origin  # the frame stays put once chosen
-        return gps
+        if self._gps_cache is None or self._gps_cache[0] != count:
+            gps = GpsMeasurements.from_fixes(
+                self._gps_keyframe.view, self._gps_enu.view, self._gps_sigma.view
+            )
+            self._gps_cache = (count, gps)
+        return self._gps_cache[1]
 
     def _estimate_with_gps(self) -> NDArray:
-        """With GPS the estimate is in ENU: the batch's linear GPS stages and gate (§4.2),
-        incrementally (`linslam.online.gps`: warm-started PCG on factors refreshed only when
-        it slows down). `refine="none"` and `"gauss-newton"` solve the graph so far in batch.
-        Cached until something arrives."""
-        key = (self.num_keyframes, self.num_constraints, len(self.gps_fixes))
+        """With GPS the estimate is in ENU. `refine="linear"`: the batch's linear GPS stages
+        and gate (§4.2), incrementally (`linslam.online.gps`); `"none"`: the seed with the
+        §4.2 triangles, incrementally (`linslam.online.seed`), aligned to the fixes;
+        `"gauss-newton"` solves the graph so far in batch. Cached until something arrives."""
+        key = (self.num_keyframes, self.num_constraints, self._gps_keyframe.n)
         if self._gps_estimate is not None and self._gps_estimate[0] == key:
             return self._gps_estimate[1].copy()
         gps = self.gps_measurements()
@@ -252,6 +279,9 @@ class OnlineBackEnd:
                 a.chain_edge.view, gps,
             )  # fmt: skip
             poses[:, 2] = wrap_angle(poses[:, 2])
+        elif self.refine == "none":  # the seed has no gate: every fix
+            poses = self._seed.estimate(gps, self.gps_options)
+            self.gps_rejected = np.zeros(len(gps), dtype=bool)
         else:
             from linslam.solver import solve
 
@@ -273,9 +303,9 @@ class OnlineBackEnd:
         from linslam.refine import express_in_frame_of, gauss_newton
         from linslam.solver import refine_linear
 
-        graph = self.graph()
         poses = self.seed_estimate()
         if self.refine == "gauss-newton":
+            graph = self.graph()
             poses = express_in_frame_of(refine_linear(graph, poses), 0)
             poses, _ = gauss_newton(graph, poses, anchor=0)
             poses = express_in_frame_of(poses, 0)
@@ -297,8 +327,14 @@ class OnlineBackEnd:
         return self._seed.similarity_system()
 
     def seed_estimate(self) -> NDArray[np.float64]:
-        """The seed's poses (§2-§6) from the online buffers (solved afresh when called)."""
+        """The seed's poses (§2-§6), keyframe 0 at identity, solved incrementally on the
+        online buffers (`linslam.online.seed`)."""
         return self._seed.estimate()
+
+    @property
+    def seed_stats(self):
+        """The work of the incremental seed solve (`linslam.online.chain.SolveStats`)."""
+        return self._seed.stats
 
     def graph(self) -> PoseGraph:
         """The pose graph so far (keyframe ids 0..N-1, constraints in arrival order)."""
