@@ -354,7 +354,8 @@ def test_gtsam_lm_with_gps_solves_linslams_problem_each_on_its_own_cost(noisy_wi
     near LM with GPS."""
     from linslam import solve
     from linslam.gps import GpsOptions
-    from linslam.refine import gauss_newton, gps_chi2
+    from linslam.levenberg_marquardt import gps_chi2
+    from linslam.refine import gauss_newton
 
     rng = np.random.default_rng(3)
     graph, truth = noisy_with_truth

@@ -94,7 +94,8 @@ def test_office_run_folder_holds_every_output_and_they_read_back(office, office_
     assert config["outliers"]["iqr_k"] == 1.5
     backend = config["backend"]
     assert backend["refine"] == "linear" and backend["online"]["lag_tolerance"] == 0.2
-    assert backend["final_solve"]["gps"] is False  # the office has no GPS
+    assert backend["answer"] == "the online estimate"
+    assert backend["stages"]["gps"] is False  # the office has no GPS
     assert config["code_version"]["package"] and "git" in config["code_version"]
     # loops.csv: every candidate the front-end verified, with its scores and verdicts
     with (out / "loops.csv").open() as handle:
@@ -166,7 +167,9 @@ def test_office_linslam_ate_is_at_most_half_of_odometry(office_folder):
     _, m = office_folder
     assert m["ate_m"]["odometry"] > 0.03  # it drifts: centimetres, not millimetres
     assert m["ate_m"]["linslam"] <= 0.5 * m["ate_m"]["odometry"]  # measured 0.36x
-    assert m["worse_than_odometry"] == []
+    # only the seed's own stage may be worse than odometry (its similarity relaxation
+    # shortens the chain, README); flagged in the report as such
+    assert set(m["worse_than_odometry"]) <= {"linslam_seed"}
 
 
 def test_every_stage_is_a_method_and_the_report_says_where_one_is_worse_than_odometry(

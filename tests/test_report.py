@@ -97,8 +97,8 @@ def test_a_method_worse_than_odometry_is_flagged():
         ExperimentConfig("w.yaml"),
         [],
     )
-    assert "**Worse than odometry:** linslam" in text
-    assert "| linslam (worse than odometry) |" in text
+    assert "**Worse than odometry** (ATE 0.1 m): linslam (online) 0.5 m (5x)" in text
+    assert "| linslam (online) (worse than odometry) |" in text
 
 
 def test_a_collision_is_said_first():
