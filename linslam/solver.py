@@ -352,7 +352,7 @@ def polish(
 def solve(
     graph: PoseGraph,
     refine: Refine = "linear",
-    eps: float | None = None,
+    eps: float | NDArray[np.float64] | None = None,
     lambda_ratio: float = 0.0,
     prior: SE2 | None = None,
     gps: GpsMeasurements | None = None,
@@ -366,8 +366,9 @@ def solve(
     Args:
         graph: the pose graph (validated by construction).
         refine: "none" (the seed alone), "linear" (default) or "gauss-newton".
-        eps: coincidence threshold in metres; None: the significance test on each step's
-            own covariance, with a cap tied to the motion (`linslam.structure`, DESIGN.md).
+        eps: coincidence threshold in metres, one for all or `(N,)` per keyframe (e.g. to
+            merge what an online back-end merged); None: the significance test on each
+            step's own covariance, with a cap tied to the motion (`linslam.structure`).
         lambda_ratio: λ of the optional ratio rows for coincident-set headings (§6.2).
         prior: pose of the first keyframe in the output frame (default: identity).
         gps: GPS positions of keyframes in a local ENU frame (§4.2); the output is then in
@@ -386,8 +387,12 @@ def solve(
     """
     if refine not in REFINE_CHOICES:
         raise InputError(f"refine must be one of {', '.join(REFINE_CHOICES)}, not {refine!r}")
-    if eps is not None and not (np.isfinite(eps) and eps >= 0.0):
-        raise InputError(f"eps must be a non-negative number of metres, not {eps!r}")
+    if eps is not None:
+        eps_m = np.asarray(eps, dtype=np.float64)
+        if eps_m.ndim > 1 or (eps_m.ndim == 1 and len(eps_m) != graph.num_nodes):
+            raise InputError(f"eps is one number or one per keyframe ({graph.num_nodes})")
+        if not (np.all(np.isfinite(eps_m)) and np.all(eps_m >= 0.0)):
+            raise InputError(f"eps must be non-negative numbers of metres, not {eps!r}")
     _check_representable(graph)
     if graph.fixed_keyframe is not None and (gps is not None or prior is not None):
         raise InputError(

@@ -36,7 +36,7 @@ from sim.world.config import world_to_yaml
 ROOT = Path(__file__).resolve().parents[1]
 WORLDS = ROOT / "worlds"
 OFFICE = str(WORLDS / "office.yaml")
-CAMPUS = str(WORLDS / "campus.yaml")
+STAGES = ("linslam_seed", "linslam_linear", "linslam_gauss_newton")
 
 
 def _run(config: ExperimentConfig):
@@ -72,12 +72,12 @@ def test_office_run_folder_holds_every_output_and_they_read_back(office, office_
     out, metrics = office_folder
     names = {p.name for p in out.iterdir()}
     expected = {"config.yaml", "metrics.json", "report.md", "graph.g2o", "loops.csv"}
-    expected |= {"ground_truth.tum"} | {f"{m}.tum" for m in METHODS}
+    expected |= {"ground_truth.tum"} | {f"{m}.tum" for m in metrics["ate_m"]}
     expected |= {"map.png", "trajectories.png", "loops.png", "errors.png"}
     assert expected <= names
     assert not [p for p in out.parent.iterdir() if ".partial-" in p.name]
     n = metrics["keyframes"]
-    for name in ("ground_truth", *METHODS):
+    for name in ("ground_truth", *metrics["ate_m"]):
         times, poses = read_tum(out / f"{name}.tum")
         assert poses.shape == (n, 3)
         np.testing.assert_allclose(times, office.keyframe_times_s, atol=1e-6)
@@ -94,7 +94,8 @@ def test_office_run_folder_holds_every_output_and_they_read_back(office, office_
     assert config["outliers"]["iqr_k"] == 1.5
     backend = config["backend"]
     assert backend["refine"] == "linear" and backend["online"]["lag_tolerance"] == 0.2
-    assert backend["final_solve"]["gps"] is False  # the office has no GPS
+    assert backend["answer"] == "the online estimate"
+    assert backend["stages"]["gps"] is False  # the office has no GPS
     assert config["code_version"]["package"] and "git" in config["code_version"]
     # loops.csv: every candidate the front-end verified, with its scores and verdicts
     with (out / "loops.csv").open() as handle:
@@ -119,8 +120,9 @@ def test_office_run_folder_holds_every_output_and_they_read_back(office, office_
 
 def test_office_metrics_have_the_issue_keys(office_folder):
     _, m = office_folder
-    assert set(m["ate_m"]) == set(METHODS)
-    assert set(m["rpe"]) == set(METHODS)
+    without_gps = set(METHODS) - {"gtsam_lm_gps", "isam2_gps"}  # the office has no GPS
+    assert set(m["ate_m"]) == without_gps
+    assert set(m["rpe"]) == without_gps
     assert m["rpe"]["linslam"]["delta_keyframes"] == 1
     assert {
         "candidates",
@@ -165,7 +167,39 @@ def test_office_linslam_ate_is_at_most_half_of_odometry(office_folder):
     _, m = office_folder
     assert m["ate_m"]["odometry"] > 0.03  # it drifts: centimetres, not millimetres
     assert m["ate_m"]["linslam"] <= 0.5 * m["ate_m"]["odometry"]  # measured 0.36x
-    assert m["worse_than_odometry"] == []
+    # only the seed's own stage may be worse than odometry (its similarity relaxation
+    # shortens the chain, README); flagged in the report as such
+    assert set(m["worse_than_odometry"]) <= {"linslam_seed"}
+
+
+def test_every_stage_is_a_method_and_the_report_says_where_one_is_worse_than_odometry(
+    office, office_folder
+):
+    out, m = office_folder
+    for stage in STAGES:
+        assert m["ate_m"][stage] > 0.0 and stage in m["rpe"] and stage in m["chi2"]
+    # the linear stage on the final graph is what the online back-end converged to
+    assert abs(m["ate_m"]["linslam_linear"] - m["ate_m"]["linslam"]) < 1e-3
+    assert m["chi2"]["linslam_gauss_newton"] <= m["chi2"]["linslam_linear"]
+    report = (out / "report.md").read_text()
+    worse = m["worse_than_odometry"]
+    assert ("Worse than odometry" in report) == bool(worse)
+    for method in worse:
+        assert f"{m['ate_m'][method]:.3g} m" in report
+
+
+def test_office_metrics_hold_the_front_ends_nees_and_the_back_ends_latency(office_folder):
+    _, m = office_folder
+    nees = m["nees"]
+    assert nees["constraints"]["odometry"] == m["keyframes"] - 1
+    assert (
+        0 < nees["constraints"]["loops"] <= m["loops"]["sent"] - m["loops"]["rejected_by_outliers"]
+    )
+    assert 0.0 < nees["odometry"] < 100.0 and 0.0 < nees["loops"] < 100.0
+    latency = m["backend_latency_ms"]
+    assert {"linslam", "isam2", "linslam_over_isam2"} <= set(latency)
+    assert latency["linslam"]["total_s"] <= m["timing_s"]["backend"] + 1e-6
+    assert latency["linslam"]["median"] <= latency["linslam"]["p99"] <= latency["linslam"]["max"]
 
 
 def test_office_final_estimate_is_the_online_back_end_and_equals_the_batch_solve(office):
@@ -318,7 +352,7 @@ def test_linslam_run_writes_a_new_dated_folder_each_time_and_is_deterministic(
     first_dir = Path(capsys.readouterr().out.strip().splitlines()[-1])
     assert first_dir.parent == Path("runs") and first_dir.name.startswith("box-short-3-")
     first = json.loads((tmp_path / first_dir / "metrics.json").read_text())
-    assert set(first["ate_m"]) == {"odometry", "linslam"}
+    assert set(first["ate_m"]) == {"odometry", "linslam", *STAGES}  # no baselines
     # again (`make run` twice): a second folder beside the first, same numbers (timings aside)
     assert main(argv) == 0
     second_dir = Path(capsys.readouterr().out.strip().splitlines()[-1])

@@ -13,6 +13,9 @@ from linslam.formats import read_tum
 from sim.cli import main
 from sim.harness.run_data import METHODS
 
+#: every method of a run without GPS (a log has none)
+LOG_METHODS = set(METHODS) - {"gtsam_lm_gps", "isam2_gps"}
+
 
 @pytest.fixture(scope="module")
 def corrected_run(tmp_path_factory):
@@ -27,12 +30,12 @@ def test_a_corrected_log_gives_the_whole_run_folder(corrected_run):
     log, out = corrected_run
     files = {p.name for p in out.iterdir()}
     expected = {"config.yaml", "metrics.json", "report.md", "graph.g2o", "loops.csv"}
-    expected |= {"ground_truth.tum"} | {f"{m}.tum" for m in METHODS}
+    expected |= {"ground_truth.tum"} | {f"{m}.tum" for m in LOG_METHODS}
     expected |= {"map.png", "trajectories.png", "loops.png", "errors.png"}
     assert expected <= files
     m = json.loads((out / "metrics.json").read_text())
     assert m["reference"] is True and m["log"] == str(log.path)
-    assert set(m["ate_m"]) == set(METHODS) and set(m["rpe"]) == set(METHODS)
+    assert set(m["ate_m"]) == LOG_METHODS and set(m["rpe"]) == LOG_METHODS
     # measured: 0.0205 m for every method (closures exact, odometry already within 2 cm)
     assert m["ate_m"]["linslam"] < 0.06
     assert m["ate_m"]["linslam"] <= 1.05 * m["ate_m"]["gtsam_lm"]

@@ -74,18 +74,21 @@ def estimate_log(
 
     bar = Progress(log.scans, "scan", log.name or path.name, enabled=progress)
     pipeline_s = 0.0
+    solver_s_at_keyframe: list[float] = []  # the back-end's seconds so far, at each keyframe
     start = time.perf_counter()
     cpu_start = time.process_time()
     try:
         for s in range(log.scans):
             tic = time.perf_counter()
-            frontend.process_scan(
+            result = frontend.process_scan(
                 float(log.scan_times_s[s]),
                 log.ranges_m[s],
                 log.angles_rad,
                 None if wheel is None else wheel[s],
             )
             pipeline_s += time.perf_counter() - tic
+            if result.keyframe is not None:
+                solver_s_at_keyframe.append(backend.timings.solver_s)
             if bar is not None:
                 bar.update()
                 if s % 50 == 0:
@@ -94,6 +97,7 @@ def estimate_log(
         if bar is not None:
             bar.close()
     backend.finish()
+    online = backend.estimate()
     loop_timings(timings, frontend, backend, start, cpu_start, pipeline_s)
 
     truth_scans = log.truth_at_scans()
@@ -119,12 +123,14 @@ def estimate_log(
         frontend,
         backend,
         timings,
+        online=online,
         world=None,
         source=log.name or path.name,
         route="log",
         duration_s=duration,
         truth=truth,
         backend_options=backend_options,
+        solver_s_at_keyframe=solver_s_at_keyframe,
         extra=extra,
         # a simulation's log folder carries its exact ground truth: the simulated labels
         label_thresholds=RECORDED_LABELS if is_carmen_path(path) else LabelThresholds(),
