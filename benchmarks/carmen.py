@@ -27,16 +27,13 @@ import argparse
 import json
 import math
 import os
-import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from linslam.errors import LinslamError
 from linslam.formats import write_g2o, write_tum
 from linslam.se2 import between_batch
-from linslam.solver import solve
 from sim.harness.evaluation import reference_revisits, step_errors
 from sim.harness.metrics import absolute_trajectory_error, relative_pose_error
 from sim.harness.recorded import RECORDED_LABELS, estimate_log
@@ -53,7 +50,7 @@ def closure_error(truth_kf: np.ndarray, i: int, k: int, T_ik: np.ndarray) -> tup
 
 def run_log(name: str, out_dir: Path | None = None, say=print) -> dict[str, Any]:
     """`linslam run --log` on one corrected log (`sim.harness.recorded.estimate_log`, the
-    same code), with the linslam stages as batch solves of the same graph beside it."""
+    same code: the online estimate and each linslam stage solved on the final graph)."""
     from frontends.carmen import read_carmen_log
 
     path = CARMEN / f"{name}-corrected.log.gz"
@@ -61,22 +58,13 @@ def run_log(name: str, out_dir: Path | None = None, say=print) -> dict[str, Any]
     data = estimate_log(ExperimentConfig(log=str(path)), progress=False)
     frontend, backend = data.frontend, data.backend
     solver_graph = data.solver_graph
-    estimates = {m: data.estimates[m] for m in ("linslam", "odometry", "gtsam_lm", "lago")}
-    seconds = {"loop": data.timings.loop_wall_s, **data.timings.baselines_s}
-    # the linslam stages as batch solves of the same graph: the seed's method alone, the
-    # batch `linear` stage (the online estimate is the online form of that stage) and the
-    # Gauss-Newton polish
-    for method, refine in (
-        ("linslam_seed", "none"),
-        ("linslam_linear_batch", "linear"),
-        ("linslam_gn", "gauss-newton"),
-    ):
-        tic = time.perf_counter()
-        try:
-            estimates[method] = solve(solver_graph, refine=refine).poses
-        except LinslamError as error:
-            say(f"{name}: {method} failed: {error}")
-        seconds[method] = time.perf_counter() - tic
+    # linslam online and, solved on the same final graph, each of its stages (the seed's
+    # method alone, the batch linear stage, Gauss-Newton), then the baselines
+    names = ("linslam", "linslam_seed", "linslam_linear", "linslam_gauss_newton", "odometry")
+    names += ("gtsam_lm", "lago")
+    estimates = {m: data.estimates[m] for m in names if m in data.estimates}
+    seconds = {"loop": data.timings.loop_wall_s, "stages": data.timings.final_solve_s}
+    seconds.update(data.timings.baselines_s)
 
     truth_kf = data.truth
     places = reference_revisits(truth_kf)
@@ -162,8 +150,9 @@ def markdown(results: list[dict[str, Any]]) -> str:
             f"{r['odometry_steps']['heading_p95_deg']:.2f} | "
             f"{r['wheel_steps']['heading_median_deg']:.3f} | {a['odometry']:.3f} | "
             f"{a.get('linslam_seed', math.nan):.3f} | **{a['linslam']:.3f}** | "
-            f"{a.get('linslam_linear_batch', math.nan):.3f} | "
-            f"{a.get('linslam_gn', math.nan):.3f} | {a['gtsam_lm']:.3f} | {a['lago']:.3f} | "
+            f"{a.get('linslam_linear', math.nan):.3f} | "
+            f"{a.get('linslam_gauss_newton', math.nan):.3f} | {a['gtsam_lm']:.3f} | "
+            f"{a['lago']:.3f} | "
             f"{r['rpe_m']['linslam']:.4f} | {lo['admitted']} / {lo['false_admitted']} | "
             f"{lo['closed_revisits']}/{lo['revisits']} | {r['scans_per_s_loop']:.0f} / "
             f"{r['scans_per_s_loop_cpu']:.0f} ({r['load_average']:.1f}) |"

@@ -130,7 +130,7 @@ def render_report(metrics: dict[str, Any], config: ExperimentConfig, figures: li
     lines += [
         f"{_num(m['simulated_s'])} s {'recorded' if recorded else 'simulated'}, "
         f"{m['keyframes']} keyframes from {m['scans']} scans "
-        f"(**{_num(m['scans_per_s'], 3)} scans/s** in the loop), {m['coincident_sets']} "
+        f"(**{_num(m.get('scans_per_s'), 3)} scans/s** in the loop), {m['coincident_sets']} "
         f"coincident sets ({m['coincident_keyframes']} keyframes), "
         f"real-time factor **{_num(m['realtime_factor'], 3)}x** wall, "
         f"{_num(m['realtime_factor_cpu'], 3)}x CPU "
@@ -145,7 +145,8 @@ def render_report(metrics: dict[str, Any], config: ExperimentConfig, figures: li
         "",
     ]
     lines += [f"- the log's reader: {warning}" for warning in m.get("log_warnings", [])]
-    if not m["reference"]:
+    reference = m.get("reference", True)  # a metrics.json before logs were runs: simulated
+    if not reference:
         lines += [
             "No reference trajectory in this log, so no error figures; χ² of each method on "
             "the graph the solver used:",
@@ -171,7 +172,7 @@ def render_report(metrics: dict[str, Any], config: ExperimentConfig, figures: li
         ]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     lines += [""]
-    if m["reference"]:
+    if reference:
         lines += [f"- {column}: {COLUMN_DEFINITIONS[column]}." for column in columns]
     if "gps_sigma_m" in m:
         lines += [f"- GPS σ: {_num(m['gps_sigma_m'])} m per horizontal axis."]
