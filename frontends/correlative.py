@@ -162,6 +162,28 @@ def _descend(
     return int(value), int(r[0]), int(x[0]), int(y[0])
 
 
+def _window(
+    scan_xy: NDArray[np.float64],
+    grid: CorrelativeGrid,
+    prior: SE2,
+    window_m: float,
+    window_rad: float,
+) -> tuple[int, NDArray[np.float64], _Scorer]:
+    """The window in cells (±W each axis), its rotations (one cell at the far points apart)
+    and the scorer of the scan's points rotated by each, cells relative to `prior`."""
+    res = grid.resolution_m
+    W = max(1, math.ceil(window_m / res))
+    step = _rotation_step(scan_xy, res)
+    J = math.ceil(max(window_rad, 0.0) / step)
+    thetas = prior.theta + step * np.arange(-J, J + 1)
+    c, s = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
+    x = c * scan_xy[:, 0] - s * scan_xy[:, 1] + prior.x
+    y = s * scan_xy[:, 0] + c * scan_xy[:, 1] + prior.y
+    cols = np.floor((x - grid.origin[0]) / res + 0.5).astype(np.int64)
+    rows = np.floor((y - grid.origin[1]) / res + 0.5).astype(np.int64)
+    return W, thetas, _Scorer(grid, rows, cols)
+
+
 def correlative_search(
     scan_xy: NDArray[np.float64],
     grid: CorrelativeGrid,
@@ -183,16 +205,7 @@ def correlative_search(
     if n == 0:
         return []
     res = grid.resolution_m
-    W = max(1, math.ceil(window_m / res))
-    step = _rotation_step(scan_xy, res)
-    J = math.ceil(max(window_rad, 0.0) / step)
-    thetas = prior.theta + step * np.arange(-J, J + 1)
-    c, s = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
-    x = c * scan_xy[:, 0] - s * scan_xy[:, 1] + prior.x
-    y = s * scan_xy[:, 0] + c * scan_xy[:, 1] + prior.y
-    cols = np.floor((x - grid.origin[0]) / res + 0.5).astype(np.int64)
-    rows = np.floor((y - grid.origin[1]) / res + 0.5).astype(np.int64)
-    score = _Scorer(grid, rows, cols)
+    W, thetas, score = _window(scan_xy, grid, prior, window_m, window_rad)
 
     # the top level's blocks tile the window [-W, W]² for every rotation
     H = max(0, math.ceil(math.log2(2 * W + 1)))
@@ -242,16 +255,7 @@ def exhaustive_search(
     bound must equal; slow, for tests and measurements)."""
     scan_xy = np.asarray(scan_xy, dtype=np.float64).reshape(-1, 2)
     res = grid.resolution_m
-    W = max(1, math.ceil(window_m / res))
-    step = _rotation_step(scan_xy, res)
-    J = math.ceil(max(window_rad, 0.0) / step)
-    thetas = prior.theta + step * np.arange(-J, J + 1)
-    c, s = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
-    x = c * scan_xy[:, 0] - s * scan_xy[:, 1] + prior.x
-    y = s * scan_xy[:, 0] + c * scan_xy[:, 1] + prior.y
-    cols = np.floor((x - grid.origin[0]) / res + 0.5).astype(np.int64)
-    rows = np.floor((y - grid.origin[1]) / res + 0.5).astype(np.int64)
-    score = _Scorer(grid, rows, cols)
+    W, thetas, score = _window(scan_xy, grid, prior, window_m, window_rad)
     offsets = np.arange(-W, W + 1, dtype=np.int64)
     rotation = np.repeat(np.arange(len(thetas)), len(offsets) ** 2)
     dx = np.tile(np.repeat(offsets, len(offsets)), len(thetas))
