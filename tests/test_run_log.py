@@ -1,6 +1,6 @@
 """`linslam run --log`: a recorded log through the same pipeline and run folder as a
 simulated run, on synthetic CARMEN logs (a corrected one with its reference, a raw one
-without)."""
+without) and on a simulation's own log folder (the simulated run again)."""
 
 import json
 
@@ -8,10 +8,12 @@ import numpy as np
 import pytest
 import yaml
 from carmen_synthetic import route, write_corrected_log
+from sim_worlds import box_room
 
 from linslam.formats import read_tum
 from sim.cli import main
 from sim.harness.run_data import METHODS
+from sim.world.config import world_to_yaml
 
 #: every method of a run without GPS (a log has none)
 LOG_METHODS = set(METHODS) - {"gtsam_lm_gps", "isam2_gps"}
@@ -84,3 +86,30 @@ def test_bad_log_runs_are_one_line_and_exit_code_2(tmp_path, capsys):
     assert main(["run", "--config", str(world), "--no-progress"]) == 2
     assert "with --log" in capsys.readouterr().err
     assert not any(tmp_path.glob("runs*"))
+
+
+def test_a_simulation_replayed_from_its_log_folder_gives_the_simulated_run(tmp_path):
+    """`linslam simulate` then `run --log` on its folder: the same scans, wheel odometry and
+    front-end settings through the same loop, so the same keyframes, closures and answer."""
+    data = yaml.safe_load(world_to_yaml(box_room()))
+    del data["name"]  # named after the file, as world files are
+    world = tmp_path / "box.yaml"
+    world.write_text(yaml.safe_dump(data, sort_keys=False))
+    quiet = ["--no-progress", "--no-baselines"]
+    assert main(["simulate", str(world), "--out", str(tmp_path / "log"), "--no-progress"]) == 0
+    assert main(["run", str(world), "--out", str(tmp_path / "sim"), *quiet]) == 0
+    assert (
+        main(["run", "--log", str(tmp_path / "log"), "--out", str(tmp_path / "rec"), *quiet]) == 0
+    )
+    simulated, replayed = (
+        json.loads((tmp_path / r / "metrics.json").read_text()) for r in ("sim", "rec")
+    )
+    assert (
+        replayed["keyframes"] == simulated["keyframes"] and replayed["scans"] == simulated["scans"]
+    )
+    assert replayed["loops"]["sent"] == simulated["loops"]["sent"] > 0
+    # measured: equal to 6e-9 m (the log folder stores the scans and poses rounded)
+    for method, ate in simulated["ate_m"].items():
+        assert replayed["ate_m"][method] == pytest.approx(ate, abs=2e-8)
+    # a simulation's log folder carries exact ground truth: the simulation's labels
+    assert replayed["loops"]["false_thresholds"] == {"translation_m": 0.3, "rotation_deg": 2.0}
