@@ -8,7 +8,8 @@ search uses. GPS fixes are attached to the keyframe nearest in time (within
 world's ENU frame. `linslam` is the online estimate after the last keyframe; each stage of
 `linslam.solve` is then solved on the final graph (`sim.harness.stages`), and the
 baselines run on the same graph: the constraints the solver used (with GPS, GTSAM also
-with the fixes the GPS gate admitted).
+with the fixes the GPS gate admitted). That end of a run, `finish_run`, is shared with the
+loop on a recorded log (`sim.harness.recorded`).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from frontends.config import FrontEndConfig
-from frontends.offline import interpolate_poses
+from frontends.offline import LabelThresholds, interpolate_poses
 from frontends.pipeline import FrontEnd
 from linslam.gps import GeodeticOrigin, GpsMeasurements, geodetic_to_enu
 from linslam.graph import PoseGraph
@@ -174,26 +175,11 @@ def simulate_and_estimate(
                 backend.add_gps(k, fix.lat_deg, fix.lon_deg, fix.sigma_m)
     backend.finish()
     online = backend.estimate()
-    timings.loop_wall_s = time.perf_counter() - start
-    timings.loop_cpu_s = time.process_time() - cpu_start
-    t = frontend.timings
-    timings.odometry_s = t.odometry_s
-    timings.loop_closure_s = t.loop_closure_s
-    timings.outliers_s = backend.timings.outliers_s
-    timings.backend_s = backend.timings.solver_s
-    timings.simulation_s = simulated_until - start - scan_s
+    loop_timings(timings, frontend, backend, start, cpu_start, simulated_until - start - scan_s)
     if collision is not None:
         logger.info(
             "the route stopped at t = %.1f s before hitting %s", collision.t_s, collision.obstacle
         )
-
-    graph = frontend.pose_graph()
-    n_odometry = len(frontend.odometry_constraints)
-    if len(frontend.closures) != len(backend.closures):
-        raise SimError("the front-end and the back-end disagree on the closures sent")
-    solver_mask = np.ones(graph.num_edges, dtype=bool)
-    solver_mask[n_odometry:] = [c.in_solver for c in backend.closures]
-    solver_graph = graph.with_edges(solver_mask)
 
     keyframe_times = frontend.keyframe_times_s
     truth = interpolate_poses(np.array(truth_t), np.array(truth_pose), keyframe_times)
@@ -201,6 +187,75 @@ def simulate_and_estimate(
         [(k, f.lat_deg, f.lon_deg, f.sigma_m) for k, f in attacher.attached],
         GeodeticOrigin(origin.lat_deg, origin.lon_deg, origin.alt_m),
     )
+    return finish_run(
+        config,
+        frontend,
+        backend,
+        timings,
+        online=online,
+        world=world,
+        source=world.name,
+        route=route,
+        duration_s=float(duration),
+        truth=truth,
+        gps=gps,
+        gps_on=gps_on,
+        backend_options=backend_options,
+        solver_s_at_keyframe=solver_s_at_keyframe,
+        extra={"collision": collision_record(collision)},
+    )
+
+
+def loop_timings(
+    timings: RunTimings,
+    frontend: FrontEnd,
+    backend: GatedBackEnd,
+    start: float,
+    cpu_start: float,
+    source_s: float,
+) -> None:
+    """Fill `timings` once the stream has ended: wall and CPU time since `start`/`cpu_start`,
+    each module's share, and `source_s`, the time the source of the scans took (the
+    simulator, or reading a log)."""
+    timings.loop_wall_s = time.perf_counter() - start
+    timings.loop_cpu_s = time.process_time() - cpu_start
+    timings.odometry_s = frontend.timings.odometry_s
+    timings.loop_closure_s = frontend.timings.loop_closure_s
+    timings.outliers_s = backend.timings.outliers_s
+    timings.backend_s = backend.timings.solver_s
+    timings.simulation_s = source_s
+
+
+def finish_run(
+    config: ExperimentConfig,
+    frontend: FrontEnd,
+    backend: GatedBackEnd,
+    timings: RunTimings,
+    *,
+    online: NDArray[np.float64],
+    world: WorldConfig | None,
+    source: str,
+    route: str,
+    duration_s: float,
+    truth: NDArray[np.float64] | None,
+    backend_options: dict[str, Any],
+    solver_s_at_keyframe: list[float],
+    gps: GpsMeasurements | None = None,
+    gps_on: bool = False,
+    extra: dict[str, Any] | None = None,
+    label_thresholds: LabelThresholds | None = None,
+) -> RunData:
+    """The run once the stream has ended (`backend.finish()` called, `online` its estimate):
+    the graph the solver used, every linslam stage solved on it, the baselines on it.
+    Shared by simulated and recorded runs; `backend_options`: what the run gave
+    `OnlineBackEnd`, `solver_s_at_keyframe`: the back-end's seconds so far at each keyframe."""
+    graph = frontend.pose_graph()
+    n_odometry = len(frontend.odometry_constraints)
+    if len(frontend.closures) != len(backend.closures):
+        raise SimError("the front-end and the back-end disagree on the closures sent")
+    solver_mask = np.ones(graph.num_edges, dtype=bool)
+    solver_mask[n_odometry:] = [c.in_solver for c in backend.closures]
+    solver_graph = graph.with_edges(solver_mask)
 
     estimates: dict[str, NDArray[np.float64]] = {"linslam": online}
     gps_used = gps_on and gps is not None and len(gps) >= 2
@@ -211,10 +266,8 @@ def simulate_and_estimate(
     stages = stage_estimates(solver_graph, reduced.group, gps if gps_used else None)
     timings.final_solve_s = time.perf_counter() - start
     estimates.update(stages.poses)
-    extra: dict[str, Any] = {
-        "collision": collision_record(collision),
-        "backend": resolved_backend_options(config.refine, backend_options, gps_used),
-    }
+    extra = {} if extra is None else dict(extra)
+    extra["backend"] = resolved_backend_options(config.refine, backend_options, gps_used)
     admitted = None
     if gps_used:
         enu_frame.update(stages.poses)
@@ -244,11 +297,12 @@ def simulate_and_estimate(
     return RunData(
         config=config,
         world=world,
+        source=source,
         route=route,
         frontend=frontend,
         backend=backend,
-        duration_s=float(duration),
-        keyframe_times_s=keyframe_times,
+        duration_s=duration_s,
+        keyframe_times_s=frontend.keyframe_times_s,
         truth=truth,
         graph=graph,
         solver_mask=solver_mask,
@@ -259,6 +313,7 @@ def simulate_and_estimate(
         coincident_sets=coincident,
         timings=timings,
         extra=extra,
+        label_thresholds=label_thresholds or LabelThresholds(),
     )
 
 

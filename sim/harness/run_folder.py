@@ -11,6 +11,9 @@
                            keyframe trajectories (each method in its own output frame)
     map.png, trajectories.png, loops.png, errors.png   (`sim.harness.plots`)
 
+A recorded log without a reference has no ground_truth.tum and no errors.png, and its
+metrics no error figures.
+
 On any error, or Ctrl-C, the temporary folder is removed; a stale one from a killed run
 is removed by the next run into the same parent.
 """
@@ -32,7 +35,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from frontends.offline import LOOP_COLUMNS, LabelThresholds, csv_cell, loop_rows
+from frontends.offline import LOOP_COLUMNS, csv_cell, loop_rows
 from linslam.formats import write_g2o, write_tum
 from sim.harness import plots, report
 from sim.harness.evaluation import compute_metrics
@@ -54,7 +57,8 @@ def resolved_config(data: RunData, threads: int | None) -> dict[str, Any]:
         "frontend": data.frontend.config.model_dump(mode="json"),
         "backend": data.extra.get("backend"),
         "outliers": None if outliers is None else outliers.model_dump(mode="json"),
-        "world": data.world.model_dump(mode="json"),
+        "world": None if data.world is None else data.world.model_dump(mode="json"),
+        **({"log": data.extra["log"]} if "log" in data.extra else {}),
     }
 
 
@@ -72,7 +76,7 @@ def loops_csv(data: RunData) -> str:
     candidates the front-end refused); `true` the ground-truth label (injected: false).
     """
     frontend, backend = data.frontend, data.backend
-    rows = loop_rows(frontend, data.truth, LabelThresholds())
+    rows = loop_rows(frontend, data.truth, data.label_thresholds)
     sent_of_candidate: dict[int, int] = {}
     injected_sent: list[int] = []
     for n, closure in enumerate(frontend.closures):
@@ -108,7 +112,8 @@ def write_run_folder(
     write_g2o(folder / "graph.g2o", data.graph, data.frontend.keyframe_odometry_poses)
     (folder / "loops.csv").write_text(loops_csv(data))
     times = data.keyframe_times_s
-    write_tum(folder / "ground_truth.tum", times, data.truth)
+    if data.truth is not None:
+        write_tum(folder / "ground_truth.tum", times, data.truth)
     for method, poses in data.estimates.items():
         write_tum(folder / f"{method}.tum", times, poses)
     (folder / "config.yaml").write_text(
