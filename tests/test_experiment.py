@@ -205,7 +205,7 @@ def test_office_metrics_hold_the_front_ends_nees_and_the_back_ends_latency(offic
 def test_office_final_estimate_is_the_online_back_end_and_equals_the_batch_solve(office):
     graph = office.solver_graph
     assert graph.num_nodes == len(office.estimates["linslam"])
-    batch = solve(graph, refine="linear", joint_headings=False).poses
+    batch = solve(graph, refine="linear").poses
     # the online back-end after the last keyframe agrees with the batch solution: measured
     # 6.6e-6 m RMSE (5.6e-7 of the 26 m extent at worst), bound 2e-5 m
     assert absolute_trajectory_error(batch, office.estimates["linslam"], align=False) < 2e-5

@@ -14,6 +14,7 @@ from linslam.online import OnlineBackEnd, OnlineStats, stream_graph
 from linslam.refine import express_in_frame_of
 from linslam.se2 import between_batch, wrap_angle
 from linslam.similarity import build_similarity_system
+from linslam.stress import stress_graph
 from linslam.structure import grow_spanning_tree, merge_coincident
 from linslam.synthetic import synthetic_graph
 
@@ -55,7 +56,7 @@ def test_final_estimate_equals_the_batch_solve(noise, tolerance):
     sample = synthetic_graph(250, seed=3, noise=noise)
     graph = sample.graph
     result = stream_graph(graph)
-    batch = solve(graph, refine="linear", joint_headings=False)
+    batch = solve(graph, refine="linear")
     position, heading = relative_difference(result.poses, batch.poses)
     assert position < tolerance and heading < tolerance
     assert result.chi2 == pytest.approx(batch.chi2, rel=tolerance, abs=1e-12)
@@ -66,11 +67,30 @@ def test_final_estimate_equals_the_batch_solve(noise, tolerance):
     assert len(batch.coincident_sets) > 0  # the stream went through coincident sets
 
 
+def test_heading_noise_stream_includes_the_joint_correction_and_equals_the_batch():
+    # Heading σ 0.3 rad: the decoupled stages score 4.0x the joint linear stage (measured
+    # 3437 against 856); the stream corrects its headings at every solve, as the batch.
+    graph = stress_graph("heading-noise", 300, seed=0, heading_sigma_rad=0.3).graph
+    streamed = stream_graph(graph)
+    batch = solve(graph, refine="linear")
+    position, heading = relative_difference(streamed.poses, batch.poses)
+    assert position < 1e-9 and heading < 1e-9  # measured 1e-11 m, 1.8e-12 rad
+    assert streamed.chi2 == pytest.approx(batch.chi2, rel=1e-9)
+    assert streamed.stats.joint_corrections > 0
+    # The decoupled stages stay an option, equal to the batch's decoupled stages.
+    decoupled = stream_graph(graph, joint_headings=False)
+    reference = solve(graph, refine="linear", joint_headings=False)
+    position, heading = relative_difference(decoupled.poses, reference.poses)
+    assert position < 1e-9 and heading < 1e-9
+    assert decoupled.stats.joint_corrections == 0
+    assert streamed.chi2 < 0.5 * decoupled.chi2  # measured 0.25
+
+
 def test_anisotropic_information_equals_the_batch_solve():
     graph = anisotropic(synthetic_graph(200, seed=4, noise=True).graph)
     # Lagged weights (rebuilt only after 0.5 rad of drift): the exact polish must iterate.
     streamed = stream_graph(graph, lag_tolerance=0.5)
-    batch = solve(graph, refine="linear", joint_headings=False)
+    batch = solve(graph, refine="linear")
     position, heading = relative_difference(streamed.poses, batch.poses)
     assert position < 1e-6 and heading < 1e-6
     # The 2x2-block path ran: rebuilt factors, and the exact polish iterated.
@@ -94,7 +114,7 @@ def test_every_way_of_removing_lag_keeps_the_bound_and_the_exact_answer(options)
         assert stats.position_corrections > 0
     if options.get("reweight_max_extra") == 0:
         assert stats.position_reweights == 0
-    batch = solve(graph, refine="linear", joint_headings=False)
+    batch = solve(graph, refine="linear")
     position, heading = relative_difference(streamed.poses, batch.poses)
     assert position < 1e-6 and heading < 1e-6
 
@@ -108,7 +128,7 @@ def test_isotropic_weights_not_proportional_to_headings_equal_the_batch_solve():
         graph.node_ids, graph.edge_i, graph.edge_k, graph.T_ik, information=info, kind=graph.kind
     )
     streamed = stream_graph(graph, max_extra=10)
-    batch = solve(graph, refine="linear", joint_headings=False)
+    batch = solve(graph, refine="linear")
     position, heading = relative_difference(streamed.poses, batch.poses)
     assert position < 1e-9 and heading < 1e-9
     assert streamed.stats.position_rebuilds > 0 and streamed.stats.pcg_iterations == 0
@@ -122,7 +142,7 @@ def test_every_intermediate_estimate_equals_the_batch_of_the_graph_so_far():
         estimate = backend.estimate()
         assert estimate.shape == (j + 1, 3)
         if j % 15 == 14:
-            batch = solve(backend.graph(), refine="linear", joint_headings=False)
+            batch = solve(backend.graph(), refine="linear")
             position, heading = relative_difference(estimate, batch.poses)
             assert position < 1e-8 and heading < 1e-8, j
             checked += 1
@@ -142,7 +162,7 @@ def test_a_keyframe_attached_by_odometry_alone_needs_no_solve():
     assert index == 3 and backend.stats.solves == 1
     np.testing.assert_allclose(after[:3], before)
     np.testing.assert_allclose(between_batch(after[2], after[3]), [0.5, 0.0, 0.4], atol=1e-12)
-    batch = solve(backend.graph(), refine="linear", joint_headings=False)
+    batch = solve(backend.graph(), refine="linear")
     np.testing.assert_allclose(after, batch.poses, atol=1e-12)
 
 
@@ -243,7 +263,7 @@ def test_real_data_stream_equals_the_batch(name, limit):
     if limit is not None:
         graph = first_keyframes(graph, limit)
     result = stream_graph(graph)
-    batch = solve(graph, refine="linear", joint_headings=False)
+    batch = solve(graph, refine="linear")
     position, heading = relative_difference(result.poses, batch.poses)
     assert position < 1e-6 and heading < 1e-6
     assert result.chi2 == pytest.approx(batch.chi2, rel=1e-6)
@@ -263,7 +283,7 @@ def test_lagged_anisotropic_weights_keep_intermediate_estimates_within_the_toler
         def score(k, poses):
             assert poses.shape == (k + 1, 3)
             sub = graph.first_keyframes(k + 1)
-            ratios.append(chi2(sub, poses) / solve(sub, refine="linear", joint_headings=False).chi2)
+            ratios.append(chi2(sub, poses) / solve(sub, refine="linear").chi2)
 
         result = stream_graph(
             graph, checkpoint=score, checkpoint_every=100, lag_tolerance=tolerance
@@ -347,9 +367,7 @@ def test_cli_online_json_reports_stream_timings(tmp_path, capsys):
     assert summary["nodes"] == 60 and summary["seconds"] > 0
     assert set(summary["update_ms"]) == {"median", "p99", "max"}
     # the stream's final estimate is the batch solve: measured 1.3e-14 relative in χ²
-    assert summary["chi2"] == pytest.approx(
-        solve(read_g2o(path), joint_headings=False).chi2, rel=1e-12
-    )
+    assert summary["chi2"] == pytest.approx(solve(read_g2o(path)).chi2, rel=1e-12)
     # isotropic translation information: the weights do not depend on the headings, so
     # nothing lags (measured exactly 0)
     assert summary["lag_bound_max"] == 0.0

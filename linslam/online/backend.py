@@ -5,8 +5,8 @@
 - the seed's Processes 1 and 2 on arrival (`seed.SeedSystem`): coincident sets and the
   rows of `L p = 0`, so that the seed's estimate never needs a rebuild;
 - the incremental linear estimate (`linear.IncrementalLinear`, `refine="linear"`, the
-  default): headings then positions on grown factors, equal to the batch's linear stages
-  (tests/test_online.py);
+  default): headings, their joint correction by the translations, then positions, on grown
+  factors, equal to the batch's linear stage (tests/test_online.py);
 - with GPS fixes at two or more keyframes, the estimate in ENU: the batch's linear GPS
   stages and gate, incrementally (`gps.OnlineGps`).
 
@@ -75,6 +75,9 @@ class OnlineBackEnd:
             refactorises on the kept symbolic analysis; with more, the factor is rebuilt.
         gps_origin: origin of the local ENU frame of GPS fixes; None: the first fix.
         gps_options: settings of the GPS triangles and gate (`linslam.gps.GpsOptions`).
+        joint_headings: `refine="linear"` corrects its headings by the translations, as the
+            batch's linear stage (`solve(graph)`); False: the decoupled stages
+            (`solve(graph, joint_headings=False)`).
     """
 
     def __init__(
@@ -87,6 +90,7 @@ class OnlineBackEnd:
         reweight_max_extra: int = REWEIGHT_MAX_EXTRA,
         gps_origin: GeodeticOrigin | None = None,
         gps_options: GpsOptions | None = None,
+        joint_headings: bool = True,
     ) -> None:
         if refine not in ONLINE_REFINE_CHOICES:
             raise InputError(
@@ -111,7 +115,7 @@ class OnlineBackEnd:
         self._seed = SeedSystem(self._arrivals, eps)
         self._linear = IncrementalLinear(
             self._arrivals, max_extra, lag_tolerance, self.correction_max,
-            self.reweight_max_extra,
+            self.reweight_max_extra, joint_headings,
         )  # fmt: skip
         self.stats: OnlineStats = self._linear.stats
         self.gps_fixes: list[GpsFix] = []

@@ -38,11 +38,15 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from linslam.cost import chi2
 from linslam.online.arrivals import Arrivals
 from linslam.online.growing import GrowingLaplacian
 from linslam.online.pcg import preconditioned_cg
+from linslam.pose_system import PosePattern, PositionPattern
+from linslam.refine import joint_heading_correction, linear_positions, poses_from
 from linslam.rows import Rows
 from linslam.se2 import wrap_angle
+from linslam.unwrapping import turns_from
 
 #: A refresh of every anisotropic weight with at most this many low-rank terms: numeric
 #: refactorisation on the old symbolic analysis and recomputed columns; with more, a full
@@ -72,6 +76,10 @@ class OnlineStats:
     rewraps: int = 0
     position_reweights: int = 0
     position_corrections: int = 0
+    #: Joint heading corrections (one linear solve over positions and heading corrections),
+    #: and repairs of the integers they proposed that lowered χ².
+    joint_corrections: int = 0
+    joint_repairs: int = 0
     #: The lag's bound on the position objective's excess (fraction): last solve, and worst.
     last_lag_bound: float = 0.0
     max_lag_bound: float = 0.0
@@ -84,6 +92,9 @@ class IncrementalLinear:
         arrivals: the keyframes and constraints (shared with the other stages).
         max_extra: low-rank terms beyond the chain before a factor is rebuilt.
         lag_tolerance, correction_max, reweight_max_extra: see `OnlineBackEnd`.
+        joint_headings: correct the headings by the translations at every solve, as the
+            batch's linear stage (`linslam.refine.joint_heading_correction`); False: the
+            decoupled stages (headings, then positions).
     """
 
     def __init__(
@@ -93,7 +104,9 @@ class IncrementalLinear:
         lag_tolerance: float,
         correction_max: int,
         reweight_max_extra: int,
+        joint_headings: bool = True,
     ) -> None:
+        self.joint_headings = joint_headings
         self.lag_tolerance = lag_tolerance
         self.correction_max = correction_max
         self.reweight_max_extra = reweight_max_extra
@@ -276,6 +289,8 @@ class IncrementalLinear:
                 self._turns.data[e] = round(r / TWO_PI)
                 self._add_heading_rows_delta(e, 1.0)
             theta = self._solve_headings(n)
+        if self.joint_headings and n > 1:
+            theta = self._joint_headings(n, theta)
         self._theta.data[:n] = theta
 
         # Positions given the headings: expected offsets R(θ_i) t_ik, one rotation per keyframe.
@@ -355,6 +370,46 @@ class IncrementalLinear:
             g = _scatter_complex(ei, ek, mu * d + z * np.conj(d), n)
             xy = self._pcg_positions(n, z, g, xy, EXACT_TOLERANCE)
         return xy
+
+    def _joint_headings(self, n: int, theta: NDArray) -> NDArray:
+        """The headings corrected by the translations (the batch's `linear_stage`, LAGO's
+        second phase): one solve of the joint system of the graph so far, linearised about
+        the heading least squares `theta`. Keyframes attached since by odometry alone hang
+        off it as a pendant chain (zero residual, `δ_k = δ_i`), so composing them along the
+        chain stays exact until the next solve. As the batch, the corrected headings then
+        propose integers of their own (the repair), kept when they lower χ²."""
+        self.stats.joint_corrections += 1
+        graph = self._arrivals.graph()
+        pattern = PosePattern(graph, 0)
+        corrected = joint_heading_correction(graph, theta, 0, pattern)
+        m = self._arrivals.num_constraints
+        turns = turns_from(graph, corrected)
+        if np.array_equal(turns, self._turns.data[:m]):
+            return corrected
+        # Rare (the corrected headings disagree with an integer): the batch's comparison.
+        old_turns = self._turns.data[:m].copy()
+        self._set_turns(turns)
+        repaired = joint_heading_correction(graph, self._solve_headings(n), 0, pattern)
+        positions = PositionPattern(graph, 0)
+
+        def score(headings: NDArray) -> float:
+            return chi2(
+                graph, poses_from(headings, linear_positions(graph, headings, 0, pattern=positions))
+            )
+
+        if score(repaired) < score(corrected):
+            self.stats.joint_repairs += 1
+            return repaired
+        self._set_turns(old_turns)
+        return corrected
+
+    def _set_turns(self, turns: NDArray) -> None:
+        """New unwrapping integers for every constraint, the heading right-hand side with them."""
+        n, m = self._arrivals.num_keyframes, self._arrivals.num_constraints
+        self._turns.data[:m] = turns
+        ei, ek = self._ei.view, self._ek.view
+        value = self._w_theta.data[:m] * (self._T.data[:m, 2] + TWO_PI * turns)
+        self._b_theta.data[:n] = np.bincount(ek, value, n) - np.bincount(ei, value, n)
 
     def _add_heading_rows_delta(self, e: int, sign: float) -> None:
         i, k = self._ei.data[e], self._ek.data[e]
