@@ -71,7 +71,14 @@ def test_heading_noise_stream_includes_the_joint_correction_and_equals_the_batch
     # Heading σ 0.3 rad: the decoupled stages score 4.0x the joint linear stage (measured
     # 3437 against 856); the stream corrects its headings at every solve, as the batch.
     graph = stress_graph("heading-noise", 300, seed=0, heading_sigma_rad=0.3).graph
-    streamed = stream_graph(graph)
+    ratios = []
+
+    def score(k, poses):  # intermediate estimates carry the last correction (JOINT_GROWTH)
+        sub = graph.first_keyframes(k + 1)
+        ratios.append(chi2(sub, poses) / solve(sub, refine="linear").chi2)
+
+    streamed = stream_graph(graph, checkpoint=score, checkpoint_every=30)
+    assert len(ratios) == 10 and max(ratios) < 2.0  # measured 1.26 (decoupled: 25x)
     batch = solve(graph, refine="linear")
     position, heading = relative_difference(streamed.poses, batch.poses)
     assert position < 1e-9 and heading < 1e-9  # measured 1e-11 m, 1.8e-12 rad
@@ -136,7 +143,8 @@ def test_isotropic_weights_not_proportional_to_headings_equal_the_batch_solve():
 
 def test_every_intermediate_estimate_equals_the_batch_of_the_graph_so_far():
     graph = synthetic_graph(120, seed=5, noise=True).graph
-    backend = OnlineBackEnd(max_extra=5)  # several factor rebuilds on the way
+    # several factor rebuilds on the way; the joint heading correction at every solve
+    backend = OnlineBackEnd(max_extra=5, joint_growth=0.0)
     checked = 0
     for j in feed_keyframes(backend, graph):
         estimate = backend.estimate()

@@ -32,6 +32,7 @@ from linslam.online.arrivals import Arrivals
 from linslam.online.gps import OnlineGps
 from linslam.online.linear import (
     CORRECTION_MAX,
+    JOINT_GROWTH,
     REWEIGHT_MAX_EXTRA,
     IncrementalLinear,
     OnlineStats,
@@ -78,6 +79,8 @@ class OnlineBackEnd:
         joint_headings: `refine="linear"` corrects its headings by the translations, as the
             batch's linear stage (`solve(graph)`); False: the decoupled stages
             (`solve(graph, joint_headings=False)`).
+        joint_growth: how often the joint correction is recomputed
+            (`linslam.online.linear.JOINT_GROWTH`); 0: at every solve.
     """
 
     def __init__(
@@ -91,6 +94,7 @@ class OnlineBackEnd:
         gps_origin: GeodeticOrigin | None = None,
         gps_options: GpsOptions | None = None,
         joint_headings: bool = True,
+        joint_growth: float = JOINT_GROWTH,
     ) -> None:
         if refine not in ONLINE_REFINE_CHOICES:
             raise InputError(
@@ -103,6 +107,8 @@ class OnlineBackEnd:
         if not (np.isfinite(lag_tolerance) and lag_tolerance >= 0.0):
             raise InputError(f"lag_tolerance must be a fraction >= 0, not {lag_tolerance!r}")
         self.lag_tolerance = lag_tolerance
+        if not (np.isfinite(joint_growth) and joint_growth >= 0.0):
+            raise InputError(f"joint_growth must be a fraction >= 0, not {joint_growth!r}")
         counts = {"max_extra": max_extra, "correction_max": correction_max,
                   "reweight_max_extra": reweight_max_extra}  # fmt: skip
         for name, value in counts.items():
@@ -115,7 +121,7 @@ class OnlineBackEnd:
         self._seed = SeedSystem(self._arrivals, eps)
         self._linear = IncrementalLinear(
             self._arrivals, max_extra, lag_tolerance, self.correction_max,
-            self.reweight_max_extra, joint_headings,
+            self.reweight_max_extra, joint_headings, joint_growth,
         )  # fmt: skip
         self.stats: OnlineStats = self._linear.stats
         self.gps_fixes: list[GpsFix] = []

@@ -62,6 +62,12 @@ EXACT_TOLERANCE = 1e-13
 #: PCG iterations at most for an `exact` estimate (warm-started, it needs a handful).
 EXACT_MAX_ITERATIONS = 200
 TWO_PI = 2.0 * math.pi
+#: The joint heading correction is recomputed once the constraints that arrived since the
+#: last one reach this fraction of those it saw (else the last correction is carried): its
+#: solve is O(m), so its cost per arriving constraint stays bounded (1/fraction constraint-
+#: sized solves) at any graph size, while graphs under 1/fraction constraints get it at
+#: every solve. The `exact` estimate always recomputes it.
+JOINT_GROWTH = 0.02
 
 
 @dataclass
@@ -92,9 +98,13 @@ class IncrementalLinear:
         arrivals: the keyframes and constraints (shared with the other stages).
         max_extra: low-rank terms beyond the chain before a factor is rebuilt.
         lag_tolerance, correction_max, reweight_max_extra: see `OnlineBackEnd`.
-        joint_headings: correct the headings by the translations at every solve, as the
-            batch's linear stage (`linslam.refine.joint_heading_correction`); False: the
-            decoupled stages (headings, then positions).
+        joint_headings: correct the headings by the translations, as the batch's linear
+            stage (`linslam.refine.joint_heading_correction`); False: the decoupled stages
+            (headings, then positions).
+        joint_growth: the correction is recomputed when the constraints since the last one
+            reach this fraction of those it saw (`JOINT_GROWTH`); in between each keyframe
+            keeps the correction it had (new keyframes their predecessor's). 0: at every
+            solve, every estimate equal to the batch's linear stage.
     """
 
     def __init__(
@@ -105,8 +115,12 @@ class IncrementalLinear:
         correction_max: int,
         reweight_max_extra: int,
         joint_headings: bool = True,
+        joint_growth: float = JOINT_GROWTH,
     ) -> None:
         self.joint_headings = joint_headings
+        self.joint_growth = joint_growth
+        self._correction = Rows()  # per keyframe: corrected minus least-squares heading
+        self._joint_edges = 0  # constraints the last correction saw
         self.lag_tolerance = lag_tolerance
         self.correction_max = correction_max
         self.reweight_max_extra = reweight_max_extra
@@ -155,6 +169,7 @@ class IncrementalLinear:
     def add_first_keyframe(self) -> None:
         """Keyframe 0, at the origin (the anchor)."""
         self._theta.append(0.0)
+        self._correction.append(0.0)
         self._xy.append((0.0, 0.0))
         self._b_theta.append(0.0)
         self._headings.add_node(np.ones((1, 1)))
@@ -203,6 +218,7 @@ class IncrementalLinear:
         x_prev, y_prev = self._xy.data[prev]
         tx, ty = float(T_prev_new[0]), float(T_prev_new[1])
         self._theta.append(theta_prev + T_prev_new[2])
+        self._correction.append(self._correction.data[prev])  # a pendant: δ_k = δ_i
         self._xy.append((x_prev + c * tx - s * ty, y_prev + s * tx + c * ty))
         self._b_theta.append(0.0)
         self._add_heading_rows(e)
@@ -289,8 +305,16 @@ class IncrementalLinear:
                 self._turns.data[e] = round(r / TWO_PI)
                 self._add_heading_rows_delta(e, 1.0)
             theta = self._solve_headings(n)
+        carried = False
         if self.joint_headings and n > 1:
-            theta = self._joint_headings(n, theta)
+            if exact or m - self._joint_edges >= self.joint_growth * self._joint_edges:
+                corrected = self._joint_headings(n, theta)
+                self._correction.data[:n] = corrected - theta
+                self._joint_edges = m
+                theta = corrected
+            else:  # the last correction carried (JOINT_GROWTH)
+                theta = theta + self._correction.data[:n]
+                carried = True
         self._theta.data[:n] = theta
 
         # Positions given the headings: expected offsets R(θ_i) t_ik, one rotation per keyframe.
@@ -312,7 +336,7 @@ class IncrementalLinear:
             xy = self._positions.solve(g.reshape(n, 1, 2))[:, 0, :]
         else:
             xy = self._lagged_positions(n, chain, rotation, d_complex, exact)
-        self._exact = self._isotropic or exact
+        self._exact = (self._isotropic or exact) and not carried
         self._xy.data[:n] = xy
         self._solved_edges = m
         self._solved_nodes = n
