@@ -33,6 +33,38 @@ def _lower_entries(d: int) -> tuple[tuple[int, int], ...]:
     return tuple((r, c) for r in range(d) for c in range(r + 1))
 
 
+def keyframe_order(graph: PoseGraph, anchor: int) -> NDArray[np.int_]:
+    """A fill-reducing order (AMD) of the free keyframes, for every system on their graph.
+
+    The heading Laplacian, the rotation synchronisation, the position system and the pose
+    system of one graph (keyframe `anchor` held) all have the keyframes' adjacency as their
+    pattern, in blocks of 1, 1, 2 and 3 unknowns: one ordering of that small graph, expanded
+    per block (`expand_order`), spares each system its own analysis of a pattern 4-9x
+    larger, at the same fill to within a fraction of a percent (docs/decisions.md).
+    """
+    import cvxopt
+    import cvxopt.amd
+
+    n = graph.num_nodes
+    if n <= 1:
+        return np.zeros(0, dtype=np.int_)
+    free = np.arange(n) - (np.arange(n) > anchor)
+    free[anchor] = -1
+    a, b = free[graph.edge_i], free[graph.edge_k]
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    off = (lo >= 0) & (lo != hi)
+    size = n - 1
+    rows = np.concatenate([hi[off], np.arange(size)]).astype(np.int64)
+    cols = np.concatenate([lo[off], np.arange(size)]).astype(np.int64)
+    pattern = cvxopt.spmatrix(1.0, cvxopt.matrix(rows), cvxopt.matrix(cols), size=(size, size))
+    return np.array(cvxopt.amd.order(pattern, "L")).ravel().astype(np.int_)
+
+
+def expand_order(order: NDArray[np.int_], d: int) -> NDArray[np.int_]:
+    """The keyframe order for `d` unknowns per keyframe, each keyframe's kept together."""
+    return (d * order[:, None] + np.arange(d, dtype=np.int_)).ravel()
+
+
 class BlockLayout:
     """Unique lower-triangle triplets of a `d x d`-block matrix over a graph's keyframes.
 
@@ -119,13 +151,25 @@ class PosePattern:
     (None: every keyframe free, for callers with priors that fix the gauge).
     """
 
-    def __init__(self, graph: PoseGraph, anchor: int | None = 0):
+    def __init__(
+        self,
+        graph: PoseGraph,
+        anchor: int | None = 0,
+        order: NDArray[np.int_] | None = None,
+    ):
         self.num_nodes = graph.num_nodes
         self.edge_i, self.edge_k = graph.edge_i, graph.edge_k
         self.blocks = BlockLayout(graph, anchor, 3)
         self.free_index, self.free = self.blocks.free_index, self.blocks.free
         self.num_free = self.blocks.num_free
         self._factor: SparseCholesky | None = None
+        # The free keyframes' order (`keyframe_order`), shared with the graph's other systems.
+        self.keyframe_order = order
+        if order is None and anchor is not None and graph.num_nodes > 1:
+            self.keyframe_order = keyframe_order(graph, anchor)
+        self._ordering = (
+            None if self.keyframe_order is None else expand_order(self.keyframe_order, 3)
+        )
 
     def assemble(
         self,
@@ -196,7 +240,10 @@ class PosePattern:
         values[self.blocks.diagonal_slot] += diagonal
         if self._factor is None:
             rows, cols = self.blocks.rows, self.blocks.cols
-            self._factor = SparseCholesky(rows, cols, values, self.num_free, what)
+            ordering = "amd" if self._ordering is None else self._ordering
+            self._factor = SparseCholesky(
+                rows, cols, values, self.num_free, what, ordering=ordering
+            )
         else:
             self._factor.what = what
             self._factor.update_values(values)
@@ -217,11 +264,18 @@ class PositionPattern:
     at the origin, or (anchor None) position priors fixing the gauge.
     """
 
-    def __init__(self, graph: PoseGraph, anchor: int | None = 0):
+    def __init__(
+        self,
+        graph: PoseGraph,
+        anchor: int | None = 0,
+        order: NDArray[np.int_] | None = None,
+    ):
+        """`order`: the free keyframes' `keyframe_order` for this anchor, if already known."""
         self.num_nodes = graph.num_nodes
         self.edge_i, self.edge_k = graph.edge_i, graph.edge_k
         self.blocks = BlockLayout(graph, anchor, 2)
         self._factor: SparseCholesky | None = None
+        self._ordering: NDArray[np.int_] | str = "amd" if order is None else expand_order(order, 2)
 
     def solve(
         self,
@@ -255,8 +309,9 @@ class PositionPattern:
         if blocks.num_free:
             if self._factor is None:
                 self._factor = SparseCholesky(
-                    blocks.rows, blocks.cols, values, blocks.num_free, "position"
-                )
+                    blocks.rows, blocks.cols, values, blocks.num_free, "position",
+                    ordering=self._ordering,
+                )  # fmt: skip
             else:
                 self._factor.update_values(values)
             xy[blocks.free] = self._factor.solve(g[blocks.free])

@@ -36,7 +36,7 @@ from linslam.graph import PoseGraph
 from linslam.headings import seed_headings
 from linslam.levenberg_marquardt import LevenbergMarquardtReport as LMReport
 from linslam.levenberg_marquardt import levenberg_marquardt
-from linslam.pose_system import PosePattern, PositionPattern
+from linslam.pose_system import PosePattern, PositionPattern, keyframe_order
 from linslam.refine import (
     chordal_headings,
     express_in_frame_of,
@@ -208,11 +208,13 @@ def linear_stage(
     positions follow its headings (the decoupled stages the online back-end runs).
     """
     anchor_xy, anchor_theta = seed_poses[0, :2], float(seed_poses[0, 2])
-    system = HeadingLaplacian(graph, 0)
+    # One fill-reducing order of the keyframes serves every system below (same pattern).
+    order = pattern.keyframe_order if pattern is not None else keyframe_order(graph, 0)
+    system = HeadingLaplacian(graph, 0, order)
     seed_theta = system.solve(turns_from(graph, seed_poses[:, 2]), anchor_theta)
     guesses = {
         "seed": seed_theta,
-        "rotation-synchronisation": rotation_synchronisation(graph, 0),
+        "rotation-synchronisation": rotation_synchronisation(graph, 0, order),
     }
     candidates: dict[str, NDArray[np.float64]] = {}
     details: dict = {"joint_correction": joint, "heading_objective": {}, "same_as": {}}
@@ -227,7 +229,7 @@ def linear_stage(
         candidates[name] = theta
     objective = details["heading_objective"]
 
-    positions = PositionPattern(graph, 0)
+    positions = PositionPattern(graph, 0, order)
 
     def positioned(theta: NDArray[np.float64]) -> NDArray[np.float64]:
         xy = linear_positions(graph, theta, 0, anchor_xy, pattern=positions)
@@ -238,7 +240,7 @@ def linear_stage(
         details["unwrapping"] = best
         poses = positioned(candidates[best])
         return LinearResult(poses, details, {}, chi2(graph, poses))
-    pattern = pattern or PosePattern(graph, 0)
+    pattern = pattern or PosePattern(graph, 0, order)
     scored: dict[str, tuple[float, NDArray, NDArray]] = {}
     for name, theta in candidates.items():
         corrected = joint_heading_correction(graph, theta, 0, pattern)
@@ -303,7 +305,7 @@ def polish(
     """
     anchor = None if gps is not None else 0
     pattern = pattern or PosePattern(graph, anchor)
-    positions = PositionPattern(graph, 0) if gps is None else None
+    positions = PositionPattern(graph, 0, pattern.keyframe_order) if gps is None else None
     passes: dict[str, int] = {}
 
     def run(poses: NDArray[np.float64], name: str) -> tuple[float, NDArray, LMReport]:

@@ -44,10 +44,11 @@ class HeadingLaplacian:
     """The heading least squares of one graph, factored once (keyframe `anchor` held).
 
     `solve(turns)` gives the `(N,)` headings minimising `Σ w (θ_k - θ_i - θ_ik - 2π n)²`
-    with `θ_anchor = theta_anchor`; the answer is continuous (not wrapped).
+    with `θ_anchor = theta_anchor`; the answer is continuous (not wrapped). `order`: the
+    free keyframes' fill-reducing order when already known (`pose_system.keyframe_order`).
     """
 
-    def __init__(self, graph: PoseGraph, anchor: int = 0):
+    def __init__(self, graph: PoseGraph, anchor: int = 0, order: NDArray | None = None):
         n = graph.num_nodes
         self.graph = graph
         self.anchor = anchor
@@ -71,7 +72,10 @@ class HeadingLaplacian:
             rows = np.concatenate([hi[off], np.arange(n - 1)])
             cols = np.concatenate([lo[off], np.arange(n - 1)])
             values = np.concatenate([-w[off], diag])
-            self._factor = SparseCholesky(rows, cols, values, n - 1, "heading", simplicial=True)
+            self._factor = SparseCholesky(
+                rows, cols, values, n - 1, "heading", simplicial=True,
+                ordering="amd" if order is None else order,
+            )  # fmt: skip
 
     def solve(self, turns: NDArray[np.float64], theta_anchor: float = 0.0) -> NDArray[np.float64]:
         graph, n = self.graph, self.graph.num_nodes
@@ -94,13 +98,15 @@ class HeadingLaplacian:
         return float(np.sum(self.weight * r * r))
 
 
-def rotation_synchronisation(graph: PoseGraph, anchor: int = 0) -> NDArray[np.float64]:
+def rotation_synchronisation(
+    graph: PoseGraph, anchor: int = 0, order: NDArray | None = None
+) -> NDArray[np.float64]:
     """`(N,)` headings from the chordal relaxation of the relative rotations alone.
 
     Each heading is relaxed to a complex number `z_i` (`e^{iθ_i}` without the unit norm);
     `z_k = e^{iθ_ik} z_i` is then linear, solved in least squares with the heading
     precision as weights and `z_anchor = 1`; `θ_i = arg z_i`. No integer, no chain: every
-    cycle of the graph votes at once.
+    cycle of the graph votes at once. `order` as for `HeadingLaplacian`.
     """
     n = graph.num_nodes
     if n == 1:
@@ -134,7 +140,10 @@ def rotation_synchronisation(graph: PoseGraph, anchor: int = 0) -> NDArray[np.fl
     rhs += np.bincount(a[at_k], (w * conj_omega)[at_k].real, n - 1) + 1j * np.bincount(
         a[at_k], (w * conj_omega)[at_k].imag, n - 1
     )
-    factor = SparseCholesky(rows, cols, values, n - 1, "rotation synchronisation")
+    factor = SparseCholesky(
+        rows, cols, values, n - 1, "rotation synchronisation",
+        ordering="amd" if order is None else order,
+    )  # fmt: skip
     z = np.ones(n, dtype=complex)
     z[free_index >= 0] = factor.solve(rhs)
     return np.angle(z)
