@@ -106,7 +106,8 @@ def rotation_synchronisation(
     Each heading is relaxed to a complex number `z_i` (`e^{iθ_i}` without the unit norm);
     `z_k = e^{iθ_ik} z_i` is then linear, solved in least squares with the heading
     precision as weights and `z_anchor = 1`; `θ_i = arg z_i`. No integer, no chain: every
-    cycle of the graph votes at once. `order` as for `HeadingLaplacian`.
+    cycle of the graph votes at once. `order` as for `HeadingLaplacian`; the factor is
+    simplicial for the same reason as the heading Laplacian's (small supernodes).
     """
     n = graph.num_nodes
     if n == 1:
@@ -141,7 +142,7 @@ def rotation_synchronisation(
         a[at_k], (w * conj_omega)[at_k].imag, n - 1
     )
     factor = SparseCholesky(
-        rows, cols, values, n - 1, "rotation synchronisation",
+        rows, cols, values, n - 1, "rotation synchronisation", simplicial=True,
         ordering="amd" if order is None else order,
     )  # fmt: skip
     z = np.ones(n, dtype=complex)
