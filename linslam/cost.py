@@ -53,7 +53,9 @@ class Consistency:
         return self.chi2 <= self.chi2_bound and self.max_edge_chi2 <= self.edge_bound
 
 
-def chi2_consistency(graph: PoseGraph, poses: NDArray[np.float64]) -> Consistency:
+def chi2_consistency(
+    graph: PoseGraph, poses: NDArray[np.float64], per_edge: NDArray[np.float64] | None = None
+) -> Consistency:
     """The χ² test of an answer against the graph's own noise model.
 
     At the optimum of a graph whose information matrices are right, χ² is about χ² with
@@ -61,13 +63,14 @@ def chi2_consistency(graph: PoseGraph, poses: NDArray[np.float64]) -> Consistenc
     their `1 - CONSISTENCY_LEVEL` points (the edge's with a Bonferroni correction over the
     `M` edges). A local minimum usually breaks one of them; a graph whose information is
     overconfident breaks them everywhere (then nothing can be concluded from passing).
+    `per_edge`: `edge_chi2(graph, poses)` when the caller has it already.
     """
     from scipy.special import gammainccinv  # scipy.stats would take seconds to import
 
     def upper_point(probability: float, dof: int) -> float:  # χ²(dof).isf(probability)
         return float(2.0 * gammainccinv(0.5 * dof, probability))
 
-    per_edge = edge_chi2(graph, poses)
+    per_edge = edge_chi2(graph, poses) if per_edge is None else per_edge
     m = graph.num_edges
     dof = max(1, 3 * m - 3 * (graph.num_nodes - 1))
     return Consistency(

@@ -22,7 +22,7 @@ from typing import Literal, get_args
 import numpy as np
 from numpy.typing import NDArray
 
-from linslam.cost import chi2, chi2_consistency
+from linslam.cost import chi2, chi2_consistency, edge_chi2
 from linslam.errors import InputError, SolverError
 from linslam.gps import (
     GpsMeasurements,
@@ -181,6 +181,15 @@ def _same_headings(a: NDArray[np.float64], b: NDArray[np.float64]) -> bool:
     return bool(np.max(np.abs(d - TWO_PI * np.round(d / TWO_PI)), initial=0.0) < 1e-6)
 
 
+#: At most this many linearisations of the joint heading correction per answer: the first,
+#: then (only while the answer fails `chi2_consistency`, the graph's own noise model) each
+#: about the last corrected headings, kept while χ² falls. A fixed, small number of linear
+#: solves, so the stage stays linear in cost (no iteration to convergence: the polish does
+#: that); on the grid with heading σ 0.3 rad the second and third took the stage from
+#: 1.44-1.70x to 1.01-1.03x the optimum (docs/decisions.md).
+CORRECTION_LINEARISATIONS = 3
+
+
 @dataclass(frozen=True)
 class LinearResult:
     """The linear stage's answer, how it was chosen, and the candidates it beat."""
@@ -204,8 +213,11 @@ def linear_stage(
     With `joint` (the default) every distinct candidate is corrected by the translations
     (`joint_heading_correction`) and positioned, and the least χ² wins; the winner's corrected
     headings then propose integers of their own (the repair: they saw the translations), kept
-    when they lower χ² further. Without `joint`, the least heading objective wins and the
-    positions follow its headings (the decoupled stages the online back-end runs).
+    when they lower χ² further. While the answer fails the χ² test of the graph's noise
+    model, the correction is linearised again about its own headings (at most
+    `CORRECTION_LINEARISATIONS` in all, each kept only if χ² falls). Without `joint`, the
+    least heading objective wins and the positions follow its headings (the decoupled
+    stages the online back-end runs).
     """
     anchor_xy, anchor_theta = seed_poses[0, :2], float(seed_poses[0, 2])
     # One fill-reducing order of the keyframes serves every system below (same pattern).
@@ -242,25 +254,43 @@ def linear_stage(
         return LinearResult(poses, details, {}, chi2(graph, poses))
     pattern = pattern or PosePattern(graph, 0, order)
     scored: dict[str, tuple[float, NDArray, NDArray]] = {}
-    for name, theta in candidates.items():
-        corrected = joint_heading_correction(graph, theta, 0, pattern)
+    per_edge: dict[str, NDArray] = {}
+
+    def score(name: str, corrected: NDArray[np.float64]) -> None:
         poses = positioned(corrected)
-        scored[name] = (chi2(graph, poses), poses, corrected)
+        per_edge[name] = edge_chi2(graph, poses)
+        scored[name] = (float(per_edge[name].sum()), poses, corrected)
+
+    for name, theta in candidates.items():
+        score(name, joint_heading_correction(graph, theta, 0, pattern))
     best = min(scored, key=lambda name: scored[name][0])
     # The repair: integers read off the corrected headings, which saw the translations.
     turns = turns_from(graph, scored[best][2])
     theta = system.solve(turns, anchor_theta)
     if not _same_headings(theta, candidates[best]):
         objective["repaired"] = system.objective(theta, turns)
-        corrected = joint_heading_correction(graph, theta, 0, pattern)
-        poses = positioned(corrected)
-        scored["repaired"] = (chi2(graph, poses), poses, corrected)
+        score("repaired", joint_heading_correction(graph, theta, 0, pattern))
         if scored["repaired"][0] < scored[best][0]:
             best = "repaired"
-    details["candidate_chi2"] = {name: value[0] for name, value in scored.items()}
+    # Re-linearised corrections, only while the answer fails the noise model's χ² test.
+    value, poses, corrected = scored[best]
+    check = chi2_consistency(graph, poses, per_edge[best])
+    passes = 1
+    while not check.consistent and passes < CORRECTION_LINEARISATIONS:
+        again = joint_heading_correction(graph, corrected, 0, pattern)
+        moved = positioned(again)
+        moved_per_edge = edge_chi2(graph, moved)
+        if moved_per_edge.sum() >= value:
+            break
+        poses, corrected, passes = moved, again, passes + 1
+        value = float(moved_per_edge.sum())
+        check = chi2_consistency(graph, poses, moved_per_edge)
+    details["correction_linearisations"] = passes
+    details["consistent"] = check.consistent
+    details["candidate_chi2"] = {name: entry[0] for name, entry in scored.items()}
     details["unwrapping"] = best
-    alternatives = {name: value[1] for name, value in scored.items() if name != best}
-    return LinearResult(scored[best][1], details, alternatives, scored[best][0])
+    alternatives = {name: entry[1] for name, entry in scored.items() if name != best}
+    return LinearResult(poses, details, alternatives, value)
 
 
 def refine_linear(

@@ -104,15 +104,17 @@ def test_damping_that_runs_out_is_reported_not_converged(monkeypatch):
 def test_variable_projection_crosses_the_valley_that_levenberg_marquardt_creeps_along():
     # Heading σ 0.3 rad: from the linear answer, Levenberg-Marquardt alone needed 739
     # iterations on manhattan redrawn (a long curved valley); with the positions projected
-    # out, a few passes lower χ² by ≥ 1e-3 each and never raise it.
+    # out, a few passes lower χ² by ≥ 1e-3 each and never raise it. The start is the
+    # decoupled linear stage (one heading solve, one position solve): the default linear
+    # stage already takes up to three such passes itself on graphs this noisy.
     from linslam.refine import variable_projection
     from linslam.solver import solve as solve_graph
     from linslam.stress import stress_graph
 
     sample = stress_graph("heading-noise", 800, seed=1, heading_sigma_rad=0.3)
-    linear = solve_graph(sample.graph, refine="linear")
+    linear = solve_graph(sample.graph, refine="linear", joint_headings=False)
     poses, passes = variable_projection(sample.graph, linear.poses)
-    assert passes >= 2  # measured 5
-    assert chi2(sample.graph, poses) < 0.8 * linear.chi2  # measured 0.557
+    assert passes >= 2  # measured 6
+    assert chi2(sample.graph, poses) < 0.3 * linear.chi2  # measured 0.095
     once, one = variable_projection(sample.graph, linear.poses, max_passes=1)
     assert one == 1 and chi2(sample.graph, poses) <= chi2(sample.graph, once)

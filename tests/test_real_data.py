@@ -18,6 +18,8 @@ def test_linear_stage_is_within_1_6_percent_of_the_optimum(solved):
     name, solution = solved
     linear = next(s for s in solution.stages if s.name == "linear")
     assert linear.chi2 <= 1.016 * REFERENCE_CHI2[name]
+    # Its first answer passes the noise model's χ² test, so it is not linearised again.
+    assert linear.details["consistent"] and linear.details["correction_linearisations"] == 1
 
 
 def test_gauss_newton_reaches_the_optimum_and_says_it_converged(solved):

@@ -91,7 +91,8 @@ CASES = [
     ("broken-chain", {"breaks": 5}, 1.00001),  # 1.000002
     ("spread", {}, 1.00003),  # 1.0000075 (was 7.5x at 10,000 keyframes)
     ("heading-noise", {"heading_sigma_rad": 0.1}, 1.035),  # 1.0112 (was 1.73x)
-    ("heading-noise", {"heading_sigma_rad": 0.3}, 1.5),  # 1.436: the bound (was 10.6x)
+    # 1.026 with a second linearisation of the joint correction (1.436 with one; was 10.6x)
+    ("heading-noise", {"heading_sigma_rad": 0.3}, 1.08),
 ]
 
 
