@@ -88,3 +88,36 @@ def test_broken_chains_leave_the_integers_right():
         theta = system.solve(turns_from(graph, guess))
         assert np.abs(wrap_angle(theta - expected)).max() < 1e-9  # integers equal up to 2π
     assert chi2(graph, solve(graph).poses) < 1.01 * solve(graph, refine="gauss-newton").chi2
+
+
+def test_one_keyframe_order_serves_every_system_of_the_linear_stage():
+    # The heading, synchronisation, position and pose systems share the keyframes' graph:
+    # factored on its one AMD order (expanded per block) they give what each system's own
+    # ordering gives, to round-off (measured: 5.4e-14 rad, 6.8e-14 m over a 23 m extent;
+    # 0 for the 1x1-block systems).
+    from linslam.pose_system import PosePattern, PositionPattern, expand_order, keyframe_order
+    from linslam.refine import linear_positions
+
+    graph = synthetic_graph(300, seed=4, noise=True).graph
+    order = keyframe_order(graph, 0)
+    assert sorted(order) == list(range(graph.num_nodes - 1))
+    assert list(expand_order(order[:2], 3)) == [3 * order[0] + j for j in range(3)] + [
+        3 * order[1] + j for j in range(3)
+    ]
+    theta = solve(graph, refine="none").poses[:, 2]
+    shared = PosePattern(graph, 0)
+    assert shared.keyframe_order is not None
+    own = PosePattern(graph, 0)
+    own._ordering = None  # CHOLMOD's own AMD on the 3N pattern
+    a = joint_heading_correction(graph, theta, 0, shared)
+    b = joint_heading_correction(graph, theta, 0, own)
+    assert np.abs(a - b).max() < 2e-13
+    p = linear_positions(graph, a, pattern=PositionPattern(graph, 0, order))
+    q = linear_positions(graph, a, pattern=PositionPattern(graph, 0))
+    assert np.abs(p - q).max() < 2e-13 * max(1.0, np.abs(q).max() / 10.0)
+    turns = turns_from(graph, theta)
+    h1 = HeadingLaplacian(graph, 0, order).solve(turns)
+    h2 = HeadingLaplacian(graph, 0).solve(turns)
+    assert np.abs(h1 - h2).max() < 1e-13
+    s1, s2 = rotation_synchronisation(graph, 0, order), rotation_synchronisation(graph, 0)
+    assert np.abs(np.angle(np.exp(1j * (s1 - s2)))).max() < 1e-13
