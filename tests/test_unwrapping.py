@@ -114,7 +114,7 @@ def test_one_keyframe_order_serves_every_system_of_the_linear_stage():
     assert np.abs(a - b).max() < 2e-13
     p = linear_positions(graph, a, pattern=PositionPattern(graph, 0, order))
     q = linear_positions(graph, a, pattern=PositionPattern(graph, 0))
-    assert np.abs(p - q).max() < 2e-13 * max(1.0, np.abs(q).max() / 10.0)
+    assert np.abs(p - q).max() < 2e-13
     turns = turns_from(graph, theta)
     h1 = HeadingLaplacian(graph, 0, order).solve(turns)
     h2 = HeadingLaplacian(graph, 0).solve(turns)
