@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from linslam.graph import PoseGraph
-from linslam.sparse import SparseCholesky
+from linslam.sparse import SparseCholesky, amd_order
 
 #: Every entry of a 3x3 block: (row, column) pairs.
 _FULL = tuple((r, c) for r in range(3) for c in range(3))
@@ -42,9 +42,6 @@ def keyframe_order(graph: PoseGraph, anchor: int) -> NDArray[np.int_]:
     per block (`expand_order`), spares each system its own analysis of a pattern 4-9x
     larger, at the same fill to within a fraction of a percent (docs/decisions.md).
     """
-    import cvxopt
-    import cvxopt.amd
-
     n = graph.num_nodes
     if n <= 1:
         return np.zeros(0, dtype=np.int_)
@@ -54,10 +51,9 @@ def keyframe_order(graph: PoseGraph, anchor: int) -> NDArray[np.int_]:
     lo, hi = np.minimum(a, b), np.maximum(a, b)
     off = (lo >= 0) & (lo != hi)
     size = n - 1
-    rows = np.concatenate([hi[off], np.arange(size)]).astype(np.int64)
-    cols = np.concatenate([lo[off], np.arange(size)]).astype(np.int64)
-    pattern = cvxopt.spmatrix(1.0, cvxopt.matrix(rows), cvxopt.matrix(cols), size=(size, size))
-    return np.array(cvxopt.amd.order(pattern, "L")).ravel().astype(np.int_)
+    rows = np.concatenate([hi[off], np.arange(size)])
+    cols = np.concatenate([lo[off], np.arange(size)])
+    return amd_order(rows, cols, size)
 
 
 def expand_order(order: NDArray[np.int_], d: int) -> NDArray[np.int_]:

@@ -97,6 +97,24 @@ def nested_dissection(rows: NDArray, cols: NDArray, size: int, block: int = 1) -
     return (block * order[:, None] + np.arange(block, dtype=np.int_)).ravel()
 
 
+def amd_order(rows: NDArray, cols: NDArray, size: int) -> NDArray[np.int_]:
+    """A fill-reducing permutation of a `size x size` pattern (lower-triangle triplets) by
+    approximate minimum degree (SuiteSparse's AMD, through cvxopt), for callers that share
+    one order among several systems (`pose_system.keyframe_order`)."""
+    import cvxopt
+    import cvxopt.amd
+
+    if size == 0:
+        return np.zeros(0, dtype=np.int_)
+    pattern = cvxopt.spmatrix(
+        1.0,
+        cvxopt.matrix(np.asarray(rows, dtype=np.int64)),
+        cvxopt.matrix(np.asarray(cols, dtype=np.int64)),
+        size=(size, size),
+    )
+    return np.array(cvxopt.amd.order(pattern, "L")).ravel().astype(np.int_)
+
+
 def _cvxopt():
     import cvxopt
     import cvxopt.cholmod
