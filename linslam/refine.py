@@ -2,7 +2,8 @@
 
 The similarity relaxation loses absolute lengths along the chain, so the seed's raw answer
 is far from the maximum-likelihood one on real data. The linear stage recovers most of it
-with three linear least-squares solves and no initial guess:
+with three linear least-squares solves and no initial guess (step 2 repeated at most twice
+where the answer fails the noise model's χ² test, `linslam.solver.linear_stage`):
 
 1. `linear_headings`: `θ_k - θ_i = θ_ik + 2π n_ik`, the integers `n_ik` from a heading
    estimate (`linslam.unwrapping` chooses which);

@@ -4,7 +4,8 @@
     -> anchors p_0 = 0, p_1 = x (§2.4) -> scale x from the quartic (§3)
     -> headings by registration and Process 5 (§6)            ==> stage "seed"
     -> unwrapping (seed's headings or rotation synchronisation)
-       -> linear headings -> joint correction -> linear positions ==> stage "linear"
+       -> linear headings -> joint correction -> linear positions
+       (correction and positions again, twice at most, while χ² fails its test) ==> "linear"
     -> Levenberg-Marquardt on g2o's χ², from the linear answer
        and from chained odometry, the better kept             ==> stage "gauss-newton"
 
