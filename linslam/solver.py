@@ -182,12 +182,13 @@ def _same_headings(a: NDArray[np.float64], b: NDArray[np.float64]) -> bool:
     return bool(np.max(np.abs(d - TWO_PI * np.round(d / TWO_PI)), initial=0.0) < 1e-6)
 
 
-#: At most this many linearisations of the joint heading correction per answer: the first,
-#: then (only while the answer fails `chi2_consistency`, the graph's own noise model) each
-#: about the last corrected headings, kept while χ² falls. A fixed, small number of linear
-#: solves, so the stage stays linear in cost (no iteration to convergence: the polish does
-#: that); on the grid with heading σ 0.3 rad the second and third took the stage from
-#: 1.44-1.70x to 1.01-1.03x the optimum (docs/decisions.md).
+#: The most linearisations of the joint heading correction `linear_stage` may take when
+#: asked for more than one (`linearisations`). The default is one: the stage is then
+#: strictly linear (a fixed set of linear solves, no step depends on a previous correction),
+#: which is the method this tool measures. More are a capped Gauss-Newton on the headings,
+#: taken only while the answer fails `chi2_consistency`; on the street grid with heading
+#: σ 0.3 rad three took the stage from 1.44-1.70x to 1.01-1.03x the optimum
+#: (docs/decisions.md), which is what a nonlinear step buys, not the linear method.
 CORRECTION_LINEARISATIONS = 3
 
 
@@ -206,6 +207,7 @@ def linear_stage(
     seed_poses: NDArray[np.float64],
     joint: bool = True,
     pattern: PosePattern | None = None,
+    linearisations: int = 1,
 ) -> LinearResult:
     """The linear stage without GPS: poses in `seed_poses[0]`'s frame, and how they were got.
 
@@ -214,12 +216,17 @@ def linear_stage(
     With `joint` (the default) every distinct candidate is corrected by the translations
     (`joint_heading_correction`) and positioned, and the least χ² wins; the winner's corrected
     headings then propose integers of their own (the repair: they saw the translations), kept
-    when they lower χ² further. While the answer fails the χ² test of the graph's noise
-    model, the correction is linearised again about its own headings (at most
-    `CORRECTION_LINEARISATIONS` in all, each kept only if χ² falls). Without `joint`, the
+    when they lower χ² further. With `linearisations` > 1, while the answer fails the χ²
+    test of the graph's noise model, the correction is linearised again about its own
+    headings (at most `linearisations` in all, each kept only if χ² falls: no longer a
+    linear method, see `CORRECTION_LINEARISATIONS`). Without `joint`, the
     least heading objective wins and the positions follow its headings (the decoupled
     stages the online back-end runs).
     """
+    if not 1 <= linearisations <= CORRECTION_LINEARISATIONS:
+        raise InputError(
+            f"linearisations must be 1 to {CORRECTION_LINEARISATIONS}, not {linearisations}"
+        )
     anchor_xy, anchor_theta = seed_poses[0, :2], float(seed_poses[0, 2])
     # One fill-reducing order of the keyframes serves every system below (same pattern).
     order = pattern.keyframe_order if pattern is not None else keyframe_order(graph, 0)
@@ -277,7 +284,7 @@ def linear_stage(
     value, poses, corrected = scored[best]
     check = chi2_consistency(graph, poses, per_edge[best])
     passes = 1
-    while not check.consistent and passes < CORRECTION_LINEARISATIONS:
+    while not check.consistent and passes < linearisations:
         again = joint_heading_correction(graph, corrected, 0, pattern)
         moved = positioned(again)
         moved_per_edge = edge_chi2(graph, moved)
@@ -393,6 +400,7 @@ def solve(
     shape_solver: ShapeSolver = solve_shape,
     joint_headings: bool = True,
     other_starts: bool | None = None,
+    linearisations: int = 1,
 ) -> Solution:
     """Solve a pose graph by the seed's linear method, then refine.
 
@@ -413,6 +421,9 @@ def solve(
         other_starts: the polish also starts from the other linear candidates and from
             chained odometry: True always, False never, None (default) when its first
             answer fails the χ² test of the graph's noise model (`polish`).
+        linearisations: linearisations of the joint heading correction, 1 (default: the
+            linear method) to `CORRECTION_LINEARISATIONS` (more, while the χ² test fails:
+            a capped nonlinear step on the headings).
 
     Raises:
         GraphError: not connected or not localizable (names the keyframes).
@@ -471,7 +482,7 @@ def solve(
             return seed_poses
         start = time.perf_counter()
         if fixes is None:
-            result = linear_stage(graph, seed_poses, joint_headings, pattern)
+            result = linear_stage(graph, seed_poses, joint_headings, pattern, linearisations)
             poses, linear_details, alternatives = result.poses, result.details, result.alternatives
             linear_chi2 = result.chi2  # a rigid motion to the output frame keeps it
         else:

@@ -91,8 +91,9 @@ CASES = [
     ("broken-chain", {"breaks": 5}, 1.00001),  # 1.000002
     ("spread", {}, 1.00003),  # 1.0000075 (was 7.5x at 10,000 keyframes)
     ("heading-noise", {"heading_sigma_rad": 0.1}, 1.035),  # 1.0112 (was 1.73x)
-    # 1.026 with a second linearisation of the joint correction (1.436 with one; was 10.6x)
-    ("heading-noise", {"heading_sigma_rad": 0.3}, 1.08),
+    # 1.436 with the linear method's one linearisation of the joint correction (was 10.6x);
+    # re-linearised (below) 1.026
+    ("heading-noise", {"heading_sigma_rad": 0.3}, 1.5),
 ]
 
 
@@ -108,3 +109,18 @@ def test_linear_and_gauss_newton_hold_on_every_family(family, options, linear_bo
     assert stages["linear"].chi2 <= linear_bound * best
     assert stages["gauss-newton"].chi2 <= 1.001 * best
     assert stages["gauss-newton"].stop_reason == "converged"
+
+
+def test_relinearising_the_joint_correction_is_opt_in_and_reaches_the_optimum():
+    """`linearisations=3` re-linearises the joint correction while the answer fails the
+    noise model's χ² test: no longer the linear method, but what one nonlinear step buys."""
+    sample = stress_graph("heading-noise", SIZES["heading-noise"], seed=0, heading_sigma_rad=0.3)
+    best = optimum(sample)
+    linear = solve(sample.graph)
+    again = solve(sample.graph, linearisations=3)
+    [one] = [s for s in linear.stages if s.name == "linear"]
+    [three] = [s for s in again.stages if s.name == "linear"]
+    assert one.details["correction_linearisations"] == 1  # the default is the linear method
+    assert three.details["correction_linearisations"] > 1
+    assert three.chi2 <= 1.08 * best  # measured 1.026 (one linearisation: 1.436)
+    assert three.chi2 < one.chi2

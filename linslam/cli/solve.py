@@ -120,9 +120,21 @@ def solve(
         float | None,
         typer.Option(
             metavar="M",
-            help="Coincident-keyframe threshold in metres (default: 3σ of each constraint).",
+            help="Coincident-keyframe threshold in metres (default: a significance test "
+            "of each step on its own covariance, capped by the motion).",
         ),
     ] = None,
+    linearisations: Annotated[
+        int,
+        typer.Option(
+            min=1,
+            max=3,
+            metavar="N",
+            help="Linearisations of the linear stage's joint heading correction: 1 is the "
+            "linear method; 2-3 re-linearise while χ² fails the noise model (a capped "
+            "nonlinear step). Batch only.",
+        ),
+    ] = 1,
     as_json: Annotated[
         bool, typer.Option("--json", help="Print one JSON object instead of a summary.")
     ] = False,
@@ -175,10 +187,19 @@ def solve(
         rejection = detect_outliers(graph)
         outlier_seconds = time.perf_counter() - start
         solved_graph = admitted_graph(graph, rejection)
+    if online and linearisations != 1:
+        from linslam.errors import InputError
+
+        raise InputError("--linearisations applies to the batch solve, not to --online")
     if online:
         _solve_online(solved_graph, graph_path, output, refine, eps, as_json, read_seconds)
         return
-    solution = solve_graph(solved_graph, refine=refine, eps=eps)  # type: ignore[arg-type]
+    solution = solve_graph(
+        solved_graph,
+        refine=refine,
+        eps=eps,
+        linearisations=linearisations,  # type: ignore[arg-type]
+    )
     if output is not None:  # every constraint is kept in the file, flagged ones included
         write_g2o(output, graph, solution.poses)
     summary = solve_summary(solved_graph, solution, read_seconds)
