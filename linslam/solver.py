@@ -4,7 +4,8 @@
     -> anchors p_0 = 0, p_1 = x (§2.4) -> scale x from the quartic (§3)
     -> headings by registration and Process 5 (§6)            ==> stage "seed"
     -> unwrapping (seed's headings or rotation synchronisation)
-       -> linear headings -> joint correction -> linear positions ==> stage "linear"
+       -> linear headings -> joint correction -> linear positions
+       (correction and positions again, twice at most, while χ² fails its test) ==> "linear"
     -> Levenberg-Marquardt on g2o's χ², from the linear answer
        and from chained odometry, the better kept             ==> stage "gauss-newton"
 
@@ -22,7 +23,7 @@ from typing import Literal, get_args
 import numpy as np
 from numpy.typing import NDArray
 
-from linslam.cost import chi2, chi2_consistency
+from linslam.cost import chi2, chi2_consistency, edge_chi2
 from linslam.errors import InputError, SolverError
 from linslam.gps import (
     GpsMeasurements,
@@ -36,7 +37,7 @@ from linslam.graph import PoseGraph
 from linslam.headings import seed_headings
 from linslam.levenberg_marquardt import LevenbergMarquardtReport as LMReport
 from linslam.levenberg_marquardt import levenberg_marquardt
-from linslam.pose_system import PosePattern, PositionPattern
+from linslam.pose_system import PosePattern, PositionPattern, keyframe_order
 from linslam.refine import (
     chordal_headings,
     express_in_frame_of,
@@ -181,6 +182,16 @@ def _same_headings(a: NDArray[np.float64], b: NDArray[np.float64]) -> bool:
     return bool(np.max(np.abs(d - TWO_PI * np.round(d / TWO_PI)), initial=0.0) < 1e-6)
 
 
+#: The most linearisations of the joint heading correction `linear_stage` may take when
+#: asked for more than one (`linearisations`). The default is one: the stage is then
+#: strictly linear (a fixed set of linear solves, no step depends on a previous correction),
+#: which is the method this tool measures. More are a capped Gauss-Newton on the headings,
+#: taken only while the answer fails `chi2_consistency`; on the street grid with heading
+#: σ 0.3 rad three took the stage from 1.44-1.70x to 1.01-1.03x the optimum
+#: (docs/decisions.md), which is what a nonlinear step buys, not the linear method.
+CORRECTION_LINEARISATIONS = 3
+
+
 @dataclass(frozen=True)
 class LinearResult:
     """The linear stage's answer, how it was chosen, and the candidates it beat."""
@@ -196,6 +207,7 @@ def linear_stage(
     seed_poses: NDArray[np.float64],
     joint: bool = True,
     pattern: PosePattern | None = None,
+    linearisations: int = 1,
 ) -> LinearResult:
     """The linear stage without GPS: poses in `seed_poses[0]`'s frame, and how they were got.
 
@@ -204,15 +216,25 @@ def linear_stage(
     With `joint` (the default) every distinct candidate is corrected by the translations
     (`joint_heading_correction`) and positioned, and the least χ² wins; the winner's corrected
     headings then propose integers of their own (the repair: they saw the translations), kept
-    when they lower χ² further. Without `joint`, the least heading objective wins and the
-    positions follow its headings (the decoupled stages the online back-end runs).
+    when they lower χ² further. With `linearisations` > 1, while the answer fails the χ²
+    test of the graph's noise model, the correction is linearised again about its own
+    headings (at most `linearisations` in all, each kept only if χ² falls: no longer a
+    linear method, see `CORRECTION_LINEARISATIONS`). Without `joint`, the
+    least heading objective wins and the positions follow its headings (the decoupled
+    stages the online back-end runs).
     """
+    if not 1 <= linearisations <= CORRECTION_LINEARISATIONS:
+        raise InputError(
+            f"linearisations must be 1 to {CORRECTION_LINEARISATIONS}, not {linearisations}"
+        )
     anchor_xy, anchor_theta = seed_poses[0, :2], float(seed_poses[0, 2])
-    system = HeadingLaplacian(graph, 0)
+    # One fill-reducing order of the keyframes serves every system below (same pattern).
+    order = pattern.keyframe_order if pattern is not None else keyframe_order(graph, 0)
+    system = HeadingLaplacian(graph, 0, order)
     seed_theta = system.solve(turns_from(graph, seed_poses[:, 2]), anchor_theta)
     guesses = {
         "seed": seed_theta,
-        "rotation-synchronisation": rotation_synchronisation(graph, 0),
+        "rotation-synchronisation": rotation_synchronisation(graph, 0, order),
     }
     candidates: dict[str, NDArray[np.float64]] = {}
     details: dict = {"joint_correction": joint, "heading_objective": {}, "same_as": {}}
@@ -227,7 +249,7 @@ def linear_stage(
         candidates[name] = theta
     objective = details["heading_objective"]
 
-    positions = PositionPattern(graph, 0)
+    positions = PositionPattern(graph, 0, order)
 
     def positioned(theta: NDArray[np.float64]) -> NDArray[np.float64]:
         xy = linear_positions(graph, theta, 0, anchor_xy, pattern=positions)
@@ -238,27 +260,45 @@ def linear_stage(
         details["unwrapping"] = best
         poses = positioned(candidates[best])
         return LinearResult(poses, details, {}, chi2(graph, poses))
-    pattern = pattern or PosePattern(graph, 0)
+    pattern = pattern or PosePattern(graph, 0, order)
     scored: dict[str, tuple[float, NDArray, NDArray]] = {}
-    for name, theta in candidates.items():
-        corrected = joint_heading_correction(graph, theta, 0, pattern)
+    per_edge: dict[str, NDArray] = {}
+
+    def score(name: str, corrected: NDArray[np.float64]) -> None:
         poses = positioned(corrected)
-        scored[name] = (chi2(graph, poses), poses, corrected)
+        per_edge[name] = edge_chi2(graph, poses)
+        scored[name] = (float(per_edge[name].sum()), poses, corrected)
+
+    for name, theta in candidates.items():
+        score(name, joint_heading_correction(graph, theta, 0, pattern))
     best = min(scored, key=lambda name: scored[name][0])
     # The repair: integers read off the corrected headings, which saw the translations.
     turns = turns_from(graph, scored[best][2])
     theta = system.solve(turns, anchor_theta)
     if not _same_headings(theta, candidates[best]):
         objective["repaired"] = system.objective(theta, turns)
-        corrected = joint_heading_correction(graph, theta, 0, pattern)
-        poses = positioned(corrected)
-        scored["repaired"] = (chi2(graph, poses), poses, corrected)
+        score("repaired", joint_heading_correction(graph, theta, 0, pattern))
         if scored["repaired"][0] < scored[best][0]:
             best = "repaired"
-    details["candidate_chi2"] = {name: value[0] for name, value in scored.items()}
+    # Re-linearised corrections, only while the answer fails the noise model's χ² test.
+    value, poses, corrected = scored[best]
+    check = chi2_consistency(graph, poses, per_edge[best])
+    passes = 1
+    while not check.consistent and passes < linearisations:
+        again = joint_heading_correction(graph, corrected, 0, pattern)
+        moved = positioned(again)
+        moved_per_edge = edge_chi2(graph, moved)
+        if moved_per_edge.sum() >= value:
+            break
+        poses, corrected, passes = moved, again, passes + 1
+        value = float(moved_per_edge.sum())
+        check = chi2_consistency(graph, poses, moved_per_edge)
+    details["correction_linearisations"] = passes
+    details["consistent"] = check.consistent
+    details["candidate_chi2"] = {name: entry[0] for name, entry in scored.items()}
     details["unwrapping"] = best
-    alternatives = {name: value[1] for name, value in scored.items() if name != best}
-    return LinearResult(scored[best][1], details, alternatives, scored[best][0])
+    alternatives = {name: entry[1] for name, entry in scored.items() if name != best}
+    return LinearResult(poses, details, alternatives, value)
 
 
 def refine_linear(
@@ -303,7 +343,7 @@ def polish(
     """
     anchor = None if gps is not None else 0
     pattern = pattern or PosePattern(graph, anchor)
-    positions = PositionPattern(graph, 0) if gps is None else None
+    positions = PositionPattern(graph, 0, pattern.keyframe_order) if gps is None else None
     passes: dict[str, int] = {}
 
     def run(poses: NDArray[np.float64], name: str) -> tuple[float, NDArray, LMReport]:
@@ -360,6 +400,7 @@ def solve(
     shape_solver: ShapeSolver = solve_shape,
     joint_headings: bool = True,
     other_starts: bool | None = None,
+    linearisations: int = 1,
 ) -> Solution:
     """Solve a pose graph by the seed's linear method, then refine.
 
@@ -380,6 +421,9 @@ def solve(
         other_starts: the polish also starts from the other linear candidates and from
             chained odometry: True always, False never, None (default) when its first
             answer fails the χ² test of the graph's noise model (`polish`).
+        linearisations: linearisations of the joint heading correction, 1 (default: the
+            linear method) to `CORRECTION_LINEARISATIONS` (more, while the χ² test fails:
+            a capped nonlinear step on the headings).
 
     Raises:
         GraphError: not connected or not localizable (names the keyframes).
@@ -438,7 +482,7 @@ def solve(
             return seed_poses
         start = time.perf_counter()
         if fixes is None:
-            result = linear_stage(graph, seed_poses, joint_headings, pattern)
+            result = linear_stage(graph, seed_poses, joint_headings, pattern, linearisations)
             poses, linear_details, alternatives = result.poses, result.details, result.alternatives
             linear_chi2 = result.chi2  # a rigid motion to the output frame keeps it
         else:
