@@ -206,9 +206,10 @@ def test_office_final_estimate_is_the_online_back_end_and_equals_the_batch_solve
     graph = office.solver_graph
     assert graph.num_nodes == len(office.estimates["linslam"])
     batch = solve(graph, refine="linear").poses
-    # the online back-end after the last keyframe agrees with the batch solution: measured
-    # 6.6e-6 m RMSE (5.6e-7 of the 26 m extent at worst), bound 2e-5 m
-    assert absolute_trajectory_error(batch, office.estimates["linslam"], align=False) < 2e-5
+    # the online back-end after the last keyframe (exact once the stream is finished: the
+    # joint heading correction recomputed, lagged weights polished) agrees with the batch
+    # solution: measured 5.5e-13 m RMSE, bound 1.5e-12 m
+    assert absolute_trajectory_error(batch, office.estimates["linslam"], align=False) < 1.5e-12
 
 
 # --- false loops and the outlier module ---------------------------------------------------------

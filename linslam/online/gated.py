@@ -91,6 +91,7 @@ class GatedBackEnd:
         self.rebuilds = 0
         self.timings = BackEndTimings()
         self._closure_of: dict[int, int] = {}  # constraint id -> index in `closures`
+        self._finished = False  # `finish` was called: estimates are exact
 
     @property
     def num_keyframes(self) -> int:
@@ -180,9 +181,10 @@ class GatedBackEnd:
     # -- results --
 
     def estimate(self, exact: bool = False) -> np.ndarray:
-        """`(N, 3)` poses from the keyframes and the closures in the solver."""
+        """`(N, 3)` poses from the keyframes and the closures in the solver; after `finish`
+        always `exact` (the final estimate equals the batch solve of the graph)."""
         start = time.perf_counter()
-        poses = self.solver.estimate(exact=exact)
+        poses = self.solver.estimate(exact=exact or self._finished)
         self.timings.solver_s += time.perf_counter() - start
         return poses
 
@@ -215,7 +217,9 @@ class GatedBackEnd:
         )
 
     def finish(self) -> None:
-        """After the last keyframe: the extended search for closures still pending (§5)."""
+        """After the last keyframe: the extended search for closures still pending (§5);
+        estimates from now on are `exact`."""
+        self._finished = True
         if self.filter is not None:
             start = time.perf_counter()
             self.filter.resolve_pending()
