@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from linslam.graph import PoseGraph
-from linslam.sparse import SparseCholesky
+from linslam.sparse import SparseCholesky, block_permutation
 
 #: Every entry of a 3x3 block: (row, column) pairs.
 _FULL = tuple((r, c) for r in range(3) for c in range(3))
@@ -112,19 +112,42 @@ class BlockLayout:
         )[self._order]
 
 
+def _block_factor(
+    blocks: BlockLayout, values: NDArray, what: str, keyframe_ordering: NDArray | None
+) -> SparseCholesky:
+    """The first factorisation of a block layout's matrix, in the keyframes' given order
+    when there is one (AMD on the keyframe graph is AMD on the blocks without the d²-times
+    larger pattern to analyse, measured equal fill in docs/decisions.md)."""
+    ordering = (
+        "amd"
+        if keyframe_ordering is None or len(keyframe_ordering) * blocks.d != blocks.num_free
+        else block_permutation(keyframe_ordering, blocks.d)
+    )
+    return SparseCholesky(
+        blocks.rows, blocks.cols, values, blocks.num_free, what, ordering=ordering,
+        ccs_ordered=True,
+    )  # fmt: skip
+
+
 class PosePattern:
     """The lower triangle of `H` for a graph, keyframe `anchor` held fixed.
 
     Unknowns are `(x, y, θ)` per keyframe in keyframe order, the anchor's three removed
     (None: every keyframe free, for callers with priors that fix the gauge).
+    `keyframe_ordering`: the order in which to eliminate the free keyframes (e.g. the
+    heading system's AMD order, `SparseCholesky.permutation`); None: CHOLMOD's AMD on the
+    3x3 blocks. Settable until the first factorisation.
     """
 
-    def __init__(self, graph: PoseGraph, anchor: int | None = 0):
+    def __init__(
+        self, graph: PoseGraph, anchor: int | None = 0, keyframe_ordering: NDArray | None = None
+    ):
         self.num_nodes = graph.num_nodes
         self.edge_i, self.edge_k = graph.edge_i, graph.edge_k
         self.blocks = BlockLayout(graph, anchor, 3)
         self.free_index, self.free = self.blocks.free_index, self.blocks.free
         self.num_free = self.blocks.num_free
+        self.keyframe_ordering = keyframe_ordering
         self._factor: SparseCholesky | None = None
 
     def assemble(
@@ -195,8 +218,7 @@ class PosePattern:
         values = values.copy()
         values[self.blocks.diagonal_slot] += diagonal
         if self._factor is None:
-            rows, cols = self.blocks.rows, self.blocks.cols
-            self._factor = SparseCholesky(rows, cols, values, self.num_free, what)
+            self._factor = _block_factor(self.blocks, values, what, self.keyframe_ordering)
         else:
             self._factor.what = what
             self._factor.update_values(values)
@@ -214,13 +236,17 @@ class PositionPattern:
 
     `solve(W, d)` minimises `Σ (p_k - p_i - d)ᵀ W (p_k - p_i - d)` over the positions, with
     `(M, 2, 2)` world-frame weights `W` and `(M, 2)` expected offsets `d`; keyframe `anchor`
-    at the origin, or (anchor None) position priors fixing the gauge.
+    at the origin, or (anchor None) position priors fixing the gauge. `keyframe_ordering`
+    as in `PosePattern`.
     """
 
-    def __init__(self, graph: PoseGraph, anchor: int | None = 0):
+    def __init__(
+        self, graph: PoseGraph, anchor: int | None = 0, keyframe_ordering: NDArray | None = None
+    ):
         self.num_nodes = graph.num_nodes
         self.edge_i, self.edge_k = graph.edge_i, graph.edge_k
         self.blocks = BlockLayout(graph, anchor, 2)
+        self.keyframe_ordering = keyframe_ordering
         self._factor: SparseCholesky | None = None
 
     def solve(
@@ -254,9 +280,7 @@ class PositionPattern:
         xy = np.zeros(2 * n)
         if blocks.num_free:
             if self._factor is None:
-                self._factor = SparseCholesky(
-                    blocks.rows, blocks.cols, values, blocks.num_free, "position"
-                )
+                self._factor = _block_factor(blocks, values, "position", self.keyframe_ordering)
             else:
                 self._factor.update_values(values)
             xy[blocks.free] = self._factor.solve(g[blocks.free])

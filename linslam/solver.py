@@ -209,10 +209,12 @@ def linear_stage(
     """
     anchor_xy, anchor_theta = seed_poses[0, :2], float(seed_poses[0, 2])
     system = HeadingLaplacian(graph, 0)
+    # One AMD analysis of the keyframe graph orders every system of the stage.
+    order = system.keyframe_ordering()
     seed_theta = system.solve(turns_from(graph, seed_poses[:, 2]), anchor_theta)
     guesses = {
         "seed": seed_theta,
-        "rotation-synchronisation": rotation_synchronisation(graph, 0),
+        "rotation-synchronisation": rotation_synchronisation(graph, 0, order),
     }
     candidates: dict[str, NDArray[np.float64]] = {}
     details: dict = {"joint_correction": joint, "heading_objective": {}, "same_as": {}}
@@ -227,7 +229,7 @@ def linear_stage(
         candidates[name] = theta
     objective = details["heading_objective"]
 
-    positions = PositionPattern(graph, 0)
+    positions = PositionPattern(graph, 0, order)
 
     def positioned(theta: NDArray[np.float64]) -> NDArray[np.float64]:
         xy = linear_positions(graph, theta, 0, anchor_xy, pattern=positions)
@@ -239,6 +241,8 @@ def linear_stage(
         poses = positioned(candidates[best])
         return LinearResult(poses, details, {}, chi2(graph, poses))
     pattern = pattern or PosePattern(graph, 0)
+    if pattern.keyframe_ordering is None:
+        pattern.keyframe_ordering = order
     scored: dict[str, tuple[float, NDArray, NDArray]] = {}
     for name, theta in candidates.items():
         corrected = joint_heading_correction(graph, theta, 0, pattern)
@@ -303,7 +307,7 @@ def polish(
     """
     anchor = None if gps is not None else 0
     pattern = pattern or PosePattern(graph, anchor)
-    positions = PositionPattern(graph, 0) if gps is None else None
+    positions = PositionPattern(graph, 0, pattern.keyframe_ordering) if gps is None else None
     passes: dict[str, int] = {}
 
     def run(poses: NDArray[np.float64], name: str) -> tuple[float, NDArray, LMReport]:

@@ -92,6 +92,13 @@ def nested_dissection(rows: NDArray, cols: NDArray, size: int, block: int = 1) -
     order, _ = pymetis.nested_dissection(
         pymetis.CSRAdjacency(adjacency.indptr.astype(np.int64), adjacency.indices.astype(np.int64))
     )
+    return block_permutation(np.asarray(order), block)
+
+
+def block_permutation(order: NDArray, block: int) -> NDArray[np.int_]:
+    """The permutation of `block` unknowns per node that eliminates the nodes in `order`,
+    each node's unknowns together (so one ordering of a graph's keyframes serves its
+    heading, position and pose systems)."""
     # np.int_ is C long, the only integer buffer format cvxopt takes (pymetis gives idx_t).
     order = np.asarray(order).astype(np.int_)
     return (block * order[:, None] + np.arange(block, dtype=np.int_)).ravel()
@@ -143,6 +150,8 @@ class SparseCholesky:
             (bounded degree, planar-like) it measured within 10% of METIS's fill at a
             fraction of its time up to 10^6 keyframes (docs/decisions.md).
         block: unknowns per node for "metis" (2 for positions), see `nested_dissection`.
+        ccs_ordered: the triplets are unique and already in compressed-column order (column,
+            then row, ascending): `update_values` then writes the values as they are.
     """
 
     def __init__(
@@ -155,9 +164,11 @@ class SparseCholesky:
         simplicial: bool = False,
         ordering: Ordering | NDArray = "amd",
         block: int = 1,
+        ccs_ordered: bool = False,
     ):
         cvxopt = _cvxopt()
         self.what = what
+        self._ccs_ordered = ccs_ordered
         self.size = size
         self.is_complex = np.iscomplexobj(values)
         start = time.perf_counter()
@@ -247,10 +258,14 @@ class SparseCholesky:
         `bincount`), so repeated refactorisations skip rebuilding the sparse matrix.
         """
         cvxopt = _cvxopt()
+        values = np.asarray(values)
+        if self._ccs_ordered:
+            self._A.V = cvxopt.matrix(values.astype(complex if self.is_complex else float))
+            self._numeric(self._A)
+            return
         if self._ccs_of_triplet is None:
             rows, cols = np.array(self._rows).ravel(), np.array(self._cols).ravel()
             _, self._ccs_of_triplet = np.unique(cols * self.size + rows, return_inverse=True)
-        values = np.asarray(values)
         if self.is_complex:
             summed = np.bincount(self._ccs_of_triplet, values.real) + 1j * np.bincount(
                 self._ccs_of_triplet, values.imag
@@ -259,6 +274,14 @@ class SparseCholesky:
             summed = np.bincount(self._ccs_of_triplet, values)
         self._A.V = cvxopt.matrix(summed)
         self._numeric(self._A)
+
+    def permutation(self) -> NDArray[np.int_]:
+        """The fill-reducing order the factor was computed in (`A[p, p] = L Lᴴ`), read back
+        from CHOLMOD by applying its `P` to `0, 1, …` (cvxopt has no getter for it)."""
+        cvxopt = _cvxopt()
+        b = cvxopt.matrix(np.arange(self.size, dtype=complex if self.is_complex else float))
+        _cholmod(cvxopt.cholmod.solve, self._symbolic, b, sys=7)  # b := P b
+        return np.rint(np.array(b).real.ravel()).astype(np.int_)
 
     def solve(self, rhs: NDArray) -> NDArray:
         """`A⁻¹ rhs` for a vector or an `(n, k)` array; checks the answer is finite."""

@@ -73,6 +73,11 @@ class HeadingLaplacian:
             values = np.concatenate([-w[off], diag])
             self._factor = SparseCholesky(rows, cols, values, n - 1, "heading", simplicial=True)
 
+    def keyframe_ordering(self) -> NDArray[np.int_] | None:
+        """The free keyframes in the order CHOLMOD's AMD eliminated them (None: no free
+        keyframe): the pose and position systems of the same graph reuse it."""
+        return None if self._factor is None else self._factor.permutation()
+
     def solve(self, turns: NDArray[np.float64], theta_anchor: float = 0.0) -> NDArray[np.float64]:
         graph, n = self.graph, self.graph.num_nodes
         i, k, w = graph.edge_i, graph.edge_k, self.weight
@@ -94,13 +99,16 @@ class HeadingLaplacian:
         return float(np.sum(self.weight * r * r))
 
 
-def rotation_synchronisation(graph: PoseGraph, anchor: int = 0) -> NDArray[np.float64]:
+def rotation_synchronisation(
+    graph: PoseGraph, anchor: int = 0, keyframe_ordering: NDArray | None = None
+) -> NDArray[np.float64]:
     """`(N,)` headings from the chordal relaxation of the relative rotations alone.
 
     Each heading is relaxed to a complex number `z_i` (`e^{iθ_i}` without the unit norm);
     `z_k = e^{iθ_ik} z_i` is then linear, solved in least squares with the heading
     precision as weights and `z_anchor = 1`; `θ_i = arg z_i`. No integer, no chain: every
-    cycle of the graph votes at once.
+    cycle of the graph votes at once. `keyframe_ordering`: the free keyframes' elimination
+    order if known (`HeadingLaplacian.keyframe_ordering`: the same pattern), else AMD.
     """
     n = graph.num_nodes
     if n == 1:
@@ -134,7 +142,10 @@ def rotation_synchronisation(graph: PoseGraph, anchor: int = 0) -> NDArray[np.fl
     rhs += np.bincount(a[at_k], (w * conj_omega)[at_k].real, n - 1) + 1j * np.bincount(
         a[at_k], (w * conj_omega)[at_k].imag, n - 1
     )
-    factor = SparseCholesky(rows, cols, values, n - 1, "rotation synchronisation")
+    ordering = "amd" if keyframe_ordering is None else keyframe_ordering
+    factor = SparseCholesky(
+        rows, cols, values, n - 1, "rotation synchronisation", ordering=ordering
+    )
     z = np.ones(n, dtype=complex)
     z[free_index >= 0] = factor.solve(rhs)
     return np.angle(z)

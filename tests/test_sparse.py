@@ -136,3 +136,41 @@ def test_the_row_by_row_schur_assembly_equals_the_sparse_products():
     fast = dense(schur_normal_matrix(system))
     generic = dense(schur_normal_matrix(replace(system, canonical=False)))
     assert np.abs(fast - generic).max() < 1e-14 * np.abs(generic).max()  # measured 2.5e-15
+
+
+def test_the_read_back_permutation_reproduces_amds_factor():
+    rng = np.random.default_rng(3)
+    A = grid_laplacian(30, rng)
+    lower = sp.tril(A).tocoo()
+    with recorded_factorizations() as records:
+        amd = SparseCholesky(lower.row, lower.col, lower.data, A.shape[0], "amd")
+        order = amd.permutation()
+        SparseCholesky(lower.row, lower.col, lower.data, A.shape[0], "given", ordering=order)
+    assert np.array_equal(np.sort(order), np.arange(A.shape[0]))
+    assert not np.array_equal(order, np.arange(A.shape[0]))  # AMD reorders a grid
+    assert records[0].nnz_factor == records[1].nnz_factor  # the same elimination
+
+
+def test_pose_systems_in_the_heading_systems_order_give_the_same_steps():
+    """The linear stage orders its pose and position systems by the heading system's AMD
+    order, and writes values in place (`ccs_ordered`): same answers as AMD on the blocks."""
+    from linslam.pose_system import PosePattern, PositionPattern
+    from linslam.unwrapping import HeadingLaplacian
+
+    graph = world_graph("grid", 600, seed=1, noise=True).graph
+    order = HeadingLaplacian(graph, 0).keyframe_ordering()
+    rng = np.random.default_rng(4)
+    m = graph.num_edges
+    phi, a, e = rng.normal(size=m), rng.normal(size=(m, 2)), rng.normal(size=(m, 3))
+    W = np.broadcast_to(np.eye(2), (m, 2, 2)).copy()
+    d = rng.normal(size=(m, 2))
+    steps, positions = [], []
+    for ordering in (None, order):
+        pattern, position = PosePattern(graph, 0, ordering), PositionPattern(graph, 0, ordering)
+        for turn in (0.0, 0.5):  # the second factorisation updates the values in place
+            values, g = pattern.assemble(phi + turn, a, graph.information, e)
+            steps.append(pattern.factor(values, np.zeros(pattern.num_free), "test").solve(g))
+            positions.append(position.solve(W + turn * np.eye(2)[::-1], d))
+    for ours, amd in zip(steps[2:] + positions[2:], steps[:2] + positions[:2], strict=True):
+        assert np.abs(ours - amd).max() < 6e-14 * np.abs(amd).max()  # measured 8e-15-2.3e-14
+    assert np.abs(steps[1] - steps[0]).max() > 1e-3  # the update changed the system
