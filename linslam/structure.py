@@ -358,14 +358,26 @@ def merge_coincident(
     if not joins.any():
         group[tree.order] = np.arange(n)
     else:
-        # Sequential in tree order, but cheap: only members of sets do any composing.
+        # Sequential in tree order, but cheap: only members of sets do any composing, on
+        # Python floats (a numpy call per member cost 0.1 ms: 2 s at 10^5 keyframes).
         new_set = ~joins[tree.order]
         group[tree.order] = np.cumsum(new_set) - 1
-        for node in tree.order[joins[tree.order]]:
-            up = tree.parent[node]
-            group[node] = group[up]
-            T_first_node[node] = compose_batch(T_first_node[up], tree.T_parent_node[node])
-            var_to_first[node] = var_to_first[up] + variance[tree.parent_edge[node]]
+        members = tree.order[joins[tree.order]]
+        groups, parents = group.tolist(), tree.parent.tolist()
+        x, y, th, var = ([0.0] * n for _ in range(4))
+        steps = tree.T_parent_node[members].tolist()
+        step_variance = variance[tree.parent_edge[members]].tolist()
+        for node, (tx, ty, tth), v in zip(members.tolist(), steps, step_variance, strict=True):
+            up = parents[node]
+            groups[node] = groups[up]
+            c, s = math.cos(th[up]), math.sin(th[up])
+            x[node] = x[up] + c * tx - s * ty
+            y[node] = y[up] + s * tx + c * ty
+            th[node] = wrap_angle(th[up] + tth)
+            var[node] = var[up] + v
+        group[:] = groups
+        T_first_node = np.column_stack([x, y, th])
+        var_to_first = np.asarray(var)
         # Parents come before children in tree order, so sets stay numbered in tree order
         # of their first members: set 0 holds keyframe 0, set 1 is the second anchor (§2.4).
     num_groups = int(group.max()) + 1
