@@ -248,6 +248,7 @@ class PositionPattern:
         self.blocks = BlockLayout(graph, anchor, 2)
         self.keyframe_ordering = keyframe_ordering
         self._factor: SparseCholesky | None = None
+        self._values: NDArray[np.float64] | None = None
 
     def solve(
         self,
@@ -281,7 +282,8 @@ class PositionPattern:
         if blocks.num_free:
             if self._factor is None:
                 self._factor = _block_factor(blocks, values, "position", self.keyframe_ordering)
-            else:
+            elif not np.array_equal(values, self._values):  # same weights: same factor
                 self._factor.update_values(values)
+            self._values = values
             xy[blocks.free] = self._factor.solve(g[blocks.free])
         return xy.reshape(n, 2)

@@ -170,6 +170,11 @@ def linear_positions(
     W[:, 0, 0] = cc * i00 - 2.0 * cs * i01 + ss * i11  # R Λ Rᵀ
     W[:, 1, 1] = ss * i00 + 2.0 * cs * i01 + cc * i11
     W[:, 0, 1] = W[:, 1, 0] = cs * i00 + (cc - ss) * i01 - cs * i11
+    # R Λ Rᵀ = Λ exactly when Λ is a multiple of I: then the weights do not depend on the
+    # headings at all, and a shared `pattern` keeps its factor (no refactorisation).
+    isotropic = (i01 == 0.0) & (i00 == i11)
+    W[isotropic, 0, 0] = W[isotropic, 1, 1] = i00[isotropic]
+    W[isotropic, 0, 1] = W[isotropic, 1, 0] = 0.0
     expected = rotate_batch(theta[i], graph.T_ik[:, :2])  # p_k - p_i
     pattern = pattern or PositionPattern(graph, anchor)
     if gps is not None and len(gps):

@@ -174,3 +174,25 @@ def test_pose_systems_in_the_heading_systems_order_give_the_same_steps():
     for ours, amd in zip(steps[2:] + positions[2:], steps[:2] + positions[:2], strict=True):
         assert np.abs(ours - amd).max() < 6e-14 * np.abs(amd).max()  # measured 8e-15-2.3e-14
     assert np.abs(steps[1] - steps[0]).max() > 1e-3  # the update changed the system
+
+
+def test_isotropic_weights_keep_the_position_factor(monkeypatch):
+    """With information a multiple of I the position weights do not depend on the headings:
+    a shared pattern solves new headings on its first factor, exactly as a fresh one."""
+    from linslam.pose_system import PositionPattern
+    from linslam.refine import linear_positions
+    from linslam.sparse import SparseCholesky
+
+    graph = world_graph("grid", 500, seed=2, noise=True).graph  # isotropic information
+    calls = []
+    original = SparseCholesky.update_values
+    monkeypatch.setattr(
+        SparseCholesky, "update_values", lambda self, v: calls.append(1) or original(self, v)
+    )
+    shared = PositionPattern(graph, 0)
+    rng = np.random.default_rng(5)
+    for _ in range(3):
+        theta = rng.uniform(-np.pi, np.pi, graph.num_nodes)
+        xy = linear_positions(graph, theta, 0, pattern=shared)
+        assert np.array_equal(xy, linear_positions(graph, theta, 0))  # bit for bit
+    assert calls == []
