@@ -8,7 +8,7 @@
 For every family (`linslam.synthetic.world_graph`, seed 0, noisy) and size, each method
 runs in its own subprocess on the same seeded graph (so peak memory is its own, and a
 method that runs past `--limit-s` seconds or out of memory is stopped without stopping the
-rest):
+rest). Seconds under `REPEAT_BELOW_S` are the median of `REPEATS` runs (linslam, GTSAM LM).
 
 - linslam `solve(refine="linear")`: seconds and χ² of the seed and linear stages, peak RSS,
   nnz(L) and seconds of every factorisation (`linslam.sparse.recorded_factorizations`; the
@@ -49,6 +49,9 @@ CURVE_LABELS = (
     ("isam2", "GTSAM iSAM2 stream"),
     ("distributed", "distributed (momentum)"),
 )
+#: Runs under this many seconds are repeated and their median kept (linslam, GTSAM LM):
+#: at 10^3 keyframes one sample varied 2-3x with the load of a shared machine.
+REPEAT_BELOW_S, REPEATS = 5.0, 5
 #: The targets of issue #15 on the grid family.
 TARGET_LINEAR_S, TARGET_LINEAR_GB, TARGET_EXPONENT, TARGET_LM_RATIO = 60.0, 8.0, 1.3, 0.2
 
@@ -115,6 +118,14 @@ def _run_case(family: str, size: int, method: str, limit_s: float) -> dict:
             s.name: {"seconds": s.seconds - counting.get(s.name, 0.0), "chi2": s.chi2}
             for s in solution.stages
         }
+        if sum(st["seconds"] for st in out["stages"].values()) < REPEAT_BELOW_S:
+            # Small graphs: the seconds are the median of plain runs (no counting factor
+            # disturbing the caches, no single noisy sample on a shared machine).
+            runs = [solve(graph, refine=refine).stages for _ in range(REPEATS)]
+            for index, name in enumerate(out["stages"]):
+                seconds = [stages[index].seconds for stages in runs]
+                out["stages"][name]["seconds"] = float(np.median(seconds))
+            out["runs"] = REPEATS
         out["peak_rss_gb"] = max(peaks)
         out["factorizations"] = [
             {
@@ -129,6 +140,13 @@ def _run_case(family: str, size: int, method: str, limit_s: float) -> dict:
 
         result = gtsam_lm_from_odometry(graph)
         out.update(seconds=result.seconds, build_s=result.build_seconds)
+        if result.seconds < REPEAT_BELOW_S:  # as for linslam: the median of plain runs
+            runs = [result] + [gtsam_lm_from_odometry(graph) for _ in range(REPEATS - 1)]
+            out.update(
+                seconds=float(np.median([r.seconds for r in runs])),
+                build_s=float(np.median([r.build_seconds for r in runs])),
+                runs=REPEATS,
+            )
         out["chi2"] = chi2(graph, result.poses)
         out["peak_rss_gb"] = max(memory.stop())
     elif method in ("online", "isam2"):
