@@ -144,6 +144,9 @@ class SparseCholesky:
         simplicial: a simplicial (not supernodal) factor. Graph Laplacians of pose graphs have
             small supernodes; there a simplicial factor solves ~3x faster (city10000's heading
             system: 0.46 ms against 1.7 ms), which matters when one factor serves many solves.
+            "auto": CHOLMOD chooses (supernodal when the flops per non-zero of L are many):
+            simplicial on sparse graphs, supernodal where fill is heavy, where a simplicial
+            factorisation is many times slower (docs/decisions.md).
         ordering: "amd" (CHOLMOD's own), "metis" (nested dissection, `nested_dissection`),
             "best" (both: CHOLMOD keeps the one of less fill), or a permutation of
             `range(size)` to use as it is. AMD is the default: on the synthetic families
@@ -161,7 +164,7 @@ class SparseCholesky:
         values: NDArray,
         size: int,
         what: str,
-        simplicial: bool = False,
+        simplicial: bool | Literal["auto"] = False,
         ordering: Ordering | NDArray = "amd",
         block: int = 1,
         ccs_ordered: bool = False,
@@ -190,7 +193,7 @@ class SparseCholesky:
         # "best" wants that, a given order or "metis" wants the permutation alone.
         best = isinstance(ordering, str) and ordering == "best"
         analysis = {
-            "supernodal": 0 if simplicial else 2,
+            "supernodal": 1 if simplicial == "auto" else 0 if simplicial else 2,
             "nmethods": 0 if permutation is None or best else 1,
         }
         if permutation is not None:

@@ -71,7 +71,8 @@ class HeadingLaplacian:
             rows = np.concatenate([hi[off], np.arange(n - 1)])
             cols = np.concatenate([lo[off], np.arange(n - 1)])
             values = np.concatenate([-w[off], diag])
-            self._factor = SparseCholesky(rows, cols, values, n - 1, "heading", simplicial=True)
+            # Many solves on one factor: simplicial unless the fill is heavy (CHOLMOD's choice).
+            self._factor = SparseCholesky(rows, cols, values, n - 1, "heading", simplicial="auto")
 
     def keyframe_ordering(self) -> NDArray[np.int_] | None:
         """The free keyframes in the order CHOLMOD's AMD eliminated them (None: no free

@@ -196,3 +196,17 @@ def test_isotropic_weights_keep_the_position_factor(monkeypatch):
         xy = linear_positions(graph, theta, 0, pattern=shared)
         assert np.array_equal(xy, linear_positions(graph, theta, 0))  # bit for bit
     assert calls == []
+
+
+@pytest.mark.parametrize("simplicial", [True, False, "auto"])
+def test_every_factor_type_solves_the_same_system(simplicial):
+    rng = np.random.default_rng(6)
+    A = grid_laplacian(30, rng)
+    b = rng.normal(size=A.shape[0])
+    lower = sp.tril(A).tocoo()
+    factor = SparseCholesky(
+        lower.row, lower.col, lower.data, A.shape[0], "test", simplicial=simplicial
+    )
+    x = factor.solve(b)
+    assert np.abs(A @ x - b).max() < 2e-14 * np.abs(b).max()  # as above: round-off
+    assert np.array_equal(np.sort(factor.permutation()), np.arange(A.shape[0]))
