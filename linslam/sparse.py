@@ -178,7 +178,7 @@ class SparseCholesky:
         try:
             self._rows = cvxopt.matrix(np.asarray(rows, dtype=np.int64))
             self._cols = cvxopt.matrix(np.asarray(cols, dtype=np.int64))
-            matrix = self._matrix(values)
+            matrix = self._matrix(values) if ccs_ordered else self._canonical(rows, cols, values)
             if isinstance(ordering, str) and ordering in ("metis", "best"):
                 permutation = nested_dissection(rows, cols, size, block)
             elif isinstance(ordering, str):
@@ -238,6 +238,23 @@ class SparseCholesky:
         tc = "z" if self.is_complex else "d"
         data = cvxopt.matrix(np.asarray(values, dtype=complex if self.is_complex else float))
         return cvxopt.spmatrix(data, self._rows, self._cols, size=(self.size, self.size), tc=tc)
+
+    def _canonical(self, rows: NDArray, cols: NDArray, values: NDArray):
+        """The matrix of triplets in any order, duplicates summed and columns sorted by scipy
+        first: cvxopt builds a matrix from compressed-column-ordered triplets ~4x faster than
+        from unsorted ones (0.15 s against 0.64 s for 2.6 M), more than scipy's pass costs."""
+        cvxopt = _cvxopt()
+        dtype = complex if self.is_complex else float
+        csc = sp.csc_matrix(
+            (np.asarray(values, dtype=dtype), (np.asarray(rows), np.asarray(cols))),
+            shape=(self.size, self.size),
+        )
+        csc.sum_duplicates()  # also sorts each column's rows; explicit zeros stay
+        column = np.repeat(np.arange(self.size, dtype=np.int64), np.diff(csc.indptr))
+        return cvxopt.spmatrix(
+            cvxopt.matrix(csc.data), cvxopt.matrix(csc.indices.astype(np.int64)),
+            cvxopt.matrix(column), size=(self.size, self.size), tc="z" if self.is_complex else "d",
+        )  # fmt: skip
 
     def _numeric(self, matrix) -> None:
         try:
