@@ -1,4 +1,5 @@
-"""`linslam run [WORLD]`: the whole pipeline in the loop, one run folder out.
+"""`linslam run [WORLD]` or `linslam run --log PATH`: the whole pipeline in the loop (on a
+simulated route or a recorded log), one run folder out.
 
 Exit code 0 when the route was driven whole, 3 when the robot stopped before an obstacle
 (the run folder is still written whole, with `collision` in metrics.json and report.md),
@@ -47,11 +48,29 @@ def run(
     baselines: Annotated[
         bool, typer.Option("--baselines/--no-baselines", help="Odometry, GTSAM LM/iSAM2/LAGO.")
     ] = True,
+    log: Annotated[
+        Path | None,
+        typer.Option(
+            "--log",
+            metavar="PATH",
+            help="A recorded log instead of a world: a CARMEN .log/.log.gz or a log folder "
+            "(`linslam simulate`/`import`).",
+        ),
+    ] = None,
+    config_file: Annotated[
+        Path | None,
+        typer.Option(
+            "--config",
+            metavar="YAML",
+            help="With --log: a front-end YAML that overrides only what it names.",
+        ),
+    ] = None,
     out: Annotated[
         Path | None,
         typer.Option(
             metavar="DIR",
-            help="Run folder (default: a new runs/<world>-<route>-<seed>-<date>-<time>/).",
+            help="Run folder (default: a new runs/<world>-<route>-<seed>-<date>-<time>/, "
+            "or runs/<log>-<seed>-<date>-<time>/).",
         ),
     ] = None,
     overwrite: Annotated[
@@ -60,11 +79,14 @@ def run(
     threads: Annotated[int, typer.Option(min=1, help="KISS-ICP and ray-casting threads.")] = 1,
     progress: ProgressOption = True,
 ) -> None:
-    """Simulate a route with KISS-ICP and linslam in the loop, run the baselines on the same
-    graph, and write trajectories, graph, metrics, plots and report.md into one folder."""
+    """Simulate a route (or replay a recorded log) with KISS-ICP and linslam in the loop, run
+    the baselines on the same graph, and write trajectories, graph, metrics, plots and
+    report.md into one folder."""
     import signal
 
+    from frontends.config import read_frontend_overrides
     from linslam.cli import EXIT_COLLISION
+    from linslam.errors import InputError
     from sim.cli.console import results_console
     from sim.harness.experiment import run_experiment
     from sim.harness.run_data import ExperimentConfig, default_run_dir
@@ -76,6 +98,12 @@ def run(
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, _terminate)
+    if log is not None and world != _DEFAULT_WORLD:
+        raise InputError("give a world or --log, not both", world)
+    if config_file is not None and log is None:
+        raise InputError("--config sets a recorded log's front-end: use it with --log", config_file)
+    if log is not None and route is not None:
+        raise InputError("--route names a world's route; a log has one", log)
     config = ExperimentConfig(
         world=str(world),
         route=route,
@@ -85,22 +113,37 @@ def run(
         false_loops=false_loops,
         refine=refine,
         baselines=baselines,
+        log=None if log is None else str(log),
     )
     config.validate()
-    out_dir = out if out is not None else default_run_dir(config, load_world(world))
+    overrides = read_frontend_overrides(config_file) if config_file is not None else None
+    if out is not None:
+        out_dir = out
+    else:
+        out_dir = default_run_dir(config, None if log is not None else load_world(world))
     check_replaceable(out_dir, overwrite=overwrite)  # before the work, not after it
     metrics = run_experiment(
-        config, out_dir, progress=progress, threads=threads, overwrite=overwrite
+        config,
+        out_dir,
+        progress=progress,
+        threads=threads,
+        overwrite=overwrite,
+        frontend_overrides=overrides,
     )
     console = results_console()
-    console.print(results_table(metrics, seed))
+    if metrics["reference"]:
+        console.print(results_table(metrics, seed))
+    else:
+        console.print("no reference trajectory in the log: no error metrics")
     loops = metrics["loops"]
+    false = "?" if loops["false_accepted"] is None else loops["false_accepted"]
     console.print(
         f"{metrics['keyframes']} keyframes, {metrics['coincident_sets']} coincident sets, "
         f"loop closures: {loops['accepted']} of {loops['candidates']} candidates accepted, "
         f"{loops['rejected_by_outliers']} flagged by the outlier module, "
-        f"{loops['false_injected']} injected ({loops['false_accepted']} false in the solver); "
-        f"real-time factor {metrics['realtime_factor']:.1f}x"
+        f"{loops['false_injected']} injected ({false} false in the solver); "
+        f"{metrics['scans_per_s']:.1f} scans/s, real-time factor "
+        f"{metrics['realtime_factor']:.1f}x"
     )
     worse = metrics.get("worse_than_odometry") or []
     if worse:
