@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from linslam.graph import PoseGraph
-from linslam.sparse import SparseCholesky, block_permutation
+from linslam.sparse import SparseCholesky, amd_order
 
 #: Every entry of a 3x3 block: (row, column) pairs.
 _FULL = tuple((r, c) for r in range(3) for c in range(3))
@@ -31,6 +31,34 @@ _FULL = tuple((r, c) for r in range(3) for c in range(3))
 
 def _lower_entries(d: int) -> tuple[tuple[int, int], ...]:
     return tuple((r, c) for r in range(d) for c in range(r + 1))
+
+
+def keyframe_order(graph: PoseGraph, anchor: int) -> NDArray[np.int_]:
+    """A fill-reducing order (AMD) of the free keyframes, for every system on their graph.
+
+    The heading Laplacian, the rotation synchronisation, the position system and the pose
+    system of one graph (keyframe `anchor` held) all have the keyframes' adjacency as their
+    pattern, in blocks of 1, 1, 2 and 3 unknowns: one ordering of that small graph, expanded
+    per block (`expand_order`), spares each system its own analysis of a pattern 4-9x
+    larger, at the same fill to within a fraction of a percent (docs/decisions.md).
+    """
+    n = graph.num_nodes
+    if n <= 1:
+        return np.zeros(0, dtype=np.int_)
+    free = np.arange(n) - (np.arange(n) > anchor)
+    free[anchor] = -1
+    a, b = free[graph.edge_i], free[graph.edge_k]
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    off = (lo >= 0) & (lo != hi)
+    size = n - 1
+    rows = np.concatenate([hi[off], np.arange(size)])
+    cols = np.concatenate([lo[off], np.arange(size)])
+    return amd_order(rows, cols, size)
+
+
+def expand_order(order: NDArray[np.int_], d: int) -> NDArray[np.int_]:
+    """The keyframe order for `d` unknowns per keyframe, each keyframe's kept together."""
+    return (d * order[:, None] + np.arange(d, dtype=np.int_)).ravel()
 
 
 class BlockLayout:
@@ -112,43 +140,32 @@ class BlockLayout:
         )[self._order]
 
 
-def _block_factor(
-    blocks: BlockLayout, values: NDArray, what: str, keyframe_ordering: NDArray | None
-) -> SparseCholesky:
-    """The first factorisation of a block layout's matrix, in the keyframes' given order
-    when there is one (AMD on the keyframe graph is AMD on the blocks without the d²-times
-    larger pattern to analyse, measured equal fill in docs/decisions.md)."""
-    ordering = (
-        "amd"
-        if keyframe_ordering is None or len(keyframe_ordering) * blocks.d != blocks.num_free
-        else block_permutation(keyframe_ordering, blocks.d)
-    )
-    return SparseCholesky(
-        blocks.rows, blocks.cols, values, blocks.num_free, what, ordering=ordering,
-        ccs_ordered=True,
-    )  # fmt: skip
-
-
 class PosePattern:
     """The lower triangle of `H` for a graph, keyframe `anchor` held fixed.
 
     Unknowns are `(x, y, θ)` per keyframe in keyframe order, the anchor's three removed
     (None: every keyframe free, for callers with priors that fix the gauge).
-    `keyframe_ordering`: the order in which to eliminate the free keyframes (e.g. the
-    heading system's AMD order, `SparseCholesky.permutation`); None: CHOLMOD's AMD on the
-    3x3 blocks. Settable until the first factorisation.
     """
 
     def __init__(
-        self, graph: PoseGraph, anchor: int | None = 0, keyframe_ordering: NDArray | None = None
+        self,
+        graph: PoseGraph,
+        anchor: int | None = 0,
+        order: NDArray[np.int_] | None = None,
     ):
         self.num_nodes = graph.num_nodes
         self.edge_i, self.edge_k = graph.edge_i, graph.edge_k
         self.blocks = BlockLayout(graph, anchor, 3)
         self.free_index, self.free = self.blocks.free_index, self.blocks.free
         self.num_free = self.blocks.num_free
-        self.keyframe_ordering = keyframe_ordering
         self._factor: SparseCholesky | None = None
+        # The free keyframes' order (`keyframe_order`), shared with the graph's other systems.
+        self.keyframe_order = order
+        if order is None and anchor is not None and graph.num_nodes > 1:
+            self.keyframe_order = keyframe_order(graph, anchor)
+        self._ordering = (
+            None if self.keyframe_order is None else expand_order(self.keyframe_order, 3)
+        )
 
     def assemble(
         self,
@@ -218,7 +235,11 @@ class PosePattern:
         values = values.copy()
         values[self.blocks.diagonal_slot] += diagonal
         if self._factor is None:
-            self._factor = _block_factor(self.blocks, values, what, self.keyframe_ordering)
+            rows, cols = self.blocks.rows, self.blocks.cols
+            ordering = "amd" if self._ordering is None else self._ordering
+            self._factor = SparseCholesky(
+                rows, cols, values, self.num_free, what, ordering=ordering, ccs_ordered=True
+            )
         else:
             self._factor.what = what
             self._factor.update_values(values)
@@ -236,19 +257,22 @@ class PositionPattern:
 
     `solve(W, d)` minimises `Σ (p_k - p_i - d)ᵀ W (p_k - p_i - d)` over the positions, with
     `(M, 2, 2)` world-frame weights `W` and `(M, 2)` expected offsets `d`; keyframe `anchor`
-    at the origin, or (anchor None) position priors fixing the gauge. `keyframe_ordering`
-    as in `PosePattern`.
+    at the origin, or (anchor None) position priors fixing the gauge.
     """
 
     def __init__(
-        self, graph: PoseGraph, anchor: int | None = 0, keyframe_ordering: NDArray | None = None
+        self,
+        graph: PoseGraph,
+        anchor: int | None = 0,
+        order: NDArray[np.int_] | None = None,
     ):
+        """`order`: the free keyframes' `keyframe_order` for this anchor, if already known."""
         self.num_nodes = graph.num_nodes
         self.edge_i, self.edge_k = graph.edge_i, graph.edge_k
         self.blocks = BlockLayout(graph, anchor, 2)
-        self.keyframe_ordering = keyframe_ordering
         self._factor: SparseCholesky | None = None
         self._values: NDArray[np.float64] | None = None
+        self._ordering: NDArray[np.int_] | str = "amd" if order is None else expand_order(order, 2)
 
     def solve(
         self,
@@ -281,7 +305,10 @@ class PositionPattern:
         xy = np.zeros(2 * n)
         if blocks.num_free:
             if self._factor is None:
-                self._factor = _block_factor(blocks, values, "position", self.keyframe_ordering)
+                self._factor = SparseCholesky(
+                    blocks.rows, blocks.cols, values, blocks.num_free, "position",
+                    ordering=self._ordering, ccs_ordered=True,
+                )  # fmt: skip
             elif not np.array_equal(values, self._values):  # same weights: same factor
                 self._factor.update_values(values)
             self._values = values

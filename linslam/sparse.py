@@ -92,16 +92,27 @@ def nested_dissection(rows: NDArray, cols: NDArray, size: int, block: int = 1) -
     order, _ = pymetis.nested_dissection(
         pymetis.CSRAdjacency(adjacency.indptr.astype(np.int64), adjacency.indices.astype(np.int64))
     )
-    return block_permutation(np.asarray(order), block)
-
-
-def block_permutation(order: NDArray, block: int) -> NDArray[np.int_]:
-    """The permutation of `block` unknowns per node that eliminates the nodes in `order`,
-    each node's unknowns together (so one ordering of a graph's keyframes serves its
-    heading, position and pose systems)."""
     # np.int_ is C long, the only integer buffer format cvxopt takes (pymetis gives idx_t).
     order = np.asarray(order).astype(np.int_)
     return (block * order[:, None] + np.arange(block, dtype=np.int_)).ravel()
+
+
+def amd_order(rows: NDArray, cols: NDArray, size: int) -> NDArray[np.int_]:
+    """A fill-reducing permutation of a `size x size` pattern (lower-triangle triplets) by
+    approximate minimum degree (SuiteSparse's AMD, through cvxopt), for callers that share
+    one order among several systems (`pose_system.keyframe_order`)."""
+    import cvxopt
+    import cvxopt.amd
+
+    if size == 0:
+        return np.zeros(0, dtype=np.int_)
+    pattern = cvxopt.spmatrix(
+        1.0,
+        cvxopt.matrix(np.asarray(rows, dtype=np.int64)),
+        cvxopt.matrix(np.asarray(cols, dtype=np.int64)),
+        size=(size, size),
+    )
+    return np.array(cvxopt.amd.order(pattern, "L")).ravel().astype(np.int_)
 
 
 def _cvxopt():
@@ -294,14 +305,6 @@ class SparseCholesky:
             summed = np.bincount(self._ccs_of_triplet, values)
         self._A.V = cvxopt.matrix(summed)
         self._numeric(self._A)
-
-    def permutation(self) -> NDArray[np.int_]:
-        """The fill-reducing order the factor was computed in (`A[p, p] = L Lᴴ`), read back
-        from CHOLMOD by applying its `P` to `0, 1, …` (cvxopt has no getter for it)."""
-        cvxopt = _cvxopt()
-        b = cvxopt.matrix(np.arange(self.size, dtype=complex if self.is_complex else float))
-        _cholmod(cvxopt.cholmod.solve, self._symbolic, b, sys=7)  # b := P b
-        return np.rint(np.array(b).real.ravel()).astype(np.int_)
 
     def solve(self, rhs: NDArray) -> NDArray:
         """`A⁻¹ rhs` for a vector or an `(n, k)` array; checks the answer is finite."""

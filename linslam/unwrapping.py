@@ -44,10 +44,11 @@ class HeadingLaplacian:
     """The heading least squares of one graph, factored once (keyframe `anchor` held).
 
     `solve(turns)` gives the `(N,)` headings minimising `Σ w (θ_k - θ_i - θ_ik - 2π n)²`
-    with `θ_anchor = theta_anchor`; the answer is continuous (not wrapped).
+    with `θ_anchor = theta_anchor`; the answer is continuous (not wrapped). `order`: the
+    free keyframes' fill-reducing order when already known (`pose_system.keyframe_order`).
     """
 
-    def __init__(self, graph: PoseGraph, anchor: int = 0):
+    def __init__(self, graph: PoseGraph, anchor: int = 0, order: NDArray | None = None):
         n = graph.num_nodes
         self.graph = graph
         self.anchor = anchor
@@ -72,12 +73,10 @@ class HeadingLaplacian:
             cols = np.concatenate([lo[off], np.arange(n - 1)])
             values = np.concatenate([-w[off], diag])
             # Many solves on one factor: simplicial unless the fill is heavy (CHOLMOD's choice).
-            self._factor = SparseCholesky(rows, cols, values, n - 1, "heading", simplicial="auto")
-
-    def keyframe_ordering(self) -> NDArray[np.int_] | None:
-        """The free keyframes in the order CHOLMOD's AMD eliminated them (None: no free
-        keyframe): the pose and position systems of the same graph reuse it."""
-        return None if self._factor is None else self._factor.permutation()
+            self._factor = SparseCholesky(
+                rows, cols, values, n - 1, "heading", simplicial="auto",
+                ordering="amd" if order is None else order,
+            )  # fmt: skip
 
     def solve(self, turns: NDArray[np.float64], theta_anchor: float = 0.0) -> NDArray[np.float64]:
         graph, n = self.graph, self.graph.num_nodes
@@ -101,15 +100,15 @@ class HeadingLaplacian:
 
 
 def rotation_synchronisation(
-    graph: PoseGraph, anchor: int = 0, keyframe_ordering: NDArray | None = None
+    graph: PoseGraph, anchor: int = 0, order: NDArray | None = None
 ) -> NDArray[np.float64]:
     """`(N,)` headings from the chordal relaxation of the relative rotations alone.
 
     Each heading is relaxed to a complex number `z_i` (`e^{iθ_i}` without the unit norm);
     `z_k = e^{iθ_ik} z_i` is then linear, solved in least squares with the heading
     precision as weights and `z_anchor = 1`; `θ_i = arg z_i`. No integer, no chain: every
-    cycle of the graph votes at once. `keyframe_ordering`: the free keyframes' elimination
-    order if known (`HeadingLaplacian.keyframe_ordering`: the same pattern), else AMD.
+    cycle of the graph votes at once. `order` as for `HeadingLaplacian`; the factor is
+    simplicial for the same reason as the heading Laplacian's (small supernodes).
     """
     n = graph.num_nodes
     if n == 1:
@@ -143,10 +142,10 @@ def rotation_synchronisation(
     rhs += np.bincount(a[at_k], (w * conj_omega)[at_k].real, n - 1) + 1j * np.bincount(
         a[at_k], (w * conj_omega)[at_k].imag, n - 1
     )
-    ordering = "amd" if keyframe_ordering is None else keyframe_ordering
     factor = SparseCholesky(
-        rows, cols, values, n - 1, "rotation synchronisation", ordering=ordering
-    )
+        rows, cols, values, n - 1, "rotation synchronisation", simplicial=True,
+        ordering="amd" if order is None else order,
+    )  # fmt: skip
     z = np.ones(n, dtype=complex)
     z[free_index >= 0] = factor.solve(rhs)
     return np.angle(z)
