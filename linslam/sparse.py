@@ -155,12 +155,17 @@ class SparseCholesky:
         simplicial: a simplicial (not supernodal) factor. Graph Laplacians of pose graphs have
             small supernodes; there a simplicial factor solves ~3x faster (city10000's heading
             system: 0.46 ms against 1.7 ms), which matters when one factor serves many solves.
+            "auto": CHOLMOD chooses (supernodal when the flops per non-zero of L are many):
+            simplicial on sparse graphs, supernodal where fill is heavy, where a simplicial
+            factorisation is many times slower (docs/decisions.md).
         ordering: "amd" (CHOLMOD's own), "metis" (nested dissection, `nested_dissection`),
             "best" (both: CHOLMOD keeps the one of less fill), or a permutation of
             `range(size)` to use as it is. AMD is the default: on the synthetic families
             (bounded degree, planar-like) it measured within 10% of METIS's fill at a
             fraction of its time up to 10^6 keyframes (docs/decisions.md).
         block: unknowns per node for "metis" (2 for positions), see `nested_dissection`.
+        ccs_ordered: the triplets are unique and already in compressed-column order (column,
+            then row, ascending): `update_values` then writes the values as they are.
     """
 
     def __init__(
@@ -170,19 +175,21 @@ class SparseCholesky:
         values: NDArray,
         size: int,
         what: str,
-        simplicial: bool = False,
+        simplicial: bool | Literal["auto"] = False,
         ordering: Ordering | NDArray = "amd",
         block: int = 1,
+        ccs_ordered: bool = False,
     ):
         cvxopt = _cvxopt()
         self.what = what
+        self._ccs_ordered = ccs_ordered
         self.size = size
         self.is_complex = np.iscomplexobj(values)
         start = time.perf_counter()
         try:
             self._rows = cvxopt.matrix(np.asarray(rows, dtype=np.int64))
             self._cols = cvxopt.matrix(np.asarray(cols, dtype=np.int64))
-            matrix = self._matrix(values)
+            matrix = self._matrix(values) if ccs_ordered else self._canonical(rows, cols, values)
             if isinstance(ordering, str) and ordering in ("metis", "best"):
                 permutation = nested_dissection(rows, cols, size, block)
             elif isinstance(ordering, str):
@@ -197,7 +204,7 @@ class SparseCholesky:
         # "best" wants that, a given order or "metis" wants the permutation alone.
         best = isinstance(ordering, str) and ordering == "best"
         analysis = {
-            "supernodal": 0 if simplicial else 2,
+            "supernodal": 1 if simplicial == "auto" else 0 if simplicial else 2,
             "nmethods": 0 if permutation is None or best else 1,
         }
         if permutation is not None:
@@ -243,6 +250,23 @@ class SparseCholesky:
         data = cvxopt.matrix(np.asarray(values, dtype=complex if self.is_complex else float))
         return cvxopt.spmatrix(data, self._rows, self._cols, size=(self.size, self.size), tc=tc)
 
+    def _canonical(self, rows: NDArray, cols: NDArray, values: NDArray):
+        """The matrix of triplets in any order, duplicates summed and columns sorted by scipy
+        first: cvxopt builds a matrix from compressed-column-ordered triplets ~4x faster than
+        from unsorted ones (0.15 s against 0.64 s for 2.6 M), more than scipy's pass costs."""
+        cvxopt = _cvxopt()
+        dtype = complex if self.is_complex else float
+        csc = sp.csc_matrix(
+            (np.asarray(values, dtype=dtype), (np.asarray(rows), np.asarray(cols))),
+            shape=(self.size, self.size),
+        )
+        csc.sum_duplicates()  # also sorts each column's rows; explicit zeros stay
+        column = np.repeat(np.arange(self.size, dtype=np.int64), np.diff(csc.indptr))
+        return cvxopt.spmatrix(
+            cvxopt.matrix(csc.data), cvxopt.matrix(csc.indices.astype(np.int64)),
+            cvxopt.matrix(column), size=(self.size, self.size), tc="z" if self.is_complex else "d",
+        )  # fmt: skip
+
     def _numeric(self, matrix) -> None:
         try:
             _cholmod(_cvxopt().cholmod.numeric, matrix, self._symbolic)
@@ -265,10 +289,14 @@ class SparseCholesky:
         `bincount`), so repeated refactorisations skip rebuilding the sparse matrix.
         """
         cvxopt = _cvxopt()
+        values = np.asarray(values)
+        if self._ccs_ordered:
+            self._A.V = cvxopt.matrix(values.astype(complex if self.is_complex else float))
+            self._numeric(self._A)
+            return
         if self._ccs_of_triplet is None:
             rows, cols = np.array(self._rows).ravel(), np.array(self._cols).ravel()
             _, self._ccs_of_triplet = np.unique(cols * self.size + rows, return_inverse=True)
-        values = np.asarray(values)
         if self.is_complex:
             summed = np.bincount(self._ccs_of_triplet, values.real) + 1j * np.bincount(
                 self._ccs_of_triplet, values.imag

@@ -136,3 +136,63 @@ def test_the_row_by_row_schur_assembly_equals_the_sparse_products():
     fast = dense(schur_normal_matrix(system))
     generic = dense(schur_normal_matrix(replace(system, canonical=False)))
     assert np.abs(fast - generic).max() < 1e-14 * np.abs(generic).max()  # measured 2.5e-15
+
+
+def test_block_systems_written_in_place_give_a_fresh_factors_steps():
+    """The pose and position systems refactor by writing their values in place
+    (`ccs_ordered`): the same steps as a new factorisation of the new values."""
+    from linslam.pose_system import PosePattern, PositionPattern
+
+    graph = world_graph("grid", 600, seed=1, noise=True).graph
+    rng = np.random.default_rng(4)
+    m = graph.num_edges
+    phi, a, e = rng.normal(size=m), rng.normal(size=(m, 2)), rng.normal(size=(m, 3))
+    W = np.broadcast_to(np.eye(2), (m, 2, 2)).copy()
+    d = rng.normal(size=(m, 2))
+    shared, shared_position = PosePattern(graph, 0), PositionPattern(graph, 0)
+    for turn in (0.0, 0.5):  # the second factorisation updates the values in place
+        values, g = shared.assemble(phi + turn, a, graph.information, e)
+        ours = shared.factor(values, np.zeros(shared.num_free), "test").solve(g)
+        fresh = PosePattern(graph, 0)
+        values, g = fresh.assemble(phi + turn, a, graph.information, e)
+        theirs = fresh.factor(values, np.zeros(fresh.num_free), "test").solve(g)
+        assert np.abs(ours - theirs).max() < 6e-14 * np.abs(theirs).max()  # measured 0 (same)
+        weights = W + turn * np.eye(2)[::-1]
+        ours = shared_position.solve(weights, d)
+        theirs = PositionPattern(graph, 0).solve(weights, d)
+        assert np.abs(ours - theirs).max() < 6e-14 * np.abs(theirs).max()
+
+
+def test_isotropic_weights_keep_the_position_factor(monkeypatch):
+    """With information a multiple of I the position weights do not depend on the headings:
+    a shared pattern solves new headings on its first factor, exactly as a fresh one."""
+    from linslam.pose_system import PositionPattern
+    from linslam.refine import linear_positions
+    from linslam.sparse import SparseCholesky
+
+    graph = world_graph("grid", 500, seed=2, noise=True).graph  # isotropic information
+    calls = []
+    original = SparseCholesky.update_values
+    monkeypatch.setattr(
+        SparseCholesky, "update_values", lambda self, v: calls.append(1) or original(self, v)
+    )
+    shared = PositionPattern(graph, 0)
+    rng = np.random.default_rng(5)
+    for _ in range(3):
+        theta = rng.uniform(-np.pi, np.pi, graph.num_nodes)
+        xy = linear_positions(graph, theta, 0, pattern=shared)
+        assert np.array_equal(xy, linear_positions(graph, theta, 0))  # bit for bit
+    assert calls == []
+
+
+@pytest.mark.parametrize("simplicial", [True, False, "auto"])
+def test_every_factor_type_solves_the_same_system(simplicial):
+    rng = np.random.default_rng(6)
+    A = grid_laplacian(30, rng)
+    b = rng.normal(size=A.shape[0])
+    lower = sp.tril(A).tocoo()
+    factor = SparseCholesky(
+        lower.row, lower.col, lower.data, A.shape[0], "test", simplicial=simplicial
+    )
+    x = factor.solve(b)
+    assert np.abs(A @ x - b).max() < 2e-14 * np.abs(b).max()  # as above: round-off
