@@ -208,8 +208,9 @@ def test_office_final_estimate_is_the_online_back_end_and_equals_the_batch_solve
     batch = solve(graph, refine="linear").poses
     # the online back-end after the last keyframe (exact once the stream is finished: the
     # joint heading correction recomputed, lagged weights polished) agrees with the batch
-    # solution: measured 5.5e-13 m RMSE, bound 1.5e-12 m
-    assert absolute_trajectory_error(batch, office.estimates["linslam"], align=False) < 1.5e-12
+    # solution to round-off: measured 2.4e-12 m RMSE (5.5e-13 before the batch's factor
+    # orderings changed in issue 15), bound 7e-12 m
+    assert absolute_trajectory_error(batch, office.estimates["linslam"], align=False) < 7e-12
 
 
 # --- false loops and the outlier module ---------------------------------------------------------
