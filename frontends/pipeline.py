@@ -24,7 +24,8 @@ from frontends.false_loops import FalseLoopInjector, LoopClosure
 from frontends.keyframes import Keyframe, Keyframer
 from frontends.loop_closure import LoopClosureVerifier, LoopVerdict, find_loop_candidates
 from frontends.odometry import KissOdometry, scan_to_points
-from frontends.uncertainty import OdometryNoiseModel
+from frontends.point_to_line import LineMap, line_map
+from frontends.uncertainty import OdometryNoiseModel, RegistrationNoise
 from linslam.errors import InputError, LinslamError
 from linslam.graph import EdgeKind, PoseGraph
 from linslam.se2 import SE2, compose_batch
@@ -209,6 +210,9 @@ class FrontEnd:
         # covariance between any two is O(1) (`chain_covariance`): the search region
         self._chain = _ChainSums()
         self._poor_steps = 0
+        self._step_scans = 0  # scans since the last keyframe
+        self._keyframe_lines: LineMap | None = None  # the last keyframe's scan, line-fitted
+        self._registration_noise = RegistrationNoise()
         self._excess_variance = np.zeros(3)  # (x, y, θ) of the poorly fitted scans since
         # eᵀΣ⁻¹e/3 of each fitting match against the estimate, Σ the chain's covariance (see
         # `odometry_noise_scale`)
@@ -255,6 +259,7 @@ class FrontEnd:
         self.scan_times_s.append(float(t_s))
         self.scan_poses.append(step.T_odom_base.as_array())
         self.scan_confidence.append(step.confidence)
+        self._step_scans += 1
         # the step between keyframes is as weak as its weakest scan
         if self._weakest is None or step.confidence < self._weakest[0]:
             self._weakest = (step.confidence, step.weak_direction)
@@ -285,9 +290,30 @@ class FrontEnd:
             # the weak direction is expressed in that scan's frame; between keyframes the
             # heading changes by at most θ_kf, close enough for an inflation
             confidence, weak = self._weakest
-            covariance = self._noise.covariance(T_prev_new.as_array(), confidence, weak)
+            # in a degenerate scan the motion along the weak direction is the wheel's
+            # (`KissOdometry.register_scan`): as uncertain as the wheel over the step's scans
+            wheel = self._odometry.wheel_sigma()
+            weak_variance = None if wheel is None else self._step_scans * wheel[0] ** 2
+            covariance = self._noise.covariance(
+                T_prev_new.as_array(), confidence, weak, weak_variance
+            )
+            if self._keyframe_lines is not None and len(step.points_map) >= 3:
+                degenerate = confidence < c.odometry.degenerate_confidence
+                measured = self._registration_noise.covariance(
+                    step.points_map[:, :2],
+                    self._keyframe_lines,
+                    T_prev_new.as_array(),
+                    weak if degenerate else None,
+                    weak_variance,
+                )
+                if measured is not None:
+                    covariance = measured
+        self._keyframe_lines = (
+            line_map(step.points_map[:, :2]) if len(step.points_map) >= 3 else None
+        )
         self.keyframes.append(keyframe)
         self._weakest = None
+        self._step_scans = 0
         if k > 0 and self._poor_steps:
             covariance = covariance + np.diag(self._excess_variance)
         self._poor_steps = 0

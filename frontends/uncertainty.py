@@ -12,10 +12,17 @@ back-end is told that direction is not observed. The coefficients are fitted aga
 truth in the simulator by non-negative least squares on the squared errors
 (`calibrate_odometry_noise`); `OdometryCalibration.nees` checks the fit (≈ 1 when the model
 is consistent).
+
+The model is the fallback only: how well a registration fixes a step depends on what the
+scan sees (the heading on the lever arm, `σ_θ² ∝ σ_r² / Σ (p × n)²`: a wall at 50 m pins it
+25x better than one at 2 m; the translation on the walls' directions), which no constant
+knows. Wherever the two keyframes' scans register point-to-line onto each other, the step's
+covariance comes from that registration (`RegistrationNoise`).
 """
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,8 +30,9 @@ from numpy.typing import NDArray
 from scipy.optimize import nnls
 
 from frontends.config import UncertaintyConfig
+from frontends.point_to_line import LineMap, align_point_to_line
 from linslam.errors import InputError
-from linslam.se2 import between_batch, rotate_batch
+from linslam.se2 import SE2, between_batch, rotate_batch
 
 
 class OdometryNoiseModel:
@@ -39,11 +47,14 @@ class OdometryNoiseModel:
         T_prev_new: NDArray[np.float64],
         confidence: float = 1.0,
         weak_direction_new: NDArray[np.float64] | None = None,
+        weak_variance: float | None = None,
     ) -> NDArray[np.float64]:
         """3x3 covariance of `T_prev_new` = `[x, y, θ]`.
 
         `confidence` and `weak_direction_new` (unit 2-vector in the new keyframe's frame)
-        come from `frontends.odometry.scan_confidence`.
+        come from `frontends.odometry.scan_confidence`. `weak_variance` (m²): the variance
+        of the motion along the weak direction where it is known (the odometry took it from
+        the wheel there); None: the model's, divided by the confidence.
         """
         c = self.config
         x, y, theta = np.asarray(T_prev_new, dtype=np.float64).reshape(3)
@@ -58,8 +69,78 @@ class OdometryNoiseModel:
             # the weak direction expressed in the previous keyframe's frame
             u = rotate_batch(np.array(theta), np.asarray(weak_direction_new, dtype=np.float64))
             u = u / np.linalg.norm(u)
-            cov[:2, :2] += (inflation - 1.0) * var_xy * np.outer(u, u)
+            along = (inflation - 1.0) * var_xy if weak_variance is None else weak_variance - var_xy
+            cov[:2, :2] += along * np.outer(u, u)
         return cov
+
+
+#: keyframe steps over which the odometry's disagreement with the point-to-line fit is
+#: averaged: ~15 m at 0.5 m keyframes, local enough to follow the scene, and enough samples
+#: for a variance (an estimate from n samples is off by √(2/n) ≈ 26% at n = 30)
+DISAGREEMENT_WINDOW = 30
+#: steps needed before the disagreement's variance is used (the model until then)
+DISAGREEMENT_WARMUP = 10
+
+
+class RegistrationNoise:
+    """The covariance of a keyframe step from a second, finer registration of the same scans.
+
+    The new keyframe's scan is registered point-to-line onto the previous keyframe's, from
+    the odometry's step. That fit's own covariance `σ_r² H⁻¹` is what its residuals and the
+    geometry say (heading pinned by the lever arm of what the scan sees, a corridor's axis
+    free). KISS-ICP's step is coarser than the fit (point-to-point on voxels) by an amount
+    that depends on the scene, so it is measured: the variance of the odometry's disagreement
+    `d` with the fit over the last `DISAGREEMENT_WINDOW` steps. If the fit's error is small
+    or independent of the odometry's, `E[d dᵀ]` is the odometry's error variance beyond the
+    fit's, whence `Σ = σ_r² H⁻¹ + diag(mean d²)`. Along a degenerate scan's weak direction
+    neither registration observes the motion (the odometry took it from the wheel), so that
+    direction's variance is the caller's `weak_variance`.
+    """
+
+    def __init__(self) -> None:
+        self._squared: deque[NDArray[np.float64]] = deque(maxlen=DISAGREEMENT_WINDOW)
+
+    def covariance(
+        self,
+        scan_new_xy: NDArray[np.float64],
+        lines_prev: LineMap,
+        T_prev_new: NDArray[np.float64],
+        weak_direction_new: NDArray[np.float64] | None = None,
+        weak_variance: float | None = None,
+    ) -> NDArray[np.float64] | None:
+        """3x3 covariance of the odometry step `T_prev_new` (in the new keyframe's frame,
+        as g2o's error is), None while warming up or where the fit is not usable (too few
+        matches, rank-deficient). `weak_direction_new`: the unit weak direction (new
+        keyframe's frame) of a degenerate step, None otherwise."""
+        step = SE2.from_array(np.asarray(T_prev_new, dtype=np.float64))
+        fit = align_point_to_line(
+            scan_new_xy,
+            lines_prev,
+            step,
+            iterations=20,
+            # as the odometry's polish: finer steps change nothing next to mm residuals
+            tolerance_m=1e-4,
+            tolerance_rad=1e-5,
+        )
+        if not fit.usable:
+            return None
+        d = (fit.T.inverse() @ step).as_array()
+        u = None
+        if weak_direction_new is not None:
+            u = np.asarray(weak_direction_new, dtype=np.float64)[:2]
+            u = u / np.linalg.norm(u)
+            d[:2] -= (d[:2] @ u) * u  # the fit slides along a corridor as freely as ICP
+        self._squared.append(d * d)
+        if len(self._squared) < DISAGREEMENT_WARMUP:
+            return None
+        cov = fit.covariance() + np.diag(np.mean(self._squared, axis=0))
+        if u is not None:
+            P = np.eye(3)
+            P[:2, :2] -= np.outer(u, u)
+            cov = P @ cov @ P.T
+            along = weak_variance if weak_variance is not None else float(u @ cov[:2, :2] @ u)
+            cov[:2, :2] += max(along, 0.0) * np.outer(u, u)
+        return 0.5 * (cov + cov.T)
 
 
 @dataclass(frozen=True)
