@@ -347,7 +347,9 @@ def test_cli_online_json_reports_stream_timings(tmp_path, capsys):
     assert summary["nodes"] == 60 and summary["seconds"] > 0
     assert set(summary["update_ms"]) == {"median", "p99", "max"}
     # the stream's final estimate is the batch solve: measured 1.3e-14 relative in χ²
-    assert summary["chi2"] == pytest.approx(solve(read_g2o(path), joint_headings=False).chi2, rel=1e-12)
+    assert summary["chi2"] == pytest.approx(
+        solve(read_g2o(path), joint_headings=False).chi2, rel=1e-12
+    )
     # isotropic translation information: the weights do not depend on the headings, so
     # nothing lags (measured exactly 0)
     assert summary["lag_bound_max"] == 0.0

@@ -109,8 +109,7 @@ def render_report(metrics: dict[str, Any], config: ExperimentConfig, figures: li
     if worse:
         ate, odometry = m["ate_m"], m["ate_m"]["odometry"]
         names = "; ".join(
-            f"{_NAMES.get(w, w)} {_num(ate[w], 3)} m ({_num(ate[w] / odometry, 3)}x)"
-            for w in worse
+            f"{_NAMES.get(w, w)} {_num(ate[w], 3)} m ({_num(ate[w] / odometry, 3)}x)" for w in worse
         )
         lines += [
             f"**Worse than odometry** (ATE {_num(odometry, 3)} m): {names}: the back-end made "
