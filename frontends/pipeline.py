@@ -35,6 +35,9 @@ logger = logging.getLogger(__name__)
 #: closures needed before their NEES sets the odometry's noise scale (a median of fewer
 #: would follow single closures)
 _CALIBRATION_CLOSURES = 10
+#: `KissOdometry.wheel_sigma` over one axis's σ: 1.4826 · √(2 ln 2) (the median of a 2-D
+#: isotropic Gaussian's norm is σ √(2 ln 2))
+_RAYLEIGH_MEDIAN_OVER_MAD = 1.4826 * math.sqrt(2.0 * math.log(2.0))
 
 
 class BackEnd(Protocol):
@@ -291,9 +294,13 @@ class FrontEnd:
             # heading changes by at most θ_kf, close enough for an inflation
             confidence, weak = self._weakest
             # in a degenerate scan the motion along the weak direction is the wheel's
-            # (`KissOdometry.register_scan`): as uncertain as the wheel over the step's scans
+            # (`KissOdometry.register_scan`): as uncertain as the wheel over the step's scans.
             wheel = self._odometry.wheel_sigma()
-            weak_variance = None if wheel is None else self._step_scans * wheel[0] ** 2
+            weak_variance = (
+                None
+                if wheel is None
+                else self._step_scans * (wheel[0] / _RAYLEIGH_MEDIAN_OVER_MAD) ** 2
+            )
             covariance = self._noise.covariance(
                 T_prev_new.as_array(), confidence, weak, weak_variance
             )

@@ -89,11 +89,15 @@ class RegistrationNoise:
     the odometry's step. That fit's own covariance `σ_r² H⁻¹` is what its residuals and the
     geometry say (heading pinned by the lever arm of what the scan sees, a corridor's axis
     free). KISS-ICP's step is coarser than the fit (point-to-point on voxels) by an amount
-    that depends on the scene, so it is measured: the variance of the odometry's disagreement
-    `d` with the fit over the last `DISAGREEMENT_WINDOW` steps. If the fit's error is small
-    or independent of the odometry's, `E[d dᵀ]` is the odometry's error variance beyond the
-    fit's, whence `Σ = σ_r² H⁻¹ + diag(mean d²)`. Along a degenerate scan's weak direction
-    neither registration observes the motion (the odometry took it from the wheel), so that
+    that depends on the scene, so it is measured: over the last `DISAGREEMENT_WINDOW` steps,
+    the odometry's disagreement `d` with the fit has `E[d²] = σ²_odometry + σ²_fit` per
+    component (two independent errors), so `mean d²` bounds the odometry's variance from
+    above, tightly where the fit is much finer (outdoors: 5 mm against KISS-ICP's 16 mm), and
+    the fit's own `σ_r² H⁻¹` bounds it from below (the Cramér-Rao bound of any estimate of the
+    step from these scans). The variance is the larger of the two. Subtracting the fit's
+    claimed variance instead is not robust: where a fit aliases (a rack's repeating gaps) its
+    claim is far from its error. Along a degenerate scan's weak direction neither
+    registration observes the motion (the odometry took it from the wheel), so that
     direction's variance is the caller's `weak_variance`.
     """
 
@@ -130,10 +134,11 @@ class RegistrationNoise:
             u = np.asarray(weak_direction_new, dtype=np.float64)[:2]
             u = u / np.linalg.norm(u)
             d[:2] -= (d[:2] @ u) * u  # the fit slides along a corridor as freely as ICP
+        cov = fit.covariance()
         self._squared.append(d * d)
         if len(self._squared) < DISAGREEMENT_WARMUP:
             return None
-        cov = fit.covariance() + np.diag(np.mean(self._squared, axis=0))
+        cov = cov + np.diag(np.maximum(np.mean(self._squared, axis=0) - np.diag(cov), 0.0))
         if u is not None:
             P = np.eye(3)
             P[:2, :2] -= np.outer(u, u)

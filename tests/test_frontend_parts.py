@@ -148,3 +148,72 @@ def test_scan_points_drop_invalid_beams_and_confidence_sees_a_corridor():
     assert abs(weak[0]) == pytest.approx(1.0, abs=1e-3)  # along the corridor
     with pytest.raises(InputError, match="ranges"):
         scan_to_points(ranges[:10], angles, 0.1, 20.0)
+
+
+def _room_scan(pose: SE2, rng: np.random.Generator, walls, noise_m: float = 0.01) -> np.ndarray:
+    """Points of the given walls (world segments) seen from `pose`, in its frame, noisy."""
+    points = []
+    for (x0, y0), (x1, y1) in walls:
+        t = np.linspace(0.0, 1.0, int(40 * math.hypot(x1 - x0, y1 - y0)))
+        points.append(np.column_stack([x0 + t * (x1 - x0), y0 + t * (y1 - y0)]))
+    xy = pose.inverse() @ np.concatenate(points)
+    return xy + rng.normal(0.0, noise_m, xy.shape)
+
+
+def _registration_noise_run(
+    walls, error_sigma, start, true_step, weak=None, weak_variance=None, steps=40
+):
+    """Feed `RegistrationNoise` odometry steps that are a true step plus known errors."""
+    from frontends.point_to_line import line_map
+    from frontends.uncertainty import RegistrationNoise
+
+    rng = np.random.default_rng(0)
+    noise = RegistrationNoise()
+    pose = start
+    covariances = []
+    for _ in range(steps):
+        previous = _room_scan(pose, rng, walls)
+        pose = pose @ true_step
+        new = _room_scan(pose, rng, walls)
+        odometry = true_step @ SE2.from_xy_theta(*(rng.normal(0.0, error_sigma)))
+        cov = noise.covariance(new, line_map(previous), odometry.as_array(), weak, weak_variance)
+        if cov is not None:
+            covariances.append(cov)
+    return np.array(covariances)
+
+
+def test_registration_noise_measures_the_odometry_error_it_is_given():
+    """Odometry steps off the truth by known σ (1 cm, 1 cm, 0.1°) in a room: the covariance is
+    what the disagreement with the point-to-line fit shows, within the √(2/30) ≈ 26% of a
+    30-sample variance (measured: σ 0.95 cm, 0.95 cm, 0.094°)."""
+    room = [((0, 0), (10, 0)), ((10, 0), (10, 6)), ((10, 6), (0, 6)), ((0, 6), (0, 0))]
+    sigma = np.array([0.01, 0.01, math.radians(0.1)])
+    # a slow arc: the walls stay in view for all 40 steps
+    covariances = _registration_noise_run(
+        room, sigma, SE2(2.0, 1.5, 0.0), SE2(0.1, 0.0, math.radians(3.0))
+    )
+    assert len(covariances) == 40 - 9  # the model until 10 disagreements are in
+    claimed = np.sqrt(np.diagonal(covariances[-1]))
+    # σ of a 30-sample variance is off by ~13%
+    np.testing.assert_allclose(claimed, sigma, rtol=0.3)
+
+
+def test_registration_noise_is_at_least_the_fit_and_the_wheel_along_a_corridor():
+    """An exact odometry in a corridor (two walls, ends out of sight): the heading and
+    across-axis variance fall back to the fit's own σ_r² H⁻¹ (the bound of any estimate from
+    these scans), the axis gets the wheel's variance given."""
+    corridor = [((-50, 0), (50, 0)), ((-50, 2.4), (50, 2.4))]
+    covariances = _registration_noise_run(
+        corridor,
+        np.zeros(3),
+        SE2(-10.0, 1.2, 0.0),
+        SE2(0.5, 0.0, 0.0),
+        weak=np.array([1.0, 0.0]),
+        weak_variance=0.02**2,
+    )
+    last = covariances[-1]
+    # the weak direction in the new keyframe's frame is its x axis
+    assert last[0, 0] == pytest.approx(0.02**2, rel=1e-6)
+    # measured: 0.22 mm across and 6.6e-6 rad, the fit's bound (two 100 m walls)
+    assert 7e-5 < math.sqrt(last[1, 1]) < 7e-4
+    assert 2e-6 < math.sqrt(last[2, 2]) < 2e-5
