@@ -191,7 +191,8 @@ def test_office_metrics_hold_the_front_ends_nees_and_the_back_ends_latency(offic
     assert (
         0 < nees["constraints"]["loops"] <= m["loops"]["sent"] - m["loops"]["rejected_by_outliers"]
     )
-    assert 0.0 < nees["odometry"] < 100.0 and 0.0 < nees["loops"] < 100.0
+    # honest covariances (issue 13's band [0.5, 2]); measured 0.98 and 1.03
+    assert 0.5 <= nees["odometry"] <= 2.0 and 0.5 <= nees["loops"] <= 2.0
     latency = m["backend_latency_ms"]
     assert {"linslam", "isam2", "linslam_over_isam2"} <= set(latency)
     assert latency["linslam"]["total_s"] <= m["timing_s"]["backend"] + 1e-6
