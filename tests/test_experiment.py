@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -93,7 +94,8 @@ def test_office_run_folder_holds_every_output_and_they_read_back(office, office_
     assert config["outliers"]["iqr_k"] == 1.5
     backend = config["backend"]
     assert backend["refine"] == "linear" and backend["online"]["lag_tolerance"] == 0.2
-    assert backend["final_solve"]["gps"] is False  # the office has no GPS
+    assert backend["answer"] == "the online estimate"
+    assert backend["stages"]["gps"] is False  # the office has no GPS
     assert config["code_version"]["package"] and "git" in config["code_version"]
     # loops.csv: every candidate the front-end verified, with its scores and verdicts
     with (out / "loops.csv").open() as handle:
@@ -165,7 +167,9 @@ def test_office_linslam_ate_is_at_most_half_of_odometry(office_folder):
     _, m = office_folder
     assert m["ate_m"]["odometry"] > 0.03  # it drifts: centimetres, not millimetres
     assert m["ate_m"]["linslam"] <= 0.5 * m["ate_m"]["odometry"]  # measured 0.36x
-    assert m["worse_than_odometry"] == []
+    # only the seed's own stage may be worse than odometry (its similarity relaxation
+    # shortens the chain, README); flagged in the report as such
+    assert set(m["worse_than_odometry"]) <= {"linslam_seed"}
 
 
 def test_every_stage_is_a_method_and_the_report_says_where_one_is_worse_than_odometry(
@@ -309,11 +313,18 @@ def _kill_while_writing(process: subprocess.Popen, parent: Path, sig: int) -> bo
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_a_run_terminated_while_writing_leaves_nothing(box_world, tmp_path, sig):
     out = tmp_path / "run"
-    process = _start_run(box_world, out)
-    caught = _kill_while_writing(process, tmp_path, sig)
-    assert caught, "the run finished before it could be interrupted"
-    assert process.returncode != 0
-    assert list(tmp_path.iterdir()) == []
+    # The signal can land after the last rename (the writing takes ~0.1 s): then the run
+    # is complete and whole, and it is tried again until one is interrupted mid-write.
+    for _ in range(4):
+        process = _start_run(box_world, out)
+        assert _kill_while_writing(process, tmp_path, sig), "the run ended before writing"
+        if process.returncode != 0:
+            assert list(tmp_path.iterdir()) == []  # interrupted: nothing, not even a partial
+            return
+        assert [p.name for p in tmp_path.iterdir()] == ["run"]  # finished first: whole
+        assert (out / "metrics.json").is_file()
+        shutil.rmtree(out)
+    pytest.fail("every run finished writing before the signal landed")
 
 
 def test_a_run_killed_hard_leaves_only_a_hidden_partial_that_the_next_run_removes(

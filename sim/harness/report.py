@@ -49,6 +49,8 @@ def _num(value: Any, digits: int = 4) -> str:
 def _gps_setting(metrics: dict[str, Any], config: ExperimentConfig) -> str:
     """What GPS did in this run, in words that are true for every case."""
     fixes = metrics["gps_fixes"]
+    if "log" in metrics:
+        return "GPS: none (a recorded log's GPS is not read)"
     if not fixes["world_has_gps"]:
         return "GPS: none (the world has no receiver, so `--gps` changes nothing)"
     if not config.gps:
@@ -86,6 +88,7 @@ COLUMN_DEFINITIONS = {
 def render_report(metrics: dict[str, Any], config: ExperimentConfig, figures: list[str]) -> str:
     """The markdown text of `report.md`."""
     m = metrics
+    recorded = "log" in m
     enu = m.get("ate_enu_m")
     georef = m.get("ate_georeferenced_m")
     columns = ["ATE [m]"]
@@ -95,6 +98,7 @@ def render_report(metrics: dict[str, Any], config: ExperimentConfig, figures: li
     lines = [
         f"# linslam run: {m['world']} / {m['route']} / seed {m['seed']}",
         "",
+        *([f"Recorded log: `{m['log']}`.", ""] if recorded else []),
     ]
     collision = m.get("collision")
     if collision:
@@ -124,10 +128,13 @@ def render_report(metrics: dict[str, Any], config: ExperimentConfig, figures: li
             )
         lines += [""]
     lines += [
-        f"{_num(m['simulated_s'])} s simulated, {m['keyframes']} keyframes from {m['scans']} "
-        f"scans, {m['coincident_sets']} coincident sets ({m['coincident_keyframes']} keyframes), "
+        f"{_num(m['simulated_s'])} s {'recorded' if recorded else 'simulated'}, "
+        f"{m['keyframes']} keyframes from {m['scans']} scans "
+        f"(**{_num(m.get('scans_per_s'), 3)} scans/s** in the loop), {m['coincident_sets']} "
+        f"coincident sets ({m['coincident_keyframes']} keyframes), "
         f"real-time factor **{_num(m['realtime_factor'], 3)}x** wall, "
-        f"{_num(m['realtime_factor_cpu'], 3)}x CPU (simulator, front-end and back-end in the "
+        f"{_num(m['realtime_factor_cpu'], 3)}x CPU "
+        f"({'reading the log' if recorded else 'simulator'}, front-end and back-end in the "
         "loop).",
         "",
         f"Settings: {_gps_setting(m, config)}; outlier module "
@@ -136,11 +143,22 @@ def render_report(metrics: dict[str, Any], config: ExperimentConfig, figures: li
         "",
         "## Accuracy",
         "",
-        "| method | " + " | ".join(columns) + " |",
-        "|---|" + "---:|" * len(columns),
     ]
+    lines += [f"- the log's reader: {warning}" for warning in m.get("log_warnings", [])]
+    reference = m.get("reference", True)  # a metrics.json before logs were runs: simulated
+    if not reference:
+        lines += [
+            "No reference trajectory in this log, so no error figures; χ² of each method on "
+            "the graph the solver used:",
+            "",
+            "| method | χ² (g2o) |",
+            "|---|---:|",
+        ]
+        lines += [f"| {_NAMES[k]} | {_num(v)} |" for k, v in m["chi2"].items() if k in _NAMES]
+    else:
+        lines += ["| method | " + " | ".join(columns) + " |", "|---|" + "---:|" * len(columns)]
     for method in METHODS:
-        if method not in m["ate_m"]:
+        if method not in m.get("ate_m", {}):
             continue
         rpe = m["rpe"][method]
         name = _NAMES[method] + (" (worse than odometry)" if method in worse else "")
@@ -154,7 +172,8 @@ def render_report(metrics: dict[str, Any], config: ExperimentConfig, figures: li
         ]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     lines += [""]
-    lines += [f"- {column}: {COLUMN_DEFINITIONS[column]}." for column in columns]
+    if reference:
+        lines += [f"- {column}: {COLUMN_DEFINITIONS[column]}." for column in columns]
     if "gps_sigma_m" in m:
         lines += [f"- GPS σ: {_num(m['gps_sigma_m'])} m per horizontal axis."]
     lines += ["- Baselines ran on the graph the solver used."]
@@ -172,7 +191,7 @@ def render_report(metrics: dict[str, Any], config: ExperimentConfig, figures: li
         "|---:|---:|---:|---:|---:|---:|---:|",
         f"| {loops['candidates']} | {loops['accepted']} | {loops['sent']} | "
         f"{loops['rejected_by_outliers']} | {loops['false_injected']} | "
-        f"{loops['false_accepted']} | {loops['true_rejected']} |",
+        f"{_num(loops['false_accepted'])} | {_num(loops['true_rejected'])} |",
         "",
         "- candidates: keyframe pairs the front-end verified by registration; accepted: "
         "passed its tests; sent: accepted plus injected false ones, given to the back-end.",
@@ -181,6 +200,24 @@ def render_report(metrics: dict[str, Any], config: ExperimentConfig, figures: li
         "true flagged: true closures kept out.",
         "- `loops.csv` lists every candidate with its scores and verdicts, and every "
         "injected closure.",
+    ]
+    if "recall" in loops:
+        limits = loops["false_thresholds"]
+        lines += [
+            f"- false: off the reference by more than {_num(limits['translation_m'])} m or "
+            f"{_num(limits['rotation_deg'])}°. Recall: **{loops['closed_revisits']} of "
+            f"{loops['revisits']}** reference revisits (a keyframe within 1 m and 30° of one "
+            "at least 5 m of travel back) closed by a true closure in the solver.",
+        ]
+    steps = m.get("odometry_steps")
+    if steps:
+        lines += [
+            "- odometry per scan against the reference: translation median "
+            f"{_num(steps['xy_median_m'])} m, heading median "
+            f"{_num(steps['heading_median_deg'])}° (95th percentile "
+            f"{_num(steps['heading_p95_deg'])}°).",
+        ]
+    lines += [
         "",
         "## Time per module [s]",
         "",
@@ -210,7 +247,7 @@ def render_report(metrics: dict[str, Any], config: ExperimentConfig, figures: li
 
 def _gps_lines(m: dict[str, Any]) -> list[str]:
     """linslam against GTSAM with the same GPS factors, aligned and in ENU."""
-    ate, enu = m["ate_m"], m.get("ate_enu_m", {})
+    ate, enu = m.get("ate_m", {}), m.get("ate_enu_m", {})
     reference = ate.get("gtsam_lm_gps")
     if reference is None or not enu.get("gtsam_lm_gps"):
         return []
