@@ -225,9 +225,9 @@ class FrontEnd:
             # (`KissOdometry.register_scan`): as uncertain as the wheel over the step's scans.
             wheel = self._odometry.wheel_sigma()
             weak_variance = (
-                None
-                if wheel is None
-                else self._step_scans * (wheel[0] / _RAYLEIGH_MEDIAN_OVER_MAD) ** 2
+                self._step_scans * (wheel[0] / _RAYLEIGH_MEDIAN_OVER_MAD) ** 2
+                if wheel is not None and wheel[0] > 0
+                else None
             )
             covariance = self._noise.covariance(
                 T_prev_new.as_array(), confidence, weak, weak_variance

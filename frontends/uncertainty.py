@@ -80,6 +80,9 @@ class OdometryNoiseModel:
 DISAGREEMENT_WINDOW = 30
 #: steps needed before the disagreement's variance is used (the model until then)
 DISAGREEMENT_WARMUP = 10
+#: smallest eigenvalue of a usable fit's information over its largest: 1e-9 leaves its
+#: inverse six digits where double precision has sixteen (the rank test's 3ε leaves none)
+_MIN_CONDITION = 1e-9
 
 
 class RegistrationNoise:
@@ -128,23 +131,28 @@ class RegistrationNoise:
         )
         if not fit.usable:
             return None
+        eigenvalues = np.linalg.eigvalsh(fit.information)
+        if not eigenvalues[0] > _MIN_CONDITION * eigenvalues[-1]:
+            # a direction the fit barely observes: its σ_r² H⁻¹ is round-off there
+            return None
         d = (fit.T.inverse() @ step).as_array()
         u = None
         if weak_direction_new is not None:
             u = np.asarray(weak_direction_new, dtype=np.float64)[:2]
             u = u / np.linalg.norm(u)
             d[:2] -= (d[:2] @ u) * u  # the fit slides along a corridor as freely as ICP
-        cov = fit.covariance()
+        cov = fit.residual_sigma_m**2 * np.linalg.inv(fit.information)
         self._squared.append(d * d)
         if len(self._squared) < DISAGREEMENT_WARMUP:
             return None
         cov = cov + np.diag(np.maximum(np.mean(self._squared, axis=0) - np.diag(cov), 0.0))
         if u is not None:
+            # without the wheel's variance, the fit's own along the weak direction (large)
+            along = weak_variance if weak_variance is not None else float(u @ cov[:2, :2] @ u)
             P = np.eye(3)
             P[:2, :2] -= np.outer(u, u)
             cov = P @ cov @ P.T
-            along = weak_variance if weak_variance is not None else float(u @ cov[:2, :2] @ u)
-            cov[:2, :2] += max(along, 0.0) * np.outer(u, u)
+            cov[:2, :2] += along * np.outer(u, u)
         return 0.5 * (cov + cov.T)
 
 

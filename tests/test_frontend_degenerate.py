@@ -81,10 +81,11 @@ def test_spin_in_place_steps_are_coincident_and_their_covariance_is_not_overconf
     _, errors = odometry_errors(frontend.keyframe_odometry_poses, truth)
     covariances = [o.covariance for o in frontend.odometry_constraints]
     nees = [e @ np.linalg.solve(c, e) / 3 for e, c in zip(errors, covariances, strict=True)]
-    assert np.mean(nees) < 3.0
+    assert np.mean(nees) < 3.0  # measured 0.27
+    heading = [e[2] ** 2 / c[2, 2] for e, c in zip(errors, covariances, strict=True)]
+    assert np.mean(heading) < 1.0  # measured 0.14: the heading σ covers the spin's error
     for o in frontend.odometry_constraints:
         assert math.hypot(o.T_ik.x, o.T_ik.y) < 0.05
-        assert o.covariance[2, 2] > frontend.config.uncertainty.var_theta_floor_rad2
 
 
 def test_spin_in_place_loses_track_with_constant_velocity_prediction(spin_log):
@@ -98,15 +99,22 @@ def test_featureless_corridor_is_reported_degenerate_and_odometry_stays_on_track
     m = result.metrics
     assert m["low_confidence_scans"] >= 0.5 * m["scans"]
     assert _within_bounds(m)
-    # the keyframes' covariance says the motion along the corridor (x) is not observed
+    # along the corridor (x) the scans see nothing: the motion there is the wheel's, and so
+    # is the keyframes' variance (`FrontEnd`: the wheel's per-axis σ over the step's scans)
     frontend = result.frontend
     threshold = frontend.config.odometry.degenerate_confidence
     low = [
-        o for o in frontend.odometry_constraints if frontend.keyframes[o.k].confidence < threshold
+        k - 1
+        for k, keyframe in enumerate(frontend.keyframes)
+        if k > 0 and keyframe.confidence < threshold
     ]
     assert len(low) >= 20
-    for o in low:
-        assert o.covariance[0, 0] > 10.0 * o.covariance[1, 1]
+    truth = interpolate_poses(
+        corridor_log.truth_times_s, corridor_log.truth_poses, frontend.keyframe_times_s
+    )
+    _, errors = odometry_errors(frontend.keyframe_odometry_poses, truth)
+    along = [errors[j, 0] ** 2 / frontend.odometry_constraints[j].covariance[0, 0] for j in low]
+    assert 0.15 < np.mean(along) < 1.5  # measured 0.48: neither blind nor overconfident
 
 
 def test_scans_with_nothing_in_range_dead_reckon_on_the_wheels_without_crashing():
