@@ -105,6 +105,10 @@ class UncertaintyConfig(_Frozen):
     var_theta_per_rad: float = Field(8e-6, ge=0)  # rad²/rad
     var_theta_floor_rad2: float = Field(1.8e-6, gt=0)  # rad²
     max_inflation: float = Field(1e4, ge=1)
+    # each keyframe step's covariance measured from a second, point-to-line registration of
+    # its scans (`frontends.uncertainty.RegistrationNoise`, the model above only as the
+    # fallback); False: the model alone, as before issue 13 (docs/decisions.md)
+    from_registration: bool = True
 
 
 class LoopClosureConfig(_Frozen):

@@ -226,13 +226,17 @@ class FrontEnd:
             wheel = self._odometry.wheel_sigma()
             weak_variance = (
                 self._step_scans * (wheel[0] / _RAYLEIGH_MEDIAN_OVER_MAD) ** 2
-                if wheel is not None and wheel[0] > 0
+                if c.uncertainty.from_registration and wheel is not None and wheel[0] > 0
                 else None
             )
             covariance = self._noise.covariance(
                 T_prev_new.as_array(), confidence, weak, weak_variance
             )
-            if self._keyframe_lines is not None and len(step.points_map) >= 3:
+            if (
+                c.uncertainty.from_registration
+                and self._keyframe_lines is not None
+                and len(step.points_map) >= 3
+            ):
                 degenerate = confidence < c.odometry.degenerate_confidence
                 measured = self._registration_noise.covariance(
                     step.points_map[:, :2],
@@ -244,7 +248,9 @@ class FrontEnd:
                 if measured is not None:
                     covariance = measured
         self._keyframe_lines = (
-            line_map(step.points_map[:, :2]) if len(step.points_map) >= 3 else None
+            line_map(step.points_map[:, :2])
+            if c.uncertainty.from_registration and len(step.points_map) >= 3
+            else None
         )
         self.keyframes.append(keyframe)
         self._weakest = None
