@@ -55,7 +55,7 @@ routes:
       - {type: goto, to: [4, 3]}
   drift:
     description: >-
-      about 6 min: up and down all ten aisles in turn (every one looks like every other,
+      about 7 min: up and down all ten aisles in turn (every one looks like every other,
       and along an aisle the shelving's 0.1 m gaps are all a scan can match), then back
       along the south cross aisle to the start and up the first aisle again
     start: [4, 3]
