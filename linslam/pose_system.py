@@ -238,7 +238,7 @@ class PosePattern:
             rows, cols = self.blocks.rows, self.blocks.cols
             ordering = "amd" if self._ordering is None else self._ordering
             self._factor = SparseCholesky(
-                rows, cols, values, self.num_free, what, ordering=ordering
+                rows, cols, values, self.num_free, what, ordering=ordering, ccs_ordered=True
             )
         else:
             self._factor.what = what
@@ -271,6 +271,7 @@ class PositionPattern:
         self.edge_i, self.edge_k = graph.edge_i, graph.edge_k
         self.blocks = BlockLayout(graph, anchor, 2)
         self._factor: SparseCholesky | None = None
+        self._values: NDArray[np.float64] | None = None
         self._ordering: NDArray[np.int_] | str = "amd" if order is None else expand_order(order, 2)
 
     def solve(
@@ -306,9 +307,10 @@ class PositionPattern:
             if self._factor is None:
                 self._factor = SparseCholesky(
                     blocks.rows, blocks.cols, values, blocks.num_free, "position",
-                    ordering=self._ordering,
+                    ordering=self._ordering, ccs_ordered=True,
                 )  # fmt: skip
-            else:
+            elif not np.array_equal(values, self._values):  # same weights: same factor
                 self._factor.update_values(values)
+            self._values = values
             xy[blocks.free] = self._factor.solve(g[blocks.free])
         return xy.reshape(n, 2)

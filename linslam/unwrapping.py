@@ -72,8 +72,9 @@ class HeadingLaplacian:
             rows = np.concatenate([hi[off], np.arange(n - 1)])
             cols = np.concatenate([lo[off], np.arange(n - 1)])
             values = np.concatenate([-w[off], diag])
+            # Many solves on one factor: simplicial unless the fill is heavy (CHOLMOD's choice).
             self._factor = SparseCholesky(
-                rows, cols, values, n - 1, "heading", simplicial=True,
+                rows, cols, values, n - 1, "heading", simplicial="auto",
                 ordering="amd" if order is None else order,
             )  # fmt: skip
 
