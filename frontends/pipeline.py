@@ -11,6 +11,7 @@ and what the offline command uses when no solver is wanted.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -23,8 +24,9 @@ from frontends.false_loops import FalseLoopInjector, LoopClosure
 from frontends.keyframes import Keyframe, Keyframer
 from frontends.loop_closure import LoopClosureVerifier, LoopVerdict, find_loop_candidates
 from frontends.odometry import KissOdometry, scan_to_points
+from frontends.point_to_line import LineMap, line_map
 from frontends.relative_uncertainty import RelativeUncertainty
-from frontends.uncertainty import OdometryNoiseModel
+from frontends.uncertainty import OdometryNoiseModel, RegistrationNoise
 from linslam.errors import InputError, LinslamError
 from linslam.graph import EdgeKind, PoseGraph
 from linslam.outliers.options import Verdict
@@ -35,6 +37,9 @@ logger = logging.getLogger(__name__)
 #: closures needed before their NEES sets the odometry's noise scale (a median of fewer
 #: would follow single closures)
 _CALIBRATION_CLOSURES = 10
+#: `KissOdometry.wheel_sigma` over one axis's σ: 1.4826 · √(2 ln 2) (the median of a 2-D
+#: isotropic Gaussian's norm is σ √(2 ln 2))
+_RAYLEIGH_MEDIAN_OVER_MAD = 1.4826 * math.sqrt(2.0 * math.log(2.0))
 
 
 class BackEnd(Protocol):
@@ -136,6 +141,9 @@ class FrontEnd:
         self._uncertainty = RelativeUncertainty()
         self._closure_ids: list[int | None] = []  # the back-end's id of each closure sent
         self._poor_steps = 0
+        self._step_scans = 0  # scans since the last keyframe
+        self._keyframe_lines: LineMap | None = None  # the last keyframe's scan, line-fitted
+        self._registration_noise = RegistrationNoise()
         self._excess_variance = np.zeros(3)  # (x, y, θ) of the poorly fitted scans since
         # (translation, heading) NEES of each fitting match against the estimate, with the
         # relative uncertainty's own covariances (see `odometry_noise_scale`)
@@ -182,6 +190,7 @@ class FrontEnd:
         self.scan_times_s.append(float(t_s))
         self.scan_poses.append(step.T_odom_base.as_array())
         self.scan_confidence.append(step.confidence)
+        self._step_scans += 1
         # the step between keyframes is as weak as its weakest scan
         if self._weakest is None or step.confidence < self._weakest[0]:
             self._weakest = (step.confidence, step.weak_direction)
@@ -212,9 +221,40 @@ class FrontEnd:
             # the weak direction is expressed in that scan's frame; between keyframes the
             # heading changes by at most θ_kf, close enough for an inflation
             confidence, weak = self._weakest
-            covariance = self._noise.covariance(T_prev_new.as_array(), confidence, weak)
+            # in a degenerate scan the motion along the weak direction is the wheel's
+            # (`KissOdometry.register_scan`): as uncertain as the wheel over the step's scans.
+            wheel = self._odometry.wheel_sigma()
+            weak_variance = (
+                self._step_scans * (wheel[0] / _RAYLEIGH_MEDIAN_OVER_MAD) ** 2
+                if c.uncertainty.from_registration and wheel is not None and wheel[0] > 0
+                else None
+            )
+            covariance = self._noise.covariance(
+                T_prev_new.as_array(), confidence, weak, weak_variance
+            )
+            if (
+                c.uncertainty.from_registration
+                and self._keyframe_lines is not None
+                and len(step.points_map) >= 3
+            ):
+                degenerate = confidence < c.odometry.degenerate_confidence
+                measured = self._registration_noise.covariance(
+                    step.points_map[:, :2],
+                    self._keyframe_lines,
+                    T_prev_new.as_array(),
+                    weak if degenerate else None,
+                    weak_variance,
+                )
+                if measured is not None:
+                    covariance = measured
+        self._keyframe_lines = (
+            line_map(step.points_map[:, :2])
+            if c.uncertainty.from_registration and len(step.points_map) >= 3
+            else None
+        )
         self.keyframes.append(keyframe)
         self._weakest = None
+        self._step_scans = 0
         if k > 0 and self._poor_steps:
             covariance = covariance + np.diag(self._excess_variance)
         self._poor_steps = 0
