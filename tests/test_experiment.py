@@ -211,10 +211,12 @@ def test_office_metrics_hold_the_front_ends_nees_and_the_back_ends_latency(offic
 def test_office_final_estimate_is_the_online_back_end_and_equals_the_batch_solve(office):
     graph = office.solver_graph
     assert graph.num_nodes == len(office.estimates["linslam"])
-    batch = solve(graph, refine="linear", joint_headings=False).poses
-    # the online back-end after the last keyframe agrees with the batch solution: measured
-    # 6.6e-6 m RMSE (5.6e-7 of the 26 m extent at worst), bound 2e-5 m
-    assert absolute_trajectory_error(batch, office.estimates["linslam"], align=False) < 2e-5
+    batch = solve(graph, refine="linear").poses
+    # the online back-end after the last keyframe (exact once the stream is finished: the
+    # joint heading correction recomputed, lagged weights polished) agrees with the batch
+    # solution to round-off: measured 2.4e-12 m RMSE (5.5e-13 before the batch's factor
+    # orderings changed in issue 15), bound 7e-12 m
+    assert absolute_trajectory_error(batch, office.estimates["linslam"], align=False) < 7e-12
 
 
 # --- false loops and the outlier module ---------------------------------------------------------

@@ -5,8 +5,8 @@
 - the seed's Processes 1 and 2 on arrival (`seed.SeedSystem`): coincident sets and the
   rows of `L p = 0`, so that the seed's estimate never needs a rebuild;
 - the incremental linear estimate (`linear.IncrementalLinear`, `refine="linear"`, the
-  default): headings then positions on grown factors, equal to the batch's linear stages
-  (tests/test_online.py);
+  default): headings, their joint correction by the translations, then positions, on grown
+  factors, equal to the batch's linear stage (tests/test_online.py);
 - with GPS fixes at two or more keyframes, the estimate in ENU: the batch's linear GPS
   stages and gate, incrementally (`gps.OnlineGps`).
 
@@ -32,6 +32,7 @@ from linslam.online.arrivals import Arrivals
 from linslam.online.gps import OnlineGps
 from linslam.online.linear import (
     CORRECTION_MAX,
+    JOINT_GROWTH,
     REWEIGHT_MAX_EXTRA,
     IncrementalLinear,
     OnlineStats,
@@ -75,6 +76,11 @@ class OnlineBackEnd:
             refactorises on the kept symbolic analysis; with more, the factor is rebuilt.
         gps_origin: origin of the local ENU frame of GPS fixes; None: the first fix.
         gps_options: settings of the GPS triangles and gate (`linslam.gps.GpsOptions`).
+        joint_headings: `refine="linear"` corrects its headings by the translations, as the
+            batch's linear stage (`solve(graph)`); False: the decoupled stages
+            (`solve(graph, joint_headings=False)`).
+        joint_growth: how often the joint correction is recomputed
+            (`linslam.online.linear.JOINT_GROWTH`); 0: at every solve.
     """
 
     def __init__(
@@ -87,6 +93,8 @@ class OnlineBackEnd:
         reweight_max_extra: int = REWEIGHT_MAX_EXTRA,
         gps_origin: GeodeticOrigin | None = None,
         gps_options: GpsOptions | None = None,
+        joint_headings: bool = True,
+        joint_growth: float = JOINT_GROWTH,
     ) -> None:
         if refine not in ONLINE_REFINE_CHOICES:
             raise InputError(
@@ -99,6 +107,8 @@ class OnlineBackEnd:
         if not (np.isfinite(lag_tolerance) and lag_tolerance >= 0.0):
             raise InputError(f"lag_tolerance must be a fraction >= 0, not {lag_tolerance!r}")
         self.lag_tolerance = lag_tolerance
+        if not (np.isfinite(joint_growth) and joint_growth >= 0.0):
+            raise InputError(f"joint_growth must be a fraction >= 0, not {joint_growth!r}")
         counts = {"max_extra": max_extra, "correction_max": correction_max,
                   "reweight_max_extra": reweight_max_extra}  # fmt: skip
         for name, value in counts.items():
@@ -111,7 +121,7 @@ class OnlineBackEnd:
         self._seed = SeedSystem(self._arrivals, eps)
         self._linear = IncrementalLinear(
             self._arrivals, max_extra, lag_tolerance, self.correction_max,
-            self.reweight_max_extra,
+            self.reweight_max_extra, joint_headings, joint_growth,
         )  # fmt: skip
         self.stats: OnlineStats = self._linear.stats
         self.gps_fixes: list[GpsFix] = []
