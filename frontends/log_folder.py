@@ -11,8 +11,6 @@ module reads and writes them itself and imports nothing of the simulator.
 
 from __future__ import annotations
 
-import shutil
-import tempfile
 import zipfile
 from pathlib import Path
 
@@ -20,7 +18,7 @@ import numpy as np
 
 from frontends.sensor_log import SensorLog
 from linslam.errors import InputError
-from linslam.formats import current_umask, read_tum, write_tum
+from linslam.formats import folder_written_whole, read_tum, write_tum
 
 
 def read_log_folder(log_dir: str | Path) -> SensorLog:
@@ -95,9 +93,7 @@ def write_log_folder(log: SensorLog, out_dir: str | Path, overwrite: bool = Fals
         raise InputError(
             "the output folder is not empty; choose another --out or --overwrite", out_dir
         )
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
-    try:
+    with folder_written_whole(out_dir) as tmp:
         arrays = {
             "t_s": log.scan_times_s,
             "ranges_m": log.ranges_m.astype(np.float32),
@@ -114,11 +110,4 @@ def write_log_folder(log: SensorLog, out_dir: str | Path, overwrite: bool = Fals
             write_tum(tmp / "ground_truth.tum", log.truth_times_s, log.truth_poses)
         if log.warnings:
             (tmp / "import_warnings.txt").write_text("\n".join(log.warnings) + "\n")
-        tmp.chmod(0o777 & ~current_umask())  # mkdtemp's folder is private; the log is not
-        if out_dir.exists():
-            shutil.rmtree(out_dir)
-        tmp.rename(out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out_dir

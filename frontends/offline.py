@@ -20,8 +20,6 @@ import io
 import json
 import logging
 import math
-import shutil
-import tempfile
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -37,7 +35,7 @@ from frontends.log_folder import read_log_folder
 from frontends.pipeline import BackEnd, FrontEnd, OdometryOnlyBackEnd
 from frontends.sensor_log import SensorLog, interpolate_poses
 from linslam.errors import InputError
-from linslam.formats import current_umask, write_g2o, write_tum
+from linslam.formats import folder_written_whole, write_g2o, write_tum
 from linslam.se2 import between_batch, compose_batch
 
 logger = logging.getLogger(__name__)
@@ -347,11 +345,8 @@ def write_outputs(result: OfflineResult, out_dir: str | Path, overwrite: bool = 
         raise InputError(
             "the output folder is not empty; choose another --out or --overwrite", out_dir
         )
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
     frontend = result.frontend
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
-    tmp.chmod(0o777 & ~current_umask())  # mkdtemp's folder is private; the outputs are not
-    try:
+    with folder_written_whole(out_dir) as tmp:
         write_g2o(tmp / "graph.g2o", frontend.pose_graph())
         write_tum(
             tmp / "odometry.tum", np.array(frontend.scan_times_s), np.array(frontend.scan_poses)
@@ -364,12 +359,6 @@ def write_outputs(result: OfflineResult, out_dir: str | Path, overwrite: bool = 
         (tmp / "frontend.yaml").write_text(
             yaml.safe_dump(frontend.config.model_dump(), sort_keys=False)
         )
-        if out_dir.exists():
-            shutil.rmtree(out_dir)
-        tmp.rename(out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out_dir
 
 

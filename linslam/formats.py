@@ -11,6 +11,7 @@ import logging
 import math
 import os
 import re
+import shutil
 import stat
 import tempfile
 import warnings
@@ -359,6 +360,25 @@ def _parse_by_line(data: bytes, path: Path, skipped: Counter[str]) -> _Parsed:
         edge_lines=np.asarray(lines, dtype=np.int64),
         fixed=fixed,
     )
+
+
+@contextmanager
+def folder_written_whole(out_dir: str | Path) -> Iterator[Path]:
+    """A temporary sibling of `out_dir` to write a folder's files into, renamed onto
+    `out_dir` (replacing it) when the block ends and removed on any error or Ctrl-C: the
+    folder appears whole or not at all. Its mode follows the umask (mkdtemp's is private)."""
+    out_dir = Path(out_dir)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    try:
+        tmp.chmod(0o777 & ~current_umask())
+        yield tmp
+        if out_dir.exists():
+            shutil.rmtree(out_dir)
+        tmp.rename(out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
 
 
 @contextmanager
