@@ -153,6 +153,9 @@ class LoopClosureConfig(_Frozen):
     # (`frontends.uncertainty.calibrate_closure_noise`, checked in test_frontend_office.py)
     point_to_line: bool = True
     covariance_scale: float = Field(11.0, gt=0)
+    # the simulated path's closures: σ_r² H⁻¹ unscaled plus the local map's smear, measured
+    # from the odometry's own covariances (`frontends.closure_noise`); False: the scale above
+    map_smear: bool = True
     sigma_xy_floor_m: float = Field(0.002, gt=0)
     sigma_theta_floor_deg: float = Field(0.01, gt=0)
 

@@ -29,6 +29,7 @@ import dataclasses
 import logging
 import math
 from collections import OrderedDict
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,11 +38,12 @@ from kiss_icp.registration import Registration
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
+from frontends.closure_noise import map_smear_covariance
 from frontends.config import LoopClosureConfig
 from frontends.correlative import CorrelativeGrid, correlative_search
 from frontends.keyframes import Keyframe
 from frontends.odometry import se2_to_matrix4
-from frontends.point_to_line import LineMap, align_point_to_line, line_map
+from frontends.point_to_line import LineMap, align_point_to_line, inlier_terms, line_map
 from linslam.se2 import SE2, compose_batch, inverse_batch
 
 logger = logging.getLogger(__name__)
@@ -57,8 +59,17 @@ class _LocalMap:
     simulated path matches against KISS-ICP voxel maps, the wide search against the
     correlative grid, both polish against the line map)."""
 
-    def __init__(self, xy: NDArray[np.float64], config: LoopClosureConfig, max_range_m: float):
+    def __init__(
+        self,
+        xy: NDArray[np.float64],
+        config: LoopClosureConfig,
+        max_range_m: float,
+        sources: NDArray[np.intp] | None = None,
+        poses: dict[int, NDArray[np.float64]] | None = None,
+    ):
         self.xy = xy
+        self.sources = sources  # the keyframe each point came from
+        self.poses = poses  # each of those keyframes' pose in the candidate's frame
         self._config = config
         self._max_range_m = max_range_m
         self._built: dict[str, object] = {}
@@ -192,11 +203,17 @@ class LoopClosureVerifier:
             self._maps.move_to_end(key)
             return self._maps[key]
         T_i_odom = keyframes[i].T_odom_base.inverse()
-        parts = [
-            (T_i_odom @ keyframes[j].T_odom_base) @ keyframes[j].points_map[:, :2]
-            for j in range(max(0, i - m), hi + 1)
-        ]
-        local = _LocalMap(np.concatenate(parts), self.config, self._max_range_m)
+        members = range(max(0, i - m), hi + 1)
+        poses = {j: T_i_odom @ keyframes[j].T_odom_base for j in members}
+        parts = [poses[j] @ keyframes[j].points_map[:, :2] for j in members]
+        sources = np.repeat(np.array(members), [len(part) for part in parts])
+        local = _LocalMap(
+            np.concatenate(parts),
+            self.config,
+            self._max_range_m,
+            sources,
+            {j: pose.as_array() for j, pose in poses.items()},
+        )
         self._maps[key] = local
         if len(self._maps) > _CACHED_MAPS:
             self._maps.popitem(last=False)
@@ -321,9 +338,19 @@ class LoopClosureVerifier:
         )
 
     def verify(
-        self, keyframes: list[Keyframe], estimate: NDArray[np.float64], i: int, k: int
+        self,
+        keyframes: list[Keyframe],
+        estimate: NDArray[np.float64],
+        i: int,
+        k: int,
+        step_covariances: Sequence[NDArray[np.float64]] | None = None,
+        step_correlation: NDArray[np.float64] | None = None,
     ) -> LoopVerdict:
-        """Verify candidate `i` for keyframe `k` given the back-end's `(N, 3)` estimate."""
+        """Verify candidate `i` for keyframe `k` given the back-end's `(N, 3)` estimate.
+
+        `step_covariances[s - 1]`: the odometry step `s-1 -> s`'s covariance, for the
+        closure's map smear (`frontends.closure_noise`), `step_correlation` the correlation of
+        consecutive steps' errors; None: the scaled registration's covariance."""
         c = self.config
         prior = SE2.from_array(compose_batch(inverse_batch(estimate[i]), estimate[k]))
         local = self._local_map(keyframes, i, k - c.min_keyframe_gap)
@@ -353,10 +380,33 @@ class LoopClosureVerifier:
         if verdict.accepted and c.ambiguity_shifts_m and self._ambiguous(query, local, T_ik):
             verdict = dataclasses.replace(verdict, reason="ambiguous")
         if raw is not None:
+            covariance = self._covariance(raw)
+            if c.map_smear and step_covariances is not None:
+                covariance = self._smeared_covariance(
+                    keyframes[k], local, i, T_ik, raw, step_covariances, step_correlation
+                )
             verdict = dataclasses.replace(
-                verdict, covariance=self._covariance(raw), registration_covariance=raw
+                verdict, covariance=covariance, registration_covariance=raw
             )
         return verdict
+
+    def _smeared_covariance(
+        self,
+        keyframe: Keyframe,
+        local: _LocalMap,
+        i: int,
+        T_ik: SE2,
+        registration: NDArray[np.float64],
+        step_covariances: Sequence[NDArray[np.float64]],
+        step_correlation: NDArray[np.float64] | None,
+    ) -> NDArray[np.float64]:
+        """`σ_r² H⁻¹` plus the local map's smear (`frontends.closure_noise`) plus the floors."""
+        assert local.lines is not None and local.sources is not None and local.poses is not None
+        terms = inlier_terms(keyframe.points_map[:, :2], local.lines, T_ik)
+        smear = map_smear_covariance(
+            terms, local.xy, local.sources, i, local.poses, step_covariances, step_correlation
+        )
+        return self._covariance(registration, scale=1.0) + smear
 
     def _score(
         self, query: NDArray[np.float64], local: _LocalMap, T_ik: SE2
@@ -388,9 +438,13 @@ class LoopClosureVerifier:
                     return True
         return False
 
-    def _covariance(self, registration: NDArray[np.float64]) -> NDArray[np.float64]:
-        """The registration's covariance with the floor added (map smear, discretisation)."""
+    def _covariance(
+        self, registration: NDArray[np.float64], scale: float | None = None
+    ) -> NDArray[np.float64]:
+        """The registration's covariance (times `scale`, default the config's) with the
+        floor added (discretisation)."""
         c = self.config
+        scale = c.covariance_scale if scale is None else scale
         floor = np.diag(
             [
                 c.sigma_xy_floor_m**2,
@@ -398,7 +452,7 @@ class LoopClosureVerifier:
                 math.radians(c.sigma_theta_floor_deg) ** 2,
             ]
         )
-        cov = c.covariance_scale * registration + floor
+        cov = scale * registration + floor
         return 0.5 * (cov + cov.T)
 
     def _verdict(

@@ -144,6 +144,7 @@ class FrontEnd:
         self._step_scans = 0  # scans since the last keyframe
         self._keyframe_lines: LineMap | None = None  # the last keyframe's scan, line-fitted
         self._registration_noise = RegistrationNoise()
+        self._step_covariances: list[NDArray[np.float64]] = []  # [s - 1]: step s-1 -> s
         self._excess_variance = np.zeros(3)  # (x, y, θ) of the poorly fitted scans since
         # (translation, heading) NEES of each fitting match against the estimate, with the
         # relative uncertainty's own covariances (see `odometry_noise_scale`)
@@ -269,6 +270,7 @@ class FrontEnd:
             )
         if k > 0:
             self.odometry_constraints.append(OdometryConstraint(k - 1, k, T_prev_new, covariance))
+            self._step_covariances.append(covariance)
         if k > 0:
             self._uncertainty.add_step(covariance)
         closures = self._close_loops(k) if c.loop_closure.enabled else []
@@ -314,7 +316,14 @@ class FrontEnd:
                     calibrated=len(self.closure_nees) >= _CALIBRATION_CLOSURES,
                 )
             else:
-                verdict = self._verifier.verify(self.keyframes, estimate, i, k)
+                verdict = self._verifier.verify(
+                    self.keyframes,
+                    estimate,
+                    i,
+                    k,
+                    self._step_covariances,
+                    self._registration_noise.step_correlation(),
+                )
             self.candidates.append(verdict)
             if wide and verdict.reason in ("accepted", "prior") and verdict.covariance is not None:
                 # every match that fits counts, also those the prior test turns away: learning

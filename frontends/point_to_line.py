@@ -154,3 +154,47 @@ def align_point_to_line(
         inliers=inliers,
         converged=converged,
     )
+
+
+@dataclass(frozen=True)
+class InlierTerms:
+    """The point-to-line terms of a scan at one alignment: for each inlier, the map point
+    it matched (`matched`, an index into the map), the map's normal there and the
+    residual's Jacobian `J` (rows as in `align_point_to_line`) with its Huber weight."""
+
+    matched: NDArray[np.intp]  # (m,)
+    normals: NDArray[np.float64]  # (m, 2) in the map's frame
+    J: NDArray[np.float64]  # (m, 3)
+    weights: NDArray[np.float64]  # (m,)
+
+    @property
+    def information(self) -> NDArray[np.float64]:
+        """`Σ w J Jᵀ`, as the alignment's `information`."""
+        return (self.J * self.weights[:, None]).T @ self.J
+
+
+def inlier_terms(
+    scan_xy: NDArray[np.float64],
+    target: LineMap,
+    T: SE2,
+    max_distance_m: float = 0.3,
+    huber_m: float = 0.05,
+) -> InlierTerms:
+    """The terms `align_point_to_line` sums at the alignment `T` (its defaults' gates)."""
+    scan_xy = np.asarray(scan_xy, dtype=np.float64).reshape(-1, 2)
+    c, s = math.cos(T.theta), math.sin(T.theta)
+    R = np.array([[c, -s], [s, c]])
+    moved = scan_xy @ R.T + np.array([T.x, T.y])
+    distance, index = target.tree.query(moved, distance_upper_bound=max_distance_m)
+    ok = np.isfinite(distance)
+    ok[ok] = target.valid[index[ok]]
+    matched = index[ok]
+    n = target.normals[matched]
+    r = np.einsum("mi,mi->m", n, moved[ok] - target.xy[matched])
+    p = scan_xy[ok]
+    n_scan = n @ R
+    J = np.empty((len(matched), 3))
+    J[:, :2] = n_scan
+    J[:, 2] = n_scan[:, 1] * p[:, 0] - n_scan[:, 0] * p[:, 1]
+    w = np.minimum(1.0, huber_m / np.maximum(np.abs(r), 1e-12))
+    return InlierTerms(matched=matched, normals=n, J=J, weights=w)

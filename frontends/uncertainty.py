@@ -106,6 +106,23 @@ class RegistrationNoise:
 
     def __init__(self) -> None:
         self._squared: deque[NDArray[np.float64]] = deque(maxlen=DISAGREEMENT_WINDOW)
+        self._signed: deque[NDArray[np.float64]] = deque(maxlen=DISAGREEMENT_WINDOW)
+
+    def step_correlation(self) -> NDArray[np.float64] | None:
+        """Per axis (x, y, θ) the lag-1 correlation of the odometry's disagreement with the
+        fit over the window: where the fit is the finer (outdoors) it is the odometry's own
+        error correlation, negative for registrations against a shared local map (a pose
+        error relative to the map that the next step undoes). Clipped to ±0.5, the range of
+        a moving average's lag-1 correlation (beyond it a chain's covariance would not be
+        positive). None while warming up."""
+        if len(self._signed) < DISAGREEMENT_WARMUP:
+            return None
+        d = np.array(self._signed)
+        d = d - d.mean(axis=0)
+        variance = np.sum(d * d, axis=0)
+        lagged = np.sum(d[1:] * d[:-1], axis=0)
+        rho = np.divide(lagged, variance, out=np.zeros(3), where=variance > 0)
+        return np.clip(rho, -0.5, 0.5)
 
     def covariance(
         self,
@@ -143,6 +160,7 @@ class RegistrationNoise:
             d[:2] -= (d[:2] @ u) * u  # the fit slides along a corridor as freely as ICP
         cov = fit.residual_sigma_m**2 * np.linalg.inv(fit.information)
         self._squared.append(d * d)
+        self._signed.append(d)
         if len(self._squared) < DISAGREEMENT_WARMUP:
             return None
         cov = cov + np.diag(np.maximum(np.mean(self._squared, axis=0) - np.diag(cov), 0.0))

@@ -109,6 +109,7 @@ def simulate_and_estimate(
     world = load_world(config.world)
     world = world.model_copy(update={"ray_threads": threads})
     route = world.default_route if config.route is None else config.route
+    world = world.for_route(route)  # the sensors the route is driven with
     gps_world = bool(world.gps.enabled)  # fixes are collected for the evaluation
     gps_on = bool(config.gps and gps_world)  # ... and given to the back-end
     frontend_config = _frontend_config(config, world, threads)

@@ -329,6 +329,15 @@ def flatten_segments(segments: list[Segment]) -> Iterator[Goto | Rotate | Wait]:
             yield segment
 
 
+class RouteSensors(_Model):
+    """Sensor settings of one route that differ from the world's: the keys named replace the
+    world's `lidar` / `wheel_odometry` values on that route only (a cheaper lidar on one
+    robot, say), so the world's other routes keep theirs. Validated as the resolved sections."""
+
+    lidar: dict[str, Any] = {}
+    wheel_odometry: dict[str, Any] = {}
+
+
 class Route(_Model):
     """A start pose and a script of segments."""
 
@@ -336,6 +345,7 @@ class Route(_Model):
     start: Point2
     heading_deg: float = 0.0
     segments: Annotated[list[Segment], Field(min_length=1)]
+    sensors: RouteSensors = RouteSensors()
 
 
 class WorldConfig(_Model):
@@ -359,6 +369,32 @@ class WorldConfig(_Model):
     def default_route(self) -> str:
         return next(iter(self.routes))
 
+    def for_route(self, route: str) -> WorldConfig:
+        """This world with `route`'s sensor overrides applied (`Route.sensors`): the world a
+        run of that route sees. Idempotent; the world itself where the route overrides
+        nothing.
+
+        Raises:
+            ConfigError: no such route, or an override the sensor refuses.
+        """
+        if route not in self.routes:
+            raise ConfigError(
+                f"the world {self.name!r} has no route {route!r}; it has: {', '.join(self.routes)}"
+            )
+        sensors = self.routes[route].sensors
+        if not sensors.lidar and not sensors.wheel_odometry:
+            return self
+        return self.model_copy(
+            update={
+                "lidar": _overridden(self.lidar, sensors.lidar, f"routes.{route}.sensors.lidar"),
+                "wheel_odometry": _overridden(
+                    self.wheel_odometry,
+                    sensors.wheel_odometry,
+                    f"routes.{route}.sensors.wheel_odometry",
+                ),
+            }
+        )
+
     def steps_per(self, rate_hz: float, key: str) -> int:
         """Simulation steps between two samples of a sensor; the rate must divide sim_rate_hz."""
         ratio = self.sim_rate_hz / rate_hz
@@ -378,6 +414,12 @@ class WorldConfig(_Model):
         radius = self.robot.radius_m
         for route_name, route in self.routes.items():
             where = f"routes.{route_name}"
+            if route.sensors.lidar or route.sensors.wheel_odometry:
+                resolved = self.for_route(route_name)
+                resolved.steps_per(resolved.lidar.rate_hz, f"{where}.sensors.lidar.rate_hz")
+                resolved.steps_per(
+                    resolved.wheel_odometry.rate_hz, f"{where}.sensors.wheel_odometry.rate_hz"
+                )
             problem = obstacles.describe_overlap(np.asarray(route.start), radius)
             if problem:
                 raise ConfigError(f"{where}.start: the start {route.start} {problem}")
@@ -386,6 +428,19 @@ class WorldConfig(_Model):
                 if problem:
                     raise ConfigError(f"{path}.to: the waypoint {goto.to} {problem}")
         return self
+
+
+def _overridden(section: _Model, override: dict[str, Any], where: str) -> Any:
+    """`section` with the keys of `override` replaced, validated as a whole section."""
+    if not override:
+        return section
+    try:
+        return type(section).model_validate({**section.model_dump(), **override})
+    except ValidationError as error:
+        problem = _describe(error)
+        if problem.startswith("(top level): "):  # a key of the section itself
+            raise ConfigError(f"{where}: {problem.removeprefix('(top level): ')}") from None
+        raise ConfigError(f"{where}.{problem}") from None
 
 
 def _gotos(segments: list[Segment], path: str) -> Iterator[tuple[str, Goto]]:

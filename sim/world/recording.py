@@ -156,6 +156,7 @@ def record(
                 collision = event
         angles = np.asarray(sim.lidar.angles_rad, dtype=np.float64)
         route_name = sim.route
+        world = sim.world  # with the route's sensor overrides
     wall_s = time.perf_counter() - started
     truth_rows, odometry_rows = np.array(truth), np.array(odometry)
     staging = out_dir.with_name(f".{out_dir.name}.partial-{os.getpid()}")

@@ -58,6 +58,7 @@ class Simulation:
                 f"the world {world.name!r} has no route {route!r}; "
                 f"it has: {', '.join(world.routes)}"
             )
+        world = world.for_route(route)  # the route's own sensor settings, if it has any
         self.world = world
         self.route = route
         self.seed = seed

@@ -41,7 +41,8 @@ def cell_configuration(cell: Cell, function: CellFunction) -> dict[str, Any]:
         from sim.harness.loop import _frontend_config, resolved_backend_options
 
         config = _experiment_config(cell)
-        configuration["frontend"] = _frontend_config(config, world, 1).model_dump(mode="json")
+        route_world = world.for_route(cell.route)  # the front-end follows the route's lidar
+        configuration["frontend"] = _frontend_config(config, route_world, 1).model_dump(mode="json")
         outliers = OutlierOptions().model_dump(mode="json") if cell.outliers else None
         configuration["outliers"] = outliers
         configuration["backend"] = resolved_backend_options(cell.refine, {}, cell.gps)
