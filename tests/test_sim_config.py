@@ -168,6 +168,31 @@ def test_the_resolved_config_reads_back_as_the_same_world():
             "  polygons:\n    - points: [[0, 0], [1, 1], [1, 0], [0, 1]]\n  walls:",
             "geometry.polygons[0]: the polygon's edges 0 and 2 cross",
         ),
+        (
+            "start: [2, 2]",
+            "start: [2, 2]\n    sensors: {lidar: {range_m: 20}}",
+            "routes.r.sensors.lidar: unknown key 'range_m' (allowed here: beams,",
+        ),
+        (
+            "start: [2, 2]",
+            "start: [2, 2]\n    sensors: {lidar: {max_range_m: 0.05}}",
+            "routes.r.sensors.lidar: min_range_m 0.1 must be below max_range_m 0.05",
+        ),
+        (
+            "start: [2, 2]",
+            "start: [2, 2]\n    sensors: {lidar: {beams: many}}",
+            "routes.r.sensors.lidar.beams: Input should be a valid integer",
+        ),
+        (
+            "start: [2, 2]",
+            "start: [2, 2]\n    sensors: {lidar: {rate_hz: 7}}",
+            "routes.r.sensors.lidar.rate_hz: 7 Hz does not divide the simulation rate 50 Hz",
+        ),
+        (
+            "start: [2, 2]",
+            "start: [2, 2]\n    sensors: {gps: {sigma_m: 5}}",
+            "routes.r.sensors: unknown key 'gps' (allowed here: lidar, wheel_odometry)",
+        ),
     ],
 )
 def test_a_bad_world_file_names_the_file_the_key_path_and_the_reason(tmp_path, old, new, expected):
@@ -202,3 +227,15 @@ def test_the_example_in_the_worlds_readme_is_a_valid_world_that_drives_clear():
     trajectory = _plan(world, "square")
     assert trajectory.collision is None and trajectory.duration_s > 30
     assert len(world.geometry.obstacles()) == 4 + 3 + 1 + 1
+
+
+def test_a_route_overrides_only_the_sensor_keys_it_names_and_only_on_that_route():
+    campus = load_world(WORLDS / "campus.yaml")
+    drift = campus.for_route("drift")
+    assert (drift.lidar.max_range_m, drift.lidar.beams) == (25.0, 360)
+    assert drift.lidar.range_noise_sigma_m == campus.lidar.range_noise_sigma_m  # not named
+    assert drift.wheel_odometry == campus.wheel_odometry
+    assert campus.lidar.max_range_m == 80.0 and campus.for_route("short") is campus
+    assert drift.for_route("drift") == drift  # idempotent
+    with pytest.raises(ConfigError, match="has no route 'nowhere'; it has: long_loop"):
+        campus.for_route("nowhere")

@@ -83,3 +83,18 @@ routes:
       - {type: rotate, angle_deg: 360}
       - {type: goto, to: [20, 20]}
       - {type: rotate, angle_deg: 180}
+  drift:
+    description: >-
+      about 5 min: once around block A (520 m) and on along the south road past the start,
+      on a delivery robot's low-cost 2D lidar (25 m range, 1° resolution): along the roads it
+      sees the fence, building faces parallel to the road and the trunks of the tree rows,
+      so the registration knows little along the road and the odometry drifts
+    start: [20, 20]
+    sensors:
+      lidar: {beams: 360, max_range_m: 25.0}
+    segments:
+      - {type: goto, to: [150, 20]}
+      - {type: goto, to: [150, 150]}
+      - {type: goto, to: [20, 150]}
+      - {type: goto, to: [20, 20]}
+      - {type: goto, to: [90, 20]}
