@@ -146,15 +146,17 @@ class LoopClosureConfig(_Frozen):
     ambiguity_shifts_m: tuple[float, ...] = (1.5, 3.0)
     ambiguity_distance_m: float = Field(0.5, gt=0)
     ambiguity_margin: float = Field(0.05, ge=0, le=1)
-    # the closure's covariance: covariance_scale · σ_r² H⁻¹ of its point-to-line registration
+    # the closure's covariance without the map smear (`map_smear: false`, and the wide search
+    # of recorded logs): covariance_scale · σ_r² H⁻¹ of its point-to-line registration
     # plus the floors (`frontends.point_to_line`). The scale is fitted by maximum likelihood
     # against ground truth (1365 closures, office loop and tour, its 12 m lidar): 11.2,
     # floors ~0; normalised error (NEES/3) 0.94 on the loop, 1.01 on the tour
     # (`frontends.uncertainty.calibrate_closure_noise`, checked in test_frontend_office.py)
     point_to_line: bool = True
     covariance_scale: float = Field(11.0, gt=0)
-    # the simulated path's closures: σ_r² H⁻¹ unscaled plus the local map's smear, measured
-    # from the odometry's own covariances (`frontends.closure_noise`); False: the scale above
+    # the simulated path's closures: σ_r² H⁻¹ unscaled plus the floors plus the local map's
+    # smear, from the odometry's own step covariances and their measured correlation
+    # (`frontends.closure_noise`); False: the fitted scale above
     map_smear: bool = True
     sigma_xy_floor_m: float = Field(0.002, gt=0)
     sigma_theta_floor_deg: float = Field(0.01, gt=0)

@@ -10,8 +10,9 @@ acceptance test is ours: inlier ratio and residual at a distance threshold, agre
 prior, a scan geometry that constrains every direction (aisles alias along their axis), and
 uniqueness: registrations started a few metres off along each axis must not find a different
 pose that fits as well (a road's lookalike stretch, the next aisle). The accepted pose is
-polished point-to-line (`frontends.point_to_line`), whose information matrix, scaled by a factor
-calibrated against ground truth, is the closure's covariance.
+polished point-to-line (`frontends.point_to_line`); the closure's covariance is that fit's
+`σ_r² H⁻¹` plus the smear of the odometry-placed local map (`frontends.closure_noise`), or, on
+the wide search, the fit's information scaled by a factor calibrated against ground truth.
 
 Measured on campus/long_loop with a 30 m lidar (odometry drifts 1.3 m before the loop closes):
 with KISS-ICP's pose alone the true closures failed the inlier test and 71 closures were
