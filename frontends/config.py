@@ -115,6 +115,9 @@ class LoopClosureConfig(_Frozen):
     """Candidate search and the acceptance test of a scan-matched loop closure."""
 
     enabled: bool = True
+    # candidates near the back-end's estimate (False: place recognition's alone, to measure
+    # what it finds without an estimate)
+    from_estimate: bool = True
     radius_m: float = Field(3.0, gt=0)  # around the back-end's estimate of the current keyframe
     min_keyframe_gap: int = Field(30, ge=1)
     max_candidates: int = Field(3, ge=1)
@@ -157,6 +160,30 @@ class LoopClosureConfig(_Frozen):
     sigma_theta_floor_deg: float = Field(0.01, gt=0)
 
 
+class PlaceRecognitionConfig(_Frozen):
+    """Loop candidates from what a keyframe sees, without the back-end's estimate
+    (`frontends.place_recognition`): a polar occupancy descriptor of its local map, the
+    nearest `retrieved` ring keys re-ranked by the aligned descriptor distance, the best
+    `candidates` verified by the wide search's correlative matching around the descriptor's
+    heading. Unset sizes come from the sensor and the keyframing: `ring_m` the keyframe
+    spacing (a revisit's nearest keyframe is about that far off, so its points move by about
+    one ring), `sector_deg` a cell as wide at the median range as a ring is deep, the
+    descriptor's reach the odometry's max range, `history_m` the median range (a scan sees
+    about that far ahead; that much travel behind fills in what it cannot see)."""
+
+    enabled: bool = True  # acts only with the wide search (a recorded log's settings)
+    # a recognised place must also agree with the back-end's relative estimate within the
+    # χ² bound of its uncertainty (False: appearance and geometry alone decide)
+    agree_with_estimate: bool = True
+    retrieved: int = Field(10, ge=1)
+    candidates: int = Field(1, ge=1)
+    ring_m: float | None = Field(None, gt=0)
+    sector_deg: float | None = Field(None, gt=0, le=90)
+    history_m: float | None = Field(None, ge=0)
+    # the sensor's median range (a log's profile sets it; None: the first keyframe's scan's)
+    median_range_m: float | None = Field(None, gt=0)
+
+
 class FalseLoopConfig(_Frozen):
     """False closures injected on purpose for the outlier ablation (§5)."""
 
@@ -172,6 +199,7 @@ class FrontEndConfig(_Frozen):
     keyframes: KeyframeConfig = KeyframeConfig()
     uncertainty: UncertaintyConfig = UncertaintyConfig()
     loop_closure: LoopClosureConfig = LoopClosureConfig()
+    place_recognition: PlaceRecognitionConfig = PlaceRecognitionConfig()
     false_loops: FalseLoopConfig = FalseLoopConfig()
 
     def for_sensor(self, min_range_m: float, max_range_m: float) -> FrontEndConfig:

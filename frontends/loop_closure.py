@@ -123,6 +123,9 @@ class LoopVerdict:
     covariance: NDArray[np.float64] | None = None  # (3, 3) of T_ik, from the registration
     # σ_r² H⁻¹ of the point-to-line refinement, before the calibrated scale and floor
     registration_covariance: NDArray[np.float64] | None = None
+    # where the candidate came from: "estimate" (near the back-end's estimate) or "place"
+    # (`frontends.place_recognition`, whose guess `T_ik_prior` then is)
+    source: str = "estimate"
 
     @property
     def accepted(self) -> bool:
@@ -211,6 +214,7 @@ class LoopClosureVerifier:
         prior_covariance: NDArray[np.float64],
         typical_fit: tuple[float, float, float],
         calibrated: bool = True,
+        guess: SE2 | None = None,
     ) -> LoopVerdict:
         """Verify candidate `i` for keyframe `k` by correlative matching within 3σ of the
         back-end's relative estimate (`prior_covariance`, 3x3 in `k`'s frame), its best
@@ -219,12 +223,18 @@ class LoopClosureVerifier:
         weakest-direction σ m). The window also spans the search radius, so matches beyond
         3σ are seen (and teach the noise scale) but only those within the prior's χ²₃
         99.9 % bound are accepted, once the covariance is `calibrated` (its scale learnt
-        from earlier matches)."""
+        from earlier matches). A `guess` (place recognition's) replaces the estimate's
+        relative pose, `prior_covariance` then its uncertainty and the window is 3σ of it."""
         c = self.config
         sigma_xy = math.sqrt(max(float(np.linalg.eigvalsh(prior_covariance[:2, :2])[-1]), 0.0))
-        window_m = min(3.0 * sigma_xy + c.radius_m, c.max_window_m)
+        reach = c.radius_m if guess is None else 0.0
+        window_m = min(3.0 * sigma_xy + reach, c.max_window_m)
         window_rad = min(3.0 * math.sqrt(max(float(prior_covariance[2, 2]), 0.0)), math.pi)
-        prior = SE2.from_array(compose_batch(inverse_batch(estimate[i]), estimate[k]))
+        prior = (
+            SE2.from_array(compose_batch(inverse_batch(estimate[i]), estimate[k]))
+            if guess is None
+            else guess
+        )
         scan = keyframes[k].points_map[:, :2]
         local = self._local_map(keyframes, i, k - c.min_keyframe_gap)
         if len(scan) < 10 or local.lines is None:

@@ -3,13 +3,16 @@
 `FrontEnd.process_scan` registers each scan with KISS-ICP (seeded by wheel odometry when
 given), makes a keyframe when the robot moved or turned enough, sends the keyframe with its
 odometry covariance to the back-end, then looks for loop closures near the back-end's current
-estimate and sends the verified ones (and, for ablations, labelled false ones). The back-end is
+estimate and, where those close nothing, among the places that look alike
+(`frontends.place_recognition`, which needs no estimate), and sends the verified ones (and,
+for ablations, labelled false ones). The back-end is
 anything with the `BackEnd` protocol; `OdometryOnlyBackEnd` chains the odometry, the baseline
 and what the offline command uses when no solver is wanted.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -22,15 +25,22 @@ from numpy.typing import NDArray
 from frontends.config import FrontEndConfig
 from frontends.false_loops import FalseLoopInjector, LoopClosure
 from frontends.keyframes import Keyframe, Keyframer
-from frontends.loop_closure import LoopClosureVerifier, LoopVerdict, find_loop_candidates
+from frontends.loop_closure import (
+    _CHI2_3_999,
+    _POLISH_GATE_M,
+    LoopClosureVerifier,
+    LoopVerdict,
+    find_loop_candidates,
+)
 from frontends.odometry import KissOdometry, scan_to_points
+from frontends.place_recognition import PlaceRecognizer
 from frontends.point_to_line import LineMap, line_map
 from frontends.relative_uncertainty import RelativeUncertainty
 from frontends.uncertainty import OdometryNoiseModel, RegistrationNoise
 from linslam.errors import InputError, LinslamError
 from linslam.graph import EdgeKind, PoseGraph
 from linslam.outliers.options import Verdict
-from linslam.se2 import SE2, compose_batch
+from linslam.se2 import SE2, compose_batch, inverse_batch
 
 logger = logging.getLogger(__name__)
 
@@ -133,6 +143,8 @@ class FrontEnd:
             c.loop_closure, c.odometry.max_range_m, threads=c.odometry.threads
         )
         self._injector = FalseLoopInjector(c.false_loops)
+        self._places: PlaceRecognizer | None = None  # built at the first search
+        self._place_covariance = np.zeros((3, 3))
         self._last_wheel: SE2 | None = None
         self._last_t_s: float | None = None
         self._weakest: tuple[float, NDArray[np.float64]] | None = None
@@ -299,6 +311,8 @@ class FrontEnd:
             )
         else:
             candidates = find_loop_candidates(estimate, k, c)
+        if not c.from_estimate:
+            candidates = []
         for i, _ in candidates:
             if wide:
                 # the relative estimate's uncertainty along its best path: isotropic, as large
@@ -335,6 +349,25 @@ class FrontEnd:
                 i, k, verdict.T_ik, covariance, candidate=len(self.candidates) - 1
             )
             sent.extend(self._injector.inject(closure, estimate))
+        closed = any(v.accepted for v in self.candidates[len(self.candidates) - len(candidates) :])
+        if self.config.place_recognition.enabled and wide and not closed:
+            # what the estimate's candidates did not close: the uncertainty of the relative
+            # estimate to each earlier keyframe, for the recognised places' agreement test
+            estimate_covariance = np.zeros((len(s2), 3, 3))
+            estimate_covariance[:, 0, 0] = estimate_covariance[:, 1, 1] = scale_xy * s2
+            estimate_covariance[:, 2, 2] = v
+            places = self._recognised_places(k, estimate, typical, candidates, estimate_covariance)
+            for verdict in places:
+                self.candidates.append(verdict)
+                if verdict.accepted:
+                    closure = LoopClosure(
+                        verdict.i,
+                        k,
+                        verdict.T_ik,
+                        verdict.covariance,
+                        candidate=len(self.candidates) - 1,
+                    )
+                    sent.extend(self._injector.inject(closure, estimate))
         self.timings.loop_closure_s += time.perf_counter() - start
         start = time.perf_counter()
         for closure in sent:
@@ -347,6 +380,86 @@ class FrontEnd:
         self.timings.backend_s += time.perf_counter() - start
         self.closures.extend(sent)
         return sent
+
+    def _recognised_places(
+        self,
+        k: int,
+        estimate: NDArray[np.float64],
+        typical: tuple[float, float, float],
+        tried: list[tuple[int, float]],
+        estimate_covariance: NDArray[np.float64],
+    ) -> list[LoopVerdict]:
+        """Place recognition's candidates for keyframe `k` (those whose local map the
+        estimate's candidates did not already cover), verified by the wide search around
+        the descriptor's heading (`frontends.place_recognition`). With `agree_with_estimate`
+        an accepted match must also lie within the χ²₃ 99.9 % bound of the back-end's
+        relative estimate (`estimate_covariance[i]`, 3x3 in k's frame): candidates that
+        cannot are not verified."""
+        c = self.config.loop_closure
+        agree = self.config.place_recognition.agree_with_estimate
+        if self._places is None:
+            self._places = self._place_recognizer()
+        self._places.add(self.keyframes)
+        window = 3.0 * math.sqrt(self._place_covariance[0, 0])
+        out = []
+        for match in self._places.candidates(k, k - c.min_keyframe_gap):
+            if any(abs(match.i - j) <= 2 * c.local_map_keyframes for j, _ in tried):
+                continue
+            prior = SE2.from_array(compose_batch(inverse_batch(estimate[match.i]), estimate[k]))
+            sigma = estimate_covariance[match.i]
+            if agree and math.hypot(prior.x, prior.y) > window + _POLISH_GATE_M + math.sqrt(
+                _CHI2_3_999 * sigma[0, 0]
+            ):
+                # a pose in the window (and the polish's reach) is beyond the χ² bound
+                continue
+            for heading in (match.heading_rad, match.other_heading_rad):
+                verdict = self._verifier.verify_wide(
+                    self.keyframes,
+                    estimate,
+                    match.i,
+                    k,
+                    self._place_covariance,
+                    typical,
+                    guess=SE2(0.0, 0.0, heading),
+                )
+                verdict = dataclasses.replace(verdict, source="place")
+                if agree and verdict.accepted:
+                    e = (prior.inverse() @ verdict.T_ik).as_array()
+                    if float(e @ np.linalg.solve(sigma + verdict.covariance, e)) > _CHI2_3_999:
+                        verdict = dataclasses.replace(verdict, reason="prior")
+                if verdict.accepted:
+                    break
+            out.append(verdict)
+        return out
+
+    def _place_recognizer(self) -> PlaceRecognizer:
+        """The recognizer with the sizes the config leaves unset derived from the sensor
+        (`PlaceRecognitionConfig`): the median range from the first keyframe's scan when the
+        log's profile did not set them."""
+        c = self.config
+        p = c.place_recognition
+        points = self.keyframes[0].points_map[:, :2]
+        median = p.median_range_m
+        if median is None:
+            median = float(np.median(np.hypot(*points.T))) if len(points) else 1.0
+        ring = p.ring_m if p.ring_m is not None else c.keyframes.distance_m
+        sector = p.sector_deg if p.sector_deg is not None else math.degrees(ring / median)
+        history = p.history_m if p.history_m is not None else median
+        recognizer = PlaceRecognizer(
+            p,
+            ring,
+            min(sector, 90.0),
+            max(c.odometry.max_range_m, 2.0 * ring),
+            history,
+            spread=2 * c.loop_closure.local_map_keyframes,
+        )
+        # the guess's uncertainty: its translation within the median range (a place that
+        # near shares most of what the scan sees), its heading within 1.5 sectors (each
+        # descriptor's bearing quantised to half a sector, and a sector of error); the
+        # window is 3σ of it
+        sigma_theta = 1.5 * recognizer.sector_rad / 3.0
+        self._place_covariance = np.diag([(median / 3.0) ** 2, (median / 3.0) ** 2, sigma_theta**2])
+        return recognizer
 
     def _closures_in_solver(self) -> NDArray[np.bool_]:
         """Which closures sent the back-end's estimate holds: those its gate admitted, when it
@@ -379,6 +492,13 @@ class FrontEnd:
         )
 
     # --- results -------------------------------------------------------------------------
+
+    @property
+    def place_recognizer(self) -> PlaceRecognizer | None:
+        """Place recognition's descriptors of every keyframe (None when it never ran)."""
+        if self._places is not None:
+            self._places.add(self.keyframes)
+        return self._places
 
     @property
     def odometry_fallbacks(self) -> int:

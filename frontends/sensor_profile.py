@@ -96,7 +96,16 @@ def derived_settings(profile: SensorProfile, has_wheel: bool) -> dict[str, dict[
         # sparse scans far apart: the search must follow the odometry's uncertainty
         "wide_search": True,
     }
-    return {"odometry": odometry, "loop_closure": loop_closure}
+    # place recognition's cells and history scale with how far the sensor sees
+    median = profile.range_median_m
+    place_recognition: dict[str, Any] = (
+        {"median_range_m": median} if math.isfinite(median) and median > 0 else {}
+    )
+    return {
+        "odometry": odometry,
+        "loop_closure": loop_closure,
+        "place_recognition": place_recognition,
+    }
 
 
 def config_for_log(
