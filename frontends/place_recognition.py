@@ -1,9 +1,10 @@
 """Place recognition that needs no estimate: a polar occupancy descriptor of each keyframe's
 local map, retrieved by its rotation-invariant ring key.
 
-Every other loop candidate comes from the back-end's estimate and its uncertainty, so a
-revisit the estimate has drifted away from is never looked at. Here a keyframe is described
-by what it sees (Scan Context, Kim & Kim 2018, on a 2D occupancy grid):
+The estimate's loop candidates are the keyframes near the back-end's estimate, nearest
+first, so the right place is looked at only if the estimate puts it among the nearest. Here a
+keyframe is described by what it sees (Scan Context, Kim & Kim 2018, on a 2D occupancy grid)
+and the candidates come from appearance alone:
 
     recognizer = PlaceRecognizer(config, ring_m, sector_deg, radius_m, history_m)
     recognizer.add(keyframes)                       # descriptors of the new keyframes
@@ -16,8 +17,10 @@ travel, placed by the front-end's odometry (a 180° scan sees ahead; the earlier
 what is behind). Its ring key (occupied share of each ring) does not change when the robot
 turns; candidates are the nearest ring keys (a KD-tree) among keyframes far enough behind,
 re-ranked by the descriptor distance at the best sector shift, which also gives the heading
-between the two keyframes. Verification is the caller's: the correlative search and the
-acceptance tests of `frontends.loop_closure` around that heading.
+between the two keyframes. Verification is the caller's (`frontends.pipeline.FrontEnd`):
+the correlative search and acceptance tests of `frontends.loop_closure` around that heading
+and, unless switched off, agreement with the estimate's uncertainty (appearance alone admits
+aliases on long corridors: docs/decisions.md).
 """
 
 from __future__ import annotations
@@ -154,12 +157,6 @@ class PlaceRecognizer:
     @property
     def sector_rad(self) -> float:
         return 2.0 * math.pi / self.sectors
-
-    def __len__(self) -> int:
-        return len(self._descriptors)
-
-    def descriptor(self, k: int) -> NDArray[np.bool_]:
-        return self._descriptors[k]
 
     def add(self, keyframes: list[Keyframe]) -> None:
         """Describe every keyframe of `keyframes` not described yet (in order)."""

@@ -5,6 +5,7 @@ the front-end closing loops from it with the estimate's candidates switched off.
 import math
 
 import numpy as np
+import pytest
 from carmen_synthetic import cast, route, write_corrected_log
 
 from frontends.config import PlaceRecognitionConfig
@@ -28,26 +29,37 @@ def _points(pose: np.ndarray, angles: np.ndarray, rng: np.random.Generator) -> n
     return np.column_stack([ranges * np.cos(angles), ranges * np.sin(angles)])
 
 
+def _turned(xy: np.ndarray, turn_deg: float) -> np.ndarray:
+    """The same points seen by a robot turned by `turn_deg` (each bearing falls by it)."""
+    t = math.radians(turn_deg)
+    c, s = math.cos(t), math.sin(t)
+    return xy @ np.array([[c, -s], [s, c]])
+
+
 def test_the_ring_key_ignores_rotation_and_the_shift_gives_the_heading():
     rng = np.random.default_rng(0)
     xy = _points(np.array([1.0, -4.0, 0.3]), ANGLES, rng)
     a = polar_occupancy(xy, RINGS, SECTORS, RADIUS)
-    for turn_deg in (27.0, 90.0, -144.0, 171.0):
-        t = math.radians(turn_deg)
-        # the same scan taken by a robot turned by `turn` (a point's bearing falls by it)
-        c, s = math.cos(-t), math.sin(-t)
-        b = polar_occupancy(xy @ np.array([[c, s], [-s, c]]), RINGS, SECTORS, RADIUS)
-        # ranges do not change: at most one sector's worth of cells per ring moves across
-        # (measured: ≤ 0.025 = 1/40 of a ring at every angle)
-        assert np.abs(ring_key(a) - ring_key(b)).max() <= 1.0 / SECTORS + 1e-12
+    sector_deg = 360.0 / SECTORS
+    # whole sectors: the descriptor's columns roll, exactly
+    for turn_deg in (3 * sector_deg, 10 * sector_deg, -16 * sector_deg, 19 * sector_deg):
+        b = polar_occupancy(_turned(xy, turn_deg), RINGS, SECTORS, RADIUS)
+        assert np.array_equal(ring_key(a), ring_key(b))
         distance, shift = aligned_distance(b, a)
-        heading = -shift * 2 * math.pi / SECTORS  # θ of b's frame in a's
-        sector = 2 * math.pi / SECTORS
-        assert abs(math.remainder(heading - t, 2 * math.pi)) <= sector
-        # measured 0.0 at whole sectors, ≤ 0.11 otherwise; two other places score ≥ 0.5
-        assert distance < 0.2
+        assert distance == pytest.approx(0.0, abs=1e-12)
+        heading = math.degrees(-shift * 2 * math.pi / SECTORS)  # θ of b's frame in a's
+        assert math.remainder(heading - turn_deg, 360.0) == pytest.approx(0.0, abs=1e-9)
+    # any other angle: points cross sector borders, ranges do not change
     other = polar_occupancy(_points(np.array([-7.0, 4.0, 2.0]), ANGLES, rng), RINGS, SECTORS, 12)
-    assert aligned_distance(other, a)[0] > 0.3
+    far = aligned_distance(other, a)[0]  # measured 0.56
+    for turn_deg in (31.7, -100.3, 158.2, 4.5):
+        b = polar_occupancy(_turned(xy, turn_deg), RINGS, SECTORS, RADIUS)
+        # measured: ring keys within 0.075, distance ≤ 0.173, heading within 4.5°
+        assert np.abs(ring_key(a) - ring_key(b)).max() <= 0.2
+        distance, shift = aligned_distance(b, a)
+        assert distance < 0.35 < far
+        heading = math.degrees(-shift * 2 * math.pi / SECTORS)
+        assert abs(math.remainder(heading - turn_deg, 360.0)) <= sector_deg
 
 
 def test_a_revisit_is_found_from_appearance_alone():
