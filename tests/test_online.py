@@ -143,8 +143,9 @@ def test_isotropic_weights_not_proportional_to_headings_equal_the_batch_solve():
 
 def test_every_intermediate_estimate_equals_the_batch_of_the_graph_so_far():
     graph = synthetic_graph(120, seed=5, noise=True).graph
-    # several factor rebuilds on the way; the joint heading correction at every solve
-    backend = OnlineBackEnd(max_extra=5, joint_growth=0.0)
+    # several factor rebuilds on the way; the joint heading correction at every solve; no
+    # closure waits for a later solve
+    backend = OnlineBackEnd(max_extra=5, joint_growth=0.0, defer_tolerance=0.0)
     checked = 0
     for j in feed_keyframes(backend, graph):
         estimate = backend.estimate()
@@ -293,9 +294,10 @@ def test_lagged_anisotropic_weights_keep_intermediate_estimates_within_the_toler
             sub = graph.first_keyframes(k + 1)
             ratios.append(chi2(sub, poses) / solve(sub, refine="linear").chi2)
 
-        result = stream_graph(
-            graph, checkpoint=score, checkpoint_every=100, lag_tolerance=tolerance
-        )
+        result = stream_graph(  # no closure waits for a later solve: the lag alone
+            graph, checkpoint=score, checkpoint_every=100, lag_tolerance=tolerance,
+            defer_tolerance=0.0,
+        )  # fmt: skip
         assert len(ratios) == 10
         assert result.stats.max_lag_bound <= tolerance + 1e-12
         return max(ratios), result.stats

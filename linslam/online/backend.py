@@ -32,6 +32,7 @@ from linslam.online.arrivals import Arrivals
 from linslam.online.gps import OnlineGps
 from linslam.online.linear import (
     CORRECTION_MAX,
+    DEFER_TOLERANCE,
     JOINT_GROWTH,
     REWEIGHT_MAX_EXTRA,
     IncrementalLinear,
@@ -81,6 +82,11 @@ class OnlineBackEnd:
             (`solve(graph, joint_headings=False)`).
         joint_growth: how often the joint correction is recomputed
             (`linslam.online.linear.JOINT_GROWTH`); 0: at every solve.
+        defer_tolerance: `refine="linear"` without GPS: loop closures wait for a later solve
+            while the χ² they add at the estimate is at most this fraction of the estimate's
+            χ² on the graph it solved (`linslam.online.linear.DEFER_TOLERANCE`), so an
+            estimate scores at most `1 + defer_tolerance` times its score on that graph; 0:
+            every estimate includes every constraint. `exact` estimates always do.
     """
 
     def __init__(
@@ -95,6 +101,7 @@ class OnlineBackEnd:
         gps_options: GpsOptions | None = None,
         joint_headings: bool = True,
         joint_growth: float = JOINT_GROWTH,
+        defer_tolerance: float = DEFER_TOLERANCE,
     ) -> None:
         if refine not in ONLINE_REFINE_CHOICES:
             raise InputError(
@@ -109,6 +116,8 @@ class OnlineBackEnd:
         self.lag_tolerance = lag_tolerance
         if not (np.isfinite(joint_growth) and joint_growth >= 0.0):
             raise InputError(f"joint_growth must be a fraction >= 0, not {joint_growth!r}")
+        if not (np.isfinite(defer_tolerance) and defer_tolerance >= 0.0):
+            raise InputError(f"defer_tolerance must be a fraction >= 0, not {defer_tolerance!r}")
         counts = {"max_extra": max_extra, "correction_max": correction_max,
                   "reweight_max_extra": reweight_max_extra}  # fmt: skip
         for name, value in counts.items():
@@ -121,7 +130,7 @@ class OnlineBackEnd:
         self._seed = SeedSystem(self._arrivals, eps)
         self._linear = IncrementalLinear(
             self._arrivals, max_extra, lag_tolerance, self.correction_max,
-            self.reweight_max_extra, joint_headings, joint_growth,
+            self.reweight_max_extra, joint_headings, joint_growth, defer_tolerance,
         )  # fmt: skip
         self.stats: OnlineStats = self._linear.stats
         self.gps_fixes: list[GpsFix] = []
@@ -258,6 +267,20 @@ class OnlineBackEnd:
         if self.refine != "linear":
             return self._batch_stage_estimate()
         return self._linear.estimate(exact)
+
+    def estimate_changes(self, exact: bool = False) -> tuple[int, np.ndarray]:
+        """`(first, poses)`: the estimate of keyframes `first..N-1`, those whose pose may have
+        changed since the last call; keyframes before `first` keep the poses it returned.
+
+        The lazy read-back of a trajectory: after a keyframe that brought no solve only the
+        new keyframes are read (O(1)), after a solve all of them. With GPS or another
+        `refine` every call returns every keyframe (`first = 0`).
+        """
+        if self.num_keyframes == 0:
+            return 0, np.zeros((0, 3))
+        if len(self._gps_keyframes) >= 2 or self.refine != "linear":
+            return 0, self.estimate(exact)
+        return self._linear.changes(exact)
 
     def gps_measurements(self) -> GpsMeasurements | None:
         """The fixes so far in ENU (repeated fixes of a keyframe fused), or None; kept until

@@ -68,6 +68,12 @@ TWO_PI = 2.0 * math.pi
 #: sized solves) at any graph size, while graphs under 1/fraction constraints get it at
 #: every solve. The `exact` estimate always recomputes it.
 JOINT_GROWTH = 0.02
+#: A closure may wait for the next solve (the estimate is then the one of the graph without
+#: the closures waiting) while the χ² those closures have at the estimate is at most this
+#: fraction of the estimate's χ² on the constraints it solved: the estimate's χ² on the graph
+#: so far is then at most (1 + fraction) times its χ² on the graph it solved, whose optimum
+#: is no larger than the graph so far's (adding constraints never lowers the minimum).
+DEFER_TOLERANCE = 0.1
 
 
 @dataclass
@@ -89,6 +95,11 @@ class OnlineStats:
     #: The lag's bound on the position objective's excess (fraction): last solve, and worst.
     last_lag_bound: float = 0.0
     max_lag_bound: float = 0.0
+    #: Estimates given without a solve although closures had arrived (they wait for the next
+    #: solve, `DEFER_TOLERANCE`), and the worst bound of such an estimate's χ² excess over
+    #: its χ² on the graph it solved (fraction).
+    deferred: int = 0
+    max_defer_bound: float = 0.0
 
 
 class IncrementalLinear:
@@ -105,6 +116,9 @@ class IncrementalLinear:
             reach this fraction of those it saw (`JOINT_GROWTH`); in between each keyframe
             keeps the correction it had (new keyframes their predecessor's). 0: at every
             solve, every estimate equal to the batch's linear stage.
+        defer_tolerance: closures wait for a later solve while their χ² at the estimate is
+            at most this fraction of the estimate's χ² on the graph it solved
+            (`DEFER_TOLERANCE`); 0: every closure is solved at the next estimate.
     """
 
     def __init__(
@@ -116,8 +130,16 @@ class IncrementalLinear:
         reweight_max_extra: int,
         joint_headings: bool = True,
         joint_growth: float = JOINT_GROWTH,
+        defer_tolerance: float = DEFER_TOLERANCE,
     ) -> None:
         self.joint_headings = joint_headings
+        self.defer_tolerance = defer_tolerance
+        self._solved_chi2 = 0.0  # χ² of the last solve's estimate on the constraints it had
+        self._deferred_chi2 = 0.0  # χ² at the estimate of the constraints since that solve
+        self._changed_from = 0  # first keyframe whose pose changed since `changes` was called
+        self._chi2_edges = 0  # constraints `_solved_chi2` is over
+        self._joint_fresh = False  # the last solve recomputed the joint correction
+        self._joint_chi2: float | None = None  # χ² per constraint right after that solve
         self.joint_growth = joint_growth
         self._correction = Rows()  # per keyframe: corrected minus least-squares heading
         self._joint_edges = 0  # constraints the last correction saw
@@ -141,6 +163,7 @@ class IncrementalLinear:
         self._isotropic = True
         self._ratio: float | None = 0.0  # position/heading weight ratio while it is one number
         self._t_c = Rows(dtype=np.complex128)  # translations as complex numbers
+        self._measured = Rows((4,))  # R_ikᵀ t_ik and cos, sin θ_ik, for `_total_chi2`
         self._headings = GrowingLaplacian(1, "online heading", max_extra)
         self._positions = GrowingLaplacian(1, "online position", max_extra)
         self._max_extra = max_extra
@@ -196,6 +219,8 @@ class IncrementalLinear:
         )  # fmt: skip
         self._turns.append(turns)
         self._t_c.append(complex(T[0], T[1]))
+        cm, sm = math.cos(T[2]), math.sin(T[2])
+        self._measured.append((cm * T[0] + sm * T[1], cm * T[1] - sm * T[0], cm, sm))
         if self._ratio is not None:
             ratio = lam[0, 0] * cov[2, 2]  # position weight / heading weight
             if self._ratio == 0.0:
@@ -227,11 +252,25 @@ class IncrementalLinear:
 
     def add_constraint(self, e: int, i: int, k: int) -> None:
         """Constraint `e` between known keyframes: a low-rank term in both stages."""
+        self._deferred_chi2 += self._edge_chi2(e, i, k)
         self._add_heading_rows(e)
         self._headings.add_extra(i, k, 1.0 / self._w_theta.data[e])
         term = self._positions.add_extra(i, k, self._position_winv(e, in_factor=False), e)
         self._term.data[e] = term
         self._dirty = True
+
+    def _edge_chi2(self, e: int, i: int, k: int) -> float:
+        """g2o χ² of constraint `e` at the current estimate, by scalar arithmetic:
+        `R_ikᵀ (R_iᵀ (p_k - p_i) - t_ik)` and `θ_k - θ_i - θ_ik`, weighted by its information."""
+        theta, xy = self._theta.data, self._xy.data
+        c, s = math.cos(theta[i]), math.sin(theta[i])
+        dx, dy = float(xy[k, 0] - xy[i, 0]), float(xy[k, 1] - xy[i, 1])
+        tx, ty, tt = self._T.data[e].tolist()
+        ux, uy = c * dx + s * dy - tx, -s * dx + c * dy - ty
+        cm, sm = math.cos(tt), math.sin(tt)
+        err = (cm * ux + sm * uy, -sm * ux + cm * uy, wrap_angle(float(theta[k] - theta[i] - tt)))
+        info = self._arrivals.info.data[e]
+        return float(sum(err[a] * info[a, b] * err[b] for a in range(3) for b in range(3)))
 
     def _add_heading_rows(self, e: int) -> None:
         i, k = self._ei.data[e], self._ek.data[e]
@@ -260,10 +299,36 @@ class IncrementalLinear:
 
     def estimate(self, exact: bool = False) -> NDArray[np.float64]:
         """`(N, 3)` poses of every keyframe so far (`OnlineBackEnd.estimate`, no GPS)."""
+        n = self._update(exact)
+        return self._poses[:n].copy()
+
+    def changes(self, exact: bool = False) -> tuple[int, NDArray[np.float64]]:
+        """`(first, poses)`: the estimate of keyframes `first..N-1`, those whose pose changed
+        since the last call (every keyframe after a solve, else the new ones); O(changes)."""
+        n = self._update(exact)
+        first, self._changed_from = self._changed_from, n
+        return first, self._poses[first:n].copy()
+
+    def _deferrable(self) -> bool:
+        """Whether the closures since the last solve may wait (`DEFER_TOLERANCE`)."""
+        if self.defer_tolerance == 0.0 or self._positions_stale or not self._dirty:
+            return False
+        return self._deferred_chi2 <= self.defer_tolerance * self._solved_chi2
+
+    def _update(self, exact: bool) -> int:
+        """Bring `_poses` to the current estimate (a solve only when one is due); returns N."""
         n = self._arrivals.num_keyframes
-        if self._dirty or self._positions_stale or (exact and not self._exact):
+        solved = False
+        if not exact and self._deferrable():
+            self.stats.deferred += 1
+            self.stats.propagations += 1
+            ratio = self._deferred_chi2 / self._solved_chi2 if self._solved_chi2 > 0 else 0.0
+            self.stats.max_defer_bound = max(self.stats.max_defer_bound, ratio)
+        elif self._dirty or self._positions_stale or (exact and not self._exact):
             self._solve(exact)
             self._poses_valid = 0
+            self._changed_from = 0
+            solved = True
         else:
             self.stats.propagations += 1
         # Rows of unchanged keyframes are kept: after a propagation only the new one is new.
@@ -278,7 +343,38 @@ class IncrementalLinear:
         else:
             poses[first:n, 2] = wrap_angle(self._theta.data[first:n])
         self._poses_valid = n
-        return poses[:n].copy()
+        if solved:  # the χ² that closures waiting for the next solve are measured against
+            self._solved_chi2 = self._total_chi2(poses[:n])
+            self._chi2_edges = self._arrivals.num_constraints
+            self._deferred_chi2 = 0.0
+            if self._joint_fresh:
+                self._joint_chi2 = self._solved_chi2 / max(self._chi2_edges, 1)
+                self._joint_fresh = False
+        return n
+
+    def _total_chi2(self, poses: NDArray) -> float:
+        """g2o χ² of `poses` on every constraint so far (O(M), once per solve): the error
+        `R(θ_i + θ_ik)ᵀ (p_k - p_i) - R_ikᵀ t_ik` and `wrap(θ_k - θ_i - θ_ik)`, with `R_ikᵀ t_ik`
+        and `cos, sin θ_ik` kept per constraint since its arrival."""
+        if self.defer_tolerance == 0.0:
+            return 0.0  # nothing waits: not needed
+        ei, ek, m = self._ei.view, self._ek.view, self._ei.n
+        theta = poses[:, 2]
+        c, s = np.cos(theta), np.sin(theta)
+        ax, ay, cm, sm = self._measured.view.T
+        ci, si = c[ei], s[ei]
+        cf, sf = ci * cm - si * sm, si * cm + ci * sm
+        dx, dy = poses[ek, 0] - poses[ei, 0], poses[ek, 1] - poses[ei, 1]
+        err = np.empty((3, m))
+        err[0] = cf * dx + sf * dy - ax
+        err[1] = cf * dy - sf * dx - ay
+        err[2] = wrap_angle(theta[ek] - theta[ei] - self._T.data[:m, 2])
+        # Σ eᵀ Ω e by elementwise products (no BLAS: multithreaded dot products stall on a
+        # shared machine, see linslam.online.growing).
+        info = self._arrivals.info.view.reshape(m, 9)
+        weighted = info[:, 0:3] * err[0][:, None] + info[:, 3:6] * err[1][:, None]
+        weighted += info[:, 6:9] * err[2][:, None]
+        return float((weighted * err.T).sum())
 
     def _solve(self, exact: bool = False) -> None:
         n, m = self._arrivals.num_keyframes, self._arrivals.num_constraints
@@ -307,10 +403,11 @@ class IncrementalLinear:
             theta = self._solve_headings(n)
         carried = False
         if self.joint_headings and n > 1:
-            if exact or m - self._joint_edges >= self.joint_growth * self._joint_edges:
+            if exact or self._joint_due(m):
                 corrected = self._joint_headings(n, theta)
                 self._correction.data[:n] = corrected - theta
                 self._joint_edges = m
+                self._joint_fresh = True
                 theta = corrected
             else:  # the last correction carried (JOINT_GROWTH)
                 theta = theta + self._correction.data[:n]
@@ -341,6 +438,20 @@ class IncrementalLinear:
         self._solved_edges = m
         self._solved_nodes = n
         self._dirty = False
+
+    def _joint_due(self, m: int) -> bool:
+        """Whether the joint correction is recomputed at this solve: once the constraints
+        since the last one reach `joint_growth` of those it saw and, when estimates may lag
+        (`defer_tolerance` > 0), only if the last solve's χ² per constraint rose by more than
+        that tolerance above the one right after the last correction (a correction that still
+        fits the graph as well is carried on: the χ² per constraint of an optimum stays about
+        the graph's degrees of freedom per constraint, whatever its size)."""
+        if m - self._joint_edges < self.joint_growth * self._joint_edges:
+            return False
+        if self.defer_tolerance == 0.0 or self.joint_growth == 0.0 or self._joint_chi2 is None:
+            return True
+        now = self._solved_chi2 / max(self._chi2_edges, 1)
+        return now > (1.0 + self.defer_tolerance) * self._joint_chi2
 
     def _lagged_positions(
         self, n: int, chain: NDArray, rotation: NDArray, d: NDArray, exact: bool

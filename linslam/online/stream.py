@@ -96,7 +96,11 @@ def stream_graph(
     **options,
 ) -> StreamResult:
     """Stream a graph keyframe by keyframe (each constraint as soon as both ends exist),
-    reading the whole estimate back after every keyframe; the last one is `exact`.
+    holding the whole estimate after every keyframe; the last one is `exact`.
+
+    The trajectory is read back lazily (`OnlineBackEnd.estimate_changes`): after every
+    keyframe the poses that changed are copied into the caller's trajectory, so a keyframe
+    that brought no solve costs O(1), not O(N).
 
     `gps`: fixes in ENU, each given with its keyframe (`add_gps_enu`); the estimates are in
     ENU once two keyframes have one.
@@ -117,6 +121,7 @@ def stream_graph(
     fixes_at = [[] for _ in range(n)]
     for f, k in enumerate([] if gps is None else gps.keyframe.tolist()):
         fixes_at[k].append(f)
+    trajectory = np.zeros((n, 3))
     paused = 0.0
     start = time.perf_counter()
     for j in range(n):
@@ -137,11 +142,12 @@ def stream_graph(
         for f in fixes_at[j]:
             east, north = gps.enu_m[f]
             backend.add_gps_enu(j, float(east), float(north), float(gps.sigma_m[f]))
-        poses = backend.estimate(exact=j == n - 1)
+        first, changed = backend.estimate_changes(exact=j == n - 1)
+        trajectory[first : j + 1] = changed
         update_ms[j] = 1e3 * (time.perf_counter() - tic)
         if checkpoint is not None and checkpoint_every > 0 and (j + 1) % checkpoint_every == 0:
             tic = time.perf_counter()
-            checkpoint(j, poses)
+            checkpoint(j, trajectory[: j + 1].copy())
             paused += time.perf_counter() - tic
     poses = backend.estimate(exact=True)
     seconds = time.perf_counter() - start - paused
