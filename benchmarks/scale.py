@@ -155,6 +155,12 @@ def _run_case(family: str, size: int, method: str, limit_s: float) -> dict:
 
             result = stream_graph(graph, refine="linear")
             final = result.poses
+            out.update(
+                solves=result.stats.solves, deferred=result.stats.deferred,
+                max_defer_bound=result.stats.max_defer_bound,
+                joint_corrections=result.stats.joint_corrections,
+                heading_rebuilds=result.stats.heading_rebuilds,
+            )  # fmt: skip
         else:
             from sim.harness.baselines import gtsam_isam2_stream
 
@@ -384,6 +390,46 @@ def _table(results: dict) -> list[str]:
     return rows
 
 
+def _stream_table(results: dict) -> list[str]:
+    """Markdown rows of the online stream against iSAM2 (same run): one per family and size,
+    with the exponent of the stream's total between consecutive sizes."""
+    header = (
+        "| family | keyframes | online s (exp.) | median / p99 / max ms | solves | "
+        "iSAM2 s | iSAM2 median / p99 / max ms | online / iSAM2 total | p99 ratio |"
+    )
+    rows = [header, "|" + "---|" * (header.count("|") - 1)]
+    for family in results:
+        previous = None
+        for size_key, m in results[family].items():
+            n = int(size_key)
+            on, isam = m.get("online"), m.get("isam2")
+            if on is None and isam is None:
+                continue
+
+            def figures(r) -> tuple[str, str, float | None]:
+                if r is None:
+                    return "–", "–", None
+                if "error" in r or r.get("timeout"):
+                    return r.get("error", "stopped"), "", None
+                per = f"{r['median_ms']:.3f} / {r['p99_ms']:.2f} / {r['max_ms']:.1f}"
+                return f"{r['seconds']:.2f}", per, r["seconds"]
+
+            on_s, on_per, on_total = figures(on)
+            is_s, is_per, is_total = figures(isam)
+            exp = "" if previous is None or on_total is None else exponent(*previous, n, on_total)
+            if on_total is not None:
+                on_s += "" if exp in ("", None) else f" (N^{exp:.2f})"
+                previous = (n, on_total)
+            ratio = f"{on_total / is_total:.3f}" if on_total and is_total else "–"
+            p99 = f"{on['p99_ms'] / isam['p99_ms']:.3f}" if on_total and is_total else "–"
+            solves = str(on.get("solves", "")) if on_total else ""
+            rows.append(
+                f"| {family} | {n:,} | {on_s} | {on_per} | {solves} | {is_s} | {is_per} | "
+                f"{ratio} | {p99} |"
+            )
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["--child"]:
@@ -453,6 +499,7 @@ def main(argv: list[str] | None = None) -> int:
             _write(results, args.out)  # after every graph: a long run is never lost
     rows = _table(results)
     print("\n".join(rows))
+    print("\n".join(_stream_table(results)))
     _verdicts(results)
     return 0
 

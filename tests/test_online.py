@@ -11,12 +11,12 @@ from streams import feed_keyframes
 from linslam import SE2, GraphError, InputError, PoseGraph, chi2, read_g2o, solve
 from linslam.gps import GpsOptions
 from linslam.online import OnlineBackEnd, OnlineStats, stream_graph
-from linslam.refine import express_in_frame_of
+from linslam.refine import express_in_frame_of, linear_positions
 from linslam.se2 import between_batch, wrap_angle
 from linslam.similarity import build_similarity_system
 from linslam.stress import stress_graph
 from linslam.structure import grow_spanning_tree, merge_coincident
-from linslam.synthetic import synthetic_graph
+from linslam.synthetic import synthetic_graph, world_graph
 
 
 def relative_difference(poses, reference):
@@ -173,6 +173,108 @@ def test_a_keyframe_attached_by_odometry_alone_needs_no_solve():
     np.testing.assert_allclose(between_batch(after[2], after[3]), [0.5, 0.0, 0.4], atol=1e-12)
     batch = solve(backend.graph(), refine="linear")
     np.testing.assert_allclose(after, batch.poses, atol=1e-12)
+
+
+def test_closures_left_waiting_give_the_estimate_of_the_graph_without_them():
+    # Closures wait for a later solve while their χ² is within defer_tolerance of the
+    # estimate's: that estimate is then exactly the batch solve of the graph without them.
+    graph = world_graph("spread", 400, seed=1).graph
+    # the joint correction at every solve, every solve exact
+    backend = OnlineBackEnd(joint_growth=0.0, solve_tolerance=0.0)
+    checked = 0
+    for j in feed_keyframes(backend, graph):
+        estimate, waiting = backend.estimate(), backend.waiting_constraints()
+        if len(waiting) == 0 or j % 5:
+            continue
+        so_far = backend.graph()
+        keep = np.ones(so_far.num_edges, dtype=bool)
+        keep[waiting] = False
+        solved = so_far.with_edges(keep)
+        batch = solve(solved, refine="linear")
+        position, heading = relative_difference(estimate, batch.poses)
+        assert position < 1e-9 and heading < 1e-9, j  # measured 8.7e-14 (position)
+        assert chi2(so_far, estimate) <= 1.1 * chi2(solved, estimate) * (1 + 1e-12)
+        checked += 1
+    assert checked >= 10  # measured 29
+    assert 0 < backend.stats.max_defer_bound <= 0.1
+    final = backend.estimate(exact=True)
+    assert len(backend.waiting_constraints()) == 0
+    position, heading = relative_difference(final, solve(graph, refine="linear").poses)
+    assert position < 1e-9 and heading < 1e-9
+
+
+def headings_objective(graph: PoseGraph, theta) -> float:
+    """The heading least squares' objective (isotropic information), wrapped residuals."""
+    i, k, T = graph.edge_i, graph.edge_k, graph.T_ik
+    return float(
+        np.sum(graph.information[:, 2, 2] * wrap_angle(theta[k] - theta[i] - T[:, 2]) ** 2)
+    )
+
+
+def positions_objective(graph: PoseGraph, xy, theta) -> float:
+    """The position least squares' objective given the headings (isotropic information)."""
+    i, k, T = graph.edge_i, graph.edge_k, graph.T_ik
+    c, s = np.cos(theta[i]), np.sin(theta[i])
+    expected = np.stack([c * T[:, 0] - s * T[:, 1], s * T[:, 0] + c * T[:, 1]], -1)
+    residual = xy[k] - xy[i] - expected
+    return float(np.sum(graph.information[:, 0, 0, None] * residual**2))
+
+
+def test_a_solve_left_to_conjugate_gradients_is_certified_within_its_tolerance():
+    # Closures wait in large batches (defer_tolerance 1), so solves meet many pending
+    # closures and stop by the certificate; with the decoupled stages each stage's own least
+    # squares is checked against its exact minimum on the graph the estimate solved.
+    graph = world_graph("grid", 1000, seed=2).graph
+    backend = OnlineBackEnd(joint_headings=False, defer_tolerance=1.0)
+    worst, checked = [0.0, 0.0], 0
+    for _ in feed_keyframes(backend, graph):
+        before = backend.stats.bounded_solves
+        estimate = backend.estimate()
+        if backend.stats.bounded_solves < before + 2:  # not both stages by the certificate
+            continue
+        so_far = backend.graph()
+        keep = np.ones(so_far.num_edges, dtype=bool)
+        keep[backend.waiting_constraints()] = False
+        solved = so_far.with_edges(keep)
+        theta = estimate[:, 2]
+        batch = solve(solved, refine="linear", joint_headings=False).poses
+        exact_xy = linear_positions(solved, theta, 0)
+        ratios = (
+            headings_objective(solved, theta) / headings_objective(solved, batch[:, 2]),
+            positions_objective(solved, estimate[:, :2], theta)
+            / positions_objective(solved, exact_xy, theta),
+        )
+        worst = [max(a, b) for a, b in zip(worst, ratios, strict=True)]
+        checked += 1
+    assert checked >= 10  # measured 31
+    assert 1.0 < worst[0] <= 1.1 and 1.0 < worst[1] <= 1.1  # measured 1.020, 1.036
+    assert backend.stats.max_solve_bound <= 0.1
+    final = backend.estimate(exact=True)
+    reference = solve(graph, refine="linear", joint_headings=False).poses
+    position, heading = relative_difference(final, reference)
+    assert position < 1e-9 and heading < 1e-9
+
+
+def test_a_keyframe_without_a_solve_reads_back_one_pose_at_any_stream_length():
+    # The work per keyframe, counted: a keyframe that brings no solve reads one pose back
+    # (estimate_changes), however long the stream; solves get rarer as it grows.
+    def stream(n: int) -> tuple[int, float]:
+        graph = world_graph("spread", n, seed=0).graph
+        backend = OnlineBackEnd()
+        without_solve, trajectory = 0, np.zeros((n, 3))
+        for j in feed_keyframes(backend, graph):
+            solves = backend.stats.solves
+            first, poses = backend.estimate_changes()
+            trajectory[first : j + 1] = poses
+            if backend.stats.solves == solves:
+                assert first == j and len(poses) == 1
+                without_solve += 1
+        np.testing.assert_array_equal(trajectory, backend.estimate())
+        return without_solve, backend.stats.solves / n
+
+    short, long = stream(500), stream(2000)
+    assert short[0] > 0.8 * 500 and long[0] > 0.85 * 2000  # measured 433, 1817
+    assert long[1] < short[1]  # solves per keyframe: measured 0.134, 0.092
 
 
 # --- Processes 1 and 2 on arrival (§2.3) -------------------------------------------------------

@@ -35,6 +35,7 @@ from linslam.online.linear import (
     DEFER_TOLERANCE,
     JOINT_GROWTH,
     REWEIGHT_MAX_EXTRA,
+    SOLVE_TOLERANCE,
     IncrementalLinear,
     OnlineStats,
 )
@@ -87,6 +88,10 @@ class OnlineBackEnd:
             χ² on the graph it solved (`linslam.online.linear.DEFER_TOLERANCE`), so an
             estimate scores at most `1 + defer_tolerance` times its score on that graph; 0:
             every estimate includes every constraint. `exact` estimates always do.
+        solve_tolerance: `refine="linear"`, isotropic translation information: a solve with
+            many closures pending may stop once the heading and position least squares are
+            each certified within this fraction of their minimum
+            (`linslam.online.linear.SOLVE_TOLERANCE`); 0: every solve exact.
     """
 
     def __init__(
@@ -102,6 +107,7 @@ class OnlineBackEnd:
         joint_headings: bool = True,
         joint_growth: float = JOINT_GROWTH,
         defer_tolerance: float = DEFER_TOLERANCE,
+        solve_tolerance: float = SOLVE_TOLERANCE,
     ) -> None:
         if refine not in ONLINE_REFINE_CHOICES:
             raise InputError(
@@ -116,8 +122,10 @@ class OnlineBackEnd:
         self.lag_tolerance = lag_tolerance
         if not (np.isfinite(joint_growth) and joint_growth >= 0.0):
             raise InputError(f"joint_growth must be a fraction >= 0, not {joint_growth!r}")
-        if not (np.isfinite(defer_tolerance) and defer_tolerance >= 0.0):
-            raise InputError(f"defer_tolerance must be a fraction >= 0, not {defer_tolerance!r}")
+        for name, value in (("defer_tolerance", defer_tolerance),
+                            ("solve_tolerance", solve_tolerance)):  # fmt: skip
+            if not (np.isfinite(value) and value >= 0.0):
+                raise InputError(f"{name} must be a fraction >= 0, not {value!r}")
         counts = {"max_extra": max_extra, "correction_max": correction_max,
                   "reweight_max_extra": reweight_max_extra}  # fmt: skip
         for name, value in counts.items():
@@ -131,6 +139,7 @@ class OnlineBackEnd:
         self._linear = IncrementalLinear(
             self._arrivals, max_extra, lag_tolerance, self.correction_max,
             self.reweight_max_extra, joint_headings, joint_growth, defer_tolerance,
+            solve_tolerance,
         )  # fmt: skip
         self.stats: OnlineStats = self._linear.stats
         self.gps_fixes: list[GpsFix] = []
@@ -281,6 +290,14 @@ class OnlineBackEnd:
         if len(self._gps_keyframes) >= 2 or self.refine != "linear":
             return 0, self.estimate(exact)
         return self._linear.changes(exact)
+
+    def waiting_constraints(self) -> NDArray[np.intp]:
+        """Arrival numbers of the loop closures the last estimate left for a later solve
+        (`defer_tolerance`; `refine="linear"` without GPS, else none): that estimate is the
+        one of the graph without them."""
+        if len(self._gps_keyframes) >= 2 or self.refine != "linear":
+            return np.zeros(0, dtype=np.intp)
+        return self._linear.waiting()
 
     def gps_measurements(self) -> GpsMeasurements | None:
         """The fixes so far in ENU (repeated fixes of a keyframe fused), or None; kept until

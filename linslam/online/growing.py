@@ -69,6 +69,7 @@ class GrowingLaplacian:
         self.z_cols = 0
         self._ei_all = self._ek_all = np.zeros(0, dtype=np.intp)
         self.S_factor = None  # L D Lᵀ of S = C⁻¹ + UᵀZ; None: to be factored
+        self._s_terms = 0  # the terms S_factor is of
         # The factor's triplets (lower triangle, node 0 removed), constraint by constraint:
         # row, column, the entry of the constraint's flattened weight and its sign.
         self._tri_rows = self._tri_cols = self._tri_source = np.zeros(0, dtype=np.intp)
@@ -241,15 +242,20 @@ class GrowingLaplacian:
         """The `(cols, rows, d)` block of `Z`'s columns (a view)."""
         return self.ZT[:cols, : self.d * rows].reshape(cols, rows, self.d)
 
-    def solve(self, b: NDArray) -> NDArray:
+    def solve(self, b: NDArray, fold: bool = True) -> NDArray:
         """`A⁻¹ b` for `(n, d, c)` right-hand sides, the anchor row of the answer zero.
 
         The pending terms' columns of `Z = M⁻¹U` and the right-hand sides are solved by one
         call, side by side in `Z`'s storage (the right-hand sides in scratch columns after
         the terms'), then the Woodbury correction is subtracted there in place.
+
+        `fold=False`: the pending terms are left out (no column computed for them): the
+        inverse of the system without them, `A₀⁻¹ b` with `A₀ ⪯ A`, a preconditioner of `A`
+        whose `rᵀ A₀⁻¹ r` bounds `rᵀ A⁻¹ r` from above (`linslam.online.linear`).
         """
         n, d, c = b.shape
-        cols = d * self.num_extra
+        terms = self.num_extra if fold else self.z_cols // d  # the terms in the answer
+        cols = d * terms
         self._reserve(n, cols + c)
         if self.z_rows < n and self.z_cols:
             # New chain nodes: the old columns have zero right-hand side there, so the pendant
@@ -259,26 +265,25 @@ class GrowingLaplacian:
         self.z_rows = n
         old = self.z_cols
         Z = self._z(cols + c, n)
-        runs = self._pending_columns(Z[old:cols]) if self.pending else []
+        runs = self._pending_columns(Z[old:cols]) if fold and self.pending else []
         Z[cols:] = b.transpose(2, 0, 1)
         if runs and runs[-1][0] + runs[-1][1] == cols - old:
             runs[-1][1] += c
         else:
             runs.append([cols - old, c])
         self._solve_m(self._Z, self._z_ld, old, cols + c - old, n, runs)
-        if self.pending:
+        if fold and self.pending:
             self._add_utz(Z[old:cols], old, cols)
         x = Z[cols:]
-        if self.num_extra == 0:
+        if terms == 0:
             return self._checked(x).transpose(1, 2, 0)
-        if self.S_factor is None:
+        if self.S_factor is None or self._s_terms != terms:
             # S = C⁻¹ + Uᵀ Z, small and dense; its factor serves every solve until it changes.
-            r = self.num_extra
             S = self.UtZ[:cols, :cols].copy()
-            blocks = np.einsum("iaib->iab", S.reshape(r, d, r, d))  # writable view of S's
-            blocks += self.extra_winv.view  # d x d diagonal blocks
-            self.S_factor = _ldl(S, self.what)
-        ei, ek = self._ei_all, self._ek_all
+            blocks = np.einsum("iaib->iab", S.reshape(terms, d, terms, d))  # writable view of
+            blocks += self.extra_winv.view[:terms]  # S's d x d diagonal blocks
+            self.S_factor, self._s_terms = _ldl(S, self.what), terms
+        ei, ek = self._ei_all[:terms], self._ek_all[:terms]
         t = (x[:, ek] - x[:, ei]).reshape(c, -1)
         self._subtract_z(_ldl_solve(self.S_factor, t.T), n, c)
         return self._checked(x).transpose(1, 2, 0)

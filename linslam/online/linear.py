@@ -74,6 +74,17 @@ JOINT_GROWTH = 0.02
 #: so far is then at most (1 + fraction) times its χ² on the graph it solved, whose optimum
 #: is no larger than the graph so far's (adding constraints never lowers the minimum).
 DEFER_TOLERANCE = 0.1
+#: Intermediate estimates with more closures pending than `FOLD_MAX` are solved by
+#: conjugate gradients on every constraint, preconditioned by the grown factor without those
+#: closures, until each stage's least-squares objective is certified within this fraction of
+#: its minimum (`IncrementalLinear._bounded`): their columns, one factor solve each, are
+#: never computed, and the factor is rebuilt only when the certificate takes more than
+#: `BOUNDED_MAX_ITERATIONS`.
+SOLVE_TOLERANCE = 0.1
+#: Pending closures up to this many are folded into the factor exactly (one column each: as
+#: cheap as an iteration of conjugate gradients).
+FOLD_MAX = 12
+BOUNDED_MAX_ITERATIONS = 10
 
 
 @dataclass
@@ -100,6 +111,12 @@ class OnlineStats:
     #: its χ² on the graph it solved (fraction).
     deferred: int = 0
     max_defer_bound: float = 0.0
+    #: Stage solves certified by conjugate gradients (`SOLVE_TOLERANCE`), their iterations,
+    #: those that were not (solved exactly instead), and the worst certified bound.
+    bounded_solves: int = 0
+    bounded_iterations: int = 0
+    bounded_failures: int = 0
+    max_solve_bound: float = 0.0
 
 
 class IncrementalLinear:
@@ -119,6 +136,9 @@ class IncrementalLinear:
         defer_tolerance: closures wait for a later solve while their χ² at the estimate is
             at most this fraction of the estimate's χ² on the graph it solved
             (`DEFER_TOLERANCE`); 0: every closure is solved at the next estimate.
+        solve_tolerance: intermediate solves with many closures pending stop once each
+            stage's objective is certified within this fraction of its minimum
+            (`SOLVE_TOLERANCE`); 0: every solve exact.
     """
 
     def __init__(
@@ -131,8 +151,10 @@ class IncrementalLinear:
         joint_headings: bool = True,
         joint_growth: float = JOINT_GROWTH,
         defer_tolerance: float = DEFER_TOLERANCE,
+        solve_tolerance: float = SOLVE_TOLERANCE,
     ) -> None:
         self.joint_headings = joint_headings
+        self.solve_tolerance = solve_tolerance
         self.defer_tolerance = defer_tolerance
         self._solved_chi2 = 0.0  # χ² of the last solve's estimate on the constraints it had
         self._deferred_chi2 = 0.0  # χ² at the estimate of the constraints since that solve
@@ -309,6 +331,16 @@ class IncrementalLinear:
         first, self._changed_from = self._changed_from, n
         return first, self._poses[first:n].copy()
 
+    def waiting(self) -> NDArray[np.intp]:
+        """The constraints not in the current estimate (closures waiting for the next solve,
+        `DEFER_TOLERANCE`): arrival numbers, ascending."""
+        if not self._dirty:
+            return np.zeros(0, dtype=np.intp)
+        m, n = self._arrivals.num_constraints, self._arrivals.num_keyframes
+        since = np.arange(self._solved_edges, m)
+        chain = self._chain_edge.data[self._solved_nodes : n]  # in it by propagation
+        return since[~np.isin(since, chain)]
+
     def _deferrable(self) -> bool:
         """Whether the closures since the last solve may wait (`DEFER_TOLERANCE`)."""
         if self.defer_tolerance == 0.0 or self._positions_stale or not self._dirty:
@@ -381,9 +413,24 @@ class IncrementalLinear:
         self.stats.solves += 1
         ei, ek = self._ei.view, self._ek.view
         chain = self._chain_edge.data[1:n]
-        if self._headings.needs_rebuild():
-            self._rebuild_headings()
-        theta = self._solve_headings(n)
+        # With many closures pending, an intermediate estimate is solved by conjugate
+        # gradients to a certified bound (`SOLVE_TOLERANCE`), not exactly.
+        bounded = (
+            not exact and self.solve_tolerance > 0.0 and self._isotropic
+            and not self._positions_stale and self._headings.pending > FOLD_MAX
+        )  # fmt: skip
+        theta = None
+        if bounded:
+            theta_ls = self._theta.data[:n] - self._correction.data[:n]  # the last solve's
+            w = self._w_theta.data[:m]
+            d = (self._T.data[:m, 2] + TWO_PI * self._turns.data[:m])[:, None]
+            theta = self._bounded(self._headings, w, d, self._b_theta.data[:n, None], theta_ls)
+            bounded = theta is not None
+            theta = None if theta is None else theta[:, 0]
+        if theta is None:
+            if self._headings.needs_rebuild():
+                self._rebuild_headings()
+            theta = self._solve_headings(n)
         # Unwrapping check of the constraints that just entered (the rest were checked before).
         T, turns = self._T.data, self._turns.data
         for _ in range(3):
@@ -424,20 +471,86 @@ class IncrementalLinear:
             # the same Laplacian up to the ratio, so the heading factor serves both.
             s = self._lam.data[:m, 0, 0]
             g = _scatter_complex(ei, ek, s * d_complex, n) / self._ratio
-            xy = self._headings.solve(g.reshape(n, 1, 2))[:, 0, :]
+            xy = None
+            if bounded:
+                w = s / self._ratio
+                xy = self._bounded(self._headings, w, _columns(d_complex), g, self._xy.data[:n])
+            if xy is None:
+                bounded = False
+                if self._headings.needs_rebuild():
+                    self._rebuild_headings()
+                xy = self._headings.solve(g.reshape(n, 1, 2))[:, 0, :]
         elif self._isotropic:
-            if self._positions_stale or self._positions.needs_rebuild():
-                self._rebuild_positions(chain)
             s = self._lam.data[:m, 0, 0]
             g = _scatter_complex(ei, ek, s * d_complex, n)
-            xy = self._positions.solve(g.reshape(n, 1, 2))[:, 0, :]
+            xy = None
+            if bounded and self._positions.pending > FOLD_MAX:
+                xy = self._bounded(self._positions, s, _columns(d_complex), g, self._xy.data[:n])
+            if xy is None:
+                bounded = False
+                if self._positions_stale or self._positions.needs_rebuild():
+                    self._rebuild_positions(chain)
+                xy = self._positions.solve(g.reshape(n, 1, 2))[:, 0, :]
         else:
             xy = self._lagged_positions(n, chain, rotation, d_complex, exact)
-        self._exact = (self._isotropic or exact) and not carried
+        self._exact = (self._isotropic or exact) and not carried and not bounded
         self._xy.data[:n] = xy
         self._solved_edges = m
         self._solved_nodes = n
         self._dirty = False
+
+    def _bounded(self, laplacian, w, d, b, x0) -> NDArray | None:
+        """Minimise `F(x) = Σ_e w_e |x_k - x_i - d_e|²` (node 0 at 0; `d`, `b` and `x0` with
+        one column per coordinate) by conjugate gradients from `x0`, preconditioned by the
+        grown factor without its pending closures (`GrowingLaplacian.solve(fold=False)`,
+        `A₀ ⪯ A`), until `F(x)` is certified within `solve_tolerance` of its minimum:
+        `F(x) - min F = rᵀ A⁻¹ r ≤ rᵀ A₀⁻¹ r`, which conjugate gradients computes anyway.
+        Returns None when `BOUNDED_MAX_ITERATIONS` do not certify it (the factor is stale:
+        the caller folds the closures in or rebuilds)."""
+        n, c = len(b), d.shape[1]
+        ei, ek = self._ei.view, self._ek.view
+        c0 = float((w[:, None] * d * d).sum())
+        b = np.array(b, dtype=np.float64).reshape(n, c)
+        b[0] = 0.0
+
+        def apply(x: NDArray) -> NDArray:
+            diff = w[:, None] * (x[ek] - x[ei])
+            out = np.empty((n, c))
+            for j in range(c):
+                out[:, j] = np.bincount(ek, diff[:, j], n) - np.bincount(ei, diff[:, j], n)
+            out[0] = 0.0
+            return out
+
+        def precondition(r: NDArray) -> NDArray:
+            return laplacian.solve(r.reshape(n, 1, c), fold=False)[:, 0, :]
+
+        x = np.array(x0, dtype=np.float64).reshape(n, c)
+        x[0] = 0.0
+        r = b - apply(x)
+        z = precondition(r)
+        rz = float((r * z).sum())
+        p = z
+        limit = self.solve_tolerance / (1.0 + self.solve_tolerance)
+        for iteration in range(BOUNDED_MAX_ITERATIONS + 1):
+            F = c0 - float((b * x).sum()) - float((r * x).sum())
+            if rz <= limit * F:
+                self.stats.bounded_solves += 1
+                self.stats.bounded_iterations += iteration
+                bound = rz / (F - rz) if rz < F else 0.0
+                self.stats.max_solve_bound = max(self.stats.max_solve_bound, bound)
+                return x
+            if iteration == BOUNDED_MAX_ITERATIONS:
+                break
+            Ap = apply(p)
+            alpha = rz / float((p * Ap).sum())
+            x = x + alpha * p
+            r = r - alpha * Ap
+            z = precondition(r)
+            rz_new = float((r * z).sum())
+            p = z + (rz_new / rz) * p
+            rz = rz_new
+        self.stats.bounded_failures += 1
+        return None
 
     def _joint_due(self, m: int) -> bool:
         """Whether the joint correction is recomputed at this solve: once the constraints
@@ -708,6 +821,11 @@ def _inverse_weight_block(mu: float, z: complex) -> NDArray:
     zr, zi = z.real, z.imag
     det = mu * mu - zr * zr - zi * zi
     return np.array([[(mu - zr) / det, -zi / det], [-zi / det, (mu + zr) / det]])
+
+
+def _columns(v: NDArray) -> NDArray:
+    """Complex `x + iy` as `(.., 2)` real columns."""
+    return np.stack([v.real, v.imag], axis=-1)
 
 
 def _scatter_complex(ei: NDArray, ek: NDArray, v: NDArray, n: int) -> NDArray:
