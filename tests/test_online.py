@@ -225,7 +225,7 @@ def test_a_solve_left_to_conjugate_gradients_is_certified_within_its_tolerance()
     # closures and stop by the certificate; with the decoupled stages each stage's own least
     # squares is checked against its exact minimum on the graph the estimate solved.
     graph = world_graph("grid", 1000, seed=2).graph
-    backend = OnlineBackEnd(joint_headings=False, defer_tolerance=1.0)
+    backend = OnlineBackEnd(joint_headings=False, defer_tolerance=1.0, solve_tolerance=0.1)
     worst, checked = [0.0, 0.0], 0
     for _ in feed_keyframes(backend, graph):
         before = backend.stats.bounded_solves

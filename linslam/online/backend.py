@@ -91,7 +91,7 @@ class OnlineBackEnd:
         solve_tolerance: `refine="linear"`, isotropic translation information: a solve with
             many closures pending may stop once the heading and position least squares are
             each certified within this fraction of their minimum
-            (`linslam.online.linear.SOLVE_TOLERANCE`); 0: every solve exact.
+            (`linslam.online.linear.SOLVE_TOLERANCE`); 0 (default): every solve exact.
     """
 
     def __init__(

@@ -74,13 +74,12 @@ JOINT_GROWTH = 0.02
 #: so far is then at most (1 + fraction) times its χ² on the graph it solved, whose optimum
 #: is no larger than the graph so far's (adding constraints never lowers the minimum).
 DEFER_TOLERANCE = 0.1
-#: Intermediate estimates with more closures pending than `FOLD_MAX` are solved by
+#: Intermediate estimates with more closures pending than `FOLD_MAX` may be solved by
 #: conjugate gradients on every constraint, preconditioned by the grown factor without those
 #: closures, until each stage's least-squares objective is certified within this fraction of
-#: its minimum (`IncrementalLinear._bounded`): their columns, one factor solve each, are
-#: never computed, and the factor is rebuilt only when the certificate takes more than
-#: `BOUNDED_MAX_ITERATIONS`.
-SOLVE_TOLERANCE = 0.1
+#: its minimum (`IncrementalLinear._bounded`), instead of a factor solve per pending closure.
+#: Off by default: up to 3·10^4 keyframes it measured no faster (docs/decisions.md).
+SOLVE_TOLERANCE = 0.0
 #: Pending closures up to this many are folded into the factor exactly (one column each: as
 #: cheap as an iteration of conjugate gradients).
 FOLD_MAX = 12
