@@ -9,7 +9,8 @@ Both get the same stream (keyframes in order, each constraint as soon as both of
 exist). iSAM2 (GTSAM's default parameters: relinearisation threshold 0.1, skip 10): one
 `update` per keyframe with its new factors, newest pose read back
 (`sim.harness.baselines.gtsam_isam2_stream`). linslam: `linslam.online.stream_graph`, the whole
-trajectory's estimate read back after every keyframe, refine "linear".
+trajectory held after every keyframe (read back lazily: the poses that changed), refine
+"linear", closures waiting within `defer_tolerance` between solves.
 
 Targets (issue 3): total time <= 1/3 of iSAM2's, p99 <= iSAM2's, final χ² <= 1.6x the
 reference optimum.
