@@ -68,6 +68,22 @@ TWO_PI = 2.0 * math.pi
 #: sized solves) at any graph size, while graphs under 1/fraction constraints get it at
 #: every solve. The `exact` estimate always recomputes it.
 JOINT_GROWTH = 0.02
+#: A closure may wait for the next solve (the estimate is then the one of the graph without
+#: the closures waiting) while the χ² those closures have at the estimate is at most this
+#: fraction of the estimate's χ² on the constraints it solved: the estimate's χ² on the graph
+#: so far is then at most (1 + fraction) times its χ² on the graph it solved, whose optimum
+#: is no larger than the graph so far's (adding constraints never lowers the minimum).
+DEFER_TOLERANCE = 0.1
+#: Intermediate estimates with more closures pending than `FOLD_MAX` may be solved by
+#: conjugate gradients on every constraint, preconditioned by the grown factor without those
+#: closures, until each stage's least-squares objective is certified within this fraction of
+#: its minimum (`IncrementalLinear._bounded`), instead of a factor solve per pending closure.
+#: Off by default: up to 3·10^4 keyframes it measured no faster (docs/decisions.md).
+SOLVE_TOLERANCE = 0.0
+#: Pending closures up to this many are folded into the factor exactly (one column each: as
+#: cheap as an iteration of conjugate gradients).
+FOLD_MAX = 12
+BOUNDED_MAX_ITERATIONS = 10
 
 
 @dataclass
@@ -89,6 +105,17 @@ class OnlineStats:
     #: The lag's bound on the position objective's excess (fraction): last solve, and worst.
     last_lag_bound: float = 0.0
     max_lag_bound: float = 0.0
+    #: Estimates given without a solve although closures had arrived (they wait for the next
+    #: solve, `DEFER_TOLERANCE`), and the worst bound of such an estimate's χ² excess over
+    #: its χ² on the graph it solved (fraction).
+    deferred: int = 0
+    max_defer_bound: float = 0.0
+    #: Stage solves certified by conjugate gradients (`SOLVE_TOLERANCE`), their iterations,
+    #: those that were not (solved exactly instead), and the worst certified bound.
+    bounded_solves: int = 0
+    bounded_iterations: int = 0
+    bounded_failures: int = 0
+    max_solve_bound: float = 0.0
 
 
 class IncrementalLinear:
@@ -105,6 +132,12 @@ class IncrementalLinear:
             reach this fraction of those it saw (`JOINT_GROWTH`); in between each keyframe
             keeps the correction it had (new keyframes their predecessor's). 0: at every
             solve, every estimate equal to the batch's linear stage.
+        defer_tolerance: closures wait for a later solve while their χ² at the estimate is
+            at most this fraction of the estimate's χ² on the graph it solved
+            (`DEFER_TOLERANCE`); 0: every closure is solved at the next estimate.
+        solve_tolerance: intermediate solves with many closures pending stop once each
+            stage's objective is certified within this fraction of its minimum
+            (`SOLVE_TOLERANCE`); 0: every solve exact.
     """
 
     def __init__(
@@ -116,8 +149,18 @@ class IncrementalLinear:
         reweight_max_extra: int,
         joint_headings: bool = True,
         joint_growth: float = JOINT_GROWTH,
+        defer_tolerance: float = DEFER_TOLERANCE,
+        solve_tolerance: float = SOLVE_TOLERANCE,
     ) -> None:
         self.joint_headings = joint_headings
+        self.solve_tolerance = solve_tolerance
+        self.defer_tolerance = defer_tolerance
+        self._solved_chi2 = 0.0  # χ² of the last solve's estimate on the constraints it had
+        self._deferred_chi2 = 0.0  # χ² at the estimate of the constraints since that solve
+        self._changed_from = 0  # first keyframe whose pose changed since `changes` was called
+        self._chi2_edges = 0  # constraints `_solved_chi2` is over
+        self._joint_fresh = False  # the last solve recomputed the joint correction
+        self._joint_chi2: float | None = None  # χ² per constraint right after that solve
         self.joint_growth = joint_growth
         self._correction = Rows()  # per keyframe: corrected minus least-squares heading
         self._joint_edges = 0  # constraints the last correction saw
@@ -141,6 +184,7 @@ class IncrementalLinear:
         self._isotropic = True
         self._ratio: float | None = 0.0  # position/heading weight ratio while it is one number
         self._t_c = Rows(dtype=np.complex128)  # translations as complex numbers
+        self._measured = Rows((4,))  # R_ikᵀ t_ik and cos, sin θ_ik, for `_total_chi2`
         self._headings = GrowingLaplacian(1, "online heading", max_extra)
         self._positions = GrowingLaplacian(1, "online position", max_extra)
         self._max_extra = max_extra
@@ -196,6 +240,8 @@ class IncrementalLinear:
         )  # fmt: skip
         self._turns.append(turns)
         self._t_c.append(complex(T[0], T[1]))
+        cm, sm = math.cos(T[2]), math.sin(T[2])
+        self._measured.append((cm * T[0] + sm * T[1], cm * T[1] - sm * T[0], cm, sm))
         if self._ratio is not None:
             ratio = lam[0, 0] * cov[2, 2]  # position weight / heading weight
             if self._ratio == 0.0:
@@ -227,11 +273,25 @@ class IncrementalLinear:
 
     def add_constraint(self, e: int, i: int, k: int) -> None:
         """Constraint `e` between known keyframes: a low-rank term in both stages."""
+        self._deferred_chi2 += self._edge_chi2(e, i, k)
         self._add_heading_rows(e)
         self._headings.add_extra(i, k, 1.0 / self._w_theta.data[e])
         term = self._positions.add_extra(i, k, self._position_winv(e, in_factor=False), e)
         self._term.data[e] = term
         self._dirty = True
+
+    def _edge_chi2(self, e: int, i: int, k: int) -> float:
+        """g2o χ² of constraint `e` at the current estimate, by scalar arithmetic:
+        `R_ikᵀ (R_iᵀ (p_k - p_i) - t_ik)` and `θ_k - θ_i - θ_ik`, weighted by its information."""
+        theta, xy = self._theta.data, self._xy.data
+        c, s = math.cos(theta[i]), math.sin(theta[i])
+        dx, dy = float(xy[k, 0] - xy[i, 0]), float(xy[k, 1] - xy[i, 1])
+        tx, ty, tt = self._T.data[e].tolist()
+        ux, uy = c * dx + s * dy - tx, -s * dx + c * dy - ty
+        cm, sm = math.cos(tt), math.sin(tt)
+        err = (cm * ux + sm * uy, -sm * ux + cm * uy, wrap_angle(float(theta[k] - theta[i] - tt)))
+        info = self._arrivals.info.data[e]
+        return float(sum(err[a] * info[a, b] * err[b] for a in range(3) for b in range(3)))
 
     def _add_heading_rows(self, e: int) -> None:
         i, k = self._ei.data[e], self._ek.data[e]
@@ -260,10 +320,46 @@ class IncrementalLinear:
 
     def estimate(self, exact: bool = False) -> NDArray[np.float64]:
         """`(N, 3)` poses of every keyframe so far (`OnlineBackEnd.estimate`, no GPS)."""
+        n = self._update(exact)
+        return self._poses[:n].copy()
+
+    def changes(self, exact: bool = False) -> tuple[int, NDArray[np.float64]]:
+        """`(first, poses)`: the estimate of keyframes `first..N-1`, those whose pose changed
+        since the last call (every keyframe after a solve, else the new ones); O(changes)."""
+        n = self._update(exact)
+        first, self._changed_from = self._changed_from, n
+        return first, self._poses[first:n].copy()
+
+    def waiting(self) -> NDArray[np.intp]:
+        """The constraints not in the current estimate (closures waiting for the next solve,
+        `DEFER_TOLERANCE`): arrival numbers, ascending."""
+        if not self._dirty:
+            return np.zeros(0, dtype=np.intp)
+        m, n = self._arrivals.num_constraints, self._arrivals.num_keyframes
+        since = np.arange(self._solved_edges, m)
+        chain = self._chain_edge.data[self._solved_nodes : n]  # in it by propagation
+        return since[~np.isin(since, chain)]
+
+    def _deferrable(self) -> bool:
+        """Whether the closures since the last solve may wait (`DEFER_TOLERANCE`)."""
+        if self.defer_tolerance == 0.0 or self._positions_stale or not self._dirty:
+            return False
+        return self._deferred_chi2 <= self.defer_tolerance * self._solved_chi2
+
+    def _update(self, exact: bool) -> int:
+        """Bring `_poses` to the current estimate (a solve only when one is due); returns N."""
         n = self._arrivals.num_keyframes
-        if self._dirty or self._positions_stale or (exact and not self._exact):
+        solved = False
+        if not exact and self._deferrable():
+            self.stats.deferred += 1
+            self.stats.propagations += 1
+            ratio = self._deferred_chi2 / self._solved_chi2 if self._solved_chi2 > 0 else 0.0
+            self.stats.max_defer_bound = max(self.stats.max_defer_bound, ratio)
+        elif self._dirty or self._positions_stale or (exact and not self._exact):
             self._solve(exact)
             self._poses_valid = 0
+            self._changed_from = 0
+            solved = True
         else:
             self.stats.propagations += 1
         # Rows of unchanged keyframes are kept: after a propagation only the new one is new.
@@ -278,16 +374,62 @@ class IncrementalLinear:
         else:
             poses[first:n, 2] = wrap_angle(self._theta.data[first:n])
         self._poses_valid = n
-        return poses[:n].copy()
+        if solved:  # the χ² that closures waiting for the next solve are measured against
+            self._solved_chi2 = self._total_chi2(poses[:n])
+            self._chi2_edges = self._arrivals.num_constraints
+            self._deferred_chi2 = 0.0
+            if self._joint_fresh:
+                self._joint_chi2 = self._solved_chi2 / max(self._chi2_edges, 1)
+                self._joint_fresh = False
+        return n
+
+    def _total_chi2(self, poses: NDArray) -> float:
+        """g2o χ² of `poses` on every constraint so far (O(M), once per solve): the error
+        `R(θ_i + θ_ik)ᵀ (p_k - p_i) - R_ikᵀ t_ik` and `wrap(θ_k - θ_i - θ_ik)`, with `R_ikᵀ t_ik`
+        and `cos, sin θ_ik` kept per constraint since its arrival."""
+        if self.defer_tolerance == 0.0:
+            return 0.0  # nothing waits: not needed
+        ei, ek, m = self._ei.view, self._ek.view, self._ei.n
+        theta = poses[:, 2]
+        c, s = np.cos(theta), np.sin(theta)
+        ax, ay, cm, sm = self._measured.view.T
+        ci, si = c[ei], s[ei]
+        cf, sf = ci * cm - si * sm, si * cm + ci * sm
+        dx, dy = poses[ek, 0] - poses[ei, 0], poses[ek, 1] - poses[ei, 1]
+        err = np.empty((3, m))
+        err[0] = cf * dx + sf * dy - ax
+        err[1] = cf * dy - sf * dx - ay
+        err[2] = wrap_angle(theta[ek] - theta[ei] - self._T.data[:m, 2])
+        # Σ eᵀ Ω e by elementwise products (no BLAS: multithreaded dot products stall on a
+        # shared machine, see linslam.online.growing).
+        info = self._arrivals.info.view.reshape(m, 9)
+        weighted = info[:, 0:3] * err[0][:, None] + info[:, 3:6] * err[1][:, None]
+        weighted += info[:, 6:9] * err[2][:, None]
+        return float((weighted * err.T).sum())
 
     def _solve(self, exact: bool = False) -> None:
         n, m = self._arrivals.num_keyframes, self._arrivals.num_constraints
         self.stats.solves += 1
         ei, ek = self._ei.view, self._ek.view
         chain = self._chain_edge.data[1:n]
-        if self._headings.needs_rebuild():
-            self._rebuild_headings()
-        theta = self._solve_headings(n)
+        # With many closures pending, an intermediate estimate is solved by conjugate
+        # gradients to a certified bound (`SOLVE_TOLERANCE`), not exactly.
+        bounded = (
+            not exact and self.solve_tolerance > 0.0 and self._isotropic
+            and not self._positions_stale and self._headings.pending > FOLD_MAX
+        )  # fmt: skip
+        theta = None
+        if bounded:
+            theta_ls = self._theta.data[:n] - self._correction.data[:n]  # the last solve's
+            w = self._w_theta.data[:m]
+            d = (self._T.data[:m, 2] + TWO_PI * self._turns.data[:m])[:, None]
+            theta = self._bounded(self._headings, w, d, self._b_theta.data[:n, None], theta_ls)
+            bounded = theta is not None
+            theta = None if theta is None else theta[:, 0]
+        if theta is None:
+            if self._headings.needs_rebuild():
+                self._rebuild_headings()
+            theta = self._solve_headings(n)
         # Unwrapping check of the constraints that just entered (the rest were checked before).
         T, turns = self._T.data, self._turns.data
         for _ in range(3):
@@ -307,10 +449,11 @@ class IncrementalLinear:
             theta = self._solve_headings(n)
         carried = False
         if self.joint_headings and n > 1:
-            if exact or m - self._joint_edges >= self.joint_growth * self._joint_edges:
+            if exact or self._joint_due(m):
                 corrected = self._joint_headings(n, theta)
                 self._correction.data[:n] = corrected - theta
                 self._joint_edges = m
+                self._joint_fresh = True
                 theta = corrected
             else:  # the last correction carried (JOINT_GROWTH)
                 theta = theta + self._correction.data[:n]
@@ -327,20 +470,100 @@ class IncrementalLinear:
             # the same Laplacian up to the ratio, so the heading factor serves both.
             s = self._lam.data[:m, 0, 0]
             g = _scatter_complex(ei, ek, s * d_complex, n) / self._ratio
-            xy = self._headings.solve(g.reshape(n, 1, 2))[:, 0, :]
+            xy = None
+            if bounded:
+                w = s / self._ratio
+                xy = self._bounded(self._headings, w, _columns(d_complex), g, self._xy.data[:n])
+            if xy is None:
+                bounded = False
+                if self._headings.needs_rebuild():
+                    self._rebuild_headings()
+                xy = self._headings.solve(g.reshape(n, 1, 2))[:, 0, :]
         elif self._isotropic:
-            if self._positions_stale or self._positions.needs_rebuild():
-                self._rebuild_positions(chain)
             s = self._lam.data[:m, 0, 0]
             g = _scatter_complex(ei, ek, s * d_complex, n)
-            xy = self._positions.solve(g.reshape(n, 1, 2))[:, 0, :]
+            xy = None
+            if bounded and self._positions.pending > FOLD_MAX:
+                xy = self._bounded(self._positions, s, _columns(d_complex), g, self._xy.data[:n])
+            if xy is None:
+                bounded = False
+                if self._positions_stale or self._positions.needs_rebuild():
+                    self._rebuild_positions(chain)
+                xy = self._positions.solve(g.reshape(n, 1, 2))[:, 0, :]
         else:
             xy = self._lagged_positions(n, chain, rotation, d_complex, exact)
-        self._exact = (self._isotropic or exact) and not carried
+        self._exact = (self._isotropic or exact) and not carried and not bounded
         self._xy.data[:n] = xy
         self._solved_edges = m
         self._solved_nodes = n
         self._dirty = False
+
+    def _bounded(self, laplacian, w, d, b, x0) -> NDArray | None:
+        """Minimise `F(x) = Σ_e w_e |x_k - x_i - d_e|²` (node 0 at 0; `d`, `b` and `x0` with
+        one column per coordinate) by conjugate gradients from `x0`, preconditioned by the
+        grown factor without its pending closures (`GrowingLaplacian.solve(fold=False)`,
+        `A₀ ⪯ A`), until `F(x)` is certified within `solve_tolerance` of its minimum:
+        `F(x) - min F = rᵀ A⁻¹ r ≤ rᵀ A₀⁻¹ r`, which conjugate gradients computes anyway.
+        Returns None when `BOUNDED_MAX_ITERATIONS` do not certify it (the factor is stale:
+        the caller folds the closures in or rebuilds)."""
+        n, c = len(b), d.shape[1]
+        ei, ek = self._ei.view, self._ek.view
+        c0 = float((w[:, None] * d * d).sum())
+        b = np.array(b, dtype=np.float64).reshape(n, c)
+        b[0] = 0.0
+
+        def apply(x: NDArray) -> NDArray:
+            diff = w[:, None] * (x[ek] - x[ei])
+            out = np.empty((n, c))
+            for j in range(c):
+                out[:, j] = np.bincount(ek, diff[:, j], n) - np.bincount(ei, diff[:, j], n)
+            out[0] = 0.0
+            return out
+
+        def precondition(r: NDArray) -> NDArray:
+            return laplacian.solve(r.reshape(n, 1, c), fold=False)[:, 0, :]
+
+        x = np.array(x0, dtype=np.float64).reshape(n, c)
+        x[0] = 0.0
+        r = b - apply(x)
+        z = precondition(r)
+        rz = float((r * z).sum())
+        p = z
+        limit = self.solve_tolerance / (1.0 + self.solve_tolerance)
+        for iteration in range(BOUNDED_MAX_ITERATIONS + 1):
+            F = c0 - float((b * x).sum()) - float((r * x).sum())
+            if rz <= limit * F:
+                self.stats.bounded_solves += 1
+                self.stats.bounded_iterations += iteration
+                bound = rz / (F - rz) if rz < F else 0.0
+                self.stats.max_solve_bound = max(self.stats.max_solve_bound, bound)
+                return x
+            if iteration == BOUNDED_MAX_ITERATIONS:
+                break
+            Ap = apply(p)
+            alpha = rz / float((p * Ap).sum())
+            x = x + alpha * p
+            r = r - alpha * Ap
+            z = precondition(r)
+            rz_new = float((r * z).sum())
+            p = z + (rz_new / rz) * p
+            rz = rz_new
+        self.stats.bounded_failures += 1
+        return None
+
+    def _joint_due(self, m: int) -> bool:
+        """Whether the joint correction is recomputed at this solve: once the constraints
+        since the last one reach `joint_growth` of those it saw and, when estimates may lag
+        (`defer_tolerance` > 0), only if the last solve's χ² per constraint rose by more than
+        that tolerance above the one right after the last correction (a correction that still
+        fits the graph as well is carried on: the χ² per constraint of an optimum stays about
+        the graph's degrees of freedom per constraint, whatever its size)."""
+        if m - self._joint_edges < self.joint_growth * self._joint_edges:
+            return False
+        if self.defer_tolerance == 0.0 or self.joint_growth == 0.0 or self._joint_chi2 is None:
+            return True
+        now = self._solved_chi2 / max(self._chi2_edges, 1)
+        return now > (1.0 + self.defer_tolerance) * self._joint_chi2
 
     def _lagged_positions(
         self, n: int, chain: NDArray, rotation: NDArray, d: NDArray, exact: bool
@@ -597,6 +820,11 @@ def _inverse_weight_block(mu: float, z: complex) -> NDArray:
     zr, zi = z.real, z.imag
     det = mu * mu - zr * zr - zi * zi
     return np.array([[(mu - zr) / det, -zi / det], [-zi / det, (mu + zr) / det]])
+
+
+def _columns(v: NDArray) -> NDArray:
+    """Complex `x + iy` as `(.., 2)` real columns."""
+    return np.stack([v.real, v.imag], axis=-1)
 
 
 def _scatter_complex(ei: NDArray, ek: NDArray, v: NDArray, n: int) -> NDArray:
