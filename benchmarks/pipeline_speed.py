@@ -1,6 +1,19 @@
-"""Real-time factor of the whole pipeline in the loop (issue 6: at least 10x on the office route).
+"""Real-time factor of the whole pipeline in the loop (issue 6: at least 10x on the office route;
+issue 13: at least 20x on every shipped route with GPS on).
 
     .venv/bin/python -m benchmarks.pipeline_speed [--repeats 2] [--route loop]
+    .venv/bin/python -m benchmarks.pipeline_speed --all [--routes campus/short ...] \
+        [--json OUT.json] [--against BEFORE.json]
+
+`--all` runs every route of every world in `worlds/` (or those `--routes` names) once, GPS
+on wherever the world has it, baselines off, and prints one table: simulated seconds, the
+loop's wall and process CPU seconds, the real-time factor by each, each module's share of the
+loop (from the pipeline's own timers; "other" is the rest: the loop's glue, keyframing, GPS
+attachment), keyframes, closures sent, linslam's aligned ATE and a digest of the online
+estimate (equal digests: bit-identical results). `--json` keeps the rows; `--against` a file
+written by another version of the code (e.g. `git worktree add /tmp/before <commit>`, then
+this command with `--json` from that folder) adds the speed-up by wall and CPU time and
+whether keyframes, closures and estimates are identical.
 
 The office world's route (720-beam lidar at 10 Hz) is run three ways, measured in the same
 process, each `--repeats` times (the fastest run counts: the machine is shared):
@@ -20,9 +33,13 @@ baselines of the same graph for comparison with the back-end.
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
 import os
 import time
 from pathlib import Path
+
+import numpy as np
 
 WORLDS = Path(__file__).resolve().parents[1] / "worlds"
 
@@ -71,12 +88,156 @@ def _full(world_path: Path, route: str | None, baselines: bool = False):
     return (data.duration_s, t.loop_wall_s, t.loop_cpu_s), data, compute_metrics(data)
 
 
+_MODULES = ("simulation", "odometry", "loop_closure", "outliers", "backend")
+
+
+def _shipped_routes() -> list[tuple[Path, str]]:
+    from sim.world.config import load_world
+
+    return [
+        (path, route) for path in sorted(WORLDS.glob("*.yaml")) for route in load_world(path).routes
+    ]
+
+
+def _route_row(world_path: Path, route: str) -> dict:
+    """One route in the loop, GPS on (where the world has it), no baselines."""
+    from sim.harness.loop import simulate_and_estimate
+    from sim.harness.metrics import absolute_trajectory_error
+    from sim.harness.run_data import ExperimentConfig
+
+    config = ExperimentConfig(str(world_path), route=route, gps=True, baselines=False)
+    data = simulate_and_estimate(config, progress=False, threads=1)
+    t = data.timings
+    online = np.ascontiguousarray(data.estimates["linslam"], dtype=np.float64)
+    closures = [(c.i, c.k, *c.T_ik.as_array()) for c in data.frontend.closures]
+    odometry = data.frontend.keyframe_odometry_poses
+    # closures the solver admitted that are off the ground truth (the run's own labels)
+    from frontends.offline import LabelThresholds
+    from linslam.se2 import between_batch
+
+    label = LabelThresholds()
+    admitted = [
+        c for c, b in zip(data.frontend.closures, data.backend.closures, strict=True) if b.in_solver
+    ]
+    false = 0
+    if admitted:
+        ends = np.array([(c.i, c.k) for c in admitted])
+        true_ik = between_batch(data.truth[ends[:, 0]], data.truth[ends[:, 1]])
+        error = between_batch(true_ik, np.array([c.T_ik.as_array() for c in admitted]))
+        false = int(
+            np.sum(
+                (np.hypot(error[:, 0], error[:, 1]) > label.max_translation_m)
+                | (np.degrees(np.abs(error[:, 2])) > label.max_rotation_deg)
+            )
+        )
+    shares = {m: getattr(t, f"{m}_s") / t.loop_wall_s for m in _MODULES}
+    shares["other"] = 1.0 - sum(shares.values())
+    return {
+        "route": f"{world_path.stem}/{route}",
+        "gps": bool(data.gps_used),
+        "simulated_s": float(data.duration_s),
+        "wall_s": float(t.loop_wall_s),
+        "cpu_s": float(t.loop_cpu_s),
+        "load": float(os.getloadavg()[0]),
+        "shares": shares,
+        "keyframes": len(data.frontend.keyframes),
+        "closures": len(closures),
+        "false_admitted": false,
+        "ate_m": float(absolute_trajectory_error(data.truth, online)),
+        # digests of what the run produced: equal digests, bit-identical results
+        "digest": {
+            "keyframes": hashlib.sha1(np.ascontiguousarray(odometry).tobytes()).hexdigest()[:12],
+            "closures": hashlib.sha1(np.array(closures, dtype=np.float64).tobytes()).hexdigest()[
+                :12
+            ],
+            "estimate": hashlib.sha1(online.tobytes()).hexdigest()[:12],
+        },
+    }
+
+
+def _table(rows: list[dict], against: dict[str, dict] | None) -> None:
+    header = (
+        "| route | GPS | simulated s | wall s | CPU s | RTF wall | RTF CPU | load | "
+        + " | ".join(_MODULES)
+        + " | other | keyframes | closures (false admitted) | ATE m |"
+    )
+    if against is not None:
+        header += " wall speed-up | CPU speed-up | identical |"
+    print(header)
+    print("|" + "---|" * (header.count("|") - 1))
+    for r in rows:
+        line = (
+            f"| {r['route']} | {'on' if r['gps'] else '-'} | {r['simulated_s']:.1f} | "
+            f"{r['wall_s']:.1f} | {r['cpu_s']:.1f} | {r['simulated_s'] / r['wall_s']:.1f} | "
+            f"{r['simulated_s'] / r['cpu_s']:.1f} | {r['load']:.1f} | "
+            + " | ".join(f"{r['shares'][m]:.0%}" for m in (*_MODULES, "other"))
+            + f" | {r['keyframes']} | {r['closures']} ({r.get('false_admitted', '?')}) | "
+            f"{r['ate_m']:.4f} |"
+        )
+        before = None if against is None else against.get(r["route"])
+        if before is not None:
+            same = [
+                k
+                for k in ("keyframes", "closures", "estimate")
+                if before["digest"][k] == r["digest"][k]
+            ]
+            identical = "all" if len(same) == 3 else (", ".join(same) or "no")
+            line += (
+                f" {before['wall_s'] / r['wall_s']:.2f}x | {before['cpu_s'] / r['cpu_s']:.2f}x | "
+                f"{identical} (ATE before {before['ate_m']:.4f}) |"
+            )
+        elif against is not None:
+            line += " - | - | - |"
+        print(line)
+
+
+def _all_routes(args: argparse.Namespace) -> None:
+    selected = _shipped_routes()
+    if args.routes:
+        names = {f"{w.stem}/{r}": (w, r) for w, r in selected}
+        unknown = [name for name in args.routes if name not in names]
+        if unknown:
+            raise SystemExit(
+                f"pipeline_speed: no route {', '.join(unknown)}; shipped: {', '.join(names)}"
+            )
+        selected = [names[name] for name in args.routes]
+    rows = []
+    for world_path, route in selected:
+        rows.append(_route_row(world_path, route))
+        r = rows[-1]
+        print(
+            f"{r['route']}: {r['simulated_s']:.0f} s simulated, {r['wall_s']:.1f} s wall, "
+            f"{r['cpu_s']:.1f} s CPU (load {r['load']:.1f})",
+            flush=True,
+        )
+        if args.json is not None:  # kept after every route: a long sweep can be read early
+            args.json.write_text(json.dumps(rows, indent=1))
+    against = None
+    if args.against is not None:
+        against = {r["route"]: r for r in json.loads(args.against.read_text())}
+    print()
+    print(
+        f"{os.cpu_count()} cores; the loop runs on one thread; load: the 1-minute average "
+        "at the end of each route"
+    )
+    _table(rows, against)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--world", type=Path, default=WORLDS / "office.yaml")
     parser.add_argument("--route", default=None)
+    parser.add_argument("--all", action="store_true", help="every shipped route, GPS on: a table")
+    parser.add_argument("--routes", nargs="*", default=None, help="with --all: world/route names")
+    parser.add_argument("--json", type=Path, default=None, help="with --all: write the rows")
+    parser.add_argument(
+        "--against", type=Path, default=None, help="with --all: rows of another version"
+    )
     args = parser.parse_args()
+    if args.all:
+        _all_routes(args)
+        return
 
     sim_only = min(
         (_simulator_alone(args.world, args.route) for _ in range(args.repeats)), key=lambda r: r[1]

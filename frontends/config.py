@@ -144,6 +144,10 @@ class LoopClosureConfig(_Frozen):
     fit_inlier_factor: float = Field(0.5, gt=0)
     fit_weakest_factor: float = Field(3.0, gt=0)  # weakest-direction σ against the odometry's
     ambiguity_shifts_m: tuple[float, ...] = (1.5, 3.0)
+    # how the uniqueness test looks for other poses: "correlative" scores every placement
+    # within the largest shift (one branch-and-bound search, then the aliases registered),
+    # "shifts" registers from the shifted starts (before issue 13's speed work; 10x slower)
+    uniqueness_search: Literal["correlative", "shifts"] = "correlative"
     ambiguity_distance_m: float = Field(0.5, gt=0)
     ambiguity_margin: float = Field(0.05, ge=0, le=1)
     # the closure's covariance: covariance_scale · σ_r² H⁻¹ of its point-to-line registration

@@ -8,8 +8,8 @@ front-end's odometry), started from the back-end's relative estimate: first with
 (a wide basin for the estimate's drift), then fine ones. KISS-ICP returns only a pose, so the
 acceptance test is ours: inlier ratio and residual at a distance threshold, agreement with the
 prior, a scan geometry that constrains every direction (aisles alias along their axis), and
-uniqueness: registrations started a few metres off along each axis must not find a different
-pose that fits as well (a road's lookalike stretch, the next aisle). The accepted pose is
+uniqueness: no different pose within a few metres may fit as well (a road's lookalike
+stretch, the next aisle), every placement there scored by correlative matching. The accepted pose is
 polished point-to-line (`frontends.point_to_line`), whose information matrix, scaled by a factor
 calibrated against ground truth, is the closure's covariance.
 
@@ -350,7 +350,10 @@ class LoopClosureVerifier:
         verdict = self._verdict(
             i, k, estimate, prior, T_ik, inlier_ratio, rmse, keyframes[k].confidence
         )
-        if verdict.accepted and c.ambiguity_shifts_m and self._ambiguous(query, local, T_ik):
+        unique = (
+            self._ambiguous if c.uniqueness_search == "correlative" else self._ambiguous_by_shifts
+        )
+        if verdict.accepted and c.ambiguity_shifts_m and unique(query, local, T_ik):
             verdict = dataclasses.replace(verdict, reason="ambiguous")
         if raw is not None:
             verdict = dataclasses.replace(
@@ -370,9 +373,46 @@ class LoopClosureVerifier:
         return float(inliers.mean()), rmse
 
     def _ambiguous(self, query: NDArray[np.float64], local: _LocalMap, T_ik: SE2) -> bool:
-        """The uniqueness test: registrations started from the accepted pose shifted by
-        `ambiguity_shifts_m` along each axis must not settle on a clearly different pose that
-        fits about as well (a road's lookalike stretch, the next aisle, a tree row)."""
+        """The uniqueness test: no clearly different pose (at least `ambiguity_distance_m`
+        from `T_ik`) within `max(ambiguity_shifts_m)` of it along each axis and within the
+        prior test's rotation bound may fit about as well (inlier ratio within
+        `ambiguity_margin` of the closure's, residual within `max_rmse_m`): a road's lookalike
+        stretch, the next aisle, a tree row. Every placement of that window is scored by
+        correlative matching against the local map (exact branch and bound,
+        `frontends.correlative`); those that score nearly as well as the best, away from
+        `T_ik`, are registered (fine voxels) and scored as the closure was. One search
+        instead of registrations from shifted starts (`_ambiguous_by_shifts`, the config's
+        `uniqueness_search: shifts`): every placement of the window is seen, not only where
+        8 starts settle, for a fraction of their time (docs/decisions.md)."""
+        c = self.config
+        best, _ = self._score(query, local, T_ik)
+        peaks = correlative_search(
+            query[:, :2],
+            local.grid,
+            T_ik,
+            max(c.ambiguity_shifts_m),
+            math.radians(c.max_prior_rotation_deg),
+            # the closure's own peak and, at least `ambiguity_distance_m` from every better
+            # one, the next best: a lookalike on each side of a corridor or road
+            peaks=3,
+            separation_m=c.ambiguity_distance_m,
+        )
+        for peak in peaks:
+            if math.hypot(peak.T.x - T_ik.x, peak.T.y - T_ik.y) < c.ambiguity_distance_m:
+                continue
+            T = self._align(query, local.fine, se2_to_matrix4(peak.T), c.fine_voxel_m)
+            other = SE2.from_matrix(T)
+            if math.hypot(other.x - T_ik.x, other.y - T_ik.y) < c.ambiguity_distance_m:
+                continue
+            ratio, rmse = self._score(query, local, other)
+            if ratio >= best - c.ambiguity_margin and rmse <= c.max_rmse_m:
+                return True
+        return False
+
+    def _ambiguous_by_shifts(self, query: NDArray[np.float64], local: _LocalMap, T_ik: SE2) -> bool:
+        """The uniqueness test before issue 13's speed work: registrations (coarse, then
+        fine voxels) started from `T_ik` shifted by `ambiguity_shifts_m` along each axis
+        must not settle on a clearly different pose that fits about as well."""
         c = self.config
         best, _ = self._score(query, local, T_ik)
         for shift in c.ambiguity_shifts_m:

@@ -130,6 +130,7 @@ def simulate_and_estimate(
     collision = None
     scan_s = 0.0
     solver_s_at_keyframe: list[float] = []  # the back-end's seconds so far, at each keyframe
+    keyframe_times: list[float] = []  # grown with the keyframes: O(1) per keyframe, not O(N)
     start = time.perf_counter()
     cpu_start = time.process_time()
     with Simulation(world, route=route, seed=config.seed) as sim:
@@ -149,9 +150,9 @@ def simulate_and_estimate(
                     )
                     if result.keyframe is not None:
                         solver_s_at_keyframe.append(backend.timings.solver_s)
+                        keyframe_times.append(frontend.keyframes[-1].t_s)
                     if result.keyframe is not None and gps_world:
-                        times = [kf.t_s for kf in frontend.keyframes]
-                        for k, fix in attacher.on_keyframe(times):
+                        for k, fix in attacher.on_keyframe(keyframe_times):
                             if gps_on:
                                 backend.add_gps(k, fix.lat_deg, fix.lon_deg, fix.sigma_m)
                     scan_s += time.perf_counter() - tic
@@ -169,8 +170,7 @@ def simulate_and_estimate(
             bar.close()
     simulated_until = time.perf_counter()  # the rest of the loop's time is the back-end's
     if gps_world:
-        times = [kf.t_s for kf in frontend.keyframes]
-        for k, fix in attacher.on_end(times):
+        for k, fix in attacher.on_end(keyframe_times):
             if gps_on:
                 backend.add_gps(k, fix.lat_deg, fix.lon_deg, fix.sigma_m)
     backend.finish()
