@@ -323,9 +323,18 @@ class LoopClosureVerifier:
     def verify(
         self, keyframes: list[Keyframe], estimate: NDArray[np.float64], i: int, k: int
     ) -> LoopVerdict:
-        """Verify candidate `i` for keyframe `k` given the back-end's `(N, 3)` estimate."""
+        """Verify candidate `i` for keyframe `k` given the back-end's `(N, 3)` estimate.
+
+        A keyframe whose scan geometry cannot fix every direction (`min_confidence`) is
+        never accepted, so it is not registered: its verdict is "degenerate" without scores
+        (the registration would only tell which other test it fails too)."""
         c = self.config
         prior = SE2.from_array(compose_batch(inverse_batch(estimate[i]), estimate[k]))
+        if keyframes[k].confidence < c.min_confidence:
+            verdict = self._verdict(
+                i, k, estimate, prior, prior, 0.0, math.inf, keyframes[k].confidence
+            )
+            return dataclasses.replace(verdict, reason="degenerate")
         local = self._local_map(keyframes, i, k - c.min_keyframe_gap)
         query = keyframes[k].points_query
         if len(query) == 0 or local.tree is None:
@@ -374,8 +383,8 @@ class LoopClosureVerifier:
 
     def _ambiguous(self, query: NDArray[np.float64], local: _LocalMap, T_ik: SE2) -> bool:
         """The uniqueness test: no clearly different pose (at least `ambiguity_distance_m`
-        from `T_ik`) within `max(ambiguity_shifts_m)` of it along each axis and within the
-        prior test's rotation bound may fit about as well (inlier ratio within
+        from `T_ik`) within `max(ambiguity_shifts_m)` of it along each axis, at the headings a
+        registration from there could reach, may fit about as well (inlier ratio within
         `ambiguity_margin` of the closure's, residual within `max_rmse_m`): a road's lookalike
         stretch, the next aisle, a tree row. Every placement of that window is scored by
         correlative matching against the local map (exact branch and bound,
@@ -386,14 +395,23 @@ class LoopClosureVerifier:
         8 starts settle, for a fraction of their time (docs/decisions.md)."""
         c = self.config
         best, _ = self._score(query, local, T_ik)
+        # the headings a registration from a shifted start can settle at: those that move the
+        # scan's far points (90th percentile of range) by at most its coarse correspondence
+        # distance (1.5 voxels), within the prior test's bound
+        reach = float(np.percentile(np.hypot(query[:, 0], query[:, 1]), 90))
+        window_rad = min(
+            1.5 * c.coarse_voxel_m / max(reach, c.coarse_voxel_m),
+            math.radians(c.max_prior_rotation_deg),
+        )
         peaks = correlative_search(
             query[:, :2],
             local.grid,
             T_ik,
             max(c.ambiguity_shifts_m),
-            math.radians(c.max_prior_rotation_deg),
-            # the closure's own peak and, at least `ambiguity_distance_m` from every better
-            # one, the next best: a lookalike on each side of a corridor or road
+            window_rad,
+            # the closure's own peak and the two best at least `ambiguity_distance_m` from
+            # every better one: an alias that fits within the margin scores near the best, above
+            # the ~0.8 of the closure's own peak at that distance along a corridor or road
             peaks=3,
             separation_m=c.ambiguity_distance_m,
         )
