@@ -1,5 +1,7 @@
-"""Real-time factor of the whole pipeline in the loop (issue 6: at least 10x on the office route;
-issue 13: at least 20x on every shipped route with GPS on).
+"""Real-time factor of the whole pipeline in the loop, on one route or on every shipped route.
+
+Targets: issue 6, at least 10x on the office route; issue 13, at least 20x on every shipped
+route with GPS on.
 
     .venv/bin/python -m benchmarks.pipeline_speed [--repeats 2] [--route loop]
     .venv/bin/python -m benchmarks.pipeline_speed --all [--routes campus/short ...] \
@@ -8,15 +10,18 @@ issue 13: at least 20x on every shipped route with GPS on).
 `--all` runs every route of every world in `worlds/` (or those `--routes` names) once, GPS
 on wherever the world has it, baselines off, and prints one table: simulated seconds, the
 loop's wall and process CPU seconds, the real-time factor by each, each module's share of the
-loop (from the pipeline's own timers; "other" is the rest: the loop's glue, keyframing, GPS
-attachment), keyframes, closures sent, linslam's aligned ATE and a digest of the online
-estimate (equal digests: bit-identical results). `--json` keeps the rows; `--against` a file
+loop (from the pipeline's own timers; "other" is the rest: mostly the keyframe covariances'
+second registration and line maps, then keyframing and the loop's glue), keyframes, closures
+sent (and how many the solver admitted off the ground truth by 0.3 m / 2°), linslam's aligned
+ATE, and digests of the keyframes, the closures and the online estimate (equal digests:
+bit-identical results). `--json` keeps the rows; `--against` a file
 written by another version of the code (e.g. `git worktree add /tmp/before <commit>`, then
 this command with `--json` from that folder) adds the speed-up by wall and CPU time and
 whether keyframes, closures and estimates are identical.
 
-The office world's route (720-beam lidar at 10 Hz) is run three ways, measured in the same
-process, each `--repeats` times (the fastest run counts: the machine is shared):
+Without `--all`, the office world's route (720-beam lidar at 10 Hz) is run three ways,
+measured in the same process, each `--repeats` times (the fastest run counts: the machine is
+shared):
 
 1. the simulator alone (every event, nothing consumes them);
 2. simulator + front-end (KISS-ICP, keyframes, loop closures) on an odometry-only back-end;
@@ -24,7 +29,7 @@ process, each `--repeats` times (the fastest run counts: the machine is shared):
    online back-end in the loop (`sim.harness.loop.simulate_and_estimate`, baselines off).
 
 The real-time factor is simulated seconds over wall seconds of the loop; the CPU column is
-the same over process CPU time, which other users' load does not inflate (the load average
+the same over process CPU time, which other users' load inflates far less (the load average
 is printed for that reason). Ratios are against the simulator alone. Then the full
 pipeline's per-module time (from its own timers) and its share of the loop, and the
 baselines of the same graph for comparison with the back-end.
