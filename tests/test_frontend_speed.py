@@ -3,9 +3,11 @@
 The loop closure's uniqueness test scores every placement of its window by correlative
 matching instead of registering from eight shifted starts; both must reach the same verdict
 on a scene that aliases (posts every 2 m along a corridor) and on one that does not (an
-irregular room), closures and scores otherwise equal.
+irregular room), closures and scores otherwise equal. A degenerate keyframe's candidates,
+never accepted, are rejected without registration.
 """
 
+import dataclasses
 import math
 
 import numpy as np
@@ -100,3 +102,29 @@ def test_correlative_uniqueness_reaches_the_verdict_of_shifted_registrations(sce
     truth = (pose_i.inverse() @ pose_k).as_array()
     assert np.abs(correlative.T_ik.as_array()[:2] - truth[:2]).max() < 0.02
     assert abs(correlative.T_ik.theta - truth[2]) < math.radians(0.2)
+
+
+def test_a_degenerate_keyframe_is_rejected_without_registration(monkeypatch):
+    """A keyframe whose scan cannot fix every direction (a bare corridor) is never accepted,
+    whatever its registration would find, so its candidates are not registered: the verdict
+    is "degenerate" and no KISS-ICP call is made."""
+    from frontends.odometry import scan_confidence
+
+    rng = np.random.default_rng(1)
+    bare = [(-60.0, -2.0, 60.0, -2.0), (-60.0, 2.0, 60.0, 2.0)]
+    poses = [SE2(-0.5, 0.0, 0.0), SE2(0.0, 0.0, 0.0), SE2(0.5, 0.0, 0.0), SE2(0.2, 0.1, 0.0)]
+    keyframes = []
+    for j, T in enumerate(poses):
+        points = _scan(bare, T, 8.0, rng)
+        kf = _keyframe(j, points, T)
+        confidence, _ = scan_confidence(points)
+        keyframes.append(dataclasses.replace(kf, confidence=confidence))
+    config = LoopClosureConfig(min_keyframe_gap=1, local_map_keyframes=1)
+    assert keyframes[3].confidence < config.min_confidence
+    estimate = np.array([T.as_array() for T in poses])
+    verifier = LoopClosureVerifier(config, 30.0)
+    calls = []
+    monkeypatch.setattr(verifier, "_align", lambda *a, **k: calls.append(a) or a[2])
+    verdict = verifier.verify(keyframes, estimate, 1, 3)
+    assert verdict.reason == "degenerate" and not verdict.accepted
+    assert calls == []
