@@ -10,8 +10,8 @@ acceptance test is ours: inlier ratio and residual at a distance threshold, agre
 prior, a scan geometry that constrains every direction (aisles alias along their axis), and
 uniqueness: no different pose within a few metres may fit as well (a road's lookalike
 stretch, the next aisle), every placement there scored by correlative matching. The accepted
-pose is polished point-to-line (`frontends.point_to_line`), whose information matrix, scaled by a factor
-calibrated against ground truth, is the closure's covariance.
+pose is polished point-to-line (`frontends.point_to_line`), whose information matrix, scaled
+by a factor calibrated against ground truth, is the closure's covariance.
 
 Measured on campus/long_loop with a 30 m lidar (odometry drifts 1.3 m before the loop closes):
 with KISS-ICP's pose alone the true closures failed the inlier test and 71 closures were
