@@ -419,13 +419,25 @@ class LoopClosureVerifier:
             if math.hypot(peak.T.x - T_ik.x, peak.T.y - T_ik.y) < c.ambiguity_distance_m:
                 continue
             T = self._align(query, local.fine, se2_to_matrix4(peak.T), c.fine_voxel_m)
-            other = SE2.from_matrix(T)
-            if math.hypot(other.x - T_ik.x, other.y - T_ik.y) < c.ambiguity_distance_m:
-                continue
-            ratio, rmse = self._score(query, local, other)
-            if ratio >= best - c.ambiguity_margin and rmse <= c.max_rmse_m:
+            if self._alias(query, local, T_ik, SE2.from_matrix(T), best):
                 return True
         return False
+
+    def _alias(
+        self,
+        query: NDArray[np.float64],
+        local: _LocalMap,
+        T_ik: SE2,
+        other: SE2,
+        best: float,
+    ) -> bool:
+        """`other` is a clearly different pose (at least `ambiguity_distance_m` from `T_ik`)
+        that fits about as well as the closure's inlier ratio `best`."""
+        c = self.config
+        if math.hypot(other.x - T_ik.x, other.y - T_ik.y) < c.ambiguity_distance_m:
+            return False
+        ratio, rmse = self._score(query, local, other)
+        return ratio >= best - c.ambiguity_margin and rmse <= c.max_rmse_m
 
     def _ambiguous_by_shifts(self, query: NDArray[np.float64], local: _LocalMap, T_ik: SE2) -> bool:
         """The uniqueness test before issue 13's speed work: registrations (coarse, then
@@ -438,11 +450,7 @@ class LoopClosureVerifier:
                 start = SE2(T_ik.x + dx, T_ik.y + dy, T_ik.theta)
                 T = self._align(query, local.coarse, se2_to_matrix4(start), c.coarse_voxel_m)
                 T = self._align(query, local.fine, T, c.fine_voxel_m)
-                other = SE2.from_matrix(T)
-                if math.hypot(other.x - T_ik.x, other.y - T_ik.y) < c.ambiguity_distance_m:
-                    continue
-                ratio, rmse = self._score(query, local, other)
-                if ratio >= best - c.ambiguity_margin and rmse <= c.max_rmse_m:
+                if self._alias(query, local, T_ik, SE2.from_matrix(T), best):
                     return True
         return False
 
