@@ -8,10 +8,10 @@ front-end's odometry), started from the back-end's relative estimate: first with
 (a wide basin for the estimate's drift), then fine ones. KISS-ICP returns only a pose, so the
 acceptance test is ours: inlier ratio and residual at a distance threshold, agreement with the
 prior, a scan geometry that constrains every direction (aisles alias along their axis), and
-uniqueness: registrations started a few metres off along each axis must not find a different
-pose that fits as well (a road's lookalike stretch, the next aisle). The accepted pose is
-polished point-to-line (`frontends.point_to_line`), whose information matrix, scaled by a factor
-calibrated against ground truth, is the closure's covariance.
+uniqueness: no different pose within a few metres may fit as well (a road's lookalike
+stretch, the next aisle), every placement there scored by correlative matching. The accepted
+pose is polished point-to-line (`frontends.point_to_line`), whose information matrix, scaled
+by a factor calibrated against ground truth, is the closure's covariance.
 
 Measured on campus/long_loop with a 30 m lidar (odometry drifts 1.3 m before the loop closes):
 with KISS-ICP's pose alone the true closures failed the inlier test and 71 closures were
@@ -333,9 +333,18 @@ class LoopClosureVerifier:
     def verify(
         self, keyframes: list[Keyframe], estimate: NDArray[np.float64], i: int, k: int
     ) -> LoopVerdict:
-        """Verify candidate `i` for keyframe `k` given the back-end's `(N, 3)` estimate."""
+        """Verify candidate `i` for keyframe `k` given the back-end's `(N, 3)` estimate.
+
+        A keyframe whose scan geometry cannot fix every direction (`min_confidence`) is
+        never accepted, so it is not registered: its verdict is "degenerate" without scores
+        (the registration would only tell which other test it fails too)."""
         c = self.config
         prior = SE2.from_array(compose_batch(inverse_batch(estimate[i]), estimate[k]))
+        if keyframes[k].confidence < c.min_confidence:
+            verdict = self._verdict(
+                i, k, estimate, prior, prior, 0.0, math.inf, keyframes[k].confidence
+            )
+            return dataclasses.replace(verdict, reason="degenerate")
         local = self._local_map(keyframes, i, k - c.min_keyframe_gap)
         query = keyframes[k].points_query
         if len(query) == 0 or local.tree is None:
@@ -360,7 +369,10 @@ class LoopClosureVerifier:
         verdict = self._verdict(
             i, k, estimate, prior, T_ik, inlier_ratio, rmse, keyframes[k].confidence
         )
-        if verdict.accepted and c.ambiguity_shifts_m and self._ambiguous(query, local, T_ik):
+        unique = (
+            self._ambiguous if c.uniqueness_search == "correlative" else self._ambiguous_by_shifts
+        )
+        if verdict.accepted and c.ambiguity_shifts_m and unique(query, local, T_ik):
             verdict = dataclasses.replace(verdict, reason="ambiguous")
         if raw is not None:
             verdict = dataclasses.replace(
@@ -380,9 +392,67 @@ class LoopClosureVerifier:
         return float(inliers.mean()), rmse
 
     def _ambiguous(self, query: NDArray[np.float64], local: _LocalMap, T_ik: SE2) -> bool:
-        """The uniqueness test: registrations started from the accepted pose shifted by
-        `ambiguity_shifts_m` along each axis must not settle on a clearly different pose that
-        fits about as well (a road's lookalike stretch, the next aisle, a tree row)."""
+        """The uniqueness test: no clearly different pose (at least `ambiguity_distance_m`
+        from `T_ik`) within `max(ambiguity_shifts_m)` of it along each axis, at the headings a
+        registration from there could reach, may fit about as well (inlier ratio within
+        `ambiguity_margin` of the closure's, residual within `max_rmse_m`): a road's lookalike
+        stretch, the next aisle, a tree row. Every placement of that window is scored by
+        correlative matching against the local map (exact branch and bound,
+        `frontends.correlative`); those that score nearly as well as the best, away from
+        `T_ik`, are registered (fine voxels) and scored as the closure was. One search
+        instead of registrations from shifted starts (`_ambiguous_by_shifts`, the config's
+        `uniqueness_search: shifts`): every placement of the window is seen, not only where
+        8 starts settle, for a fraction of their time (docs/decisions.md)."""
+        c = self.config
+        best, _ = self._score(query, local, T_ik)
+        # the headings a registration from a shifted start can settle at: those that move the
+        # scan's far points (90th percentile of range) by at most its coarse correspondence
+        # distance (1.5 voxels), within the prior test's bound
+        reach = float(np.percentile(np.hypot(query[:, 0], query[:, 1]), 90))
+        window_rad = min(
+            1.5 * c.coarse_voxel_m / max(reach, c.coarse_voxel_m),
+            math.radians(c.max_prior_rotation_deg),
+        )
+        peaks = correlative_search(
+            query[:, :2],
+            local.grid,
+            T_ik,
+            max(c.ambiguity_shifts_m),
+            window_rad,
+            # the closure's own peak and the two best at least `ambiguity_distance_m` from
+            # every better one: an alias that fits within the margin scores near the best, above
+            # the ~0.8 of the closure's own peak at that distance along a corridor or road
+            peaks=3,
+            separation_m=c.ambiguity_distance_m,
+        )
+        for peak in peaks:
+            if math.hypot(peak.T.x - T_ik.x, peak.T.y - T_ik.y) < c.ambiguity_distance_m:
+                continue
+            T = self._align(query, local.fine, se2_to_matrix4(peak.T), c.fine_voxel_m)
+            if self._alias(query, local, T_ik, SE2.from_matrix(T), best):
+                return True
+        return False
+
+    def _alias(
+        self,
+        query: NDArray[np.float64],
+        local: _LocalMap,
+        T_ik: SE2,
+        other: SE2,
+        best: float,
+    ) -> bool:
+        """`other` is a clearly different pose (at least `ambiguity_distance_m` from `T_ik`)
+        that fits about as well as the closure's inlier ratio `best`."""
+        c = self.config
+        if math.hypot(other.x - T_ik.x, other.y - T_ik.y) < c.ambiguity_distance_m:
+            return False
+        ratio, rmse = self._score(query, local, other)
+        return ratio >= best - c.ambiguity_margin and rmse <= c.max_rmse_m
+
+    def _ambiguous_by_shifts(self, query: NDArray[np.float64], local: _LocalMap, T_ik: SE2) -> bool:
+        """The uniqueness test before issue 13's speed work: registrations (coarse, then
+        fine voxels) started from `T_ik` shifted by `ambiguity_shifts_m` along each axis
+        must not settle on a clearly different pose that fits about as well."""
         c = self.config
         best, _ = self._score(query, local, T_ik)
         for shift in c.ambiguity_shifts_m:
@@ -390,11 +460,7 @@ class LoopClosureVerifier:
                 start = SE2(T_ik.x + dx, T_ik.y + dy, T_ik.theta)
                 T = self._align(query, local.coarse, se2_to_matrix4(start), c.coarse_voxel_m)
                 T = self._align(query, local.fine, T, c.fine_voxel_m)
-                other = SE2.from_matrix(T)
-                if math.hypot(other.x - T_ik.x, other.y - T_ik.y) < c.ambiguity_distance_m:
-                    continue
-                ratio, rmse = self._score(query, local, other)
-                if ratio >= best - c.ambiguity_margin and rmse <= c.max_rmse_m:
+                if self._alias(query, local, T_ik, SE2.from_matrix(T), best):
                     return True
         return False
 
