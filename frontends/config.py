@@ -161,10 +161,13 @@ class LoopClosureConfig(_Frozen):
     # (`frontends.uncertainty.calibrate_closure_noise`, checked in test_frontend_office.py)
     point_to_line: bool = True
     covariance_scale: float = Field(11.0, gt=0)
-    # the simulated path's closures: σ_r² H⁻¹ unscaled plus the floors plus the local map's
-    # smear, from the odometry's own step covariances and their measured correlation
-    # (`frontends.closure_noise`); False: the fitted scale above
-    map_smear: bool = True
+    # True: the simulated path's closures get σ_r² H⁻¹ unscaled plus the floors plus the
+    # local map's smear, from the odometry's own step covariances and their measured
+    # correlation (`frontends.closure_noise`): NEES/3 in [0.5, 2] on every shipped route,
+    # where the scale above leaves warehouse/drift at 2.17; off by default because it
+    # costs the office loop issue 6's target (linslam 0.52x odometry's ATE against 0.44x,
+    # docs/decisions.md)
+    map_smear: bool = False
     sigma_xy_floor_m: float = Field(0.002, gt=0)
     sigma_theta_floor_deg: float = Field(0.01, gt=0)
 

@@ -99,10 +99,9 @@ def test_office_noise_model_defaults_agree_with_ground_truth(office, truth_keyfr
 
 
 def test_office_loop_closure_covariance_matches_its_errors(office, truth_keyframes):
-    """Each closure's covariance comes from its own registration (point-to-line information
-    and the smear of its odometry-placed local map, `frontends.closure_noise`; no fitted
-    scale): consistent on average, and it tells good closures from poor ones (the worse half
-    by claimed σ errs more)."""
+    """Each closure's covariance comes from its own registration (point-to-line information,
+    scaled by the factor calibrated on the office loop and tour): consistent on average, and
+    it tells good closures from poor ones (the worse half by claimed σ errs more)."""
     closures = office.frontend.closures
     true = between_batch(
         truth_keyframes[[c.i for c in closures]], truth_keyframes[[c.k for c in closures]]
@@ -118,9 +117,8 @@ def test_office_loop_closure_covariance_matches_its_errors(office, truth_keyfram
 
 
 def test_office_loop_closure_scale_refits_near_the_default(office, truth_keyframes):
-    """The fallback's `covariance_scale` (without the map smear: `map_smear: false` and the
-    recorded logs' wide search) is a maximum-likelihood fit against ground truth: a refit on
-    this run lands within a factor of two of it, consistent (NEES ≈ 1), and the
+    """The default `covariance_scale` is a maximum-likelihood fit against ground truth: a refit
+    on this run lands within a factor of two of it, consistent (NEES ≈ 1), and the
     registration's own covariance (`σ_r² H⁻¹`, scale 1) is several times overconfident."""
     accepted = [
         v
