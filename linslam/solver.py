@@ -23,6 +23,7 @@ from typing import Literal, get_args
 import numpy as np
 from numpy.typing import NDArray
 
+from linslam.certificate import escape_start
 from linslam.cost import chi2, chi2_consistency, edge_chi2
 from linslam.errors import InputError, SolverError
 from linslam.gps import (
@@ -375,6 +376,12 @@ def polish(
         for name, poses in starts.items():
             results[name] = run(poses, name)
     best = min(results, key=lambda name: results[name][0])
+    if gps is None:  # a minimum that passes the χ² test may still be local: certify it
+        escape, certificate = escape_start(graph, results[best][1])
+        details["certificate"] = certificate.as_dict()
+        if escape is not None:
+            results["escape"] = run(escape, "escape")
+            best = min(results, key=lambda name: results[name][0])
     details["start"] = best
     details["starts"] = {
         name: {
