@@ -224,15 +224,19 @@ def descend(
     grad = _tangent(y, 2.0 * qy)
     best_y, best_cost = y, cost
     step = 1.0 / max(float(np.abs(q.headings.diagonal()).max()), 1e-300)
-    iteration = 0
+    iterations = 0
     history = [best_cost]
-    for iteration in range(1, max_iterations + 1):
+    while iterations < max_iterations:
         if np.linalg.norm(grad) <= GRADIENT_TOLERANCE * max(abs(best_cost), 1e-300):
             break
         history.append(best_cost)
-        if settled and len(history) > SETTLED_WINDOW:
-            if history[-SETTLED_WINDOW - 1] - best_cost < SETTLED_GAIN * abs(best_cost):
-                break
+        if (
+            settled
+            and len(history) > SETTLED_WINDOW
+            and history[-SETTLED_WINDOW - 1] - best_cost < SETTLED_GAIN * abs(best_cost)
+        ):
+            break
+        iterations += 1
         y_new = _normalised_rows(y - step * grad)
         qy_new = q.apply(y_new)
         cost_new = float(np.real(np.vdot(y_new, qy_new)))
@@ -247,7 +251,7 @@ def descend(
         y, grad = y_new, grad_new
         if cost_new < best_cost:
             best_y, best_cost = y, cost_new
-    return best_y, best_cost, iteration
+    return best_y, best_cost, iterations
 
 
 def multipliers_of(q: HeadingQuadratic, y: NDArray[np.complex128]) -> NDArray[np.float64]:
