@@ -109,6 +109,11 @@ class UncertaintyConfig(_Frozen):
     # its scans (`frontends.uncertainty.RegistrationNoise`, the model above only as the
     # fallback); False: the model alone, as before issue 13 (docs/decisions.md)
     from_registration: bool = True
+    # the step covariance scaled per axis to the chain's long-run variance, measured from
+    # the disagreements' sums over spans (`RegistrationNoise`): consecutive registrations
+    # against a shared map cancel, so independent steps would claim far more drift than
+    # occurs (docs/decisions.md); False: the per-step variance
+    long_run: bool = True
 
 
 class LoopClosureConfig(_Frozen):

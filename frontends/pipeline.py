@@ -143,7 +143,7 @@ class FrontEnd:
         self._poor_steps = 0
         self._step_scans = 0  # scans since the last keyframe
         self._keyframe_lines: LineMap | None = None  # the last keyframe's scan, line-fitted
-        self._registration_noise = RegistrationNoise()
+        self._registration_noise = RegistrationNoise(long_run=c.uncertainty.long_run)
         self._excess_variance = np.zeros(3)  # (x, y, θ) of the poorly fitted scans since
         # (translation, heading) NEES of each fitting match against the estimate, with the
         # relative uncertainty's own covariances (see `odometry_noise_scale`)

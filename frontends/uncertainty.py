@@ -80,6 +80,13 @@ class OdometryNoiseModel:
 DISAGREEMENT_WINDOW = 30
 #: steps needed before the disagreement's variance is used (the model until then)
 DISAGREEMENT_WARMUP = 10
+#: keyframe steps whose disagreements give the long-run ratio: ~100 m at 0.5 m keyframes, so
+#: that sums over `LONG_RUN_SPAN` steps come from 10 disjoint stretches (relative error of the
+#: ratio √(2/10) ≈ 45%, of its square root ≈ 22%)
+LONG_RUN_WINDOW = 200
+#: the longest span the long-run ratio is measured over: as long as the window allows with 10
+#: disjoint sums (an MA-type cancellation over a few steps shows fully well within it)
+LONG_RUN_SPAN = LONG_RUN_WINDOW // 10
 #: smallest eigenvalue of a usable fit's information over its largest: 1e-9 leaves its
 #: inverse six digits where double precision has sixteen (the rank test's 3ε leaves none)
 _MIN_CONDITION = 1e-9
@@ -102,10 +109,23 @@ class RegistrationNoise:
     claim is far from its error. Along a degenerate scan's weak direction neither
     registration observes the motion (the odometry took it from the wheel), so that
     direction's variance is the caller's `weak_variance`.
+
+    Consecutive steps' errors are not independent: each keyframe's registration error
+    against the shared local map enters its step and the next one with opposite signs (lag-1
+    correlation -0.3 to -0.5 on the campus), so a sum of `K` steps drifts far less than `K`
+    independent steps would, and a back-end that chains independent steps is told the
+    odometry drifts many times more than it does (GPS then bends it). With `long_run`, each
+    axis's variance is scaled by the long-run ratio `E[(Σ_K d)²] / (K E[d²])` of the
+    disagreements (`long_run_ratio`: over the last `LONG_RUN_WINDOW` steps, spans of up to
+    `LONG_RUN_SPAN`), which follows the odometry's own ratio where the fit is the finer of the
+    two (as above): a chain of steps with these covariances claims the drift the sums of
+    disagreements show; each single step then claims less than its own error.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, long_run: bool = True) -> None:
         self._squared: deque[NDArray[np.float64]] = deque(maxlen=DISAGREEMENT_WINDOW)
+        self.long_run = long_run
+        self._signed: deque[NDArray[np.float64]] = deque(maxlen=LONG_RUN_WINDOW)
 
     def covariance(
         self,
@@ -143,9 +163,13 @@ class RegistrationNoise:
             d[:2] -= (d[:2] @ u) * u  # the fit slides along a corridor as freely as ICP
         cov = fit.residual_sigma_m**2 * np.linalg.inv(fit.information)
         self._squared.append(d * d)
+        self._signed.append(d)
         if len(self._squared) < DISAGREEMENT_WARMUP:
             return None
         cov = cov + np.diag(np.maximum(np.mean(self._squared, axis=0) - np.diag(cov), 0.0))
+        if self.long_run:
+            scale = np.sqrt(long_run_ratio(np.asarray(self._signed)))
+            cov = cov * np.outer(scale, scale)
         if u is not None:
             # without the wheel's variance, the fit's own along the weak direction (large)
             along = weak_variance if weak_variance is not None else float(u @ cov[:2, :2] @ u)
@@ -154,6 +178,29 @@ class RegistrationNoise:
             cov = P @ cov @ P.T
             cov[:2, :2] += along * np.outer(u, u)
         return 0.5 * (cov + cov.T)
+
+
+def long_run_ratio(d: NDArray[np.float64], span: int = LONG_RUN_SPAN) -> NDArray[np.float64]:
+    """`(3,)` per axis, `median (Σ_K d)² / (K median d²)` over the sums of `K` consecutive rows of
+    `d` `(n, 3)` (every start), `K = min(span, n // 10)` so that 10 disjoint sums exist.
+
+    1 for independent errors, below 1 where consecutive errors cancel; the mean is not
+    removed, so a bias (a drift that does not cancel) keeps it high. Clipped to `[1/K, 1]`:
+    `1/K` is a sum that varies no more than one step (errors that cancel completely, as the
+    difference of per-keyframe errors); above 1 (errors that reinforce) the per-step
+    variance already bounds the odometry from above (`RegistrationNoise`).
+    """
+    n = len(d)
+    k = min(span, n // 10)
+    if k < 2:
+        return np.ones(d.shape[1])
+    c = np.concatenate([np.zeros((1, d.shape[1])), np.cumsum(d, axis=0)])
+    sums = c[k:] - c[:-k]
+    # medians of squares: one failed fit (a 0.2 m disagreement) must not set the ratio; for
+    # Gaussian errors both medians are the same multiple (0.455) of their variances
+    per_step = np.median(d * d, axis=0)
+    ratio = np.median(sums * sums, axis=0) / (k * np.maximum(per_step, 1e-300))
+    return np.clip(ratio, 1.0 / k, 1.0)
 
 
 @dataclass(frozen=True)

@@ -56,8 +56,9 @@ def linear_headings(graph: PoseGraph, theta_guess: NDArray[np.float64], anchor: 
 def joint_heading_correction(
     graph: PoseGraph,
     theta: NDArray[np.float64],
-    anchor: int = 0,
+    anchor: int | None = 0,
     pattern: PosePattern | None = None,
+    gps: GpsMeasurements | None = None,
 ) -> NDArray[np.float64]:
     """`(N,)` headings corrected by what the translations say, in one linear solve.
 
@@ -68,7 +69,9 @@ def joint_heading_correction(
     least squares with the full information over `(p, δ)`, keyframe `anchor` held, gives
     `δ`; `(I + δ S)` is a rotation by `atan δ` (and a scale), so `θ + atan δ` is returned.
     Heading rows are wrapped: `theta` only needs to be right to well within π on every
-    constraint, which the unwrapped least squares of `linear_headings` is.
+    constraint, which the unwrapped least squares of `linear_headings` is. With `gps` the
+    fixes enter as position priors `p_j = enu_j` (`1/σ²`) and fix the gauge (`anchor=None`):
+    the same correction for the chordal headings of the GPS stage.
     """
     if graph.num_nodes == 1:
         return np.array(theta, dtype=np.float64)
@@ -82,7 +85,15 @@ def joint_heading_correction(
     e = np.column_stack([-Rm_t, wrap_angle(theta[k] - theta[i] - th_m)])
     pattern = pattern or PosePattern(graph, anchor)
     values, g = pattern.assemble(-(theta[i] + th_m), a, graph.information, e)
-    factor = pattern.factor(values, np.zeros(pattern.num_free), "joint heading correction")
+    prior = np.zeros(pattern.num_free)
+    if gps is not None and len(gps):  # p_j - enu_j at p = 0: gradient -w enu_j, Hessian w
+        dofs = pattern.free_index[np.concatenate([3 * gps.keyframe, 3 * gps.keyframe + 1])]
+        w = np.tile(gps.sigma_m**-2, 2)
+        keep = dofs >= 0
+        enu = np.concatenate([gps.enu_m[:, 0], gps.enu_m[:, 1]])
+        g = g - np.bincount(dofs[keep], (w * enu)[keep], pattern.num_free)
+        prior = np.bincount(dofs[keep], w[keep], pattern.num_free)
+    factor = pattern.factor(values, prior, "joint heading correction")
     x = pattern.full_step(-factor.solve(g))
     return np.asarray(theta, dtype=np.float64) + np.arctan(x[:, 2])
 

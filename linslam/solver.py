@@ -317,6 +317,8 @@ def refine_linear(
         return linear_stage(graph, poses, joint).poses
     theta = chordal_headings(graph, gps)
     theta = theta + 2.0 * np.pi * np.round((poses[:, 2] - theta) / (2.0 * np.pi))
+    if joint:
+        theta = joint_heading_correction(graph, theta, None, gps=gps)
     xy = linear_positions(graph, theta, anchor=None, gps=gps)
     return poses_from(theta, xy)
 
@@ -486,7 +488,7 @@ def solve(
             poses, linear_details, alternatives = result.poses, result.details, result.alternatives
             linear_chi2 = result.chi2  # a rigid motion to the output frame keeps it
         else:
-            poses = refine_linear(graph, seed_poses, fixes)
+            poses = refine_linear(graph, seed_poses, fixes, joint_headings)
             linear_chi2 = None
         poses = in_output_frame(poses)
         linear_seconds += time.perf_counter() - start

@@ -449,7 +449,9 @@ def test_with_gps_every_estimate_is_the_batch_gps_solve_without_refactorising_ea
     spoiled = rng.choice(len(fix_keyframes), 4, replace=False)
     enu[spoiled] += 30.0  # multipath, claimed 0.5 m: the gate must leave them out
     lat, lon, _ = pymap3d.enu2geodetic(enu[:, 0], enu[:, 1], 0.0, *vars(origin).values())
-    backend = OnlineBackEnd(gps_origin=origin)
+    # joint_growth=0: the joint heading correction at every solve, so that every estimate
+    # is exact (between recomputations it is carried, as without GPS)
+    backend = OnlineBackEnd(gps_origin=origin, joint_growth=0.0)
     checked = changed = constraints = 0
     for n in feed_keyframes(backend, g):
         for f in np.flatnonzero(fix_keyframes == n):

@@ -133,8 +133,8 @@ class OnlineBackEnd:
         self._gps_cache: tuple[int, GpsMeasurements] | None = None
         self.gps_origin = gps_origin
         self.gps_options = gps_options
-        self._gps_estimate: tuple[tuple[int, int, int], NDArray] | None = None
-        self._online_gps = OnlineGps(gps_options)
+        self._gps_estimate: tuple[tuple[int, int, int, bool], NDArray] | None = None
+        self._online_gps = OnlineGps(gps_options, joint_headings, joint_growth)
         #: The fixes (`gps_measurements()` order) the GPS gate left out of the last estimate.
         self.gps_rejected: NDArray[np.bool_] | None = None
         self.gps_stats = self._online_gps.stats  # work of the incremental GPS stages
@@ -254,7 +254,7 @@ class OnlineBackEnd:
         if self.num_keyframes == 0:
             return np.zeros((0, 3))
         if len(self._gps_keyframes) >= 2:
-            return self._estimate_with_gps()
+            return self._estimate_with_gps(exact)
         if self.refine != "linear":
             return self._batch_stage_estimate()
         return self._linear.estimate(exact)
@@ -272,12 +272,12 @@ class OnlineBackEnd:
             self._gps_cache = (count, gps)
         return self._gps_cache[1]
 
-    def _estimate_with_gps(self) -> NDArray:
+    def _estimate_with_gps(self, exact: bool = False) -> NDArray:
         """With GPS the estimate is in ENU. `refine="linear"`: the batch's linear GPS stages
         and gate (§4.2), incrementally (`linslam.online.gps`); `"none"`: the seed with the
         §4.2 triangles, incrementally (`linslam.online.seed`), aligned to the fixes;
         `"gauss-newton"` solves the graph so far in batch. Cached until something arrives."""
-        key = (self.num_keyframes, self.num_constraints, self._gps_keyframe.n)
+        key = (self.num_keyframes, self.num_constraints, self._gps_keyframe.n, exact)
         if self._gps_estimate is not None and self._gps_estimate[0] == key:
             return self._gps_estimate[1].copy()
         gps = self.gps_measurements()
@@ -286,7 +286,7 @@ class OnlineBackEnd:
             w_theta, mu, kappa = self._linear.gps_weights()
             poses, self.gps_rejected = self._online_gps.estimate(
                 a.ei.view, a.ek.view, a.T.view, 1.0 / self._seed.var.view, w_theta, mu, kappa,
-                a.chain_edge.view, gps,
+                a.chain_edge.view, gps, self.graph, exact,
             )  # fmt: skip
             poses[:, 2] = wrap_angle(poses[:, 2])
         elif self.refine == "none":  # the seed has no gate: every fix

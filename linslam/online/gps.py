@@ -7,7 +7,10 @@ With GPS the batch's linear stages are (`linslam.solver.refine_linear`, DESIGN.m
    `r_k = e^{iθ_ik} r_i` (`w_θ`) and the fixes `p_j = enu_j` (`1/σ_j²`); `θ = arg r`;
 2. the positions given `θ`, with the anisotropic information `R Λ Rᵀ` and the fixes as
    priors;
-3. the gate: a fix whose χ² against the answer exceeds `gate_chi2` is left out and the two
+3. between the two, the joint heading correction (LAGO's second phase, as without GPS):
+   the chordal headings corrected by the translations in one linear solve over positions
+   and heading corrections with the fixes as priors (`linslam.refine.joint_heading_correction`);
+4. the gate: a fix whose χ² against the answer exceeds `gate_chi2` is left out and the
    stages repeat (at most `gate_rounds` rounds).
 
 Online, each stage is one sparse SPD system that only grows, solved by conjugate gradients
@@ -18,7 +21,11 @@ the keyframes added since eliminated exactly as a pendant chain. PCG runs to rou
 the estimate is the batch GPS solve's (tests: 1e-9). Two shortcuts keep most keyframes
 cheap: when only keyframes attached by odometry arrived since the last solve, and no fix,
 the last solution extended by composition is the answer (no solve at all); and the gate
-starts from its last verdicts, so a settled gate costs one round.
+starts from its last verdicts, so a settled gate costs one round. The joint correction is
+a batch solve of the graph so far, recomputed as the online linear stage's is
+(`linslam.online.linear.JOINT_GROWTH`: once the constraints or fixes since the last one reach
+2 % of those it saw, and for every `exact` estimate); in between each keyframe carries its
+last correction (a new one its predecessor's).
 """
 
 from __future__ import annotations
@@ -28,9 +35,13 @@ import logging
 import numpy as np
 from numpy.typing import NDArray
 
+from collections.abc import Callable
+
 from linslam.gps import GpsMeasurements, GpsOptions, gate_fixes
+from linslam.graph import PoseGraph
 from linslam.online.chain import Chain, GrowingSystem, SolveStats, bincount, normal_triplets
-from linslam.online.linear import inverse_weight_blocks
+from linslam.online.linear import JOINT_GROWTH, inverse_weight_blocks
+from linslam.refine import joint_heading_correction
 
 logger = logging.getLogger(__name__)
 
@@ -42,10 +53,23 @@ class OnlineGps:
 
     Args:
         options: the gate's settings (`linslam.gps.GpsOptions`).
+        joint_headings: correct the chordal headings by the translations (the batch's
+            `refine_linear` with `joint=True`); False: the chordal headings as they are.
+        joint_growth: as `linslam.online.linear.IncrementalLinear`'s.
     """
 
-    def __init__(self, options: GpsOptions | None = None) -> None:
+    def __init__(
+        self,
+        options: GpsOptions | None = None,
+        joint_headings: bool = True,
+        joint_growth: float = JOINT_GROWTH,
+    ) -> None:
         self.options = options or GpsOptions()
+        self.joint_headings = joint_headings
+        self.joint_growth = joint_growth
+        self._correction = np.zeros(0)  # per keyframe: corrected minus chordal heading
+        self._joint_seen = (0, 0)  # constraints and fixes the last correction saw
+        self._joint_exact = False  # the last solve recomputed the correction
         self.stats = GpsStats()
         self._chordal = GrowingSystem("online chordal (GPS)", q=2)
         self._positions = GrowingSystem("online position (GPS)", q=1, real_linear=True)
@@ -67,6 +91,8 @@ class OnlineGps:
         kappa: NDArray,
         chain_edge: NDArray,
         gps: GpsMeasurements,
+        graph: Callable[[], PoseGraph] | None = None,
+        exact: bool = False,
     ) -> tuple[NDArray, NDArray]:
         """`(N, 3)` poses in ENU and `(M,)` the fixes the gate left out.
 
@@ -76,13 +102,26 @@ class OnlineGps:
             mu, kappa: their translation information as `(μ, κ)` (`linslam.online`).
             chain_edge: `(N,)` each keyframe's odometry constraint (-1 at keyframe 0).
             gps: the fixes so far, fused per keyframe.
+            graph: the graph so far (for the joint heading correction; None: none).
+            exact: recompute the joint correction now (the final estimate).
         """
         n = len(chain_edge)
         t = T[:, 0] + 1j * T[:, 1]
         rho = np.exp(1j * T[:, 2])
         pr0 = self._extend_chordal(n, ei, ek, t, rho, chain_edge)
-        if self._only_pendants_since_last_solve(n, len(ei), chain_edge, gps):
+        self._extend_correction(n)
+        joint = self.joint_headings and graph is not None and n > 1
+        if self._only_pendants_since_last_solve(n, len(ei), chain_edge, gps) and (
+            not (joint and exact) or self._joint_exact
+        ):  # pendants keep a correction exact: each one's row is satisfied by δ_k = δ_i
             return self._propagated(n, ek, t, chain_edge, pr0), self._verdicts(gps)
+        m0, f0 = self._joint_seen
+        recompute = joint and (
+            exact
+            or len(ei) - m0 >= self.joint_growth * m0
+            or len(gps) - f0 >= self.joint_growth * f0
+        )
+        graph_now = graph() if recompute else None
 
         def both_stages(used: GpsMeasurements) -> NDArray:
             nonlocal pr0
@@ -93,6 +132,11 @@ class OnlineGps:
             np.add.at(g, used.keyframe, used.sigma_m**-2 * enu)
             pr = self._solve_chordal(n, ei, ek, t, rho, w_t, w_th, w_g, g, pr0, chain_edge)
             theta = np.angle(pr[:, 1])
+            if graph_now is not None:
+                corrected = joint_heading_correction(graph_now, theta, None, gps=used)
+                self._correction = corrected - theta
+            if joint:
+                theta = theta + self._correction
             p = self._solve_positions(n, ei, ek, t, mu, kappa, theta, w_g, g, pr[:, 0], chain_edge)
             pr0 = self._pr = pr  # the next round and the next call start here
             self._p = p
@@ -103,9 +147,20 @@ class OnlineGps:
             gps, options.gate_chi2, options.gate_rounds, both_stages, self._verdicts(gps)
         )
         self._solved, self._solved_gps = (n, len(ei)), gps
+        self._joint_exact = recompute
+        if recompute:
+            self._joint_seen = (len(ei), len(gps))
         self._rejected = np.zeros(n, dtype=bool)
         self._rejected[gps.keyframe] = rejected
         return poses, rejected
+
+    def _extend_correction(self, n: int) -> None:
+        """New keyframes carry their predecessor's heading correction (a pendant: `δ_k = δ_i`,
+        its own constraint stays satisfied exactly)."""
+        done = len(self._correction)
+        if n > done:
+            last = self._correction[-1] if done else 0.0
+            self._correction = np.concatenate([self._correction, np.full(n - done, last)])
 
     def _verdicts(self, gps: GpsMeasurements) -> NDArray[np.bool_]:
         """The gate's last verdict of every fix (a new one: in), where the gate starts."""
@@ -137,6 +192,8 @@ class OnlineGps:
         p = np.empty(n, dtype=complex)
         p[:n0] = self._p
         theta = np.angle(pr[:, 1])
+        if self.joint_headings:
+            theta = theta + self._correction[:n]
         for j in range(n0, n):  # the positions stage: p_j - p_i = e^{iθ_i} t along the chain
             e = chain_edge[j]
             if ek[e] == j:
