@@ -16,7 +16,7 @@ from frontends.offline import LabelThresholds
 from linslam.cost import chi2, edge_chi2
 from linslam.gps import GpsMeasurements, align_to_fixes
 from linslam.outliers.options import Verdict
-from linslam.se2 import SE2, align_batch, between_batch
+from linslam.se2 import SE2, align_batch, between_batch, compose_batch, inverse_batch, wrap_angle
 from sim.harness.metrics import absolute_trajectory_error, relative_pose_error
 from sim.harness.run_data import METHODS, RunData
 
@@ -224,8 +224,9 @@ def worse_than_odometry(ate_m: dict[str, float]) -> list[str]:
 GPS_IN_SOLVER = {
     "none": "online seed: §4.2 triangles (Processes 3-4) among fixed keyframes in the "
     "similarity system, then a rigid alignment to the fixes (ENU)",
-    "linear": "online linear stage: chordal headings and positions with a prior per fix "
-    "(σ of the fix), multipath gated (χ² test), incremental after every keyframe",
+    "linear": "online linear stage: chordal headings corrected by the translations (joint "
+    "correction) and positions, a prior per fix (σ of the fix), multipath gated (χ² test), "
+    "incremental after every keyframe",
     "gauss-newton": "online Gauss-Newton: the linear stage's answer polished on g2o's χ² "
     "plus the fixes' priors (the maximum-likelihood estimate), multipath gated",
 }
@@ -246,7 +247,43 @@ def constraint_nees(data: RunData) -> dict[str, Any]:
         "odometry": float(np.mean(nees[odometry])) if odometry.any() else None,
         "loops": float(np.mean(nees[loops])) if loops.any() else None,
         "constraints": {"odometry": n_odometry, "loops": int(loops.sum())},
+        "odometry_spans": {
+            str(k): chain_nees(graph, data.truth, n_odometry, k) for k in CHAIN_NEES_SPANS
+        },
     }
+
+
+#: keyframe spans of the chain's NEES: what a back-end that chains the steps is told about
+#: 5 m and 50 m of odometry (at 0.5 m keyframes), the scales GPS fixes and closures act on
+CHAIN_NEES_SPANS = (10, 100)
+
+
+def chain_nees(graph, truth: NDArray[np.float64], n_odometry: int, span: int) -> float | None:
+    """Mean NEES/3 of the chained odometry over disjoint stretches of `span` steps against the
+    true relative pose, its covariance compounded from the steps' to first order (as a
+    back-end that treats the steps as independent sees it). 1 when the steps' errors add up
+    as independent ones with their claimed covariances; below 1 when they cancel."""
+    if n_odometry < span or truth is None:
+        return None
+    T, cov = graph.T_ik[:n_odometry], graph.covariance()[:n_odometry]
+    starts = np.arange(0, n_odometry - span + 1, span)
+    acc = np.zeros((len(starts), 3))
+    P = np.zeros((len(starts), 3, 3))
+    for j in range(span):
+        step = T[starts + j]
+        # e_end = Ad(step⁻¹) e_start + e_step: the accumulated error moved into the new frame
+        inv = inverse_batch(step)
+        c, s_ = np.cos(inv[:, 2]), np.sin(inv[:, 2])
+        Ad = np.zeros((len(starts), 3, 3))
+        Ad[:, 0, 0], Ad[:, 0, 1], Ad[:, 0, 2] = c, -s_, inv[:, 1]
+        Ad[:, 1, 0], Ad[:, 1, 1], Ad[:, 1, 2] = s_, c, -inv[:, 0]
+        Ad[:, 2, 2] = 1.0
+        P = Ad @ P @ np.transpose(Ad, (0, 2, 1)) + cov[starts + j]
+        acc = compose_batch(acc, step)
+    i, k = graph.edge_i[starts], graph.edge_k[starts + span - 1]
+    e = between_batch(acc, between_batch(truth[i], truth[k]))
+    e[:, 2] = wrap_angle(e[:, 2])
+    return float(np.mean(np.einsum("ni,ni->n", e, np.linalg.solve(P, e[..., None])[..., 0])) / 3)
 
 
 def latency_summary(update_ms: dict[str, NDArray[np.float64]]) -> dict[str, Any]:
