@@ -80,12 +80,14 @@ class OdometryNoiseModel:
 DISAGREEMENT_WINDOW = 30
 #: steps needed before the disagreement's variance is used (the model until then)
 DISAGREEMENT_WARMUP = 10
-#: keyframe steps whose disagreements give the long-run ratio: ~100 m at 0.5 m keyframes, so
-#: that sums over `LONG_RUN_SPAN` steps come from 10 disjoint stretches (relative error of the
-#: ratio √(2/10) ≈ 45%, of its square root ≈ 22%)
-LONG_RUN_WINDOW = 200
+#: keyframe steps whose disagreements give the long-run ratio: ~500 m at 0.5 m keyframes, the
+#: scale GPS fixes and closures act on (hundreds of steps), so that sums over
+#: `LONG_RUN_SPAN` steps come from 10 disjoint stretches (relative error of the ratio
+#: √(2/10) ≈ 45%, of its square root ≈ 22%); a shorter history uses shorter spans
+LONG_RUN_WINDOW = 1000
 #: the longest span the long-run ratio is measured over: as long as the window allows with 10
-#: disjoint sums (an MA-type cancellation over a few steps shows fully well within it)
+#: disjoint sums; the cancellation keeps growing with the span (campus: the truth's ratio
+#: 0.13 / 0.05 / 0.06 per axis at 20 steps, 0.05 / 0.016 / 0.014 at 100)
 LONG_RUN_SPAN = LONG_RUN_WINDOW // 10
 #: smallest eigenvalue of a usable fit's information over its largest: 1e-9 leaves its
 #: inverse six digits where double precision has sixteen (the rank test's 3ε leaves none)

@@ -217,3 +217,27 @@ def test_registration_noise_is_at_least_the_fit_and_the_wheel_along_a_corridor()
     # measured: 0.22 mm across and 6.6e-6 rad, the fit's bound (two 100 m walls)
     assert 7e-5 < math.sqrt(last[1, 1]) < 7e-4
     assert 2e-6 < math.sqrt(last[2, 2]) < 2e-5
+
+
+def test_long_run_ratio_tells_cancelling_step_errors_from_independent_ones():
+    """Step errors that are differences of per-keyframe errors (registration against a shared
+    map) plus a small random walk: sums of K steps vary as 2A + K·B, not K·(2A + B). The ratio
+    follows that; independent errors keep ≈ 1, fully cancelling ones reach the 1/K floor."""
+    from frontends.uncertainty import LONG_RUN_SPAN, LONG_RUN_WINDOW, long_run_ratio
+
+    rng = np.random.default_rng(5)
+    n, k = LONG_RUN_WINDOW, LONG_RUN_SPAN
+    white = long_run_ratio(rng.normal(size=(n, 3)))
+    # independent errors: measured 0.84, 1, 1 here (over seeds: mean 0.87-0.90, sd 0.2, the
+    # spread of 10 disjoint sums; the lowest of 5 seeds 0.36)
+    assert np.all(white > 0.3)
+    a = rng.normal(size=(n + 1, 3))
+    cancelling = long_run_ratio(a[1:] - a[:-1])
+    np.testing.assert_allclose(cancelling, 1.0 / k, rtol=0.3)  # measured: at the floor, 0.05
+    A, B = 1.0, 0.05  # per-keyframe variance, random walk per step
+    mixed = (a[1:] - a[:-1]) * np.sqrt(A) + rng.normal(size=(n, 3)) * np.sqrt(B)
+    expected = (2 * A + k * B) / (k * (2 * A + B))  # 0.073
+    ratio = long_run_ratio(mixed)
+    # measured 0.072-0.085 here (0.05-0.15 over 5 seeds: the 10-sum estimate's spread)
+    assert np.all((ratio > expected / 2.5) & (ratio < expected * 2.5)), ratio
+    assert np.array_equal(long_run_ratio(rng.normal(size=(15, 3))), np.ones(3))  # too few

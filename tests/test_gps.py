@@ -226,3 +226,38 @@ def test_multipath_fixes_are_gated_out_and_reported():
     assert gated.gps_rejected.sum() <= len(bad) + 2
     assert rmse(gated.poses, truth) < 1.1 * rmse(clean.poses, truth)
     assert rmse(ungated.poses, truth) > rmse(gated.poses, truth)
+
+
+def test_with_gps_the_linear_stage_is_the_maximum_likelihood_estimate_and_cancelling_odometry_errors_need_long_run_covariances():
+    """A 1 km chain whose step errors are differences of per-keyframe errors (registration
+    against a shared map) plus a small random walk, fixes of σ 2 m every 2nd keyframe.
+    (1) The linear stage with GPS (chordal headings, the joint correction, positions) equals
+    Gauss-Newton with the same fixes. (2) Steps told their own per-step variance claim far
+    more drift than the chain has, so the fixes bend it; told the long-run variance
+    (`frontends.uncertainty.long_run_ratio` of the errors), they are bent much less."""
+    from frontends.uncertainty import long_run_ratio
+
+    truth = loop_1km()
+    n = len(truth)
+    sigma = np.array([0.01, 0.01, 1e-3])
+    bent = {"per-step": [], "long-run": []}
+    for seed in (0, 1, 2):
+        rng = np.random.default_rng(seed)
+        a = rng.normal(size=(n, 3)) * sigma
+        errors = a[1:] - a[:-1] + rng.normal(size=(n - 1, 3)) * 0.1 * sigma
+        measured = compose_batch(between_batch(truth[:-1], truth[1:]), errors)
+        per_step = np.mean(errors**2, axis=0)
+        gps = fixes(truth, rng, every=2, sigma_m=2.0)
+        for name, variance in (("per-step", per_step), ("long-run", per_step * long_run_ratio(errors))):
+            info = np.broadcast_to(np.diag(1.0 / variance), (n - 1, 3, 3)).copy()
+            graph = PoseGraph.from_edges(
+                np.arange(n), np.arange(n - 1), np.arange(1, n), measured, information=info
+            )
+            linear = solve(graph, refine="linear", gps=gps).poses
+            polished = solve(graph, refine="gauss-newton", gps=gps).poses
+            # measured: equal to 1e-4 m (before the joint correction up to 1.5x apart on campus)
+            assert rmse(linear, polished) < 1e-3, (seed, name)
+            bent[name].append(rmse_aligned(linear, truth))
+    ratio = np.array(bent["long-run"]) / np.array(bent["per-step"])
+    # measured 0.37, 0.63, 0.80 (aligned RMSE with GPS, long-run over per-step covariances)
+    assert ratio.mean() < 0.8 and ratio.max() < 1.0, ratio

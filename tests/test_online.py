@@ -429,6 +429,8 @@ def test_with_gps_the_online_estimate_is_the_batch_gps_solve_in_enu():
     gps, _ = GpsMeasurements.from_geodetic(fix_keyframes, lat, lon, 0.5, alt, origin=origin)
     batch = solve(backend.graph(), gps=gps).poses
     assert np.abs(online - batch).max() < 1e-9
+    # the final (exact) estimate recomputes the joint heading correction: the batch's too
+    assert np.abs(backend.estimate(exact=True) - batch).max() < 1e-9
     assert np.sqrt(np.mean(np.sum((online[:, :2] - truth[:, :2]) ** 2, axis=1))) < 1.0
 
 

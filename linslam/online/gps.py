@@ -31,11 +31,10 @@ last correction (a new one its predecessor's).
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 
 import numpy as np
 from numpy.typing import NDArray
-
-from collections.abc import Callable
 
 from linslam.gps import GpsMeasurements, GpsOptions, gate_fixes
 from linslam.graph import PoseGraph
