@@ -228,16 +228,16 @@ def test_long_run_ratio_tells_cancelling_step_errors_from_independent_ones():
     rng = np.random.default_rng(5)
     n, k = LONG_RUN_WINDOW, LONG_RUN_SPAN
     white = long_run_ratio(rng.normal(size=(n, 3)))
-    # independent errors: measured 0.84, 1, 1 here (over seeds: mean 0.87-0.90, sd 0.2, the
-    # spread of 10 disjoint sums; the lowest of 5 seeds 0.36)
+    # independent errors: measured 0.94, 0.83, 1 here (the spread of 10 disjoint sums: the
+    # lowest of 5 seeds 0.44)
     assert np.all(white > 0.3)
     a = rng.normal(size=(n + 1, 3))
     cancelling = long_run_ratio(a[1:] - a[:-1])
-    np.testing.assert_allclose(cancelling, 1.0 / k, rtol=0.3)  # measured: at the floor, 0.05
+    np.testing.assert_allclose(cancelling, 1.0 / k, rtol=0.3)  # measured 0.010-0.011 (floor)
     A, B = 1.0, 0.05  # per-keyframe variance, random walk per step
     mixed = (a[1:] - a[:-1]) * np.sqrt(A) + rng.normal(size=(n, 3)) * np.sqrt(B)
-    expected = (2 * A + k * B) / (k * (2 * A + B))  # 0.073
+    expected = (2 * A + k * B) / (k * (2 * A + B))  # 0.034
     ratio = long_run_ratio(mixed)
-    # measured 0.072-0.085 here (0.05-0.15 over 5 seeds: the 10-sum estimate's spread)
+    # measured 0.030-0.053 here (0.025-0.063 over 5 seeds: the 10-sum estimate's spread)
     assert np.all((ratio > expected / 2.5) & (ratio < expected * 2.5)), ratio
     assert np.array_equal(long_run_ratio(rng.normal(size=(15, 3))), np.ones(3))  # too few

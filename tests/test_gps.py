@@ -228,7 +228,7 @@ def test_multipath_fixes_are_gated_out_and_reported():
     assert rmse(ungated.poses, truth) > rmse(gated.poses, truth)
 
 
-def test_with_gps_the_linear_stage_is_the_maximum_likelihood_estimate_and_cancelling_odometry_errors_need_long_run_covariances():
+def test_gps_linear_stage_is_maximum_likelihood_and_cancelling_errors_need_long_run_covariances():
     """A 1 km chain whose step errors are differences of per-keyframe errors (registration
     against a shared map) plus a small random walk, fixes of σ 2 m every 2nd keyframe.
     (1) The linear stage with GPS (chordal headings, the joint correction, positions) equals
@@ -248,7 +248,10 @@ def test_with_gps_the_linear_stage_is_the_maximum_likelihood_estimate_and_cancel
         measured = compose_batch(between_batch(truth[:-1], truth[1:]), errors)
         per_step = np.mean(errors**2, axis=0)
         gps = fixes(truth, rng, every=2, sigma_m=2.0)
-        for name, variance in (("per-step", per_step), ("long-run", per_step * long_run_ratio(errors))):
+        for name, variance in (
+            ("per-step", per_step),
+            ("long-run", per_step * long_run_ratio(errors)),
+        ):
             info = np.broadcast_to(np.diag(1.0 / variance), (n - 1, 3, 3)).copy()
             graph = PoseGraph.from_edges(
                 np.arange(n), np.arange(n - 1), np.arange(1, n), measured, information=info
@@ -259,5 +262,5 @@ def test_with_gps_the_linear_stage_is_the_maximum_likelihood_estimate_and_cancel
             assert rmse(linear, polished) < 1e-3, (seed, name)
             bent[name].append(rmse_aligned(linear, truth))
     ratio = np.array(bent["long-run"]) / np.array(bent["per-step"])
-    # measured 0.37, 0.63, 0.80 (aligned RMSE with GPS, long-run over per-step covariances)
+    # measured 0.26, 0.53, 0.72 (aligned RMSE with GPS, long-run over per-step covariances)
     assert ratio.mean() < 0.8 and ratio.max() < 1.0, ratio
