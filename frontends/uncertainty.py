@@ -124,7 +124,7 @@ class RegistrationNoise:
     disagreements show; each single step then claims less than its own error.
     """
 
-    def __init__(self, long_run: bool = True) -> None:
+    def __init__(self, long_run: bool = False) -> None:
         self._squared: deque[NDArray[np.float64]] = deque(maxlen=DISAGREEMENT_WINDOW)
         self.long_run = long_run
         self._signed: deque[NDArray[np.float64]] = deque(maxlen=LONG_RUN_WINDOW)
