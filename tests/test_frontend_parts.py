@@ -1,6 +1,7 @@
 """Front-end parts that need no scans: config, keyframes, noise model, candidates, injection."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -241,3 +242,17 @@ def test_long_run_ratio_tells_cancelling_step_errors_from_independent_ones():
     # measured 0.030-0.053 here (0.025-0.063 over 5 seeds: the 10-sum estimate's spread)
     assert np.all((ratio > expected / 2.5) & (ratio < expected * 2.5)), ratio
     assert np.array_equal(long_run_ratio(rng.normal(size=(15, 3))), np.ones(3))  # too few
+
+
+def test_a_worlds_run_takes_front_end_overrides_over_the_sensors_settings():
+    from sim.harness.loop import _frontend_config
+    from sim.harness.run_data import ExperimentConfig
+    from sim.world.config import load_world
+
+    path = str(Path(__file__).resolve().parents[1] / "worlds" / "office.yaml")
+    world = load_world(path)
+    config = ExperimentConfig(path)
+    plain = _frontend_config(config, world, 1)
+    changed = _frontend_config(config, world, 1, {"uncertainty": {"long_run": True}})
+    assert not plain.uncertainty.long_run and changed.uncertainty.long_run
+    assert changed.odometry.max_range_m == plain.odometry.max_range_m  # the sensor's, kept

@@ -83,8 +83,10 @@ def test_bad_log_runs_are_one_line_and_exit_code_2(tmp_path, capsys):
     world.write_text("{}")
     assert main(["run", str(world), "--log", str(tmp_path), "--no-progress"]) == 2
     assert "not both" in capsys.readouterr().err
-    assert main(["run", "--config", str(world), "--no-progress"]) == 2
-    assert "with --log" in capsys.readouterr().err
+    bad = tmp_path / "frontend.yaml"  # a world's run takes a front-end YAML too: checked first
+    bad.write_text("uncertainty: {long_run: maybe}\n")
+    assert main(["run", "--config", str(bad), "--no-progress"]) == 2
+    assert "uncertainty.long_run" in capsys.readouterr().err
     assert not any(tmp_path.glob("runs*"))
 
 

@@ -62,7 +62,7 @@ def run(
         typer.Option(
             "--config",
             metavar="YAML",
-            help="With --log: a front-end YAML that overrides only what it names.",
+            help="A front-end YAML that overrides only what it names (a world's run or a log's).",
         ),
     ] = None,
     out: Annotated[
@@ -100,8 +100,6 @@ def run(
     signal.signal(signal.SIGTERM, _terminate)
     if log is not None and world != _DEFAULT_WORLD:
         raise InputError("give a world or --log, not both", world)
-    if config_file is not None and log is None:
-        raise InputError("--config sets a recorded log's front-end: use it with --log", config_file)
     if log is not None and route is not None:
         raise InputError("--route names a world's route; a log has one", log)
     config = ExperimentConfig(

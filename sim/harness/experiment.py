@@ -36,8 +36,8 @@ def run_experiment(
             `overwrite`.
         progress: progress on stderr (simulated time, keyframes, loop closures).
         threads: threads of KISS-ICP and of the lidar's ray casting (default 1).
-        frontend_overrides: a recorded log's front-end settings beyond those derived from
-            it (a nested mapping as in a front-end YAML; only what it names changes).
+        frontend_overrides: front-end settings beyond those derived from the world's sensor
+            or the log (a nested mapping as in a front-end YAML; only what it names changes).
 
     Returns:
         the `metrics.json` dictionary.
@@ -53,5 +53,7 @@ def run_experiment(
             config, overrides=frontend_overrides, progress=progress, threads=threads
         )
     else:
-        data = simulate_and_estimate(config, progress=progress, threads=threads)
+        data = simulate_and_estimate(
+            config, progress=progress, threads=threads, overrides=frontend_overrides
+        )
     return write_run(data, out_dir, threads=threads, overwrite=overwrite)

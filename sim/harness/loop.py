@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from frontends.config import FrontEndConfig
+from frontends.config import FrontEndConfig, merge_config
 from frontends.offline import LabelThresholds, interpolate_poses
 from frontends.pipeline import FrontEnd
 from linslam.gps import GeodeticOrigin, GpsMeasurements, geodetic_to_enu
@@ -84,10 +84,14 @@ class _GpsAttacher:
         return done
 
 
-def _frontend_config(config: ExperimentConfig, world: WorldConfig, threads: int) -> FrontEndConfig:
+def _frontend_config(
+    config: ExperimentConfig, world: WorldConfig, threads: int, overrides=None
+) -> FrontEndConfig:
     # KISS-ICP keeps its local map within its max range of the robot: the sensor's range, so
     # a 12 m indoor lidar does not get a 30 m map that holds the whole floor
     base = FrontEndConfig().for_sensor(world.lidar.min_range_m, world.lidar.max_range_m)
+    if overrides:
+        base = merge_config(base, overrides)
     return base.model_copy(
         update={
             "odometry": base.odometry.model_copy(update={"threads": threads}),
@@ -99,9 +103,15 @@ def _frontend_config(config: ExperimentConfig, world: WorldConfig, threads: int)
 
 
 def simulate_and_estimate(
-    config: ExperimentConfig, *, progress: bool = True, threads: int | None = None
+    config: ExperimentConfig,
+    *,
+    progress: bool = True,
+    threads: int | None = None,
+    overrides: dict[str, Any] | None = None,
 ) -> RunData:
-    """Drive the route with the whole pipeline in the loop and run the baselines; no files."""
+    """Drive the route with the whole pipeline in the loop and run the baselines; no files.
+    `overrides`: front-end settings over those derived from the world (a front-end YAML's
+    mapping, `frontends.config.read_frontend_overrides`)."""
     from sim.world.simulation import GpsFix, GroundTruth, LidarScan, Simulation, WheelOdometry
 
     config.validate()
@@ -111,7 +121,7 @@ def simulate_and_estimate(
     route = world.default_route if config.route is None else config.route
     gps_world = bool(world.gps.enabled)  # fixes are collected for the evaluation
     gps_on = bool(config.gps and gps_world)  # ... and given to the back-end
-    frontend_config = _frontend_config(config, world, threads)
+    frontend_config = _frontend_config(config, world, threads, overrides)
     origin = world.gps_origin
     # OnlineBackEnd's defaults (what the seed gives), plus the world's GPS origin
     backend_options: dict[str, Any] = {
