@@ -112,7 +112,7 @@ class UncertaintyConfig(_Frozen):
     # the step covariance scaled per axis to the chain's long-run variance, measured from
     # the disagreements' sums over spans (`RegistrationNoise`): consecutive registrations
     # against a shared map cancel, so independent steps claim far more drift than occurs.
-    # Off by default: it makes GPS cost the campus long loop 1.42x instead of 3.3x, but the
+    # Off by default: it makes GPS cost the campus long loop 1.42x instead of 3.2x, but the
     # office loop's map 0.063 m instead of 0.052 (docs/decisions.md)
     long_run: bool = False
 
