@@ -38,7 +38,7 @@ def test_campus_with_gps_is_in_enu_within_the_gps_sigma(campus_gps):
     assert m["gps_fixes"]["keyframes_with_fix"] >= 50  # measured 93
     # measured 0.446 m in ENU with fixes of σ 2 m: well inside one σ
     assert m["ate_enu_m"]["linslam"] <= 0.5 * m["gps_sigma_m"]
-    # the fixes do not bend the map: centimetres after alignment (measured 0.0186 m)
+    # the fixes do not bend the map: centimetres after alignment (measured 0.0183 m)
     assert m["ate_m"]["linslam"] < 0.05
 
 
