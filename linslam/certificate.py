@@ -33,8 +33,10 @@ from linslam.sparse import SparseCholesky
 #: the certificate's multipliers are then exact to that relative accuracy.
 GRADIENT_TOLERANCE = 1e-7
 #: Gauss-Newton on the proxy stops when an iteration gains less than this fraction of the
-#: cost: near round-off of a sum of squares in double precision.
-STATIONARY_GAIN = 1e-13
+#: cost. The certificate is sound at any point (weak duality, `is_certified`); nearer the
+#: stationary point it passes more often, and 1e-6 gets there in a few iterations (GN on
+#: this large-residual problem converges linearly: 50 iterations to 1e-13 on manhattan, 5 s).
+STATIONARY_GAIN = 1e-6
 #: Descent iterations at most per rank (Barzilai-Borwein steps; the measured rank-2 escape on
 #: a 3,500-keyframe grid converged in ~1,500).
 MAX_DESCENT_ITERATIONS = 3000
@@ -126,14 +128,13 @@ class HeadingQuadratic:
 
 
 def stationary_point(
-    q: HeadingQuadratic, poses: NDArray[np.float64], max_iterations: int = 50
+    q: HeadingQuadratic, poses: NDArray[np.float64], max_iterations: int = 20
 ) -> NDArray[np.complex128]:
     """The proxy's local minimum nearest `poses`, as `(N, 1)` unit headings.
 
     Gauss-Newton on the proxy's residuals in `(t, θ)` (a sparse least-squares problem,
-    keyframe 0's pose held), step halved while the cost rises: from the g2o optimum it
-    converges in a few iterations to a point stationary to round-off, which the
-    certificate needs (its multipliers are exact only there).
+    keyframe 0's pose held), step halved while the cost rises, until an iteration gains
+    less than `STATIONARY_GAIN` of the cost.
     """
     i, k, t_ik, z_ik, tau, kappa = q.edges
     n, m = q.num_keyframes, len(i)
@@ -261,6 +262,10 @@ def multipliers_of(q: HeadingQuadratic, y: NDArray[np.complex128]) -> NDArray[np
 
 def is_certified(q: HeadingQuadratic, multipliers: NDArray[np.float64], margin: float) -> bool:
     """Whether `S + margin·I ⪰ 0`, by a sparse Cholesky factorisation, exactly.
+
+    Sound at any unit `x` whose multipliers these are (weak duality): for every unit `z`,
+    `zᴴ Q z ≥ Σ λ_i − margin·N = xᴴ Q x − margin·N`, so `x` is then the proxy's global
+    minimum to within `margin·N`. It passes only near a stationary point.
 
     `S` is the Schur complement of the translations in the sparse normal matrix with
     `diag(λ)` taken off its heading block (the translation block is positive definite), so
