@@ -23,6 +23,7 @@ from typing import Literal, get_args
 import numpy as np
 from numpy.typing import NDArray
 
+from linslam.certificate import escape_start
 from linslam.cost import chi2, chi2_consistency, edge_chi2
 from linslam.errors import InputError, SolverError
 from linslam.gps import (
@@ -317,6 +318,8 @@ def refine_linear(
         return linear_stage(graph, poses, joint).poses
     theta = chordal_headings(graph, gps)
     theta = theta + 2.0 * np.pi * np.round((poses[:, 2] - theta) / (2.0 * np.pi))
+    if joint:
+        theta = joint_heading_correction(graph, theta, None, gps=gps)
     xy = linear_positions(graph, theta, anchor=None, gps=gps)
     return poses_from(theta, xy)
 
@@ -375,6 +378,12 @@ def polish(
         for name, poses in starts.items():
             results[name] = run(poses, name)
     best = min(results, key=lambda name: results[name][0])
+    if gps is None:  # a minimum that passes the χ² test may still be local: certify it
+        escape, certificate = escape_start(graph, results[best][1])
+        details["certificate"] = certificate.as_dict()
+        if escape is not None:
+            results["escape"] = run(escape, "escape")
+            best = min(results, key=lambda name: results[name][0])
     details["start"] = best
     details["starts"] = {
         name: {
@@ -486,7 +495,7 @@ def solve(
             poses, linear_details, alternatives = result.poses, result.details, result.alternatives
             linear_chi2 = result.chi2  # a rigid motion to the output frame keeps it
         else:
-            poses = refine_linear(graph, seed_poses, fixes)
+            poses = refine_linear(graph, seed_poses, fixes, joint_headings)
             linear_chi2 = None
         poses = in_output_frame(poses)
         linear_seconds += time.perf_counter() - start

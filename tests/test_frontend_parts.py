@@ -1,6 +1,7 @@
 """Front-end parts that need no scans: config, keyframes, noise model, candidates, injection."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -217,3 +218,41 @@ def test_registration_noise_is_at_least_the_fit_and_the_wheel_along_a_corridor()
     # measured: 0.22 mm across and 6.6e-6 rad, the fit's bound (two 100 m walls)
     assert 7e-5 < math.sqrt(last[1, 1]) < 7e-4
     assert 2e-6 < math.sqrt(last[2, 2]) < 2e-5
+
+
+def test_long_run_ratio_tells_cancelling_step_errors_from_independent_ones():
+    """Step errors that are differences of per-keyframe errors (registration against a shared
+    map) plus a small random walk: sums of K steps vary as 2A + K·B, not K·(2A + B). The ratio
+    follows that; independent errors keep ≈ 1, fully cancelling ones reach the 1/K floor."""
+    from frontends.uncertainty import LONG_RUN_SPAN, LONG_RUN_WINDOW, long_run_ratio
+
+    rng = np.random.default_rng(5)
+    n, k = LONG_RUN_WINDOW, LONG_RUN_SPAN
+    white = long_run_ratio(rng.normal(size=(n, 3)))
+    # independent errors: measured 0.94, 0.83, 1 here (the spread of 10 disjoint sums: the
+    # lowest of 5 seeds 0.44)
+    assert np.all(white > 0.3)
+    a = rng.normal(size=(n + 1, 3))
+    cancelling = long_run_ratio(a[1:] - a[:-1])
+    np.testing.assert_allclose(cancelling, 1.0 / k, rtol=0.3)  # measured 0.010-0.011 (floor)
+    A, B = 1.0, 0.05  # per-keyframe variance, random walk per step
+    mixed = (a[1:] - a[:-1]) * np.sqrt(A) + rng.normal(size=(n, 3)) * np.sqrt(B)
+    expected = (2 * A + k * B) / (k * (2 * A + B))  # 0.034
+    ratio = long_run_ratio(mixed)
+    # measured 0.030-0.053 here (0.025-0.063 over 5 seeds: the 10-sum estimate's spread)
+    assert np.all((ratio > expected / 2.5) & (ratio < expected * 2.5)), ratio
+    assert np.array_equal(long_run_ratio(rng.normal(size=(15, 3))), np.ones(3))  # too few
+
+
+def test_a_worlds_run_takes_front_end_overrides_over_the_sensors_settings():
+    from sim.harness.loop import _frontend_config
+    from sim.harness.run_data import ExperimentConfig
+    from sim.world.config import load_world
+
+    path = str(Path(__file__).resolve().parents[1] / "worlds" / "office.yaml")
+    world = load_world(path)
+    config = ExperimentConfig(path)
+    plain = _frontend_config(config, world, 1)
+    changed = _frontend_config(config, world, 1, {"uncertainty": {"long_run": True}})
+    assert not plain.uncertainty.long_run and changed.uncertainty.long_run
+    assert changed.odometry.max_range_m == plain.odometry.max_range_m  # the sensor's, kept
