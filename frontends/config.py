@@ -159,13 +159,21 @@ class LoopClosureConfig(_Frozen):
     uniqueness_search: Literal["correlative", "shifts"] = "correlative"
     ambiguity_distance_m: float = Field(0.5, gt=0)
     ambiguity_margin: float = Field(0.05, ge=0, le=1)
-    # the closure's covariance: covariance_scale · σ_r² H⁻¹ of its point-to-line registration
+    # the closure's covariance without the map smear (`map_smear: false`, and the wide search
+    # of recorded logs): covariance_scale · σ_r² H⁻¹ of its point-to-line registration
     # plus the floors (`frontends.point_to_line`). The scale is fitted by maximum likelihood
     # against ground truth (1365 closures, office loop and tour, its 12 m lidar): 11.2,
     # floors ~0; normalised error (NEES/3) 0.94 on the loop, 1.01 on the tour
     # (`frontends.uncertainty.calibrate_closure_noise`, checked in test_frontend_office.py)
     point_to_line: bool = True
     covariance_scale: float = Field(11.0, gt=0)
+    # True: the simulated path's closures get σ_r² H⁻¹ unscaled plus the floors plus the
+    # local map's smear, from the odometry's own step covariances and their measured
+    # correlation (`frontends.closure_noise`): NEES/3 in [0.5, 2] on every shipped route,
+    # where the scale above leaves warehouse/drift at 2.17; off by default because it
+    # costs the office loop issue 6's target (linslam 0.52x odometry's ATE against 0.44x,
+    # docs/decisions.md)
+    map_smear: bool = False
     sigma_xy_floor_m: float = Field(0.002, gt=0)
     sigma_theta_floor_deg: float = Field(0.01, gt=0)
 

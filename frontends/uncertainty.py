@@ -129,6 +129,22 @@ class RegistrationNoise:
         self.long_run = long_run
         self._signed: deque[NDArray[np.float64]] = deque(maxlen=LONG_RUN_WINDOW)
 
+    def step_correlation(self) -> NDArray[np.float64] | None:
+        """Per axis (x, y, θ) the lag-1 correlation of the odometry's disagreement with the
+        fit over the window: where the fit is the finer (outdoors) it is the odometry's own
+        error correlation, negative for registrations against a shared local map (a pose
+        error relative to the map that the next step undoes). Clipped to ±0.5, the range of
+        a moving average's lag-1 correlation (beyond it a chain's covariance would not be
+        positive). None while warming up."""
+        if len(self._signed) < DISAGREEMENT_WARMUP:
+            return None
+        d = np.array(self._signed)[-DISAGREEMENT_WINDOW:]
+        d = d - d.mean(axis=0)
+        variance = np.sum(d * d, axis=0)
+        lagged = np.sum(d[1:] * d[:-1], axis=0)
+        rho = np.divide(lagged, variance, out=np.zeros(3), where=variance > 0)
+        return np.clip(rho, -0.5, 0.5)
+
     def covariance(
         self,
         scan_new_xy: NDArray[np.float64],
