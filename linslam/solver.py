@@ -7,7 +7,9 @@
        -> linear headings -> joint correction -> linear positions
        (correction and positions again, twice at most, while χ² fails its test) ==> "linear"
     -> Levenberg-Marquardt on g2o's χ², from the linear answer
-       and from chained odometry, the better kept             ==> stage "gauss-newton"
+       and from chained odometry, the better kept
+       -> its answer certified, or polished again from the escape
+          (linslam.certificate)                               ==> stage "gauss-newton"
 
 No stage needs an initial guess; none is nonlinear except the optional polish.
 """
@@ -341,6 +343,9 @@ def polish(
     the others only when the first answer fails the χ² test of the graph's own noise model
     (`chi2_consistency`): a local minimum usually does, and chained odometry polished (what
     GTSAM LM from odometry does) escapes some that a start elsewhere falls into.
+    Without GPS the best answer is then checked by the relaxation's certificate
+    (`linslam.certificate.escape_start`); a minimum that passes the χ² test can still be
+    local, and when the certificate fails the polish runs once more from the escape.
 
     Returns the winner's poses and what each start did (JSON-ready).
     """
