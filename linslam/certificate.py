@@ -50,10 +50,14 @@ NONMONOTONE_SLACK = 1e-3
 #: Relative accuracy of the least eigenvalue (Lanczos): only its sign against the tolerance
 #: below matters.
 EIGEN_TOLERANCE = 1e-6
-#: The proxy's minimum is certified when `S`'s least eigenvalue is above minus this fraction
-#: of the largest multiplier: the multipliers are exact to `GRADIENT_TOLERANCE`, the
-#: eigenvalue to `EIGEN_TOLERANCE`, so a value below it is a direction of descent.
+#: Margin of the positive-semidefinite test as a fraction of the largest multiplier: far
+#: below a real direction of descent (least eigenvalues of -0.15 to -0.91 against multipliers
+#: up to 53 on the grid), far above what a point stationary to 1e-6 leaves (all four dev
+#: graphs pass).
 CERTIFICATE_TOLERANCE = 1e-6
+#: ... plus this fraction of the largest heading weight: 1e7 times the round-off (ε ≈ 2e-16)
+#: of the normal matrix's entries, so an exactly solved graph is not failed by round-off.
+ROUND_OFF_MARGIN = 1e-9
 
 
 @dataclass(frozen=True)
@@ -260,6 +264,17 @@ def multipliers_of(q: HeadingQuadratic, y: NDArray[np.complex128]) -> NDArray[np
     return np.real(np.sum(y.conj() * q.apply(y), axis=1))
 
 
+def certificate_margin(q: HeadingQuadratic, multipliers: NDArray[np.float64]) -> float:
+    """The margin of the positive-semidefinite test: `CERTIFICATE_TOLERANCE` of the largest
+    multiplier, plus `ROUND_OFF_MARGIN` of the largest heading weight at a keyframe (at zero
+    residual every multiplier is 0, and the normal matrix's round-off scales with its
+    entries)."""
+    return float(
+        CERTIFICATE_TOLERANCE * np.abs(multipliers).max()
+        + ROUND_OFF_MARGIN * np.abs(q.headings.diagonal()).max()
+    )
+
+
 def is_certified(q: HeadingQuadratic, multipliers: NDArray[np.float64], margin: float) -> bool:
     """Whether `S + margin·I ⪰ 0`, by a sparse Cholesky factorisation, exactly.
 
@@ -343,7 +358,7 @@ def escape_start(
     iterations = 0
     multipliers = multipliers_of(q, x)
     scale = float(np.abs(multipliers).max())
-    if is_certified(q, multipliers, CERTIFICATE_TOLERANCE * scale):
+    if is_certified(q, multipliers, certificate_margin(q, multipliers)):
         return None, CertificateReport(None, scale, True, iterations)
     least, direction, _ = least_eigenpair(q, x)
     # Lift to rank 2 along the negative curvature; the longest trial step that lowers the cost.

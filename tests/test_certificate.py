@@ -12,6 +12,7 @@ from shared_data import data_file
 from linslam import chi2, solve
 from linslam.certificate import (
     HeadingQuadratic,
+    certificate_margin,
     escape_start,
     is_certified,
     multipliers_of,
@@ -32,7 +33,8 @@ def test_noise_free_graph_is_certified_at_the_truth():
     truth = np.exp(1j * (sample.true_poses[:, 2] - sample.true_poses[0, 2]))
     assert np.abs(x[:, 0] - truth).max() < 1e-9  # measured 1e-15
     multipliers = multipliers_of(q, x)
-    assert is_certified(q, multipliers, 1e-6 * max(np.abs(multipliers).max(), 1.0))
+    assert np.abs(multipliers).max() < 1e-9  # zero residual: the multipliers vanish
+    assert is_certified(q, multipliers, certificate_margin(q, multipliers))
     start, report = escape_start(sample.graph, sample.true_poses)
     assert start is None and report.certified
 
@@ -61,6 +63,16 @@ def test_the_gauss_newton_stage_reports_its_certificate_and_the_escape_wins_a_lo
     assert details["start"] == "escape"
     assert details["certificate"]["certified"] is False
     assert chi2(graph, poses) <= optimum * (1 + 1e-9)
+
+
+def test_exact_tiny_graphs_are_certified():
+    # Two keyframes, and three in a chain: zero residual at the answer, nothing to escape.
+    from linslam.graph import PoseGraph
+
+    for i, k in (([0], [1]), ([0, 1], [1, 2])):
+        graph = PoseGraph.from_edges(None, i, k, [[1.0, 0.0, 0.1]] * len(i), variance=0.01)
+        details = solve(graph, refine="gauss-newton").stages[-1].details
+        assert details["certificate"]["certified"] is True
 
 
 def test_intel_is_certified_at_the_gauss_newton_answer():
