@@ -29,8 +29,8 @@ from linslam.errors import SolverError
 from linslam.graph import PoseGraph
 from linslam.sparse import SparseCholesky
 
-#: Riemannian descent stops when the gradient's norm falls below this fraction of the cost:
-#: the certificate's multipliers are then exact to that relative accuracy.
+#: Riemannian descent stops when the gradient's norm falls below this fraction of the cost
+#: (a stationary point to well below the escape's settling criterion).
 GRADIENT_TOLERANCE = 1e-7
 #: Gauss-Newton on the proxy stops when an iteration gains less than this fraction of the
 #: cost. The certificate is sound at any point (weak duality, `is_certified`); nearer the
@@ -47,8 +47,8 @@ SETTLED_WINDOW, SETTLED_GAIN = 100, 1e-5
 #: How far above the best cost a Barzilai-Borwein step may go before it is undone: BB steps
 #: converge only when allowed to rise now and then (Raydan 1997).
 NONMONOTONE_SLACK = 1e-3
-#: Relative accuracy of the least eigenvalue (Lanczos): only its sign against the tolerance
-#: below matters.
+#: Relative accuracy of the least eigenpair (Lanczos), computed only once the certificate has
+#: failed: its vector is the direction the escape lifts along.
 EIGEN_TOLERANCE = 1e-6
 #: Margin of the positive-semidefinite test as a fraction of the largest multiplier: far
 #: below a real direction of descent (least eigenvalues of -0.15 to -0.91 against multipliers
@@ -301,9 +301,9 @@ def is_certified(q: HeadingQuadratic, multipliers: NDArray[np.float64], margin: 
 
 def least_eigenpair(
     q: HeadingQuadratic, y: NDArray[np.complex128]
-) -> tuple[float, NDArray[np.complex128], float]:
-    """`S = Q − diag(λ)` at a stationary `Y`: its least eigenvalue and eigenvector, and the
-    largest multiplier `|λ_i|` (the scale the eigenvalue is judged against)."""
+) -> tuple[float, NDArray[np.complex128]]:
+    """`S = Q − diag(λ)` at a rank-1 `Y`: its least eigenvalue and eigenvector, the gauge
+    direction `Y` itself deflated."""
     multipliers = multipliers_of(q, y)
     n = q.num_keyframes
     gauge = y[:, 0] / np.linalg.norm(y[:, 0])  # S y = 0 at a stationary rank-1 y: deflated
@@ -322,7 +322,7 @@ def least_eigenpair(
     value, vector = spl.eigsh(
         operator, k=1, which="SA", tol=EIGEN_TOLERANCE, v0=start, maxiter=100 * n
     )
-    return float(value[0]), vector[:n, 0] + 1j * vector[n:, 0], float(np.abs(multipliers).max())
+    return float(value[0]), vector[:n, 0] + 1j * vector[n:, 0]
 
 
 @dataclass(frozen=True)
@@ -332,7 +332,7 @@ class CertificateReport:
     least_eigenvalue: float | None  # computed only when the certificate fails
     scale: float
     certified: bool
-    descent_iterations: int
+    descent_iterations: int  # of the escape's rank-2 descent (0 without one)
     escape_cost: float | None = None  # the rank-2 relaxation's minimum, if it escaped
 
     def as_dict(self) -> dict:
@@ -355,12 +355,11 @@ def escape_start(
     """
     q = HeadingQuadratic.of(graph)
     x = stationary_point(q, poses)
-    iterations = 0
     multipliers = multipliers_of(q, x)
     scale = float(np.abs(multipliers).max())
     if is_certified(q, multipliers, certificate_margin(q, multipliers)):
-        return None, CertificateReport(None, scale, True, iterations)
-    least, direction, _ = least_eigenpair(q, x)
+        return None, CertificateReport(None, scale, True, 0)
+    least, direction = least_eigenpair(q, x)
     # Lift to rank 2 along the negative curvature; the longest trial step that lowers the cost.
     base = q.cost(x)
     lifted = None
@@ -370,8 +369,8 @@ def escape_start(
             lifted = trial
             break
     if lifted is None:  # the curvature is too slight to step along: nothing to escape to
-        return None, CertificateReport(least, scale, False, iterations)
-    y, cost, more = descend(q, lifted, escape_iterations, settled=True)
+        return None, CertificateReport(least, scale, False, 0)
+    y, cost, iterations = descend(q, lifted, escape_iterations, settled=True)
     # Round: the rows' principal direction, each row's component on it, made unit.
     _, vectors = np.linalg.eigh(y.conj().T @ y)
     x_round = y @ vectors[:, -1]
@@ -381,4 +380,4 @@ def escape_start(
     x_round = x_round * turn
     p = q.positions(x_round) + (poses[0, 0] + 1j * poses[0, 1])
     start = np.column_stack([p.real, p.imag, np.angle(x_round)])
-    return start, CertificateReport(least, scale, False, iterations + more, cost)
+    return start, CertificateReport(least, scale, False, iterations, cost)

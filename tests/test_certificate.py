@@ -31,9 +31,9 @@ def test_noise_free_graph_is_certified_at_the_truth():
     x = stationary_point(q, sample.true_poses)
     # The truth zeroes every residual of the proxy too: already stationary, cost 0.
     truth = np.exp(1j * (sample.true_poses[:, 2] - sample.true_poses[0, 2]))
-    assert np.abs(x[:, 0] - truth).max() < 1e-9  # measured 1e-15
+    assert np.abs(x[:, 0] - truth).max() < 1e-9  # measured 4.4e-15
     multipliers = multipliers_of(q, x)
-    assert np.abs(multipliers).max() < 1e-9  # zero residual: the multipliers vanish
+    assert np.abs(multipliers).max() < 1e-9  # zero residual, multipliers vanish: 9.7e-12
     assert is_certified(q, multipliers, certificate_margin(q, multipliers))
     start, report = escape_start(sample.graph, sample.true_poses)
     assert start is None and report.certified
@@ -44,7 +44,7 @@ def test_a_local_minimum_fails_the_certificate_and_its_escape_reaches_the_optimu
     graph = stress_graph("heading-noise", 400, seed, heading_sigma_rad=0.3).graph
     optimum = chi2(graph, solve(graph, refine="gauss-newton", other_starts=False).poses)
     local, report = levenberg_marquardt(graph, tree_poses(grow_spanning_tree(graph)))
-    assert report.converged and report.chi2_end > 1.1 * optimum  # measured 1.12-1.51x
+    assert report.converged and report.chi2_end > 1.1 * optimum  # measured 1.24x, 1.51x
     start, certificate = escape_start(graph, local)
     assert start is not None and not certificate.certified
     assert certificate.least_eigenvalue < 0
