@@ -58,7 +58,12 @@ class OdometryConfig(_Frozen):
     line_map_spacing_m: float = Field(0.5, gt=0)
     line_map_turn_deg: float = Field(15.0, gt=0)
     line_max_distance_m: float = Field(0.3, gt=0)  # correspondence gate of the polish
-    line_huber_m: float = Field(0.05, gt=0)
+    # the polish's Huber threshold (m); None: 1.345 σ of its own residuals (their MAD), the
+    # sensor's noise as each registration measures it (`frontends.point_to_line`)
+    line_huber_m: float | None = Field(0.05, gt=0)
+    # residuals to the nearest map point ("nearest") or to its neighbourhood's centroid
+    # ("centroid", which averages the map's range noise over the neighbours)
+    line_anchor: Literal["nearest", "centroid"] = "nearest"
     # a step that disagrees with the wheel increment by more than this many robust σ of the
     # log's own disagreements so far is a failed registration: the wheel increment is taken
     # (0: never). The wheel's errors set the scale, so the gate adapts to every robot.

@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -30,21 +31,34 @@ from linslam.se2 import SE2
 #: Added to H before each Gauss-Newton step: far below any information a few inliers give,
 #: it only keeps a degenerate H solvable.
 _DAMPING = 1e-9 * np.eye(3)
+#: Huber's threshold in units of the residuals' σ: 95 % asymptotic efficiency under Gaussian
+#: noise (Huber 1964), whatever the sensor; σ is 1.4826 · the residuals' median |r| (MAD)
+_HUBER_SIGMAS = 1.345
 
 
 @dataclass(frozen=True)
 class LineMap:
-    """Map points with their unit normals (`valid`: the neighbourhood was line-like)."""
+    """Map points with their unit normals (`valid`: the neighbourhood was line-like) and
+    the point each residual is measured to (`anchors`: the map point itself, or the centroid
+    of its neighbourhood, which averages the map's range noise)."""
 
     xy: NDArray[np.float64]  # (M, 2)
     normals: NDArray[np.float64]  # (M, 2)
     valid: NDArray[np.bool_]  # (M,)
     tree: cKDTree
+    anchors: NDArray[np.float64]  # (M, 2)
 
 
-def line_map(xy: NDArray[np.float64], neighbours: int = 6, radius_m: float = 0.5) -> LineMap:
+def line_map(
+    xy: NDArray[np.float64],
+    neighbours: int = 6,
+    radius_m: float = 0.5,
+    anchor: Literal["nearest", "centroid"] = "nearest",
+) -> LineMap:
     """Normals by PCA of each point's `neighbours` nearest points within `radius_m`; a
-    neighbourhood is line-like when its smaller eigenvalue is under a tenth of the larger."""
+    neighbourhood is line-like when its smaller eigenvalue is under a tenth of the larger.
+    `anchor`: residuals to the nearest map point itself, or to its neighbourhood's centroid
+    (on the fitted line: the map's own noise divided by about √neighbours)."""
     xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
     tree = cKDTree(xy)
     k = min(neighbours + 1, len(xy))
@@ -67,7 +81,8 @@ def line_map(xy: NDArray[np.float64], neighbours: int = 6, radius_m: float = 0.5
     along = 0.5 * np.arctan2(2.0 * b, a - d)  # the larger eigenvalue's axis: along the line
     normals = np.column_stack([-np.sin(along), np.cos(along)])
     valid = (count[:, 0] >= 3) & (smaller < 0.1 * np.maximum(larger, 1e-12))
-    return LineMap(xy=xy, normals=normals, valid=valid, tree=tree)
+    anchors = mean if anchor == "centroid" else xy
+    return LineMap(xy=xy, normals=normals, valid=valid, tree=tree, anchors=anchors)
 
 
 @dataclass(frozen=True)
@@ -100,13 +115,17 @@ def align_point_to_line(
     target: LineMap,
     T_initial: SE2,
     max_distance_m: float = 0.3,
-    huber_m: float = 0.05,
+    huber_m: float | None = 0.05,
     iterations: int = 20,
     tolerance_m: float = 1e-4,
     tolerance_rad: float = 1e-5,
 ) -> LineAlignment:
     """Gauss-Newton on Huber-weighted point-to-line residuals from `T_initial`, until a step
-    is below `tolerance_m` and `tolerance_rad` (converged) or `iterations` are done."""
+    is below `tolerance_m` and `tolerance_rad` (converged) or `iterations` are done.
+
+    `huber_m` None: the threshold is 1.345 σ of the current residuals (σ from their MAD,
+    re-estimated at every iteration, never below `tolerance_m`), the scale of the sensor's
+    own noise rather than a fixed distance."""
     scan_xy = np.asarray(scan_xy, dtype=np.float64).reshape(-1, 2)
     x, y, theta = T_initial.x, T_initial.y, T_initial.theta
     H = np.zeros((3, 3))
@@ -126,13 +145,18 @@ def align_point_to_line(
             break
         matched = index[ok]
         n = target.normals[matched]
-        r = np.einsum("mi,mi->m", n, moved[ok] - target.xy[matched])
+        r = np.einsum("mi,mi->m", n, moved[ok] - target.anchors[matched])
         p = scan_xy[ok]
         n_scan = n @ R  # Rᵀ n, the normal in the scan's frame
         J = np.empty((inliers, 3))
         J[:, :2] = n_scan
         J[:, 2] = n_scan[:, 1] * p[:, 0] - n_scan[:, 0] * p[:, 1]
-        w = np.minimum(1.0, huber_m / np.maximum(np.abs(r), 1e-12))
+        huber = huber_m
+        if huber is None:
+            # a residual scale below the convergence step would weigh round-off
+            mad_sigma = 1.4826 * float(np.median(np.abs(r)))
+            huber = _HUBER_SIGMAS * max(mad_sigma, tolerance_m)
+        w = np.minimum(1.0, huber / np.maximum(np.abs(r), 1e-12))
         Jw = J * w[:, None]
         H = Jw.T @ J
         g = Jw.T @ r
@@ -190,7 +214,7 @@ def inlier_terms(
     ok[ok] = target.valid[index[ok]]
     matched = index[ok]
     n = target.normals[matched]
-    r = np.einsum("mi,mi->m", n, moved[ok] - target.xy[matched])
+    r = np.einsum("mi,mi->m", n, moved[ok] - target.anchors[matched])
     p = scan_xy[ok]
     n_scan = n @ R
     J = np.empty((len(matched), 3))

@@ -80,6 +80,11 @@ def derived_settings(profile: SensorProfile, has_wheel: bool) -> dict[str, dict[
         # point-to-point on voxels is coarse against sparse scans; the point-to-line polish
         # is what the measured per-step errors need (docs/decisions.md)
         "point_to_line": True,
+        # the polish's robust kernel at the scale of its own residuals (1.345 σ by their MAD)
+        # and residuals to the map's local line fit, not to one noisy map point: a fixed 5 cm
+        # kernel is 2-5x the residual σ these logs measure (docs/decisions.md)
+        "line_huber_m": None,
+        "line_anchor": "centroid",
         # the gate's scale is the log's own wheel-vs-registration disagreement; 5σ of it
         # (and a fit worse than the log's typical one) marks a failed registration
         "wheel_gate_sigmas": 5.0 if has_wheel else 0.0,
