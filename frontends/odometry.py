@@ -16,6 +16,7 @@ state stays planar.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections import deque
@@ -29,7 +30,13 @@ from numpy.typing import NDArray
 
 from frontends.config import OdometryConfig
 from frontends.correlative import CorrelativeGrid, correlative_search
-from frontends.point_to_line import LineMap, align_point_to_line, line_map
+from frontends.point_to_line import (
+    DEFAULT_HUBER_M,
+    LineMap,
+    align_point_to_line,
+    inlier_terms,
+    line_map,
+)
 from frontends.sensor_log import SensorLog
 from linslam.errors import InputError
 from linslam.se2 import SE2
@@ -282,7 +289,7 @@ class KissOdometry:
             inlier_ratio = polished.inliers / len(points_map)
             if polished.usable:
                 T_odom_base = polished.T
-            fit = (polished.residual_sigma_m, inlier_ratio, _weakest_sigma(polished))
+            fit = self._fit(points_map, polished)
         fallback = poor = False
         if self.scans > 0 and T_prev_curr_guess is not None:
             sigma = self.wheel_sigma()
@@ -374,14 +381,32 @@ class KissOdometry:
         polished = self._polish(points_map, peaks[0].T)
         if not polished.usable:
             return None
-        fit = (
-            polished.residual_sigma_m,
-            polished.inliers / len(points_map),
-            _weakest_sigma(polished),
-        )
+        fit = self._fit(points_map, polished)
         if self._is_poor(fit):
             return None
         return polished.T, fit
+
+    def _fit(self, points_map: NDArray[np.float64], polished) -> tuple[float, float, float]:
+        """Residual σ (m), inlier share and weakest-direction σ (m) of a polish, always as
+        `align_point_to_line`'s defaults measure them (nearest map point, 5 cm Huber): the
+        loop closures' polish, which `typical_fit` is the yardstick of. With the defaults the
+        polish's own figures are those; otherwise its answer is measured again in them."""
+        c = self.config
+        if c.line_huber_m == DEFAULT_HUBER_M and c.line_anchor == "nearest":
+            return (
+                polished.residual_sigma_m,
+                polished.inliers / len(points_map),
+                _weakest_sigma(polished),
+            )
+        assert self._line_map is not None
+        nearest = dataclasses.replace(self._line_map, anchors=self._line_map.xy)
+        terms = inlier_terms(points_map[:, :2], nearest, polished.T, c.line_max_distance_m)
+        sigma = terms.residual_sigma_m
+        weakest = math.nan
+        if len(terms.weights) >= 10 and math.isfinite(sigma):
+            covariance = sigma**2 * np.linalg.pinv(terms.information)[:2, :2]
+            weakest = math.sqrt(max(float(np.linalg.eigvalsh(covariance)[-1]), 0.0))
+        return sigma, len(terms.weights) / len(points_map), weakest
 
     def typical_fit(self) -> tuple[float, float, float] | None:
         """Median residual σ (m), inlier share and weakest-direction σ (m) of the polish so

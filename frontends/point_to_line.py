@@ -34,6 +34,8 @@ _DAMPING = 1e-9 * np.eye(3)
 #: Huber's threshold in units of the residuals' σ: 95 % asymptotic efficiency under Gaussian
 #: noise (Huber 1964), whatever the sensor; σ is 1.4826 · the residuals' median |r| (MAD)
 _HUBER_SIGMAS = 1.345
+#: the fixed Huber threshold (m) of the polish unless told otherwise (loop closures use it)
+DEFAULT_HUBER_M = 0.05
 
 
 @dataclass(frozen=True)
@@ -115,7 +117,7 @@ def align_point_to_line(
     target: LineMap,
     T_initial: SE2,
     max_distance_m: float = 0.3,
-    huber_m: float | None = 0.05,
+    huber_m: float | None = DEFAULT_HUBER_M,
     iterations: int = 20,
     tolerance_m: float = 1e-4,
     tolerance_rad: float = 1e-5,
@@ -190,6 +192,15 @@ class InlierTerms:
     normals: NDArray[np.float64]  # (m, 2) in the map's frame
     J: NDArray[np.float64]  # (m, 3)
     weights: NDArray[np.float64]  # (m,)
+    residuals: NDArray[np.float64]  # (m,) m
+
+    @property
+    def residual_sigma_m(self) -> float:
+        """Weighted RMS of the residuals, as `LineAlignment.residual_sigma_m`."""
+        total = float(self.weights.sum())
+        if total <= 0:
+            return math.inf
+        return math.sqrt(float(self.weights @ self.residuals**2) / total)
 
     @property
     def information(self) -> NDArray[np.float64]:
@@ -202,7 +213,7 @@ def inlier_terms(
     target: LineMap,
     T: SE2,
     max_distance_m: float = 0.3,
-    huber_m: float = 0.05,
+    huber_m: float = DEFAULT_HUBER_M,
 ) -> InlierTerms:
     """The terms `align_point_to_line` sums at the alignment `T` (its defaults' gates)."""
     scan_xy = np.asarray(scan_xy, dtype=np.float64).reshape(-1, 2)
@@ -221,4 +232,4 @@ def inlier_terms(
     J[:, :2] = n_scan
     J[:, 2] = n_scan[:, 1] * p[:, 0] - n_scan[:, 0] * p[:, 1]
     w = np.minimum(1.0, huber_m / np.maximum(np.abs(r), 1e-12))
-    return InlierTerms(matched=matched, normals=n, J=J, weights=w)
+    return InlierTerms(matched=matched, normals=n, J=J, weights=w, residuals=r)

@@ -75,13 +75,15 @@ def write_corrected_log(
     odom_lines_per_scan: int = 3,
     extra_lines: tuple[str, ...] = (),
     resets: bool = True,
+    range_noise_m: float = 0.0,
 ) -> SyntheticLog:
     """Write a corrected CARMEN log of `reference` poses (gzip if `path` ends in .gz); with
     `resets` off, a raw log instead (laser poses are the wheel odometry, no reset).
 
     The wheel increments are the true ones with noise (σ translation per step, σ heading),
     split over `odom_lines_per_scan` ODOM lines; after each FLASER line the stream is reset
-    to the scan's pose, as in the Radish corrected logs.
+    to the scan's pose, as in the Radish corrected logs. `range_noise_m`: σ of Gaussian
+    noise added to every range that hit a wall (seeded; the reference stays exact).
     """
     rng = np.random.default_rng(seed)
     angles = flaser_angles(beams)
@@ -109,6 +111,9 @@ def write_corrected_log(
                     f"ODOM {odom[0]:.6f} {odom[1]:.6f} {odom[2]:.6f} 0 0 0 {stamps[k]:.6f} h 0"
                 )
         ranges = cast(pose, angles, max_range)
+        if range_noise_m > 0:
+            hit = ranges < max_range
+            ranges[hit] += rng.normal(0.0, range_noise_m, int(hit.sum()))
         readings = " ".join(f"{r:.3f}" for r in ranges)
         # a raw log writes its odometry as the laser pose; a corrected one the reference
         laser = pose if resets else odom
