@@ -12,14 +12,28 @@ import numpy as np
 from numpy.typing import NDArray
 
 from linslam.graph import PoseGraph
-from linslam.se2 import between_batch
+from linslam.se2 import wrap_angle
 
 
 def edge_errors(graph: PoseGraph, poses: NDArray[np.float64]) -> NDArray[np.float64]:
-    """`(M, 3)` errors `T_ik_measured⁻¹ · T_ik_estimated` of every constraint."""
+    """`(M, 3)` errors `T_ik_measured⁻¹ · T_ik_estimated` of every constraint.
+
+    In closed form, `R_mᵀ (R_iᵀ (p_k - p_i) - t_m)` and `wrap(θ_k - θ_i - θ_m)`: the same
+    numbers as composing the SE(2) batches to round-off (~1e-16 relative), with two
+    rotations per constraint instead of six (χ² is evaluated after every stage).
+    """
     poses = np.asarray(poses, dtype=np.float64)
-    T_ik_estimated = between_batch(poses[graph.edge_i], poses[graph.edge_k])
-    return between_batch(graph.T_ik, T_ik_estimated)
+    i, k = graph.edge_i, graph.edge_k
+    dx, dy = poses[k, 0] - poses[i, 0], poses[k, 1] - poses[i, 1]
+    ci, si = np.cos(poses[i, 2]), np.sin(poses[i, 2])
+    T = graph.T_ik
+    ux, uy = ci * dx + si * dy - T[:, 0], ci * dy - si * dx - T[:, 1]
+    cm, sm = np.cos(T[:, 2]), np.sin(T[:, 2])
+    e = np.empty((graph.num_edges, 3))
+    e[:, 0] = cm * ux + sm * uy
+    e[:, 1] = cm * uy - sm * ux
+    e[:, 2] = wrap_angle(poses[k, 2] - poses[i, 2] - T[:, 2])
+    return e
 
 
 def edge_chi2(graph: PoseGraph, poses: NDArray[np.float64]) -> NDArray[np.float64]:

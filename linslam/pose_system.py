@@ -265,14 +265,27 @@ class PositionPattern:
         graph: PoseGraph,
         anchor: int | None = 0,
         order: NDArray[np.int_] | None = None,
+        laplacian: BlockLayout | None = None,
     ):
-        """`order`: the free keyframes' `keyframe_order` for this anchor, if already known."""
+        """`order`: the free keyframes' `keyframe_order` for this anchor, if already known;
+        `laplacian`: the graph's `BlockLayout(graph, anchor, 1)`, if already built."""
         self.num_nodes = graph.num_nodes
         self.edge_i, self.edge_k = graph.edge_i, graph.edge_k
-        self.blocks = BlockLayout(graph, anchor, 2)
+        self._graph, self._anchor, self._order = graph, anchor, order
+        self._blocks: BlockLayout | None = None
         self._factor: SparseCholesky | None = None
         self._values: NDArray[np.float64] | None = None
         self._ordering: NDArray[np.int_] | str = "amd" if order is None else expand_order(order, 2)
+        self._laplacian = laplacian
+        self._laplacian_factor: SparseCholesky | None = None
+        self._laplacian_values: NDArray[np.float64] | None = None
+
+    @property
+    def blocks(self) -> BlockLayout:
+        """The 2x2-block layout, built on first use (isotropic weights never need it)."""
+        if self._blocks is None:
+            self._blocks = BlockLayout(self._graph, self._anchor, 2)
+        return self._blocks
 
     def solve(
         self,
@@ -283,8 +296,15 @@ class PositionPattern:
         prior_value: NDArray[np.float64] | None = None,
     ) -> NDArray[np.float64]:
         """`(N, 2)` positions; priors `x[dof] ≈ value` with weights (dofs over all 2N)."""
-        n, i, k, blocks = self.num_nodes, self.edge_i, self.edge_k, self.blocks
         w00, w01, w11 = W[:, 0, 0], W[:, 0, 1], W[:, 1, 1]
+        if (
+            prior_dofs is None
+            and self._anchor is not None
+            and not np.any(w01)
+            and np.array_equal(w00, w11)
+        ):
+            return self._solve_isotropic(w00, d)
+        n, i, k, blocks = self.num_nodes, self.edge_i, self.edge_k, self.blocks
         entry = {(0, 0): w00, (1, 0): w01, (0, 1): w01, (1, 1): w11}
         node_values = [
             np.bincount(i, entry[rc], n) + np.bincount(k, entry[rc], n)
@@ -314,3 +334,33 @@ class PositionPattern:
             self._values = values
             xy[blocks.free] = self._factor.solve(g[blocks.free])
         return xy.reshape(n, 2)
+
+    def _solve_isotropic(self, w: NDArray[np.float64], d: NDArray[np.float64]) -> NDArray:
+        """`solve` when every weight is `w I`: the 2N normal matrix is then the weighted graph
+        Laplacian ⊗ I₂, so x and y are two right-hand sides of one N-1 Laplacian (a quarter
+        of the non-zeros, a simplicial factor like the heading system's); the same minimiser
+        to round-off."""
+        n, i, k = self.num_nodes, self.edge_i, self.edge_k
+        xy = np.zeros((n, 2))
+        if n == 1:
+            return xy
+        if self._laplacian is None:
+            self._laplacian = BlockLayout(self._graph, self._anchor, 1)
+        layout = self._laplacian
+        degree = np.bincount(i, w, n) + np.bincount(k, w, n)
+        values = layout.ordered([degree], [layout.sum_by_pair(-w)])
+        if self._laplacian_factor is None:
+            self._laplacian_factor = SparseCholesky(
+                layout.rows, layout.cols, values, layout.num_free, "position (isotropic)",
+                simplicial="auto", ordering="amd" if self._order is None else self._order,
+                ccs_ordered=True,
+            )  # fmt: skip
+        elif not np.array_equal(values, self._laplacian_values):  # same weights: same factor
+            self._laplacian_factor.update_values(values)
+        self._laplacian_values = values
+        wd = w[:, None] * d
+        g = np.column_stack(
+            [np.bincount(k, wd[:, c], n) - np.bincount(i, wd[:, c], n) for c in range(2)]
+        )
+        xy[layout.free] = self._laplacian_factor.solve(g[layout.free])
+        return xy

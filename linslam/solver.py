@@ -40,7 +40,7 @@ from linslam.graph import PoseGraph
 from linslam.headings import seed_headings
 from linslam.levenberg_marquardt import LevenbergMarquardtReport as LMReport
 from linslam.levenberg_marquardt import levenberg_marquardt
-from linslam.pose_system import PosePattern, PositionPattern, keyframe_order
+from linslam.pose_system import BlockLayout, PosePattern, PositionPattern, keyframe_order
 from linslam.refine import (
     chordal_headings,
     express_in_frame_of,
@@ -233,11 +233,13 @@ def linear_stage(
     anchor_xy, anchor_theta = seed_poses[0, :2], float(seed_poses[0, 2])
     # One fill-reducing order of the keyframes serves every system below (same pattern).
     order = pattern.keyframe_order if pattern is not None else keyframe_order(graph, 0)
-    system = HeadingLaplacian(graph, 0, order)
+    # ... and one layout of the keyframe graph's Laplacian serves the three N-1 systems.
+    laplacian = BlockLayout(graph, 0, 1)
+    system = HeadingLaplacian(graph, 0, order, laplacian)
     seed_theta = system.solve(turns_from(graph, seed_poses[:, 2]), anchor_theta)
     guesses = {
         "seed": seed_theta,
-        "rotation-synchronisation": rotation_synchronisation(graph, 0, order),
+        "rotation-synchronisation": rotation_synchronisation(graph, 0, order, laplacian),
     }
     candidates: dict[str, NDArray[np.float64]] = {}
     details: dict = {"joint_correction": joint, "heading_objective": {}, "same_as": {}}
@@ -252,7 +254,7 @@ def linear_stage(
         candidates[name] = theta
     objective = details["heading_objective"]
 
-    positions = PositionPattern(graph, 0, order)
+    positions = PositionPattern(graph, 0, order, laplacian)
 
     def positioned(theta: NDArray[np.float64]) -> NDArray[np.float64]:
         xy = linear_positions(graph, theta, 0, anchor_xy, pattern=positions)

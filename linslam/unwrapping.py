@@ -24,6 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from linslam.graph import PoseGraph
+from linslam.pose_system import BlockLayout
 from linslam.sparse import SparseCholesky
 
 TWO_PI = 2.0 * np.pi
@@ -45,38 +46,38 @@ class HeadingLaplacian:
 
     `solve(turns)` gives the `(N,)` headings minimising `Σ w (θ_k - θ_i - θ_ik - 2π n)²`
     with `θ_anchor = theta_anchor`; the answer is continuous (not wrapped). `order`: the
-    free keyframes' fill-reducing order when already known (`pose_system.keyframe_order`).
+    free keyframes' fill-reducing order when already known (`pose_system.keyframe_order`);
+    `layout`: the graph's `BlockLayout(graph, anchor, 1)` when already built (the rotation
+    synchronisation and isotropic position systems share that pattern).
     """
 
-    def __init__(self, graph: PoseGraph, anchor: int = 0, order: NDArray | None = None):
+    def __init__(
+        self,
+        graph: PoseGraph,
+        anchor: int = 0,
+        order: NDArray | None = None,
+        layout: BlockLayout | None = None,
+    ):
         n = graph.num_nodes
         self.graph = graph
         self.anchor = anchor
         self.weight = w = heading_weights(graph)
-        i, k = graph.edge_i, graph.edge_k
-        free_index = np.arange(n) - (np.arange(n) > anchor)
-        free_index[anchor] = -1
-        self.free_index = free_index
-        self.free = free_index >= 0
         self._factor: SparseCholesky | None = None
-        if n > 1:
-            # Lower triangle of the graph Laplacian over the free keyframes (duplicates sum).
-            a, b = free_index[i], free_index[k]
-            lo, hi = np.minimum(a, b), np.maximum(a, b)
-            off = (lo >= 0) & (lo != hi)
-            diag = np.bincount(
-                np.concatenate([a[a >= 0], b[b >= 0]]),
-                np.concatenate([w[a >= 0], w[b >= 0]]),
-                n - 1,
-            )
-            rows = np.concatenate([hi[off], np.arange(n - 1)])
-            cols = np.concatenate([lo[off], np.arange(n - 1)])
-            values = np.concatenate([-w[off], diag])
-            # Many solves on one factor: simplicial unless the fill is heavy (CHOLMOD's choice).
-            self._factor = SparseCholesky(
-                rows, cols, values, n - 1, "heading", simplicial="auto",
-                ordering="amd" if order is None else order,
-            )  # fmt: skip
+        if n == 1:
+            self.free = np.zeros(1, dtype=bool)
+            return
+        layout = layout or BlockLayout(graph, anchor, 1)
+        self.free = layout.free
+        # The graph Laplacian over the free keyframes, unique triplets in compressed-column
+        # order (parallel constraints summed per pair, pairs with the anchor left out).
+        i, k = graph.edge_i, graph.edge_k
+        degree = np.bincount(i, w, n) + np.bincount(k, w, n)
+        values = layout.ordered([degree], [layout.sum_by_pair(-w)])
+        # Many solves on one factor: simplicial unless the fill is heavy (CHOLMOD's choice).
+        self._factor = SparseCholesky(
+            layout.rows, layout.cols, values, layout.num_free, "heading", simplicial="auto",
+            ordering="amd" if order is None else order, ccs_ordered=True,
+        )  # fmt: skip
 
     def solve(self, turns: NDArray[np.float64], theta_anchor: float = 0.0) -> NDArray[np.float64]:
         graph, n = self.graph, self.graph.num_nodes
@@ -100,52 +101,43 @@ class HeadingLaplacian:
 
 
 def rotation_synchronisation(
-    graph: PoseGraph, anchor: int = 0, order: NDArray | None = None
+    graph: PoseGraph,
+    anchor: int = 0,
+    order: NDArray | None = None,
+    layout: BlockLayout | None = None,
 ) -> NDArray[np.float64]:
     """`(N,)` headings from the chordal relaxation of the relative rotations alone.
 
     Each heading is relaxed to a complex number `z_i` (`e^{iθ_i}` without the unit norm);
     `z_k = e^{iθ_ik} z_i` is then linear, solved in least squares with the heading
     precision as weights and `z_anchor = 1`; `θ_i = arg z_i`. No integer, no chain: every
-    cycle of the graph votes at once. `order` as for `HeadingLaplacian`; the factor is
-    simplicial for the same reason as the heading Laplacian's (small supernodes).
+    cycle of the graph votes at once. `order` and `layout` as for `HeadingLaplacian`; the
+    factor is simplicial for the same reason as the heading Laplacian's (small supernodes).
     """
     n = graph.num_nodes
     if n == 1:
         return np.zeros(1)
+    layout = layout or BlockLayout(graph, anchor, 1)
     i, k = graph.edge_i, graph.edge_k
     w = heading_weights(graph)
     omega = np.exp(1j * graph.T_ik[:, 2])
-    free_index = np.arange(n) - (np.arange(n) > anchor)
-    free_index[anchor] = -1
-    a, b = free_index[i], free_index[k]
-    # Rows z_k - ω z_i = 0: the normal matrix has w on both diagonals, -w ω at (k, i).
-    diag = np.bincount(
-        np.concatenate([a[a >= 0], b[b >= 0]]), np.concatenate([w[a >= 0], w[b >= 0]]), n - 1
-    )
-    both = (a >= 0) & (b >= 0)
-    hi, lo = np.maximum(a, b)[both], np.minimum(a, b)[both]
-    # The (k, i) entry is -w ω; stored in the lower triangle (row > column) it is -w ω when
-    # k > i, its conjugate otherwise.
-    value = -w[both] * np.where(b[both] > a[both], omega[both], np.conj(omega[both]))
-    rows = np.concatenate([hi, np.arange(n - 1)])
-    cols = np.concatenate([lo, np.arange(n - 1)])
-    values = np.concatenate([value, diag.astype(complex)])
-    # Right-hand side from z_anchor = 1: w ω at k for rows with i = anchor, w ω̄ at i for k = anchor.
-    rhs = np.zeros(n - 1, dtype=complex)
-    at_i = (i == anchor) & (b >= 0)
-    rhs += np.bincount(b[at_i], (w * omega)[at_i].real, n - 1) + 1j * np.bincount(
-        b[at_i], (w * omega)[at_i].imag, n - 1
-    )
-    at_k = (k == anchor) & (a >= 0)
-    conj_omega = np.conj(omega)
-    rhs += np.bincount(a[at_k], (w * conj_omega)[at_k].real, n - 1) + 1j * np.bincount(
-        a[at_k], (w * conj_omega)[at_k].imag, n - 1
-    )
+    # Rows z_k - ω z_i = 0: the normal matrix has w on both diagonals and -w ω at (k, i);
+    # stored in the lower triangle (the pair's larger keyframe first) it is -w ω when k is
+    # the larger, its conjugate otherwise.
+    degree = np.bincount(i, w, n) + np.bincount(k, w, n)
+    off = -w * np.where(layout.k_is_hi, omega, np.conj(omega))
+    pair = layout.sum_by_pair(off.real) + 1j * layout.sum_by_pair(off.imag)
+    values = layout.ordered([degree.astype(complex)], [pair])
+    # Right-hand side from z_anchor = 1: w ω at k for rows with i = anchor, w ω̄ at i for
+    # k = anchor.
+    at_i, at_k = i == anchor, k == anchor
+    into = np.concatenate([k[at_i], i[at_k]])
+    push = np.concatenate([(w * omega)[at_i], (w * np.conj(omega))[at_k]])
+    rhs = np.bincount(into, push.real, n) + 1j * np.bincount(into, push.imag, n)
     factor = SparseCholesky(
-        rows, cols, values, n - 1, "rotation synchronisation", simplicial=True,
-        ordering="amd" if order is None else order,
+        layout.rows, layout.cols, values, layout.num_free, "rotation synchronisation",
+        simplicial=True, ordering="amd" if order is None else order, ccs_ordered=True,
     )  # fmt: skip
     z = np.ones(n, dtype=complex)
-    z[free_index >= 0] = factor.solve(rhs)
+    z[layout.free] = factor.solve(rhs[layout.free])
     return np.angle(z)
