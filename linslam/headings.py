@@ -16,12 +16,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from linslam.graph import PoseGraph
 from linslam.se2 import wrap_angle
-from linslam.sparse import solve_normal
+from linslam.sparse import SparseCholesky
 from linslam.structure import ReducedGraph, SpanningTree
 
 
@@ -187,9 +186,27 @@ def _middle_deviations(graph, tree, reduced, known, unknown, delta, lambda_ratio
             known_part += np.where(known[node], coef * delta[node], 0.0)
         b.append(-lambda_ratio * known_part)
         num_rows += len(mid)
-    A = sp.csr_matrix(
-        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-        shape=(num_rows, int(unknown.sum())),
-    )
+    # The normal equations straight from the rows' (row, column, value) triplets: every pair
+    # of a row's entries adds a product to `AᵀA` (rows hold two or three entries), so no
+    # sparse product is formed; the same matrix as `AᵀA` to round-off.
+    row, col, val = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
+    size = int(unknown.sum())
+    by_row = np.argsort(row, kind="stable")
+    row, col, val = row[by_row], col[by_row], val[by_row]
+    start = np.searchsorted(row, row)  # first entry of each entry's row
+    end = np.searchsorted(row, row, side="right")
     rhs_all = np.concatenate(b)
-    return solve_normal((A.T @ A).tocsc(), A.T @ rhs_all, "coincident-set headings (§6.2)")
+    g = np.bincount(col, val * rhs_all[row], size)
+    lo, hi, product = [col], [col], [val * val]
+    for offset in (1, 2):  # entry pairs (e, e + offset) within one row
+        e = np.flatnonzero(np.arange(len(row)) + offset < end)
+        e = e[e >= start[e]]
+        a, c = col[e], col[e + offset]
+        lo.append(np.minimum(a, c))
+        hi.append(np.maximum(a, c))
+        product.append(val[e] * val[e + offset])
+    hi_all, lo_all, value = np.concatenate(hi), np.concatenate(lo), np.concatenate(product)
+    # A pair in one column (the same unknown twice in a row) lands on the diagonal twice.
+    value = np.where((hi_all == lo_all) & (np.arange(len(value)) >= len(col)), 2.0 * value, value)
+    factor = SparseCholesky(hi_all, lo_all, value, size, "coincident-set headings (§6.2)")
+    return factor.solve(g)
