@@ -71,9 +71,13 @@ class BlockLayout:
     triangle of a diagonal block, `lower_entries` order) and per pair (every entry).
     """
 
-    def __init__(self, graph: PoseGraph, anchor: int | None, d: int):
+    def __init__(
+        self, graph: PoseGraph, anchor: int | None, d: int, like: BlockLayout | None = None
+    ):
+        """`like`: a layout of the same graph and anchor (any `d`) whose pairs to reuse."""
         n = graph.num_nodes
         i, k = graph.edge_i, graph.edge_k
+        self.graph, self.anchor = graph, anchor
         self.d = d
         self.lower_entries = _lower_entries(d)
         node_free = np.arange(n) - (0 if anchor is None else (np.arange(n) > anchor))
@@ -84,10 +88,14 @@ class BlockLayout:
         self.free_index = free_index
         self.free = free_index >= 0
         self.num_free = int(self.free.sum())
-        lo, hi = np.minimum(i, k), np.maximum(i, k)
-        pairs, self.edge_pair = np.unique(lo.astype(np.int64) * n + hi, return_inverse=True)
+        if like is not None and like.graph is graph and like.anchor == anchor:
+            pairs, self.edge_pair, self.k_is_hi = like._pairs, like.edge_pair, like.k_is_hi
+        else:
+            lo, hi = np.minimum(i, k), np.maximum(i, k)
+            pairs, self.edge_pair = np.unique(lo.astype(np.int64) * n + hi, return_inverse=True)
+            self.k_is_hi = k == hi
+        self._pairs = pairs
         self.num_pairs = len(pairs)
-        self.k_is_hi = k == hi
         pair_lo, pair_hi = pairs // n, pairs % n
         free_nodes = np.flatnonzero(node_free >= 0)
         free_pairs = np.flatnonzero((node_free[pair_lo] >= 0) & (node_free[pair_hi] >= 0))
@@ -284,7 +292,7 @@ class PositionPattern:
     def blocks(self) -> BlockLayout:
         """The 2x2-block layout, built on first use (isotropic weights never need it)."""
         if self._blocks is None:
-            self._blocks = BlockLayout(self._graph, self._anchor, 2)
+            self._blocks = BlockLayout(self._graph, self._anchor, 2, self._laplacian)
         return self._blocks
 
     def solve(
@@ -345,7 +353,7 @@ class PositionPattern:
         if n == 1:
             return xy
         if self._laplacian is None:
-            self._laplacian = BlockLayout(self._graph, self._anchor, 1)
+            self._laplacian = BlockLayout(self._graph, self._anchor, 1, self._blocks)
         layout = self._laplacian
         degree = np.bincount(i, w, n) + np.bincount(k, w, n)
         values = layout.ordered([degree], [layout.sum_by_pair(-w)])

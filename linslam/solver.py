@@ -234,7 +234,7 @@ def linear_stage(
     # One fill-reducing order of the keyframes serves every system below (same pattern).
     order = pattern.keyframe_order if pattern is not None else keyframe_order(graph, 0)
     # ... and one layout of the keyframe graph's Laplacian serves the three N-1 systems.
-    laplacian = BlockLayout(graph, 0, 1)
+    laplacian = BlockLayout(graph, 0, 1, None if pattern is None else pattern.blocks)
     system = HeadingLaplacian(graph, 0, order, laplacian)
     seed_theta = system.solve(turns_from(graph, seed_poses[:, 2]), anchor_theta)
     guesses = {
