@@ -186,27 +186,43 @@ def _middle_deviations(graph, tree, reduced, known, unknown, delta, lambda_ratio
             known_part += np.where(known[node], coef * delta[node], 0.0)
         b.append(-lambda_ratio * known_part)
         num_rows += len(mid)
-    # The normal equations straight from the rows' (row, column, value) triplets: every pair
-    # of a row's entries adds a product to `AᵀA` (rows hold two or three entries), so no
-    # sparse product is formed; the same matrix as `AᵀA` to round-off.
-    row, col, val = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
-    size = int(unknown.sum())
+    rhs_all = np.concatenate(b)
+    normal_rows, normal_cols, normal_values, g = normal_equations_from_rows(
+        np.concatenate(rows), np.concatenate(cols), np.concatenate(vals), rhs_all,
+        int(unknown.sum()),
+    )  # fmt: skip
+    factor = SparseCholesky(
+        normal_rows, normal_cols, normal_values, int(unknown.sum()),
+        "coincident-set headings (§6.2)",
+    )  # fmt: skip
+    return factor.solve(g)
+
+
+def normal_equations_from_rows(
+    row: NDArray[np.intp],
+    col: NDArray[np.intp],
+    val: NDArray[np.float64],
+    rhs: NDArray[np.float64],
+    size: int,
+) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.float64], NDArray[np.float64]]:
+    """Lower triplets of `AᵀA` and the vector `Aᵀb` for a sparse `A` given as triplets whose
+    rows hold at most three entries (Process 5's rows hold two, the λ rows three).
+
+    Every pair of a row's entries adds one product, so no sparse product is formed; the
+    triplets may repeat (a factorisation sums them). The same matrix as `AᵀA` to round-off.
+    """
     by_row = np.argsort(row, kind="stable")
     row, col, val = row[by_row], col[by_row], val[by_row]
-    start = np.searchsorted(row, row)  # first entry of each entry's row
-    end = np.searchsorted(row, row, side="right")
-    rhs_all = np.concatenate(b)
-    g = np.bincount(col, val * rhs_all[row], size)
-    lo, hi, product = [col], [col], [val * val]
+    end = np.searchsorted(row, row, side="right")  # one past each entry's row
+    g = np.bincount(col, val * rhs[row], size)
+    hi, lo, product = [col], [col], [val * val]
+    entry = np.arange(len(row))
     for offset in (1, 2):  # entry pairs (e, e + offset) within one row
-        e = np.flatnonzero(np.arange(len(row)) + offset < end)
-        e = e[e >= start[e]]
+        e = entry[entry + offset < end]
         a, c = col[e], col[e + offset]
-        lo.append(np.minimum(a, c))
+        # An off-diagonal product stands for both (a, c) and (c, a): once in the lower
+        # triangle, or twice on the diagonal when a row holds one unknown twice.
         hi.append(np.maximum(a, c))
-        product.append(val[e] * val[e + offset])
-    hi_all, lo_all, value = np.concatenate(hi), np.concatenate(lo), np.concatenate(product)
-    # A pair in one column (the same unknown twice in a row) lands on the diagonal twice.
-    value = np.where((hi_all == lo_all) & (np.arange(len(value)) >= len(col)), 2.0 * value, value)
-    factor = SparseCholesky(hi_all, lo_all, value, size, "coincident-set headings (§6.2)")
-    return factor.solve(g)
+        lo.append(np.minimum(a, c))
+        product.append(np.where(a == c, 2.0, 1.0) * val[e] * val[e + offset])
+    return np.concatenate(hi), np.concatenate(lo), np.concatenate(product), g

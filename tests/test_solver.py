@@ -324,3 +324,47 @@ def test_gps_fixes_at_keyframes_the_graph_lacks_are_one_clear_error():
     gps = GpsMeasurements.from_fixes([3, 12, 30], [[0, 0], [5, 5], [9, 9]], 1.0)
     with pytest.raises(InputError, match=r"keyframe index 30, beyond the graph \(indices 0\.\.29"):
         solve(graph, gps=gps)
+
+
+def test_normal_equations_from_rows_are_the_sparse_product():
+    """Process 5's least squares builds `AᵀA` and `Aᵀb` from its rows' triplets (two or three
+    entries a row, one unknown possibly twice): the same as the sparse product."""
+    import scipy.sparse as sp
+
+    from linslam.headings import normal_equations_from_rows
+
+    rng = np.random.default_rng(8)
+    size, num_rows = 40, 120
+    per_row = rng.integers(1, 4, num_rows)
+    row = np.repeat(np.arange(num_rows), per_row)
+    col = rng.integers(0, size, len(row))  # repeats within a row happen
+    val = rng.normal(size=len(row))
+    rhs = rng.normal(size=num_rows)
+    shuffle = rng.permutation(len(row))
+    hi, lo, values, g = normal_equations_from_rows(
+        row[shuffle], col[shuffle], val[shuffle], rhs, size
+    )
+    assert np.all(hi >= lo)
+    A = sp.csr_matrix((val, (row, col)), shape=(num_rows, size)).toarray()
+    lower = np.zeros((size, size))
+    np.add.at(lower, (hi, lo), values)
+    expected = A.T @ A
+    assert np.abs(lower - np.tril(expected)).max() < 4e-16 * np.abs(expected).max()  # 1.3e-16
+    assert np.abs(g - A.T @ rhs).max() < 4e-16 * np.abs(A.T @ rhs).max()  # measured 1.2e-16
+
+
+def test_edge_errors_in_closed_form_are_the_composed_se2_errors():
+    """χ²'s errors `R_mᵀ(R_iᵀ(p_k - p_i) - t_m)`, `wrap(θ_k - θ_i - θ_m)` are the composition
+    `T_m⁻¹ (T_i⁻¹ T_k)` to round-off, headings near ±π included."""
+    from linslam.cost import edge_errors
+
+    graph = synthetic_graph(300, seed=4, noise=True).graph
+    rng = np.random.default_rng(9)
+    poses = np.column_stack(
+        [rng.normal(size=(graph.num_nodes, 2)) * 50.0, rng.uniform(-10, 10, graph.num_nodes)]
+    )
+    poses[::7, 2] = np.pi - 1e-12
+    composed = between_batch(graph.T_ik, between_batch(poses[graph.edge_i], poses[graph.edge_k]))
+    ours = edge_errors(graph, poses)
+    assert np.abs(ours[:, :2] - composed[:, :2]).max() < 3e-13  # measured 9.9e-14 m
+    assert np.abs(wrap_angle(ours[:, 2] - composed[:, 2])).max() < 1e-14  # measured 3.6e-15

@@ -196,3 +196,23 @@ def test_every_factor_type_solves_the_same_system(simplicial):
     )
     x = factor.solve(b)
     assert np.abs(A @ x - b).max() < 2e-14 * np.abs(b).max()  # as above: round-off
+
+
+def test_isotropic_positions_solve_the_block_system_on_the_keyframe_laplacian():
+    """Weights `w I` make the 2N position system the weighted Laplacian ⊗ I₂: x and y are
+    solved on one N-1 factor, the same minimiser as the 2x2-block system to round-off."""
+    from linslam.pose_system import PositionPattern
+    from linslam.sparse import recorded_factorizations
+
+    graph = world_graph("grid", 600, seed=3, noise=True).graph
+    rng = np.random.default_rng(7)
+    m = graph.num_edges
+    w = rng.uniform(0.5, 20.0, m)  # per-constraint, isotropic
+    W = w[:, None, None] * np.eye(2)
+    d = rng.normal(size=(m, 2))
+    with recorded_factorizations() as records:
+        ours = PositionPattern(graph, 0).solve(W, d)
+    assert [(r.what, r.size) for r in records] == [("position (isotropic)", graph.num_nodes - 1)]
+    # A prior of weight 0 is the same system, solved on the 2x2 blocks.
+    theirs = PositionPattern(graph, 0).solve(W, d, np.array([2]), np.zeros(1), np.zeros(1))
+    assert np.abs(ours - theirs).max() < 1e-13 * np.abs(theirs).max()  # measured 2.6e-14

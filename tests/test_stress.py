@@ -124,3 +124,48 @@ def test_relinearising_the_joint_correction_is_opt_in_and_reaches_the_optimum():
     assert three.details["correction_linearisations"] > 1
     assert three.chi2 <= 1.08 * best  # measured 1.026 (one linearisation: 1.436)
     assert three.chi2 < one.chi2
+
+
+def test_heading_marginals_in_the_position_weights_lose_to_the_joint_correction():
+    """LAGO weights the positions by the heading estimate's uncertainty: `R(θ_i) t_ik` gets
+    the extra covariance `σ²_θi J Jᵀ`, `J = R'(θ_i) t_ik`. With the exact marginals of the
+    linear stage's headings (keyframe 0 held) that is worse than the stage's own positions:
+    the marginals grow with the distance from the anchor while the heading errors they stand
+    for are correlated, which the joint correction (the same linear model with the full
+    heading covariance, sparse) keeps. Measured χ² on the test grid, heading σ 0.3 rad:
+    seed 0 5309 against 3840, seed 1 7940 against 5213 (docs/decisions.md)."""
+    from linslam.pose_system import PosePattern, PositionPattern
+    from linslam.refine import poses_from
+    from linslam.solver import linear_stage, solve_seed
+
+    for seed, measured in ((0, 5309.4 / 3840.3), (1, 7940.2 / 5213.4)):
+        graph = stress_graph("heading-noise", SIZES["heading-noise"], seed, heading_sigma_rad=0.3)
+        graph = graph.graph
+        linear = linear_stage(graph, solve_seed(graph).poses)
+        theta = linear.poses[:, 2]
+        i, k, T = graph.edge_i, graph.edge_k, graph.T_ik
+        # The joint correction's normal matrix at `theta` (refine.joint_heading_correction).
+        c, s = np.cos(T[:, 2]), np.sin(T[:, 2])
+        Rt = np.column_stack([c * T[:, 0] + s * T[:, 1], -s * T[:, 0] + c * T[:, 1]])
+        e = np.column_stack([-Rt, wrap_angle(theta[k] - theta[i] - T[:, 2])])
+        pattern = PosePattern(graph, 0)
+        values, _ = pattern.assemble(
+            -(theta[i] + T[:, 2]), Rt[:, ::-1] * [1, -1], graph.information, e
+        )
+        H = np.zeros((pattern.num_free, pattern.num_free))
+        np.add.at(H, (pattern.blocks.rows, pattern.blocks.cols), values)
+        H = H + np.tril(H, -1).T
+        variance = np.zeros(graph.num_nodes)
+        variance[1:] = np.diag(np.linalg.inv(H))[2::3]
+        # Positions with the heading variance of each constraint's first end added.
+        angle = theta[i] + T[:, 2]
+        ca, sa = np.cos(angle), np.sin(angle)
+        R = np.stack([np.stack([ca, -sa], -1), np.stack([sa, ca], -1)], -2)
+        cov = R @ graph.covariance()[:, :2, :2] @ R.transpose(0, 2, 1)
+        ci, si = np.cos(theta[i]), np.sin(theta[i])
+        J = np.column_stack([-si * T[:, 0] - ci * T[:, 1], ci * T[:, 0] - si * T[:, 1]])
+        cov = cov + variance[i, None, None] * J[:, :, None] * J[:, None, :]
+        d = np.column_stack([ci * T[:, 0] - si * T[:, 1], si * T[:, 0] + ci * T[:, 1]])
+        xy = PositionPattern(graph, 0).solve(np.linalg.inv(cov), d) + linear.poses[0, :2]
+        weighted = chi2(graph, poses_from(theta, xy))
+        assert weighted / linear.chi2 - 1.0 > (measured - 1.0) / 3.0  # measured 1.38, 1.52
