@@ -16,12 +16,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from linslam.graph import PoseGraph
 from linslam.se2 import wrap_angle
-from linslam.sparse import solve_normal
+from linslam.sparse import SparseCholesky
 from linslam.structure import ReducedGraph, SpanningTree
 
 
@@ -187,9 +186,43 @@ def _middle_deviations(graph, tree, reduced, known, unknown, delta, lambda_ratio
             known_part += np.where(known[node], coef * delta[node], 0.0)
         b.append(-lambda_ratio * known_part)
         num_rows += len(mid)
-    A = sp.csr_matrix(
-        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-        shape=(num_rows, int(unknown.sum())),
-    )
     rhs_all = np.concatenate(b)
-    return solve_normal((A.T @ A).tocsc(), A.T @ rhs_all, "coincident-set headings (§6.2)")
+    normal_rows, normal_cols, normal_values, g = normal_equations_from_rows(
+        np.concatenate(rows), np.concatenate(cols), np.concatenate(vals), rhs_all,
+        int(unknown.sum()),
+    )  # fmt: skip
+    factor = SparseCholesky(
+        normal_rows, normal_cols, normal_values, int(unknown.sum()),
+        "coincident-set headings (§6.2)",
+    )  # fmt: skip
+    return factor.solve(g)
+
+
+def normal_equations_from_rows(
+    row: NDArray[np.intp],
+    col: NDArray[np.intp],
+    val: NDArray[np.float64],
+    rhs: NDArray[np.float64],
+    size: int,
+) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.float64], NDArray[np.float64]]:
+    """Lower triplets of `AᵀA` and the vector `Aᵀb` for a sparse `A` given as triplets whose
+    rows hold at most three entries (Process 5's rows hold two, the λ rows three).
+
+    Every pair of a row's entries adds one product, so no sparse product is formed; the
+    triplets may repeat (a factorisation sums them). The same matrix as `AᵀA` to round-off.
+    """
+    by_row = np.argsort(row, kind="stable")
+    row, col, val = row[by_row], col[by_row], val[by_row]
+    end = np.searchsorted(row, row, side="right")  # one past each entry's row
+    g = np.bincount(col, val * rhs[row], size)
+    hi, lo, product = [col], [col], [val * val]
+    entry = np.arange(len(row))
+    for offset in (1, 2):  # entry pairs (e, e + offset) within one row
+        e = entry[entry + offset < end]
+        a, c = col[e], col[e + offset]
+        # An off-diagonal product stands for both (a, c) and (c, a): once in the lower
+        # triangle, or twice on the diagonal when a row holds one unknown twice.
+        hi.append(np.maximum(a, c))
+        lo.append(np.minimum(a, c))
+        product.append(np.where(a == c, 2.0, 1.0) * val[e] * val[e + offset])
+    return np.concatenate(hi), np.concatenate(lo), np.concatenate(product), g
