@@ -96,6 +96,11 @@ class OdometryConstraint:
     k: int
     T_ik: SE2
     covariance: NDArray[np.float64]
+    # the odometry's disagreement (x, y, θ) with the point-to-line fit of the step
+    # (`RegistrationNoise`), from which `frontends.uncertainty.auxiliary_odometry` splits the
+    # covariance into map drift and registration errors; None: no usable fit, or a
+    # degenerate scan (the weak direction's error is the wheel's, a random walk)
+    disagreement: NDArray[np.float64] | None = None
 
 
 @dataclass
@@ -226,6 +231,7 @@ class FrontEnd:
             points_map=step.points_map,
             confidence=step.confidence,
         )
+        disagreement = None  # with the point-to-line fit, where it is usable
         if k == 0:
             T_prev_new = SE2.identity()
             covariance = self._noise.covariance(T_prev_new.as_array())
@@ -260,6 +266,8 @@ class FrontEnd:
                 )
                 if measured is not None:
                     covariance = measured
+                if not degenerate:
+                    disagreement = self._registration_noise.last_disagreement
         self._keyframe_lines = (
             line_map(step.points_map[:, :2])
             if c.uncertainty.from_registration and len(step.points_map) >= 3
@@ -270,6 +278,7 @@ class FrontEnd:
         self._step_scans = 0
         if k > 0 and self._poor_steps:
             covariance = covariance + np.diag(self._excess_variance)
+            disagreement = None  # the excess is the poorly fitted scans' own, independent
         self._poor_steps = 0
         self._excess_variance = np.zeros(3)
         start = time.perf_counter()
@@ -281,7 +290,9 @@ class FrontEnd:
                 "order (0, 1, 2, …)"
             )
         if k > 0:
-            self.odometry_constraints.append(OdometryConstraint(k - 1, k, T_prev_new, covariance))
+            self.odometry_constraints.append(
+                OdometryConstraint(k - 1, k, T_prev_new, covariance, disagreement)
+            )
             self._step_covariances.append(covariance)
         if k > 0:
             self._uncertainty.add_step(covariance)

@@ -23,6 +23,7 @@ covariance comes from that registration (`RegistrationNoise`).
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,7 +32,9 @@ from scipy.optimize import nnls
 
 from frontends.config import UncertaintyConfig
 from frontends.point_to_line import LineMap, align_point_to_line
+from linslam.auxiliary import AuxiliaryGraph, split_step_covariance, with_auxiliary_poses
 from linslam.errors import InputError
+from linslam.graph import EdgeKind, PoseGraph
 from linslam.se2 import SE2, between_batch, rotate_batch
 
 
@@ -128,6 +131,8 @@ class RegistrationNoise:
         self._squared: deque[NDArray[np.float64]] = deque(maxlen=DISAGREEMENT_WINDOW)
         self.long_run = long_run
         self._signed: deque[NDArray[np.float64]] = deque(maxlen=LONG_RUN_WINDOW)
+        #: the last call's disagreement `d` (x, y, θ), None where the fit was not usable
+        self.last_disagreement: NDArray[np.float64] | None = None
 
     def step_correlation(self) -> NDArray[np.float64] | None:
         """Per axis (x, y, θ) the lag-1 correlation of the odometry's disagreement with the
@@ -157,6 +162,7 @@ class RegistrationNoise:
         as g2o's error is), None while warming up or where the fit is not usable (too few
         matches, rank-deficient). `weak_direction_new`: the unit weak direction (new
         keyframe's frame) of a degenerate step, None otherwise."""
+        self.last_disagreement = None
         step = SE2.from_array(np.asarray(T_prev_new, dtype=np.float64))
         fit = align_point_to_line(
             scan_new_xy,
@@ -182,6 +188,7 @@ class RegistrationNoise:
         cov = fit.residual_sigma_m**2 * np.linalg.inv(fit.information)
         self._squared.append(d * d)
         self._signed.append(d)
+        self.last_disagreement = d
         if len(self._squared) < DISAGREEMENT_WARMUP:
             return None
         cov = cov + np.diag(np.maximum(np.mean(self._squared, axis=0) - np.diag(cov), 0.0))
@@ -355,3 +362,63 @@ def calibrate_closure_noise(
         closures=len(errors),
         nees=float(nees.mean()),
     )
+
+
+def drift_variance(d: NDArray[np.float64], span: int = LONG_RUN_SPAN) -> NDArray[np.float64]:
+    """`(3,)` per axis the variance per step of the local map's drift (`Σ_w` of
+    `linslam.auxiliary`), bounded from above by the odometry's disagreements `d` `(n, 3)` with
+    the point-to-line fit.
+
+    The model's steps err by `a_k - a_{k-1} + w_k`: one step's variance is `Σ_w + 2 Σ_a`, a
+    sum of `K` steps' `K Σ_w + 2 Σ_a`, so `Σ_w = (Var_K - Var_1) / (K - 1)` matches both.
+    The disagreement is the odometry's error minus the fit's, an independent registration
+    per step, so its sums grow faster than the odometry's alone: `Σ_w` from `d` bounds the
+    drift from above (the fit's own claim `σ_r² H⁻¹` cannot be subtracted: it exceeds all
+    of the sums' growth on the campus, see docs/decisions.md). `K = min(span, n // 10)` (10
+    disjoint sums); medians of squares (0.455 of a Gaussian's variance), robust to a failed
+    fit. At least `Var_1 / K²`: spans of `K` steps resolve no less.
+    """
+    n = len(d)
+    k = min(span, n // 10)
+    per_step = np.median(d * d, axis=0) / 0.455
+    if k < 2:
+        return per_step
+    c = np.concatenate([np.zeros((1, d.shape[1])), np.cumsum(d, axis=0)])
+    sums = c[k:] - c[:-k]
+    span_variance = np.median(sums * sums, axis=0) / 0.455
+    return np.maximum((span_variance - per_step) / (k - 1), per_step / k**2)
+
+
+def auxiliary_odometry(
+    graph: PoseGraph,
+    disagreements: Sequence[NDArray[np.float64] | None],
+    window: int = LONG_RUN_WINDOW,
+) -> AuxiliaryGraph:
+    """The graph with its odometry as registrations against a drifting local map
+    (`linslam.auxiliary`): each odometry constraint's covariance `V` split into the map's
+    drift (`drift_variance` of the disagreements of the `window` steps centred on it, at most
+    `V`) and the two keyframes' registration errors.
+
+    `disagreements`: per odometry constraint, in their order, the odometry's disagreement
+    with the point-to-line fit (`OdometryConstraint.disagreement`); None where there is none
+    (no usable fit, or a degenerate scan whose weak direction the wheel gave): that step is
+    independent of its neighbours (all drift).
+    """
+    odometry = np.flatnonzero(graph.kind == EdgeKind.ODOMETRY)
+    m = len(odometry)
+    if len(disagreements) != m:
+        raise InputError(
+            f"{len(disagreements)} disagreements for the graph's {m} odometry constraints"
+        )
+    V = graph.covariance()[odometry]
+    own = np.einsum("nii->ni", V)
+    known = np.array([d is not None for d in disagreements], dtype=bool)
+    d = np.array([np.zeros(3) if x is None else np.asarray(x, float) for x in disagreements])
+    drift = own.copy()
+    half = window // 2
+    for j in np.flatnonzero(known):
+        near = slice(max(0, j - half), j + half)
+        drift[j] = drift_variance(d[near][known[near]])
+    # a ratio of zero would make the chain rigid: a millionth is rigid enough
+    ratio = np.clip(drift / own, 1e-6, 1.0)
+    return with_auxiliary_poses(graph, *split_step_covariance(V, ratio))

@@ -24,10 +24,13 @@ from numpy.typing import NDArray
 from frontends.config import FrontEndConfig, merge_config
 from frontends.offline import LabelThresholds, interpolate_poses
 from frontends.pipeline import FrontEnd
+from frontends.uncertainty import auxiliary_odometry
+from linslam.auxiliary import AuxiliaryGraph
 from linslam.gps import GeodeticOrigin, GpsMeasurements, geodetic_to_enu
 from linslam.graph import PoseGraph
 from linslam.online.gated import GatedBackEnd
 from linslam.outliers.options import OutlierOptions
+from linslam.solver import solve
 from sim.errors import SimError
 from sim.harness.progress import Progress
 from sim.harness.run_data import ExperimentConfig, RunData, RunTimings
@@ -277,11 +280,21 @@ def finish_run(
     stages = stage_estimates(solver_graph, reduced.group, gps if gps_used else None)
     timings.final_solve_s = time.perf_counter() - start
     estimates.update(stages.poses)
+    # the odometry as registrations against a drifting map (an auxiliary pose per keyframe,
+    # `linslam.auxiliary`): the linear stage on that graph
+    auxiliary = auxiliary_odometry(
+        solver_graph, [o.disagreement for o in frontend.odometry_constraints]
+    )
+    start = time.perf_counter()
+    solution = solve(auxiliary.graph, refine="linear", gps=gps if gps_used else None)
+    stages.seconds["linslam_auxiliary"] = time.perf_counter() - start
+    estimates["linslam_auxiliary"] = auxiliary.keyframe_poses(solution.poses)
     extra = {} if extra is None else dict(extra)
     extra["backend"] = resolved_backend_options(config.refine, backend_options, gps_used)
     admitted = None
     if gps_used:
         enu_frame.update(stages.poses)
+        enu_frame.add("linslam_auxiliary")
         rejected = stages.gps_rejected["linslam_linear"]
         admitted = gps if rejected is None else gps.subset(~rejected)
         extra["gps_stages"] = {
@@ -298,9 +311,9 @@ def finish_run(
     # closures found with it (GPS fixes attached to it enter with the next one's estimate)
     extra["update_ms"] = {"linslam": 1e3 * np.diff(solver_s_at_keyframe, prepend=0.0)}
     if config.baselines:
-        estimates.update(_run_baselines(solver_graph, timings, extra, admitted))
+        estimates.update(_run_baselines(solver_graph, timings, extra, admitted, auxiliary))
         if admitted is not None:
-            enu_frame.update(("gtsam_lm_gps", "isam2_gps"))
+            enu_frame.update(("gtsam_lm_gps", "isam2_gps", "gtsam_lm_gps_auxiliary"))
     else:
         from sim.harness.baselines import odometry_poses
 
@@ -384,9 +397,11 @@ def _run_baselines(
     timings: RunTimings,
     extra: dict[str, Any],
     gps: GpsMeasurements | None = None,
+    auxiliary: AuxiliaryGraph | None = None,
 ) -> dict[str, NDArray[np.float64]]:
     """Odometry and GTSAM on the final graph; with `gps` (the fixes linslam's gate admitted)
-    also GTSAM LM and iSAM2 with a translation prior per fix."""
+    also GTSAM LM and iSAM2 with a translation prior per fix; with `auxiliary` (the graph
+    with an auxiliary pose per keyframe) GTSAM LM on that graph, with GPS as above."""
     from functools import partial
 
     from sim.harness.baselines import (
@@ -408,12 +423,19 @@ def _run_baselines(
             ("gtsam_lm_gps", partial(gtsam_lm_gps, gps=gps)),
             ("isam2_gps", partial(gtsam_isam2_stream, gps=gps)),
         ]
+    graphs = {}
+    if auxiliary is not None:
+        name = "gtsam_lm_auxiliary" if gps is None else "gtsam_lm_gps_auxiliary"
+        methods.append(
+            (name, gtsam_lm_from_odometry if gps is None else partial(gtsam_lm_gps, gps=gps))
+        )
+        graphs[name] = auxiliary.graph
     out: dict[str, NDArray[np.float64]] = {}
     for name, method in methods:
         start = time.perf_counter()
-        result = method(graph)
+        result = method(graphs.get(name, graph))
         timings.baselines_s[name] = time.perf_counter() - start
-        out[name] = result.poses
+        out[name] = result.poses if name not in graphs else auxiliary.keyframe_poses(result.poses)
         gtsam_error = getattr(result, "gtsam_error", None)
         if gtsam_error is not None:
             extra.setdefault("gtsam_error", {})[name] = gtsam_error

@@ -59,6 +59,24 @@ STYLE = {
     },
     "gtsam_lm_gps": {"color": "tab:red", "linestyle": "-.", "linewidth": 1.2, "label": "LM + GPS"},
     "isam2_gps": {"color": "olive", "linestyle": ":", "linewidth": 1.4, "label": "iSAM2 + GPS"},
+    "linslam_auxiliary": {
+        "color": "teal",
+        "linestyle": "--",
+        "linewidth": 1.0,
+        "label": "linslam linear, auxiliary poses",
+    },
+    "gtsam_lm_auxiliary": {
+        "color": "grey",
+        "linestyle": ":",
+        "linewidth": 1.0,
+        "label": "LM, aux.",
+    },
+    "gtsam_lm_gps_auxiliary": {
+        "color": "salmon",
+        "linestyle": ":",
+        "linewidth": 1.0,
+        "label": "LM + GPS, aux.",
+    },
 }
 #: Methods whose unaligned (ENU) error errors.png also draws, when they are in ENU.
 ENU_ERROR_METHODS = ("linslam", "gtsam_lm_gps")

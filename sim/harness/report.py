@@ -35,6 +35,9 @@ _NAMES = {
     "lago": "GTSAM LAGO",
     "gtsam_lm_gps": "GTSAM LM + GPS",
     "isam2_gps": "GTSAM iSAM2 + GPS (online)",
+    "linslam_auxiliary": "linslam linear, auxiliary poses",
+    "gtsam_lm_auxiliary": "GTSAM LM, auxiliary poses",
+    "gtsam_lm_gps_auxiliary": "GTSAM LM + GPS, auxiliary poses",
 }
 
 

@@ -28,10 +28,12 @@ from sim.world.config import WorldConfig
 
 #: Methods in `metrics.json`, in the order reports show them: `linslam` is the online
 #: estimate (configured refine), `linslam_<stage>` each stage solved on the final graph,
-#: `*_gps` GTSAM with a translation prior per GPS fix (runs with GPS only).
+#: `*_gps` GTSAM with a translation prior per GPS fix (runs with GPS only), `*_auxiliary` on
+#: the graph with an auxiliary pose per keyframe (`linslam.auxiliary`).
 METHODS = (
     "odometry", "linslam", "linslam_seed", "linslam_linear", "linslam_gauss_newton",
-    "gtsam_lm", "isam2", "lago", "gtsam_lm_gps", "isam2_gps",
+    "linslam_auxiliary", "gtsam_lm", "isam2", "lago", "gtsam_lm_gps", "isam2_gps",
+    "gtsam_lm_auxiliary", "gtsam_lm_gps_auxiliary",
 )  # fmt: skip
 
 
