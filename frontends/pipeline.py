@@ -98,9 +98,12 @@ class OdometryConstraint:
     covariance: NDArray[np.float64]
     # the odometry's disagreement (x, y, θ) with the point-to-line fit of the step
     # (`RegistrationNoise`), from which `frontends.uncertainty.auxiliary_odometry` splits the
-    # covariance into map drift and registration errors; None: no usable fit, or a
-    # degenerate scan (the weak direction's error is the wheel's, a random walk)
+    # covariance into map drift and registration errors; None: the covariance is not the
+    # fit's (warming up, no usable fit)
     disagreement: NDArray[np.float64] | None = None
+    # the part of `covariance` independent of the neighbouring steps whatever the split: a
+    # degenerate scan's weak direction (the wheel's), the excess of poorly fitted scans
+    independent: NDArray[np.float64] = field(default_factory=lambda: np.zeros((3, 3)))
 
 
 @dataclass
@@ -231,7 +234,8 @@ class FrontEnd:
             points_map=step.points_map,
             confidence=step.confidence,
         )
-        disagreement = None  # with the point-to-line fit, where it is usable
+        disagreement = None  # with the point-to-line fit, where it gives the covariance
+        independent = np.zeros((3, 3))
         if k == 0:
             T_prev_new = SE2.identity()
             covariance = self._noise.covariance(T_prev_new.as_array())
@@ -266,8 +270,8 @@ class FrontEnd:
                 )
                 if measured is not None:
                     covariance = measured
-                if not degenerate:
                     disagreement = self._registration_noise.last_disagreement
+                    independent = self._registration_noise.last_weak_covariance
         self._keyframe_lines = (
             line_map(step.points_map[:, :2])
             if c.uncertainty.from_registration and len(step.points_map) >= 3
@@ -278,7 +282,7 @@ class FrontEnd:
         self._step_scans = 0
         if k > 0 and self._poor_steps:
             covariance = covariance + np.diag(self._excess_variance)
-            disagreement = None  # the excess is the poorly fitted scans' own, independent
+            independent = independent + np.diag(self._excess_variance)
         self._poor_steps = 0
         self._excess_variance = np.zeros(3)
         start = time.perf_counter()
@@ -291,7 +295,7 @@ class FrontEnd:
             )
         if k > 0:
             self.odometry_constraints.append(
-                OdometryConstraint(k - 1, k, T_prev_new, covariance, disagreement)
+                OdometryConstraint(k - 1, k, T_prev_new, covariance, disagreement, independent)
             )
             self._step_covariances.append(covariance)
         if k > 0:

@@ -133,6 +133,9 @@ class RegistrationNoise:
         self._signed: deque[NDArray[np.float64]] = deque(maxlen=LONG_RUN_WINDOW)
         #: the last call's disagreement `d` (x, y, θ), None where the fit was not usable
         self.last_disagreement: NDArray[np.float64] | None = None
+        #: the part of the last covariance that is a degenerate scan's weak direction (the
+        #: wheel's variance: a random walk, independent of the neighbouring steps)
+        self.last_weak_covariance = np.zeros((3, 3))
 
     def step_correlation(self) -> NDArray[np.float64] | None:
         """Per axis (x, y, θ) the lag-1 correlation of the odometry's disagreement with the
@@ -163,6 +166,7 @@ class RegistrationNoise:
         matches, rank-deficient). `weak_direction_new`: the unit weak direction (new
         keyframe's frame) of a degenerate step, None otherwise."""
         self.last_disagreement = None
+        self.last_weak_covariance = np.zeros((3, 3))
         step = SE2.from_array(np.asarray(T_prev_new, dtype=np.float64))
         fit = align_point_to_line(
             scan_new_xy,
@@ -202,6 +206,7 @@ class RegistrationNoise:
             P[:2, :2] -= np.outer(u, u)
             cov = P @ cov @ P.T
             cov[:2, :2] += along * np.outer(u, u)
+            self.last_weak_covariance[:2, :2] = along * np.outer(u, u)
         return 0.5 * (cov + cov.T)
 
 
@@ -392,25 +397,31 @@ def drift_variance(d: NDArray[np.float64], span: int = LONG_RUN_SPAN) -> NDArray
 def auxiliary_odometry(
     graph: PoseGraph,
     disagreements: Sequence[NDArray[np.float64] | None],
+    independent: Sequence[NDArray[np.float64]] | None = None,
     window: int = LONG_RUN_WINDOW,
 ) -> AuxiliaryGraph:
     """The graph with its odometry as registrations against a drifting local map
     (`linslam.auxiliary`): each odometry constraint's covariance `V` split into the map's
     drift (`drift_variance` of the disagreements of the `window` steps centred on it, at most
-    `V`) and the two keyframes' registration errors.
+    `V`'s own) and the two keyframes' registration errors.
 
-    `disagreements`: per odometry constraint, in their order, the odometry's disagreement
-    with the point-to-line fit (`OdometryConstraint.disagreement`); None where there is none
-    (no usable fit, or a degenerate scan whose weak direction the wheel gave): that step is
-    independent of its neighbours (all drift).
+    Per odometry constraint, in their order: `disagreements`, the odometry's disagreement
+    with the point-to-line fit (`OdometryConstraint.disagreement`), None where the step's
+    covariance is not the fit's (warming up, no usable fit): that step is all drift,
+    independent of its neighbours; `independent` `(3, 3)` each, the part of `V` that is
+    independent of the neighbours whatever the split (a degenerate scan's weak direction,
+    the excess of poorly fitted scans: `OdometryConstraint.independent`), added to the
+    drift whole. None: no such part.
     """
     odometry = np.flatnonzero(graph.kind == EdgeKind.ODOMETRY)
     m = len(odometry)
-    if len(disagreements) != m:
+    extra = np.zeros((m, 3, 3)) if independent is None else np.asarray(independent, float)
+    if len(disagreements) != m or len(extra) != m:
         raise InputError(
-            f"{len(disagreements)} disagreements for the graph's {m} odometry constraints"
+            f"{len(disagreements)} disagreements (and {len(extra)} independent parts) for the "
+            f"graph's {m} odometry constraints"
         )
-    V = graph.covariance()[odometry]
+    V = graph.covariance()[odometry] - extra
     own = np.einsum("nii->ni", V)
     known = np.array([d is not None for d in disagreements], dtype=bool)
     d = np.array([np.zeros(3) if x is None else np.asarray(x, float) for x in disagreements])
@@ -420,5 +431,6 @@ def auxiliary_odometry(
         near = slice(max(0, j - half), j + half)
         drift[j] = drift_variance(d[near][known[near]])
     # a ratio of zero would make the chain rigid: a millionth is rigid enough
-    ratio = np.clip(drift / own, 1e-6, 1.0)
-    return with_auxiliary_poses(graph, *split_step_covariance(V, ratio))
+    ratio = np.clip(drift / np.maximum(own, 1e-300), 1e-6, 1.0)
+    walk, registration = split_step_covariance(V, ratio)
+    return with_auxiliary_poses(graph, walk + extra, registration)

@@ -118,7 +118,7 @@ def test_drift_variance_recovers_the_random_walk_under_the_registration_errors(d
 
 
 def test_auxiliary_odometry_without_disagreements_is_the_chain_of_independent_steps():
-    truth, graph, gps = _chain(300, 1)
+    _, graph, gps = _chain(300, 1)
     independent = solve(graph, refine="linear", gps=gps).poses
     model = auxiliary_odometry(graph, [None] * graph.num_edges)
     poses = model.keyframe_poses(solve(model.graph, refine="linear", gps=gps).poses)

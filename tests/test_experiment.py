@@ -120,7 +120,8 @@ def test_office_run_folder_holds_every_output_and_they_read_back(office, office_
 
 def test_office_metrics_have_the_issue_keys(office_folder):
     _, m = office_folder
-    without_gps = set(METHODS) - {"gtsam_lm_gps", "isam2_gps"}  # the office has no GPS
+    # the office has no GPS
+    without_gps = set(METHODS) - {"gtsam_lm_gps", "isam2_gps", "gtsam_lm_gps_auxiliary"}
     assert set(m["ate_m"]) == without_gps
     assert set(m["rpe"]) == without_gps
     assert m["rpe"]["linslam"]["delta_keyframes"] == 1
@@ -135,7 +136,9 @@ def test_office_metrics_have_the_issue_keys(office_folder):
     assert all(m["timing_s"][module] > 0.0 for module in modules)
     # the modules are parts of the loop's wall time (simulation: the loop's time outside them)
     assert sum(m["timing_s"][module] for module in modules) <= m["timing_s"]["in_loop_total"]
-    assert set(m["timing_s"]["baselines"]) == {"odometry", "gtsam_lm", "isam2", "lago"}
+    assert set(m["timing_s"]["baselines"]) == {
+        "odometry", "gtsam_lm", "isam2", "lago", "gtsam_lm_auxiliary",
+    }  # fmt: skip
     assert m["realtime_factor"] > 1.0
     assert m["gps_fixes"]["world_has_gps"] is False and "ate_enu_m" not in m
     assert m["simulated_s"] == pytest.approx(115.0, abs=5.0)
@@ -361,7 +364,8 @@ def test_linslam_run_writes_a_new_dated_folder_each_time_and_is_deterministic(
     first_dir = Path(capsys.readouterr().out.strip().splitlines()[-1])
     assert first_dir.parent == Path("runs") and first_dir.name.startswith("box-short-3-")
     first = json.loads((tmp_path / first_dir / "metrics.json").read_text())
-    assert set(first["ate_m"]) == {"odometry", "linslam", *STAGES}  # no baselines
+    # no baselines
+    assert set(first["ate_m"]) == {"odometry", "linslam", *STAGES, "linslam_auxiliary"}
     # again (`make run` twice): a second folder beside the first, same numbers (timings aside)
     assert main(argv) == 0
     second_dir = Path(capsys.readouterr().out.strip().splitlines()[-1])

@@ -16,7 +16,7 @@ from sim.harness.run_data import METHODS
 from sim.world.config import world_to_yaml
 
 #: every method of a run without GPS (a log has none)
-LOG_METHODS = set(METHODS) - {"gtsam_lm_gps", "isam2_gps"}
+LOG_METHODS = set(METHODS) - {"gtsam_lm_gps", "isam2_gps", "gtsam_lm_gps_auxiliary"}
 
 
 @pytest.fixture(scope="module")

@@ -13,6 +13,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from frontends.offline import LabelThresholds
+from frontends.uncertainty import auxiliary_odometry
+from linslam.auxiliary import AuxiliaryGraph
 from linslam.cost import chi2, edge_chi2
 from linslam.gps import GpsMeasurements, align_to_fixes
 from linslam.outliers.options import Verdict
@@ -240,6 +242,11 @@ def constraint_nees(data: RunData) -> dict[str, Any]:
     graph = data.graph  # the odometry chain first, then every closure sent, in order
     nees = edge_chi2(graph, data.truth) / 3.0
     n_odometry = len(data.frontend.odometry_constraints)
+    auxiliary = auxiliary_odometry(
+        graph,
+        [o.disagreement for o in data.frontend.odometry_constraints],
+        [o.independent for o in data.frontend.odometry_constraints],
+    )
     odometry = np.arange(graph.num_edges) < n_odometry
     loops = ~odometry
     loops[n_odometry:] &= data.solver_mask[n_odometry:] & np.array(closure_labels(data), bool)
@@ -250,6 +257,11 @@ def constraint_nees(data: RunData) -> dict[str, Any]:
         "odometry_spans": {
             str(k): chain_nees(graph, data.truth, n_odometry, k) for k in CHAIN_NEES_SPANS
         },
+        # the same spans under the auxiliary-pose model (linslam_auxiliary's graph)
+        "odometry_spans_auxiliary": {
+            str(k): chain_nees(graph, data.truth, n_odometry, k, auxiliary)
+            for k in CHAIN_NEES_SPANS
+        },
     }
 
 
@@ -258,17 +270,29 @@ def constraint_nees(data: RunData) -> dict[str, Any]:
 CHAIN_NEES_SPANS = (10, 100)
 
 
-def chain_nees(graph, truth: NDArray[np.float64], n_odometry: int, span: int) -> float | None:
+def chain_nees(
+    graph,
+    truth: NDArray[np.float64],
+    n_odometry: int,
+    span: int,
+    auxiliary: AuxiliaryGraph | None = None,
+) -> float | None:
     """Mean NEES/3 of the chained odometry over disjoint stretches of `span` steps against the
     true relative pose, its covariance compounded from the steps' to first order (as a
     back-end that treats the steps as independent sees it). 1 when the steps' errors add up
-    as independent ones with their claimed covariances; below 1 when they cancel."""
+    as independent ones with their claimed covariances; below 1 when they cancel.
+    `auxiliary`: the covariance the auxiliary-pose model claims instead (`linslam.auxiliary`:
+    the drift compounded, plus the registration errors of the two ends)."""
     if n_odometry < span or truth is None:
         return None
     T, cov = graph.T_ik[:n_odometry], graph.covariance()[:n_odometry]
     starts = np.arange(0, n_odometry - span + 1, span)
     acc = np.zeros((len(starts), 3))
     P = np.zeros((len(starts), 3, 3))
+    if auxiliary is not None:  # its odometry first, then one tie per keyframe
+        covariances = auxiliary.graph.covariance()
+        cov, ends = covariances[:n_odometry], covariances[-auxiliary.num_keyframes :]
+        P = ends[graph.edge_i[starts]].copy()  # moved along the span with the steps
     for j in range(span):
         step = T[starts + j]
         # e_end = Ad(step⁻¹) e_start + e_step: the accumulated error moved into the new frame
@@ -281,6 +305,8 @@ def chain_nees(graph, truth: NDArray[np.float64], n_odometry: int, span: int) ->
         P = Ad @ P @ np.transpose(Ad, (0, 2, 1)) + cov[starts + j]
         acc = compose_batch(acc, step)
     i, k = graph.edge_i[starts], graph.edge_k[starts + span - 1]
+    if auxiliary is not None:
+        P = P + ends[k]
     e = between_batch(acc, between_batch(truth[i], truth[k]))
     e[:, 2] = wrap_angle(e[:, 2])
     return float(np.mean(np.einsum("ni,ni->n", e, np.linalg.solve(P, e[..., None])[..., 0])) / 3)

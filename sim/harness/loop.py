@@ -283,7 +283,9 @@ def finish_run(
     # the odometry as registrations against a drifting map (an auxiliary pose per keyframe,
     # `linslam.auxiliary`): the linear stage on that graph
     auxiliary = auxiliary_odometry(
-        solver_graph, [o.disagreement for o in frontend.odometry_constraints]
+        solver_graph,
+        [o.disagreement for o in frontend.odometry_constraints],
+        [o.independent for o in frontend.odometry_constraints],
     )
     start = time.perf_counter()
     solution = solve(auxiliary.graph, refine="linear", gps=gps if gps_used else None)
