@@ -81,3 +81,15 @@ def test_campus_without_gps_is_not_georeferenced(campus_gps, campus_no_gps):
     # fitted to the same fixes afterwards, it is georeferenced as well as with GPS inside
     # (measured 0.378 m, σ 2 m)
     assert m["ate_georeferenced_m"]["linslam"] <= 0.6 * m["gps_sigma_m"]
+
+
+def test_the_auxiliary_model_keeps_local_accuracy_with_gps(campus_gps, campus_no_gps):
+    """`linslam_auxiliary` (the linear stage with an auxiliary pose per keyframe,
+    `linslam.auxiliary`) is GTSAM LM's answer on the same graph, and GPS does not cost it
+    local accuracy (issue 13's 1.1x)."""
+    ate, enu = campus_gps["ate_m"], campus_gps["ate_enu_m"]
+    # measured 0.0175 against 0.0175 m aligned, 0.447 against 0.446 m in ENU
+    assert ate["linslam_auxiliary"] <= 1.2 * ate["gtsam_lm_gps_auxiliary"]
+    assert enu["linslam_auxiliary"] <= 1.1 * enu["gtsam_lm_gps_auxiliary"]
+    # measured 0.0175 m with GPS and without (1.00x)
+    assert ate["linslam_auxiliary"] <= 1.1 * campus_no_gps["ate_m"]["linslam_auxiliary"]
