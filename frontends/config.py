@@ -114,7 +114,7 @@ class UncertaintyConfig(_Frozen):
     # against a shared map cancel, so independent steps claim far more drift than occurs.
     # Off by default: it makes GPS cost the campus long loop 1.42x instead of 3.2x, but the
     # office loop's map 0.063 m instead of 0.052: each step then claims less than its own
-    # error, too stiff for the closures over tens of steps. The auxiliary-pose model
+    # error (the keyframes' jitter the closures would correct). The auxiliary-pose model
     # (`auxiliary_odometry`, each run's `linslam_auxiliary`) keeps each step's variance and
     # is stiff only over long spans (docs/decisions.md)
     long_run: bool = False

@@ -124,7 +124,10 @@ class RegistrationNoise:
     disagreements (`long_run_ratio`: over the last `LONG_RUN_WINDOW` steps, spans of up to
     `LONG_RUN_SPAN`), which follows the odometry's own ratio where the fit is the finer of the
     two (as above): a chain of steps with these covariances claims the drift the sums of
-    disagreements show; each single step then claims less than its own error.
+    disagreements show; each single step then claims less than its own error. The model that
+    is right both per step and over long spans keeps each step's variance and splits it into
+    the map's drift and the keyframes' registration errors (`auxiliary_odometry`, from each
+    step's `last_disagreement`).
     """
 
     def __init__(self, long_run: bool = False) -> None:

@@ -348,7 +348,8 @@ def test_ablate_on_the_office_shows_what_the_outlier_module_is_worth(tmp_path, c
     assert main(arguments) == 0
     rows = read_csv(out / "results.csv")
     ate = {(r["outliers"], r["method"]): float(r["ate_m"]) for r in rows}
-    stages = ("linslam_seed", "linslam_linear", "linslam_gauss_newton")  # every run has them
+    # every run has them
+    stages = ("linslam_seed", "linslam_linear", "linslam_gauss_newton", "linslam_auxiliary")
     methods = ("odometry", "linslam", *stages)
     assert set(ate) == {(o, m) for o in ("on", "off") for m in methods}
     assert ate["on", "linslam"] < 0.1  # metres: the false closures were kept out

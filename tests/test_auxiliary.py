@@ -124,5 +124,5 @@ def test_auxiliary_odometry_without_disagreements_is_the_chain_of_independent_st
     poses = model.keyframe_poses(solve(model.graph, refine="linear", gps=gps).poses)
     # measured 3.0e-4 m apart: the ties claim a millionth of each step's variance
     assert np.abs(poses[:, :2] - independent[:, :2]).max() < 1e-3
-    with pytest.raises(InputError, match="disagreements for the graph's 299"):
+    with pytest.raises(InputError, match="for the graph's 299 odometry constraints"):
         auxiliary_odometry(graph, [None] * 3)
