@@ -5,7 +5,7 @@ route with GPS on.
 
     .venv/bin/python -m benchmarks.pipeline_speed [--repeats 2] [--route loop]
     .venv/bin/python -m benchmarks.pipeline_speed --all [--routes campus/short ...] \
-        [--json OUT.json] [--against BEFORE.json]
+        [--json OUT.json] [--against BEFORE.json] [--inline]
 
 `--all` runs every route of every world in `worlds/` (or those `--routes` names) once, GPS
 on wherever the world has it, baselines off, and prints one table: simulated seconds, the
@@ -17,7 +17,11 @@ ATE, and digests of the keyframes, the closures and the online estimate (equal d
 bit-identical results). `--json` keeps the rows; `--against` a file
 written by another version of the code (e.g. `git worktree add /tmp/before <commit>`, then
 this command with `--json` from that folder) adds the speed-up by wall and CPU time and
-whether keyframes, closures and estimates are identical.
+whether keyframes, closures and estimates are identical. On two cores the simulator and
+the odometry run in a worker process ahead of the loop (`sim.harness.overlap`, the same
+results); `--inline` runs them in the loop's process. The CPU seconds are both processes'
+either way; with the worker, the shares of simulation and odometry are of the worker's own
+time and overlap the rest (their sum exceeds 100 %, "other" is then meaningless).
 
 Without `--all`, the office world's route (720-beam lidar at 10 Hz) is run three ways,
 measured in the same process, each `--repeats` times (the fastest run counts: the machine is
@@ -104,14 +108,15 @@ def _shipped_routes() -> list[tuple[Path, str]]:
     ]
 
 
-def _route_row(world_path: Path, route: str) -> dict:
-    """One route in the loop, GPS on (where the world has it), no baselines."""
+def _route_row(world_path: Path, route: str, overlap: bool | None = None) -> dict:
+    """One route in the loop, GPS on (where the world has it), no baselines; `overlap`: the
+    simulator and the odometry in a worker process (None: where there are two cores)."""
     from sim.harness.loop import simulate_and_estimate
     from sim.harness.metrics import absolute_trajectory_error
     from sim.harness.run_data import ExperimentConfig
 
     config = ExperimentConfig(str(world_path), route=route, gps=True, baselines=False)
-    data = simulate_and_estimate(config, progress=False, threads=1)
+    data = simulate_and_estimate(config, progress=False, threads=1, overlap=overlap)
     t = data.timings
     online = np.ascontiguousarray(data.estimates["linslam"], dtype=np.float64)
     closures = [(c.i, c.k, *c.T_ik.as_array()) for c in data.frontend.closures]
@@ -144,6 +149,8 @@ def _route_row(world_path: Path, route: str) -> dict:
         "wall_s": float(t.loop_wall_s),
         "cpu_s": float(t.loop_cpu_s),
         "load": float(os.getloadavg()[0]),
+        "overlapped": bool(t.overlapped),
+        "waited_s": float(t.waited_s),
         "shares": shares,
         "keyframes": len(data.frontend.keyframes),
         "closures": len(closures),
@@ -208,7 +215,7 @@ def _all_routes(args: argparse.Namespace) -> None:
         selected = [names[name] for name in args.routes]
     rows = []
     for world_path, route in selected:
-        rows.append(_route_row(world_path, route))
+        rows.append(_route_row(world_path, route, overlap=False if args.inline else None))
         r = rows[-1]
         print(
             f"{r['route']}: {r['simulated_s']:.0f} s simulated, {r['wall_s']:.1f} s wall, "
@@ -222,7 +229,10 @@ def _all_routes(args: argparse.Namespace) -> None:
         against = {r["route"]: r for r in json.loads(args.against.read_text())}
     print()
     print(
-        f"{os.cpu_count()} cores; the loop runs on one thread; load: the 1-minute average "
+        f"{os.cpu_count()} cores; the loop runs on one thread, the simulator and the odometry "
+        f"{'in it' if args.inline else 'in a worker process where there are two cores'} "
+        "(CPU s: both processes; shares: of the loop's wall time, the worker's overlap it); "
+        "load: the 1-minute average "
         "at the end of each route"
     )
     _table(rows, against)
@@ -236,6 +246,11 @@ def main() -> None:
     parser.add_argument("--all", action="store_true", help="every shipped route, GPS on: a table")
     parser.add_argument("--routes", nargs="*", default=None, help="with --all: world/route names")
     parser.add_argument("--json", type=Path, default=None, help="with --all: write the rows")
+    parser.add_argument(
+        "--inline",
+        action="store_true",
+        help="with --all: the simulator and the odometry in the loop's process (no worker)",
+    )
     parser.add_argument(
         "--against", type=Path, default=None, help="with --all: rows of another version"
     )

@@ -32,10 +32,10 @@ from frontends.loop_closure import (
     LoopVerdict,
     find_loop_candidates,
 )
-from frontends.odometry import KissOdometry, scan_to_points
 from frontends.place_recognition import PlaceRecognizer
 from frontends.point_to_line import LineMap, line_map
 from frontends.relative_uncertainty import RelativeUncertainty
+from frontends.scan_registrar import RegisteredScan, ScanRegistrar
 from frontends.uncertainty import OdometryNoiseModel, RegistrationNoise
 from linslam.errors import InputError, LinslamError
 from linslam.graph import EdgeKind, PoseGraph
@@ -136,7 +136,11 @@ class FrontEnd:
 
     def __post_init__(self) -> None:
         c = self.config
-        self._odometry = KissOdometry(c.odometry)
+        self._registrar = ScanRegistrar(c.odometry)
+        # the odometry's state after the newest scan (`RegisteredScan`)
+        self._wheel_sigma: tuple[float, float] | None = None
+        self._typical_fit: tuple[float, float, float] | None = None
+        self._fallbacks = 0
         self._keyframer = Keyframer(c.keyframes)
         self._noise = OdometryNoiseModel(c.uncertainty, c.odometry.degenerate_confidence)
         self._verifier = LoopClosureVerifier(
@@ -145,7 +149,6 @@ class FrontEnd:
         self._injector = FalseLoopInjector(c.false_loops)
         self._places: PlaceRecognizer | None = None  # built at the first search
         self._place_covariance = np.zeros((3, 3))
-        self._last_wheel: SE2 | None = None
         self._last_t_s: float | None = None
         self._weakest: tuple[float, NDArray[np.float64]] | None = None
         # how well the back-end knows the newest keyframe relative to each earlier one (the
@@ -182,23 +185,25 @@ class FrontEnd:
         Raises:
             InputError: time not increasing, mismatched ranges and angles.
         """
+        return self.process_registered(
+            self._registrar.register(t_s, ranges_m, angles_rad, wheel_pose)
+        )
+
+    def process_registered(self, scan: RegisteredScan) -> ScanResult:
+        """Update keyframes, back-end and loop closures with a scan the odometry registered:
+        this front-end's own `ScanRegistrar` (`process_scan`) or one that ran elsewhere on
+        the same stream (`sim.harness.overlap`), with the same results."""
+        c = self.config
+        step = scan.step
+        t_s = scan.t_s
         if self._last_t_s is not None and not t_s > self._last_t_s:
             raise InputError(
                 f"scan at t = {t_s} s is not after the previous one ({self._last_t_s} s)"
             )
-        c = self.config
-        points = scan_to_points(
-            ranges_m, angles_rad, c.odometry.min_range_m, c.odometry.max_range_m
-        )
-        guess = None
-        if wheel_pose is not None:
-            wheel = SE2.from_array(wheel_pose)
-            if self._last_wheel is not None and c.odometry.initial_guess == "wheel":
-                guess = self._last_wheel.inverse() @ wheel
-            self._last_wheel = wheel
-        start = time.perf_counter()
-        step = self._odometry.register_scan(points, guess)
-        self.timings.odometry_s += time.perf_counter() - start
+        self.timings.odometry_s += scan.odometry_s
+        self._wheel_sigma = scan.wheel_sigma
+        self._typical_fit = scan.typical_fit
+        self._fallbacks = scan.fallbacks
         self._last_t_s = t_s
         self.scan_times_s.append(float(t_s))
         self.scan_poses.append(step.T_odom_base.as_array())
@@ -209,7 +214,7 @@ class FrontEnd:
             self._weakest = (step.confidence, step.weak_direction)
         # per-step confidence: a scan the registration fitted poorly carries the wheel's
         # error, whatever was taken for it; the keyframe step accumulates it
-        sigma = self._odometry.wheel_sigma()
+        sigma = self._wheel_sigma
         if step.poor_fit and sigma is not None:
             self._poor_steps += 1
             self._excess_variance += np.array([sigma[0] ** 2, sigma[0] ** 2, sigma[1] ** 2])
@@ -236,7 +241,7 @@ class FrontEnd:
             confidence, weak = self._weakest
             # in a degenerate scan the motion along the weak direction is the wheel's
             # (`KissOdometry.register_scan`): as uncertain as the wheel over the step's scans.
-            wheel = self._odometry.wheel_sigma()
+            wheel = self._wheel_sigma
             weak_variance = (
                 self._step_scans * (wheel[0] / _RAYLEIGH_MEDIAN_OVER_MAD) ** 2
                 if c.uncertainty.from_registration and wheel is not None and wheel[0] > 0
@@ -301,7 +306,7 @@ class FrontEnd:
             )
         start = time.perf_counter()
         sent: list[LoopClosure] = []
-        typical = self._odometry.typical_fit()
+        typical = self._typical_fit
         wide = c.wide_search and typical is not None
         if wide:
             scale_xy, scale_theta = self.odometry_noise_scale()
@@ -512,7 +517,7 @@ class FrontEnd:
     @property
     def odometry_fallbacks(self) -> int:
         """Scans whose registration failed the wheel gate (the wheel increment was taken)."""
-        return self._odometry.fallbacks
+        return self._fallbacks
 
     @property
     def keyframe_times_s(self) -> NDArray[np.float64]:

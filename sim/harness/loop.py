@@ -24,11 +24,13 @@ from numpy.typing import NDArray
 from frontends.config import FrontEndConfig, merge_config
 from frontends.offline import LabelThresholds, interpolate_poses
 from frontends.pipeline import FrontEnd
+from frontends.scan_registrar import RegisteredScan
 from linslam.gps import GeodeticOrigin, GpsMeasurements, geodetic_to_enu
 from linslam.graph import PoseGraph
 from linslam.online.gated import GatedBackEnd
 from linslam.outliers.options import OutlierOptions
 from sim.errors import SimError
+from sim.harness.overlap import ScanStream, overlap_available
 from sim.harness.progress import Progress
 from sim.harness.run_data import ExperimentConfig, RunData, RunTimings
 from sim.harness.stages import stage_estimates
@@ -108,11 +110,14 @@ def simulate_and_estimate(
     progress: bool = True,
     threads: int | None = None,
     overrides: dict[str, Any] | None = None,
+    overlap: bool | None = None,
 ) -> RunData:
     """Drive the route with the whole pipeline in the loop and run the baselines; no files.
     `overrides`: front-end settings over those derived from the world (a front-end YAML's
-    mapping, `frontends.config.read_frontend_overrides`)."""
-    from sim.world.simulation import GpsFix, GroundTruth, LidarScan, Simulation, WheelOdometry
+    mapping, `frontends.config.read_frontend_overrides`). `overlap`: the simulator and the
+    odometry in a worker process (`sim.harness.overlap`; same results); None: where the
+    machine has two cores."""
+    from sim.world.simulation import GpsFix, GroundTruth
 
     config.validate()
     threads = 1 if threads is None else int(threads)
@@ -137,28 +142,22 @@ def simulate_and_estimate(
 
     truth_t: list[float] = []
     truth_pose: list[NDArray[np.float64]] = []
-    wheel: NDArray[np.float64] | None = None
     collision = None
-    scan_s = 0.0
     solver_s_at_keyframe: list[float] = []  # the back-end's seconds so far, at each keyframe
     keyframe_times: list[float] = []  # grown with the keyframes: O(1) per keyframe, not O(N)
     start = time.perf_counter()
     cpu_start = time.process_time()
-    with Simulation(world, route=route, seed=config.seed) as sim:
-        duration = sim.duration_s
+    overlap = overlap_available() if overlap is None else bool(overlap)
+    with ScanStream(world, route, config.seed, frontend_config.odometry, overlap=overlap) as stream:
+        duration = stream.duration_s
         bar = Progress(round(duration, 1), "sim s", f"{world.name}/{route}", enabled=progress)
         try:
-            for event in sim.run():
+            for event in stream.events():
                 if isinstance(event, GroundTruth):
                     truth_t.append(event.t_s)
                     truth_pose.append(event.pose)
-                elif isinstance(event, WheelOdometry):
-                    wheel = event.pose
-                elif isinstance(event, LidarScan):
-                    tic = time.perf_counter()
-                    result = frontend.process_scan(
-                        event.t_s, event.ranges_m, event.angles_rad, wheel
-                    )
+                elif isinstance(event, RegisteredScan):
+                    result = frontend.process_registered(event)
                     if result.keyframe is not None:
                         solver_s_at_keyframe.append(backend.timings.solver_s)
                         keyframe_times.append(frontend.keyframes[-1].t_s)
@@ -166,7 +165,6 @@ def simulate_and_estimate(
                         for k, fix in attacher.on_keyframe(keyframe_times):
                             if gps_on:
                                 backend.add_gps(k, fix.lat_deg, fix.lon_deg, fix.sigma_m)
-                    scan_s += time.perf_counter() - tic
                     if len(frontend.scan_times_s) % 10 == 0:
                         bar.set_postfix(
                             keyframes=len(frontend.keyframes), loops=len(frontend.closures)
@@ -179,14 +177,17 @@ def simulate_and_estimate(
                     collision = event
         finally:
             bar.close()
-    simulated_until = time.perf_counter()  # the rest of the loop's time is the back-end's
     if gps_world:
         for k, fix in attacher.on_end(keyframe_times):
             if gps_on:
                 backend.add_gps(k, fix.lat_deg, fix.lon_deg, fix.sigma_m)
     backend.finish()
     online = backend.estimate()
-    loop_timings(timings, frontend, backend, start, cpu_start, simulated_until - start - scan_s)
+    loop_timings(timings, frontend, backend, start, cpu_start, stream.timings.simulation_s)
+    # the worker's CPU time is the loop's too (0 inline, where the loop's own holds it)
+    timings.loop_cpu_s += stream.timings.worker_cpu_s
+    timings.overlapped = overlap
+    timings.waited_s = stream.timings.waited_s
     if collision is not None:
         logger.info(
             "the route stopped at t = %.1f s before hitting %s", collision.t_s, collision.obstacle

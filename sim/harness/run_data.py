@@ -95,7 +95,9 @@ class RunTimings:
     backend_s: float = 0.0
     final_solve_s: float = 0.0
     loop_wall_s: float = 0.0
-    loop_cpu_s: float = 0.0
+    loop_cpu_s: float = 0.0  # with the stream's worker process (`sim.harness.overlap`)
+    overlapped: bool = False  # the simulator and the odometry ran in that worker
+    waited_s: float = 0.0  # wall seconds the loop waited for the worker
     baselines_s: dict[str, float] = field(default_factory=dict)
     evaluation_s: float = 0.0
     outputs_s: float = 0.0

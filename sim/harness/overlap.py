@@ -1,0 +1,211 @@
+"""The simulator and the lidar odometry as one stream, inline or in a worker process.
+
+Neither the route nor the odometry depends on what the rest of the loop does (keyframes,
+closures, the back-end's estimate): `frontends.scan_registrar` explains why. On a machine
+with two cores a worker process therefore runs the simulation (ray casting) and the
+registration of every scan ahead of the rest of the front-end and the back-end, which take
+them in order from a bounded queue. Both ends compute exactly what the inline loop computes,
+in the same order, so the results are the same bit for bit (tested); only the wall time
+changes. The worker's CPU time is reported, so the loop's CPU time counts both processes.
+
+Events come in the simulator's order: `GroundTruth`, `RegisteredScan` (in place of each
+`LidarScan`; the wheel odometry is consumed by the registration), `GpsFix`, `Collision`.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import queue
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+from frontends.config import OdometryConfig
+from frontends.scan_registrar import ScanRegistrar
+from sim.errors import SimError
+from sim.world.config import WorldConfig
+
+#: Messages (one per lidar scan, with the events before it) the worker may be ahead by: a
+#: few seconds of scans absorb the loop's bursts (a keyframe's closure search takes tens of
+#: scans' time) at a few MB (a 720-beam scan's points are ~30 kB).
+_QUEUE_SCANS = 64
+#: How often (s) a waiting loop checks that the worker is still alive.
+_POLL_S = 1.0
+
+
+def overlap_available() -> bool:
+    """A worker process helps: two cores or more, and not already inside a worker (an
+    ablation's cells use the cores themselves; a daemonic process may not fork)."""
+    process = multiprocessing.current_process()
+    return (os.cpu_count() or 1) >= 2 and not process.daemon and process.name == "MainProcess"
+
+
+@dataclass
+class StreamTimings:
+    """Seconds the stream's two parts took (in the worker when overlapped), and the worker's
+    CPU seconds (0 inline: the loop's own CPU time holds it)."""
+
+    simulation_s: float = 0.0
+    odometry_s: float = 0.0
+    worker_cpu_s: float = 0.0
+    waited_s: float = 0.0  # the loop's wall seconds spent waiting for the worker
+
+
+def _events(
+    world: WorldConfig,
+    route: str,
+    seed: int,
+    odometry: OdometryConfig,
+    timings: StreamTimings,
+    header: list[float],
+) -> Iterator[Any]:
+    """The stream, computed here: simulator events with each scan registered."""
+    from sim.world.simulation import LidarScan, Simulation, WheelOdometry
+
+    registrar = ScanRegistrar(odometry)
+    wheel = None
+    with Simulation(world, route=route, seed=seed) as sim:
+        header.append(sim.duration_s)
+        events = sim.run()
+        while True:
+            tic = time.perf_counter()
+            event = next(events, None)
+            timings.simulation_s += time.perf_counter() - tic
+            if event is None:
+                return
+            if isinstance(event, WheelOdometry):
+                wheel = event.pose
+            elif isinstance(event, LidarScan):
+                tic = time.perf_counter()
+                scan = registrar.register(event.t_s, event.ranges_m, event.angles_rad, wheel)
+                timings.odometry_s += time.perf_counter() - tic
+                yield scan
+            else:
+                yield event
+
+
+def _worker(out: Any, world: WorldConfig, route: str, seed: int, odometry: OdometryConfig) -> None:
+    """The worker process: the stream in messages of one scan and the events before it."""
+    from frontends.scan_registrar import RegisteredScan
+
+    timings = StreamTimings()
+    header: list[float] = []
+    batch: list[Any] = []
+    try:
+        stream = _events(world, route, seed, odometry, timings, header)
+        first = next(stream, None)
+        out.put(("start", header[0]))
+        if first is not None:
+            batch.append(first)
+        for event in stream:
+            batch.append(event)
+            if isinstance(event, RegisteredScan):
+                out.put(("events", batch))
+                batch = []
+        timings.worker_cpu_s = time.process_time()
+        out.put(("events", batch))
+        out.put(("end", timings))
+    except BaseException as error:  # handed to the loop, which raises it
+        out.put(("error", error))
+    out.close()
+    out.join_thread()
+
+
+class ScanStream:
+    """The stream of one simulated run, overlapped in a worker process or inline.
+
+    with ScanStream(world, route, seed, odometry_config, overlap=True) as stream:
+        for event in stream.events():
+            ...
+    stream.timings  # complete once the events are consumed
+    """
+
+    def __init__(
+        self,
+        world: WorldConfig,
+        route: str,
+        seed: int,
+        odometry: OdometryConfig,
+        *,
+        overlap: bool,
+    ) -> None:
+        self.overlap = overlap
+        self.timings = StreamTimings()
+        self._args = (world, route, seed, odometry)
+        self._process: Any = None
+        self._queue: Any = None
+        self._inline: Iterator[Any] | None = None
+        header: list[float] = []
+        if overlap:
+            # fork: the worker inherits the world and the config, nothing is imported again
+            context = multiprocessing.get_context("fork")
+            self._queue = context.Queue(maxsize=_QUEUE_SCANS)
+            self._process = context.Process(
+                target=_worker, args=(self._queue, *self._args), daemon=True
+            )
+            self._process.start()
+            kind, value = self._get()
+            if kind == "error":
+                self.close()
+                raise value
+            self.duration_s = float(value)
+        else:
+            self._inline = _events(*self._args, self.timings, header)
+            self._first = next(self._inline, None)
+            self.duration_s = float(header[0])
+
+    def _get(self) -> tuple[str, Any]:
+        tic = time.perf_counter()
+        try:
+            while True:
+                try:
+                    return self._queue.get(timeout=_POLL_S)
+                except queue.Empty:
+                    if not self._process.is_alive():
+                        raise SimError(
+                            f"the simulation worker stopped (exit code "
+                            f"{self._process.exitcode}) before the end of the route"
+                        ) from None
+        finally:
+            self.timings.waited_s += time.perf_counter() - tic
+
+    def events(self) -> Iterator[Any]:
+        """Every event of the run in order (once)."""
+        if not self.overlap:
+            assert self._inline is not None
+            if self._first is not None:
+                yield self._first
+            yield from self._inline
+            return
+        while True:
+            kind, value = self._get()
+            if kind == "events":
+                yield from value
+            elif kind == "end":
+                waited = self.timings.waited_s
+                self.timings = value
+                self.timings.waited_s = waited
+                return
+            else:
+                raise value
+
+    def close(self) -> None:
+        """Stop the worker if it still runs (idempotent)."""
+        if self._process is not None:
+            if self._process.is_alive():
+                self._process.terminate()
+            self._process.join()
+            self._queue.close()
+            self._queue.cancel_join_thread()
+            self._process = None
+        if self._inline is not None:
+            self._inline.close()  # closes the simulation
+            self._inline = None
+
+    def __enter__(self) -> ScanStream:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
