@@ -133,8 +133,14 @@ def test_office_metrics_have_the_issue_keys(office_folder):
     } <= set(m["loops"])
     modules = ("simulation", "odometry", "loop_closure", "outliers", "backend")
     assert all(m["timing_s"][module] > 0.0 for module in modules)
-    # the modules are parts of the loop's wall time (simulation: the loop's time outside them)
-    assert sum(m["timing_s"][module] for module in modules) <= m["timing_s"]["in_loop_total"]
+    # the modules are parts of the loop's wall time; with the simulator and the odometry in
+    # a worker process (two cores), those two overlap the rest and are parts of it apart
+    t = m["timing_s"]
+    if m["overlapped"]:
+        assert t["simulation"] + t["odometry"] <= t["in_loop_total"]
+        assert t["loop_closure"] + t["outliers"] + t["backend"] <= t["in_loop_total"]
+    else:
+        assert sum(t[module] for module in modules) <= t["in_loop_total"]
     assert set(m["timing_s"]["baselines"]) == {"odometry", "gtsam_lm", "isam2", "lago"}
     assert m["realtime_factor"] > 1.0
     assert m["gps_fixes"]["world_has_gps"] is False and "ate_enu_m" not in m

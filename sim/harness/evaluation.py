@@ -188,7 +188,11 @@ def compute_metrics(data: RunData) -> dict[str, Any]:
         "final_solve": t.final_solve_s,
         "baselines": dict(t.baselines_s),
     }
-    metrics["timing_s"]["in_loop_cpu"] = t.loop_cpu_s
+    metrics["timing_s"]["in_loop_cpu"] = t.loop_cpu_s  # both processes' when overlapped
+    # the simulator and the odometry ran in a worker process beside the loop
+    # (`sim.harness.overlap`): their seconds overlap the others', and the loop waited this long
+    metrics["overlapped"] = bool(t.overlapped)
+    metrics["timing_s"]["waited_for_worker"] = t.waited_s
     # simulated seconds per wall second of the loop (simulator + front-end + back-end); the CPU
     # figure is the same over process CPU time, steadier on a shared machine
     metrics["realtime_factor"] = data.duration_s / t.loop_wall_s if t.loop_wall_s > 0 else None

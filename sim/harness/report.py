@@ -135,7 +135,13 @@ def render_report(metrics: dict[str, Any], config: ExperimentConfig, figures: li
         f"real-time factor **{_num(m['realtime_factor'], 3)}x** wall, "
         f"{_num(m['realtime_factor_cpu'], 3)}x CPU "
         f"({'reading the log' if recorded else 'simulator'}, front-end and back-end in the "
-        "loop).",
+        "loop"
+        + (
+            "; the simulator and the odometry in a worker process, CPU of both"
+            if m.get("overlapped")
+            else ""
+        )
+        + ").",
         "",
         f"Settings: {_gps_setting(m, config)}; outlier module "
         f"{'on' if config.outliers else 'off'}; false loops {config.false_loops:g} of the "
