@@ -17,6 +17,7 @@ from __future__ import annotations
 import multiprocessing
 import os
 import queue
+import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -37,9 +38,15 @@ _POLL_S = 1.0
 
 def overlap_available() -> bool:
     """A worker process helps: two cores or more, and not already inside a worker (an
-    ablation's cells use the cores themselves; a daemonic process may not fork)."""
+    ablation's parallel cells use the cores themselves; a daemonic process may not fork;
+    forking a Ray worker would copy its gRPC threads' locks)."""
     process = multiprocessing.current_process()
-    return (os.cpu_count() or 1) >= 2 and not process.daemon and process.name == "MainProcess"
+    return (
+        (os.cpu_count() or 1) >= 2
+        and not process.daemon
+        and process.name == "MainProcess"
+        and "ray" not in sys.modules
+    )
 
 
 @dataclass
