@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import pickle
 import queue
 import sys
 import time
@@ -115,6 +116,10 @@ def _worker(out: Any, world: WorldConfig, route: str, seed: int, odometry: Odome
         out.put(("events", batch))
         out.put(("end", timings))
     except BaseException as error:  # handed to the loop, which raises it
+        try:
+            pickle.dumps(error)
+        except Exception:  # an error that cannot travel: its message does
+            error = SimError(f"the simulation worker failed: {type(error).__name__}: {error}")
         out.put(("error", error))
     out.close()
     out.join_thread()
@@ -153,10 +158,13 @@ class ScanStream:
                 target=_worker, args=(self._queue, *self._args), daemon=True
             )
             self._process.start()
-            kind, value = self._get()
-            if kind == "error":
+            try:
+                kind, value = self._get()
+                if kind == "error":
+                    raise value
+            except BaseException:
                 self.close()
-                raise value
+                raise
             self.duration_s = float(value)
         else:
             self._inline = _events(*self._args, self.timings, header)
