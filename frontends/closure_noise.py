@@ -93,3 +93,21 @@ def map_smear_covariance(
         inverse = np.linalg.pinv(information)
     cov = inverse @ total @ inverse
     return 0.5 * (cov + cov.T)
+
+
+def covering_covariance(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """A covariance at least `a` and at least `b` (`C ⪰ a`, `C ⪰ b`): in `a`'s whitened
+    frame, `b`'s eigenvalues raised to 1 (the smallest such one with their joint eigenvectors).
+
+    Two error models of one closure, each right where the other is blind, are covered by it:
+    its uncertainty ellipsoid holds both of theirs, and it equals either where that one holds
+    the other."""
+    a = 0.5 * (a + a.T)
+    b = 0.5 * (b + b.T)
+    values, vectors = np.linalg.eigh(a)
+    root = vectors @ np.diag(np.sqrt(np.maximum(values, 0.0))) @ vectors.T
+    inverse_root = vectors @ np.diag(1.0 / np.sqrt(np.maximum(values, 1e-300))) @ vectors.T
+    w_values, w_vectors = np.linalg.eigh(inverse_root @ b @ inverse_root)
+    whitened = w_vectors @ np.diag(np.maximum(w_values, 1.0)) @ w_vectors.T
+    cover = root @ whitened @ root
+    return 0.5 * (cover + cover.T)

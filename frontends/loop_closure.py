@@ -10,10 +10,10 @@ acceptance test is ours: inlier ratio and residual at a distance threshold, agre
 prior, a scan geometry that constrains every direction (aisles alias along their axis), and
 uniqueness: no different pose within a few metres may fit as well (a road's lookalike
 stretch, the next aisle), every placement there scored by correlative matching. The accepted
-pose is polished point-to-line (`frontends.point_to_line`); the closure's covariance is that
-fit's `σ_r² H⁻¹` plus the smear of the odometry-placed local map (`frontends.closure_noise`),
-or, on the wide search, the fit's information scaled by a factor calibrated against ground
-truth.
+pose is polished point-to-line (`frontends.point_to_line`); the closure's covariance covers
+both that fit's `σ_r² H⁻¹` scaled by a factor calibrated against ground truth and the fit's
+`σ_r² H⁻¹` plus the smear of the odometry-placed local map (`frontends.closure_noise`); on
+the wide search, the scaled one alone.
 
 Measured on campus/long_loop with a 30 m lidar (odometry drifts 1.3 m before the loop closes):
 with KISS-ICP's pose alone the true closures failed the inlier test and 71 closures were
@@ -40,7 +40,7 @@ from kiss_icp.registration import Registration
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from frontends.closure_noise import map_smear_covariance
+from frontends.closure_noise import covering_covariance, map_smear_covariance
 from frontends.config import LoopClosureConfig
 from frontends.correlative import CorrelativeGrid, correlative_search
 from frontends.keyframes import Keyframe
@@ -405,8 +405,13 @@ class LoopClosureVerifier:
         if raw is not None:
             covariance = self._covariance(raw)
             if c.map_smear and step_covariances is not None:
-                covariance = self._smeared_covariance(
+                smeared = self._smeared_covariance(
                     keyframes[k], local, i, T_ik, raw, step_covariances, step_correlation
+                )
+                # "cover": the fitted scale's and the run's own smear, whichever is larger
+                # in each direction (`closure_noise.covering_covariance`)
+                covariance = (
+                    covering_covariance(covariance, smeared) if c.map_smear == "cover" else smeared
                 )
             verdict = dataclasses.replace(
                 verdict, covariance=covariance, registration_covariance=raw

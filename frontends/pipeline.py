@@ -158,6 +158,7 @@ class FrontEnd:
         self._registration_noise = RegistrationNoise(long_run=c.uncertainty.long_run)
         self._step_covariances: list[NDArray[np.float64]] = []  # [s - 1]: step s-1 -> s
         self._excess_variance = np.zeros(3)  # (x, y, θ) of the poorly fitted scans since
+        self._blind_variance = np.zeros(3)  # the wheel's, over the current blind stretch
         # (translation, heading) NEES of each fitting match against the estimate, with the
         # relative uncertainty's own covariances (see `odometry_noise_scale`)
         self.closure_nees: list[tuple[float, float]] = []
@@ -213,6 +214,24 @@ class FrontEnd:
         if step.poor_fit and sigma is not None:
             self._poor_steps += 1
             self._excess_variance += np.array([sigma[0] ** 2, sigma[0] ** 2, sigma[1] ** 2])
+        if len(step.points_map) == 0:
+            if sigma is not None:
+                # a blind scan (nothing in range) dead-reckons its whole increment on the
+                # wheel: the weak-direction inflation covers the along-track translation
+                # only, its heading and lateral error are the wheel's too
+                lateral = sigma[0] / _RAYLEIGH_MEDIAN_OVER_MAD
+                blind = np.array([0.0, lateral**2, sigma[1] ** 2])
+                self._poor_steps += 1
+                self._excess_variance += blind
+                # ... and the stretch's along-track error (the weak-direction inflation's)
+                self._blind_variance += np.array([lateral**2, lateral**2, sigma[1] ** 2])
+        elif self._blind_variance.any():
+            # the first scan that sees again registers onto the map from before the blind
+            # stretch (blind scans add nothing to it): its step takes the stretch's
+            # dead-reckoned error back, with the opposite sign
+            self._poor_steps += 1
+            self._excess_variance += self._blind_variance
+            self._blind_variance = np.zeros(3)
 
         if not self._keyframer.is_keyframe(step.T_odom_base):
             return ScanResult(t_s, step.T_odom_base, step.confidence, None)

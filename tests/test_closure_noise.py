@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from frontends.closure_noise import adjoint, map_smear_covariance
+from frontends.closure_noise import adjoint, covering_covariance, map_smear_covariance
 from frontends.point_to_line import align_point_to_line, inlier_terms, line_map
 from linslam.se2 import SE2, compose_batch, inverse_batch
 
@@ -88,3 +88,24 @@ def test_the_smear_covariance_matches_a_monte_carlo_of_the_chains_errors():
 def _transform(T: np.ndarray, xy: np.ndarray) -> np.ndarray:
     c, s = np.cos(T[2]), np.sin(T[2])
     return xy @ np.array([[c, s], [-s, c]]) + T[:2]
+
+
+def test_the_covering_covariance_holds_both_and_is_either_where_that_one_holds_the_other():
+    rng = np.random.default_rng(7)
+    for _ in range(50):
+        a_root, b_root = rng.standard_normal((2, 3, 3))
+        a, b = a_root @ a_root.T + 1e-3 * np.eye(3), b_root @ b_root.T + 1e-3 * np.eye(3)
+        cover = covering_covariance(a, b)
+        # C - a and C - b positive semi-definite (round-off: 1e-9 of the largest eigenvalue)
+        scale = max(np.linalg.eigvalsh(a)[-1], np.linalg.eigvalsh(b)[-1])
+        assert np.linalg.eigvalsh(cover - a)[0] > -1e-9 * scale
+        assert np.linalg.eigvalsh(cover - b)[0] > -1e-9 * scale
+        np.testing.assert_allclose(cover, cover.T)
+        # where one model holds the other, the cover is that one
+        np.testing.assert_allclose(covering_covariance(a, 0.5 * a), a, rtol=1e-9)
+        np.testing.assert_allclose(covering_covariance(a, a + b), a + b, rtol=1e-9, atol=1e-12)
+    # an ellipse long in x against one long in y: the cover takes each one's long axis
+    np.testing.assert_allclose(
+        covering_covariance(np.diag([4.0, 1.0, 1.0]), np.diag([1.0, 9.0, 1.0])),
+        np.diag([4.0, 9.0, 1.0]),
+    )

@@ -135,3 +135,65 @@ def test_scans_with_nothing_in_range_dead_reckon_on_the_wheels_without_crashing(
     assert m["low_confidence_scans"] == m["scans"]
     assert m["keyframes"] >= 9
     assert _within_bounds(m)
+
+
+def test_a_blind_stretch_claims_the_wheels_heading_error_and_its_return_takes_it_back():
+    """Out of a walled yard onto an open stretch (nothing within the 8 m lidar) and back into
+    view of the yard: the blind steps dead-reckon on wheels whose radii differ by 0.2 % (the
+    campus drift route's robot), so their claimed heading σ is the wheel's, not the
+    registration's; the first step that sees again registers onto the yard's map from before
+    and takes the stretch's heading error back, so it claims the stretch's variance too. The
+    blind steps' and the return's heading errors stay within their claimed σ (NEES per step)."""
+    world = world_from_dict(
+        {
+            "gps_origin": {"lat_deg": 48.0, "lon_deg": 11.0},
+            "geometry": {
+                "walls": [
+                    {"start": [-4, -3], "end": [4, -3]},
+                    {"start": [-4, 3], "end": [4, 3]},
+                    {"start": [-4, -3], "end": [-4, 3]},
+                ],
+                "boxes": [{"center": [2.0, 1.5], "size_m": [0.6, 0.6]}],
+            },
+            "lidar": {"beams": 360, "max_range_m": 8.0, "range_noise_sigma_m": 0.02},
+            "wheel_odometry": {"scale_error_left": -0.001, "scale_error_right": 0.001},
+            "routes": {
+                "out_and_back": {
+                    "start": [-3, 0],
+                    "segments": [
+                        {"type": "goto", "to": [15, 0]},
+                        {"type": "goto", "to": [1, 0]},
+                    ],
+                }
+            },
+        },
+        "yard and open stretch",
+        "yard",
+    )
+    with Simulation(world, route="out_and_back", seed=0) as sim:
+        log = sensor_log_from_events(sim.run())
+    # what the odometry dead-reckons: scans with fewer than 10 beams in range
+    in_range = np.isfinite(log.ranges_m) & (log.ranges_m < 8.0)
+    blind_scans = in_range.sum(axis=1) < 10
+    assert blind_scans.sum() >= 45  # measured 135 of 338
+    frontend = evaluate_log(log, FrontEndConfig()).frontend
+    times = np.array([kf.t_s for kf in frontend.keyframes])
+    truth = interpolate_poses(log.truth_times_s, log.truth_poses, times)
+    _, errors = odometry_errors(frontend.keyframe_odometry_poses, truth)
+    sigma_theta = np.sqrt([c.covariance[2, 2] for c in frontend.odometry_constraints])
+    scan_blind = dict(zip(log.scan_times_s, blind_scans, strict=True))
+    step_blind = np.array([scan_blind[t] for t in times[1:]])
+    in_yard = truth[1:, 0] < 2.0
+    in_yard[0] = False  # the first step, from the standstill
+    yard_sigma = np.median(sigma_theta[in_yard])
+    # the blind steps claim the wheel's heading error: several times the registration's
+    # (measured 9.0 against 1.8 mrad)
+    assert np.median(sigma_theta[step_blind]) > 2.5 * yard_sigma
+    nees_theta = (errors[:, 2] / sigma_theta) ** 2
+    returns = np.flatnonzero(~step_blind[1:] & step_blind[:-1]) + 1  # first sighted steps
+    assert nees_theta[step_blind].mean() < 1.0  # measured 0.33
+    assert len(returns) >= 1
+    # the return's error is the stretch's taken back (measured 23 mrad, 12x the yard's σ),
+    # and it claims it (NEES measured 0.24)
+    assert np.all(np.abs(errors[returns, 2]) > 4.0 * yard_sigma)
+    assert np.all(nees_theta[returns] < 1.0)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -142,6 +143,41 @@ def test_wheel_odometry_drifts_with_its_noise_and_calibration_errors():
     assert not np.allclose(runs[0], runs[1])
     end_error = np.hypot(*(runs[0][-1, :2] - trajectory.poses[-1, :2]))
     assert 1e-4 < end_error < 1.0
+
+
+def test_a_wheel_radius_difference_turns_a_straight_drive_at_a_constant_rate():
+    """The campus drift route's robot (`worlds/campus.yaml`): wheels ±0.1 % off in radius make
+    dead reckoning turn by (e_r - e_l) / b per metre driven, the same sign on every seed:
+    the systematic heading drift of UMBmark's E_d, exact here without the random walk."""
+    trajectory = _plan(_route_world([{"type": "goto", "to": [8.0, 2.0]}]), "r")
+    calibrated_off = WheelOdometryConfig(
+        wheel_noise_per_sqrt_m=0.0, scale_error_left=-0.001, scale_error_right=0.001
+    )
+    odometry = integrate_wheel_odometry(
+        calibrated_off,
+        0.5,
+        trajectory.poses[0],
+        trajectory.step_distance_m,
+        trajectory.step_turn_rad,
+        np.random.default_rng(0),
+    )
+    driven = np.abs(trajectory.step_distance_m).sum()
+    assert driven == pytest.approx(6.0, abs=0.01)
+    assert odometry[-1, 2] - trajectory.poses[-1, 2] == pytest.approx(
+        0.002 / 0.5 * driven, rel=1e-6
+    )
+    # the mean of the two wheels is calibrated: the distance driven is the true one
+    measured = np.hypot(*np.diff(odometry[:, :2], axis=0).T).sum()
+    assert measured == pytest.approx(driven, rel=1e-6)
+
+
+def test_the_campus_drift_route_drives_a_robot_with_the_wheel_radius_difference():
+    from sim.world.config import load_world
+
+    world = load_world(Path(__file__).resolve().parents[1] / "worlds" / "campus.yaml")
+    wheel = world.for_route("drift").wheel_odometry
+    assert wheel.scale_error_right - wheel.scale_error_left == pytest.approx(0.002)
+    assert world.for_route("long_loop").wheel_odometry.scale_error_left == 0.0
 
 
 def test_default_robot_turns_at_most_0_7_rad_per_second():

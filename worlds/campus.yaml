@@ -86,12 +86,21 @@ routes:
   drift:
     description: >-
       about 5 min: once around block A (520 m) and on along the south road past the start,
-      on a delivery robot's low-cost 2D lidar (25 m range, 1° resolution): along the roads it
-      sees the fence, building faces parallel to the road and the trunks of the tree rows,
-      so the registration knows little along the road and the odometry drifts
+      on a delivery robot's low-cost 2D lidar (25 m range, 1° resolution) and wheels whose
+      radii differ by 0.2 %: along the roads it sees the fence, building faces parallel to
+      the road and the trunks of the tree rows, and in the gaps nothing at all, where the
+      odometry dead-reckons on the wheels and turns with them; the revisit past the start
+      closes the loop
     start: [20, 20]
+    # A low-cost lidar and wheels calibrated only for the mean distance (a tape measure):
+    # their radii still differ by 0.2 % (UMBmark's E_d, 0.1-0.5 % on uncalibrated robots),
+    # so dead reckoning turns 4 mrad per metre, always the same way. Where the 25 m lidar
+    # sees fewer than 10 points (the open stretches between block A's faces and the tree
+    # rows) the odometry follows the wheels and takes that turn: a systematic heading drift,
+    # which the revisit's loop closures undo and the odometry alone cannot.
     sensors:
       lidar: {beams: 360, max_range_m: 25.0}
+      wheel_odometry: {scale_error_left: -0.001, scale_error_right: 0.001}
     segments:
       - {type: goto, to: [150, 20]}
       - {type: goto, to: [150, 150]}
