@@ -169,13 +169,13 @@ class LoopClosureConfig(_Frozen):
     covariance_scale: float = Field(11.0, gt=0)
     # True: the simulated path's closures get σ_r² H⁻¹ unscaled plus the floors plus the
     # local map's smear, from the odometry's own step covariances and their measured
-    # correlation (`frontends.closure_noise`); alone it costs the office loop issue 6's
-    # target (linslam 0.52x odometry's ATE). "cover" (the default): the covariance that
-    # holds both the scaled one above and the smeared one (`covering_covariance`): the
-    # scale stands for what one closure cannot see (the office's closures err alike), the
-    # smear for a map placed by drifting odometry (campus/drift's sparse 25 m lidar, where
-    # the scale alone leaves the closures' NEES/3 at 2.15); False: the scale alone
-    map_smear: bool | Literal["cover"] = "cover"
+    # correlation (`frontends.closure_noise`); it costs the office loop issue 6's target
+    # (linslam 0.52x odometry's ATE). "cover": the covariance that holds both the scaled one
+    # above and the smeared one (`covering_covariance`): campus/drift's closures 2.15 -> 1.00
+    # (NEES/3, seed 0 of the ablation), but the campus long loop's 0.47 and short's 0.54 (the
+    # smear over-claims the 80 m lidar's headings) and the office 0.49x. Off (the scale) by
+    # default: docs/decisions.md
+    map_smear: bool | Literal["cover"] = False
     sigma_xy_floor_m: float = Field(0.002, gt=0)
     sigma_theta_floor_deg: float = Field(0.01, gt=0)
 

@@ -10,10 +10,11 @@ acceptance test is ours: inlier ratio and residual at a distance threshold, agre
 prior, a scan geometry that constrains every direction (aisles alias along their axis), and
 uniqueness: no different pose within a few metres may fit as well (a road's lookalike
 stretch, the next aisle), every placement there scored by correlative matching. The accepted
-pose is polished point-to-line (`frontends.point_to_line`); the closure's covariance covers
-both that fit's `σ_r² H⁻¹` scaled by a factor calibrated against ground truth and the fit's
-`σ_r² H⁻¹` plus the smear of the odometry-placed local map (`frontends.closure_noise`); on
-the wide search, the scaled one alone.
+pose is polished point-to-line (`frontends.point_to_line`); the closure's covariance is that
+fit's `σ_r² H⁻¹` scaled by a factor calibrated against ground truth, or (opt-in,
+`map_smear`) the fit's `σ_r² H⁻¹` plus the smear of the odometry-placed local map
+(`frontends.closure_noise`), or the covariance that covers both; on the wide search, the
+scaled one.
 
 Measured on campus/long_loop with a 30 m lidar (odometry drifts 1.3 m before the loop closes):
 with KISS-ICP's pose alone the true closures failed the inlier test and 71 closures were
