@@ -234,7 +234,15 @@ def test_a_route_overrides_only_the_sensor_keys_it_names_and_only_on_that_route(
     drift = campus.for_route("drift")
     assert (drift.lidar.max_range_m, drift.lidar.beams) == (25.0, 360)
     assert drift.lidar.range_noise_sigma_m == campus.lidar.range_noise_sigma_m  # not named
-    assert drift.wheel_odometry == campus.wheel_odometry
+    # the wheels' radius difference is named; their random walk is the world's
+    assert (drift.wheel_odometry.scale_error_left, drift.wheel_odometry.scale_error_right) == (
+        -0.001,
+        0.001,
+    )
+    assert (
+        drift.wheel_odometry.wheel_noise_per_sqrt_m == campus.wheel_odometry.wheel_noise_per_sqrt_m
+    )
+    assert campus.wheel_odometry.scale_error_left == 0.0
     assert campus.lidar.max_range_m == 80.0 and campus.for_route("short") is campus
     assert drift.for_route("drift") == drift  # idempotent
     with pytest.raises(ConfigError, match="has no route 'nowhere'; it has: long_loop"):
