@@ -32,10 +32,10 @@ from frontends.loop_closure import (
     LoopVerdict,
     find_loop_candidates,
 )
-from frontends.odometry import KissOdometry, scan_to_points
 from frontends.place_recognition import PlaceRecognizer
 from frontends.point_to_line import LineMap, line_map
 from frontends.relative_uncertainty import RelativeUncertainty
+from frontends.scan_registrar import RegisteredScan, ScanRegistrar
 from frontends.uncertainty import OdometryNoiseModel, RegistrationNoise
 from linslam.errors import InputError, LinslamError
 from linslam.graph import EdgeKind, PoseGraph
@@ -96,6 +96,14 @@ class OdometryConstraint:
     k: int
     T_ik: SE2
     covariance: NDArray[np.float64]
+    # the odometry's disagreement (x, y, θ) with the point-to-line fit of the step
+    # (`RegistrationNoise`), from which `frontends.uncertainty.auxiliary_odometry` splits the
+    # covariance into map drift and registration errors; None: the covariance is not the
+    # fit's (warming up, no usable fit)
+    disagreement: NDArray[np.float64] | None = None
+    # the part of `covariance` independent of the neighbouring steps whatever the split: a
+    # degenerate scan's weak direction (the wheel's), the excess of poorly fitted scans
+    independent: NDArray[np.float64] = field(default_factory=lambda: np.zeros((3, 3)))
 
 
 @dataclass
@@ -136,7 +144,11 @@ class FrontEnd:
 
     def __post_init__(self) -> None:
         c = self.config
-        self._odometry = KissOdometry(c.odometry)
+        self._registrar = ScanRegistrar(c.odometry)
+        # the odometry's state after the newest scan (`RegisteredScan`)
+        self._wheel_sigma: tuple[float, float] | None = None
+        self._typical_fit: tuple[float, float, float] | None = None
+        self._fallbacks = 0
         self._keyframer = Keyframer(c.keyframes)
         self._noise = OdometryNoiseModel(c.uncertainty, c.odometry.degenerate_confidence)
         self._verifier = LoopClosureVerifier(
@@ -145,7 +157,6 @@ class FrontEnd:
         self._injector = FalseLoopInjector(c.false_loops)
         self._places: PlaceRecognizer | None = None  # built at the first search
         self._place_covariance = np.zeros((3, 3))
-        self._last_wheel: SE2 | None = None
         self._last_t_s: float | None = None
         self._weakest: tuple[float, NDArray[np.float64]] | None = None
         # how well the back-end knows the newest keyframe relative to each earlier one (the
@@ -183,23 +194,25 @@ class FrontEnd:
         Raises:
             InputError: time not increasing, mismatched ranges and angles.
         """
+        return self.process_registered(
+            self._registrar.register(t_s, ranges_m, angles_rad, wheel_pose)
+        )
+
+    def process_registered(self, scan: RegisteredScan) -> ScanResult:
+        """Update keyframes, back-end and loop closures with a scan the odometry registered:
+        this front-end's own `ScanRegistrar` (`process_scan`) or one that ran elsewhere on
+        the same stream (`sim.harness.overlap`), with the same results."""
+        c = self.config
+        step = scan.step
+        t_s = scan.t_s
         if self._last_t_s is not None and not t_s > self._last_t_s:
             raise InputError(
                 f"scan at t = {t_s} s is not after the previous one ({self._last_t_s} s)"
             )
-        c = self.config
-        points = scan_to_points(
-            ranges_m, angles_rad, c.odometry.min_range_m, c.odometry.max_range_m
-        )
-        guess = None
-        if wheel_pose is not None:
-            wheel = SE2.from_array(wheel_pose)
-            if self._last_wheel is not None and c.odometry.initial_guess == "wheel":
-                guess = self._last_wheel.inverse() @ wheel
-            self._last_wheel = wheel
-        start = time.perf_counter()
-        step = self._odometry.register_scan(points, guess)
-        self.timings.odometry_s += time.perf_counter() - start
+        self.timings.odometry_s += scan.odometry_s
+        self._wheel_sigma = scan.wheel_sigma
+        self._typical_fit = scan.typical_fit
+        self._fallbacks = scan.fallbacks
         self._last_t_s = t_s
         self.scan_times_s.append(float(t_s))
         self.scan_poses.append(step.T_odom_base.as_array())
@@ -210,7 +223,7 @@ class FrontEnd:
             self._weakest = (step.confidence, step.weak_direction)
         # per-step confidence: a scan the registration fitted poorly carries the wheel's
         # error, whatever was taken for it; the keyframe step accumulates it
-        sigma = self._odometry.wheel_sigma()
+        sigma = self._wheel_sigma
         if step.poor_fit and sigma is not None:
             self._poor_steps += 1
             self._excess_variance += np.array([sigma[0] ** 2, sigma[0] ** 2, sigma[1] ** 2])
@@ -245,6 +258,8 @@ class FrontEnd:
             points_map=step.points_map,
             confidence=step.confidence,
         )
+        disagreement = None  # with the point-to-line fit, where it gives the covariance
+        independent = np.zeros((3, 3))
         if k == 0:
             T_prev_new = SE2.identity()
             covariance = self._noise.covariance(T_prev_new.as_array())
@@ -255,7 +270,7 @@ class FrontEnd:
             confidence, weak = self._weakest
             # in a degenerate scan the motion along the weak direction is the wheel's
             # (`KissOdometry.register_scan`): as uncertain as the wheel over the step's scans.
-            wheel = self._odometry.wheel_sigma()
+            wheel = self._wheel_sigma
             weak_variance = (
                 self._step_scans * (wheel[0] / _RAYLEIGH_MEDIAN_OVER_MAD) ** 2
                 if c.uncertainty.from_registration and wheel is not None and wheel[0] > 0
@@ -279,6 +294,8 @@ class FrontEnd:
                 )
                 if measured is not None:
                     covariance = measured
+                    disagreement = self._registration_noise.last_disagreement
+                    independent = self._registration_noise.last_weak_covariance
         self._keyframe_lines = (
             line_map(step.points_map[:, :2])
             if c.uncertainty.from_registration and len(step.points_map) >= 3
@@ -289,6 +306,7 @@ class FrontEnd:
         self._step_scans = 0
         if k > 0 and self._poor_steps:
             covariance = covariance + np.diag(self._excess_variance)
+            independent = independent + np.diag(self._excess_variance)
         self._poor_steps = 0
         self._excess_variance = np.zeros(3)
         start = time.perf_counter()
@@ -300,7 +318,9 @@ class FrontEnd:
                 "order (0, 1, 2, …)"
             )
         if k > 0:
-            self.odometry_constraints.append(OdometryConstraint(k - 1, k, T_prev_new, covariance))
+            self.odometry_constraints.append(
+                OdometryConstraint(k - 1, k, T_prev_new, covariance, disagreement, independent)
+            )
             self._step_covariances.append(covariance)
         if k > 0:
             self._uncertainty.add_step(covariance)
@@ -320,7 +340,7 @@ class FrontEnd:
             )
         start = time.perf_counter()
         sent: list[LoopClosure] = []
-        typical = self._odometry.typical_fit()
+        typical = self._typical_fit
         wide = c.wide_search and typical is not None
         if wide:
             scale_xy, scale_theta = self.odometry_noise_scale()
@@ -531,7 +551,7 @@ class FrontEnd:
     @property
     def odometry_fallbacks(self) -> int:
         """Scans whose registration failed the wheel gate (the wheel increment was taken)."""
-        return self._odometry.fallbacks
+        return self._fallbacks
 
     @property
     def keyframe_times_s(self) -> NDArray[np.float64]:
