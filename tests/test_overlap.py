@@ -61,9 +61,11 @@ def test_the_overlapped_run_equals_the_inline_run_bit_for_bit(laps_world):
     for method, poses in inline.estimates.items():
         assert np.array_equal(poses, overlapped.estimates[method]), method
     # the worker's CPU seconds are counted: the same work, about the same CPU time as inline
-    # (measured 2.2 s inline, 2.5 s overlapped; without the worker's, about half)
+    # (measured 2.2 s inline, 2.5 s overlapped, 1.14; 1.50 at load 8, where two processes
+    # contend for caches). Without the worker's seconds the ratio is about 0.5, counted twice
+    # about 2.3: the bounds sit between those failures and the measured spread.
     ratio = overlapped.timings.loop_cpu_s / inline.timings.loop_cpu_s
-    assert 0.75 < ratio < 1.5, ratio
+    assert 0.75 < ratio < 1.85, ratio
 
 
 def test_an_error_in_the_worker_is_raised_in_the_loop(laps_world):
