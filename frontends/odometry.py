@@ -16,6 +16,7 @@ state stays planar.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections import deque
@@ -29,7 +30,14 @@ from numpy.typing import NDArray
 
 from frontends.config import OdometryConfig
 from frontends.correlative import CorrelativeGrid, correlative_search
-from frontends.point_to_line import LineMap, align_point_to_line, line_map
+from frontends.point_to_line import (
+    DEFAULT_HUBER_M,
+    LineMap,
+    align_point_to_line,
+    inlier_terms,
+    line_map,
+)
+from frontends.sensor_log import SensorLog
 from linslam.errors import InputError
 from linslam.se2 import SE2
 
@@ -281,7 +289,7 @@ class KissOdometry:
             inlier_ratio = polished.inliers / len(points_map)
             if polished.usable:
                 T_odom_base = polished.T
-            fit = (polished.residual_sigma_m, inlier_ratio, _weakest_sigma(polished))
+            fit = self._fit(points_map, polished)
         fallback = poor = False
         if self.scans > 0 and T_prev_curr_guess is not None:
             sigma = self.wheel_sigma()
@@ -373,14 +381,32 @@ class KissOdometry:
         polished = self._polish(points_map, peaks[0].T)
         if not polished.usable:
             return None
-        fit = (
-            polished.residual_sigma_m,
-            polished.inliers / len(points_map),
-            _weakest_sigma(polished),
-        )
+        fit = self._fit(points_map, polished)
         if self._is_poor(fit):
             return None
         return polished.T, fit
+
+    def _fit(self, points_map: NDArray[np.float64], polished) -> tuple[float, float, float]:
+        """Residual σ (m), inlier share and weakest-direction σ (m) of a polish, always as
+        `align_point_to_line`'s defaults measure them (nearest map point, 5 cm Huber): the
+        loop closures' polish, which `typical_fit` is the yardstick of. With the defaults the
+        polish's own figures are those; otherwise its answer is measured again in them."""
+        c = self.config
+        if c.line_huber_m == DEFAULT_HUBER_M and c.line_anchor == "nearest":
+            return (
+                polished.residual_sigma_m,
+                polished.inliers / len(points_map),
+                _weakest_sigma(polished),
+            )
+        assert self._line_map is not None
+        nearest = dataclasses.replace(self._line_map, anchors=self._line_map.xy)
+        terms = inlier_terms(points_map[:, :2], nearest, polished.T, c.line_max_distance_m)
+        sigma = terms.residual_sigma_m
+        weakest = math.nan
+        if len(terms.weights) >= 10 and math.isfinite(sigma):
+            covariance = sigma**2 * np.linalg.pinv(terms.information)[:2, :2]
+            weakest = math.sqrt(max(float(np.linalg.eigvalsh(covariance)[-1]), 0.0))
+        return sigma, len(terms.weights) / len(points_map), weakest
 
     def typical_fit(self) -> tuple[float, float, float] | None:
         """Median residual σ (m), inlier share and weakest-direction σ (m) of the polish so
@@ -416,5 +442,44 @@ class KissOdometry:
         self._last_line_pose = T_odom_base
         self._line_scans.append(T_odom_base @ points[:, :2])
         xy = np.concatenate(self._line_scans)
-        self._line_map = line_map(xy) if len(xy) >= 3 else None
+        self._line_map = line_map(xy, anchor=c.line_anchor) if len(xy) >= 3 else None
         self._line_grid = None  # built again on the next recovery
+
+
+@dataclass(frozen=True)
+class OdometryTrack:
+    """The odometry alone over a log: a pose per scan and what each registration saw."""
+
+    poses: NDArray[np.float64]  # (S, 3) T_odom_base
+    valid_beams: NDArray[np.intp]  # (S,)
+    confidence: NDArray[np.float64]  # (S,) `scan_confidence`
+    fallbacks: int
+
+
+def odometry_over_log(
+    log: SensorLog, config: OdometryConfig, scans: int | None = None
+) -> OdometryTrack:
+    """`KissOdometry` over the first `scans` scans of `log` (all by default), each seeded
+    with the wheel increment as `FrontEnd.process_scan` seeds it: the front-end's odometry
+    without keyframes, loop closure or back-end, to measure it alone."""
+    odometry = KissOdometry(config)
+    wheel = log.wheel_at_scans() if config.initial_guess == "wheel" else None
+    count = log.scans if scans is None else min(int(scans), log.scans)
+    poses = np.zeros((count, 3))
+    valid = np.zeros(count, dtype=np.intp)
+    confidence = np.zeros(count)
+    last_wheel: SE2 | None = None
+    for s in range(count):
+        points = scan_to_points(
+            log.ranges_m[s], log.angles_rad, config.min_range_m, config.max_range_m
+        )
+        guess = None
+        if wheel is not None:
+            current = SE2.from_array(wheel[s])
+            guess = None if last_wheel is None else last_wheel.inverse() @ current
+            last_wheel = current
+        step = odometry.register_scan(points, guess)
+        poses[s] = step.T_odom_base.as_array()
+        valid[s] = len(points)
+        confidence[s] = step.confidence
+    return OdometryTrack(poses, valid, confidence, odometry.fallbacks)
