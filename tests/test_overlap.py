@@ -76,3 +76,29 @@ def test_an_error_in_the_worker_is_raised_in_the_loop(laps_world):
     # a route the world does not have: the worker's Simulation refuses it, the caller hears
     with pytest.raises(SimError, match="has no route 'nowhere'"):
         ScanStream(world, "nowhere", 0, odometry, overlap=True)
+
+
+def test_the_worker_ends_under_a_parent_that_catches_sigterm(laps_world):
+    # `linslam run` turns SIGTERM into an interrupt and the fork inherits that handler; the
+    # worker must still end when the loop terminates it (this hung the suite once: the
+    # worker caught the loop's SIGTERM mid-exit and waited on its queue forever)
+    import signal
+
+    from sim.world.config import load_world
+
+    def interrupt(*_):
+        raise KeyboardInterrupt
+
+    world = load_world(laps_world)
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        stream = ScanStream(world, "laps", 0, FrontEndConfig().odometry, overlap=True)
+        process = stream._process
+        next(iter(stream.events()))
+        stream.close()  # terminates the worker mid-route
+        assert not process.is_alive() and process.exitcode == -signal.SIGTERM
+        with pytest.raises(SimError, match="has no route 'nowhere'"):
+            ScanStream(world, "nowhere", 0, FrontEndConfig().odometry, overlap=True)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+

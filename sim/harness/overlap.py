@@ -18,6 +18,7 @@ import multiprocessing
 import os
 import pickle
 import queue
+import signal
 import sys
 import time
 from collections.abc import Iterator
@@ -35,6 +36,9 @@ from sim.world.config import WorldConfig
 _QUEUE_SCANS = 64
 #: How often (s) a waiting loop checks that the worker is still alive.
 _POLL_S = 1.0
+#: How long (s) `close` waits for a terminated worker before killing it: with the default
+#: SIGTERM action it is gone in milliseconds; this only bounds a worker that is not.
+_STOP_S = 5.0
 
 
 def overlap_available() -> bool:
@@ -98,6 +102,10 @@ def _worker(out: Any, world: WorldConfig, route: str, seed: int, odometry: Odome
     """The worker process: the stream in messages of one scan and the events before it."""
     from frontends.scan_registrar import RegisteredScan
 
+    # the fork inherits the parent's handlers (`linslam run` turns SIGTERM into an
+    # interrupt): the loop alone decides, and its `terminate` must end the worker at once
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     timings = StreamTimings()
     header: list[float] = []
     batch: list[Any] = []
@@ -211,7 +219,10 @@ class ScanStream:
         if self._process is not None:
             if self._process.is_alive():
                 self._process.terminate()
-            self._process.join()
+            self._process.join(timeout=_STOP_S)
+            if self._process.is_alive():  # never wait on a worker that does not stop
+                self._process.kill()
+                self._process.join()
             self._queue.close()
             self._queue.cancel_join_thread()
             self._process = None
