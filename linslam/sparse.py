@@ -336,3 +336,32 @@ def solve_normal(
 ) -> NDArray:
     """Solve `normal @ x = rhs` for a symmetric/Hermitian positive-definite `normal`."""
     return SparseCholesky.from_matrix(normal, what, ordering, block).solve(rhs)
+
+
+def solve_triplets(
+    rows: NDArray, cols: NDArray, values: NDArray, size: int, rhs: NDArray, what: str
+) -> NDArray:
+    """`A⁻¹ rhs` for the lower-triangle triplets of a small real SPD `A` (duplicates summed),
+    factored and solved by one CHOLMOD call and not kept: for systems solved once, where
+    `SparseCholesky`'s setup costs 3x as much (1,000-keyframe windows of the spread world:
+    4.2 ms against 1.5 ms for factor and solve, `linslam.online.window`)."""
+    cvxopt = _cvxopt()
+    A = cvxopt.spmatrix(
+        cvxopt.matrix(np.asarray(values, dtype=np.float64)),
+        cvxopt.matrix(np.asarray(rows, dtype=np.int64)),
+        cvxopt.matrix(np.asarray(cols, dtype=np.int64)),
+        (size, size),
+    )
+    X = cvxopt.matrix(np.ascontiguousarray(rhs, dtype=np.float64))
+    try:
+        _cholmod(cvxopt.cholmod.linsolve, A, X, uplo="L")
+    except ArithmeticError:
+        raise SolverError(
+            f"the {what} system is not positive definite; is the graph localizable?"
+        ) from None
+    except MemoryError:
+        raise _out_of_memory(what, size, len(rows)) from None
+    x = np.array(X)
+    if not np.isfinite(x).all():
+        raise SolverError(f"the {what} system gave a non-finite solution; the graph is degenerate")
+    return x

@@ -11,6 +11,7 @@ from streams import feed_keyframes
 from linslam import SE2, GraphError, InputError, PoseGraph, chi2, read_g2o, solve
 from linslam.gps import GpsOptions
 from linslam.online import OnlineBackEnd, OnlineStats, stream_graph
+from linslam.online.window import window_solve
 from linslam.refine import express_in_frame_of, linear_positions
 from linslam.se2 import between_batch, wrap_angle
 from linslam.similarity import build_similarity_system
@@ -95,11 +96,15 @@ def test_heading_noise_stream_includes_the_joint_correction_and_equals_the_batch
 
 def test_anisotropic_information_equals_the_batch_solve():
     graph = anisotropic(synthetic_graph(200, seed=4, noise=True).graph)
-    # Lagged weights (rebuilt only after 0.5 rad of drift): the exact polish must iterate.
-    streamed = stream_graph(graph, lag_tolerance=0.5)
+    # Lagged weights (rebuilt only after 0.5 rad of drift): the exact polish must iterate
+    # (with local solves the last full solve here comes right after a rebuild: no lag left).
+    streamed = stream_graph(graph, lag_tolerance=0.5, local_solves=False)
     batch = solve(graph, refine="linear")
     position, heading = relative_difference(streamed.poses, batch.poses)
     assert position < 1e-6 and heading < 1e-6
+    local = stream_graph(graph, lag_tolerance=0.5)
+    position, heading = relative_difference(local.poses, batch.poses)
+    assert position < 1e-6 and heading < 1e-6 and local.stats.local_solves > 0
     # The 2x2-block path ran: rebuilt factors, and the exact polish iterated.
     assert streamed.stats.position_rebuilds >= 1 and streamed.stats.pcg_iterations > 0
 
@@ -179,8 +184,8 @@ def test_closures_left_waiting_give_the_estimate_of_the_graph_without_them():
     # Closures wait for a later solve while their χ² is within defer_tolerance of the
     # estimate's: that estimate is then exactly the batch solve of the graph without them.
     graph = world_graph("spread", 400, seed=1).graph
-    # the joint correction at every solve, every solve exact
-    backend = OnlineBackEnd(joint_growth=0.0, solve_tolerance=0.0)
+    # the joint correction at every solve, every solve exact and full (no local solve)
+    backend = OnlineBackEnd(joint_growth=0.0, solve_tolerance=0.0, local_solves=False)
     checked = 0
     for j in feed_keyframes(backend, graph):
         estimate, waiting = backend.estimate(), backend.waiting_constraints()
@@ -201,6 +206,72 @@ def test_closures_left_waiting_give_the_estimate_of_the_graph_without_them():
     assert len(backend.waiting_constraints()) == 0
     position, heading = relative_difference(final, solve(graph, refine="linear").poses)
     assert position < 1e-9 and heading < 1e-9
+
+
+def test_local_solves_keep_every_estimate_within_the_budget_of_the_last_full_solve():
+    # When waiting closures exceed defer_tolerance, the newest keyframes (and the places
+    # their closures return to) are solved with the rest held; such an estimate is kept
+    # only while its χ² on the graph so far is within 1 + defer_tolerance of the last full
+    # solve's estimate's on its graph, the bound a waiting estimate has.
+    graph = world_graph("spread", 1500, seed=1).graph
+    backend = OnlineBackEnd()
+    reference, worst, against_batch = None, 0.0, []
+    for j in feed_keyframes(backend, graph):
+        solves = backend.stats.solves
+        estimate = backend.estimate()
+        so_far = backend.graph()
+        score = chi2(so_far, estimate)
+        if backend.stats.solves > solves:
+            reference = score  # a full solve: the bound's reference
+        elif reference is not None:
+            worst = max(worst, score / reference)
+        if j % 150 == 149:
+            against_batch.append(score / solve(so_far, refine="linear").chi2)
+    stats = backend.stats
+    assert 1.0 < worst <= 1.1 * (1 + 1e-9)  # measured 1.09994
+    # Against the batch linear stage of the graph so far, every 150 keyframes: measured
+    # worst 1.114 (1.111 with local solves off).
+    assert max(against_batch) < 1.3
+    assert stats.local_solves > 0.5 * stats.solves  # measured 83 local, 73 full
+    full = stream_graph(graph, local_solves=False).stats
+    assert stats.solves < 0.7 * full.solves  # measured 73 against 144
+    final = backend.estimate(exact=True)
+    position, heading = relative_difference(final, solve(graph, refine="linear").poses)
+    assert position < 1e-9 and heading < 1e-9
+
+
+def test_a_window_solve_is_the_least_squares_solution_with_the_rest_held():
+    # On every keyframe but the anchor it is the Laplacian solve of the whole graph; on a
+    # window its gradient with respect to the window's keyframes vanishes.
+    graph = world_graph("spread", 300, seed=2).graph
+    n, i, k = graph.num_nodes, graph.edge_i, graph.edge_k
+    w = graph.information[:, 2, 2]
+    x = np.random.default_rng(0).normal(size=(n, 1, 1))
+    everything = window_solve(np.arange(1, n), i, k, w[:, None, None], graph.T_ik[:, 2, None, None],
+                              x, "test")[:, 0, 0]  # fmt: skip
+    laplacian = np.zeros((n, n))
+    np.add.at(laplacian, (i, i), w)
+    np.add.at(laplacian, (k, k), w)
+    np.add.at(laplacian, (i, k), -w)
+    np.add.at(laplacian, (k, i), -w)
+    b = np.bincount(k, w * graph.T_ik[:, 2], n) - np.bincount(i, w * graph.T_ik[:, 2], n)
+    exact = np.linalg.solve(laplacian[1:, 1:], b[1:] - laplacian[1:, 0] * x[0, 0, 0])
+    assert np.abs(everything - exact).max() < 1e-9
+    # A window of the newest 60 keyframes and keyframes 40..59, 2x2 anisotropic weights.
+    free = np.r_[40:60, n - 60 : n]
+    touching = np.isin(i, free) | np.isin(k, free)
+    ei, ek = i[touching], k[touching]
+    rng = np.random.default_rng(1)
+    A = rng.normal(size=(len(ei), 2, 2))
+    W = A @ A.transpose(0, 2, 1) + np.eye(2)
+    t = graph.T_ik[touching, :2, None]
+    x = rng.normal(size=(n, 2, 1))
+    x[free] = window_solve(free, ei, ek, W, t, x, "test")
+    r = x[ek] - x[ei] - t
+    g = np.zeros((n, 2, 1))
+    np.add.at(g, ek, W @ r)
+    np.subtract.at(g, ei, W @ r)
+    assert np.abs(g[free]).max() < 1e-9
 
 
 def headings_objective(graph: PoseGraph, theta) -> float:
@@ -225,7 +296,9 @@ def test_a_solve_left_to_conjugate_gradients_is_certified_within_its_tolerance()
     # closures and stop by the certificate; with the decoupled stages each stage's own least
     # squares is checked against its exact minimum on the graph the estimate solved.
     graph = world_graph("grid", 1000, seed=2).graph
-    backend = OnlineBackEnd(joint_headings=False, defer_tolerance=1.0, solve_tolerance=0.1)
+    backend = OnlineBackEnd(
+        joint_headings=False, defer_tolerance=1.0, solve_tolerance=0.1, local_solves=False
+    )
     worst, checked = [0.0, 0.0], 0
     for _ in feed_keyframes(backend, graph):
         before = backend.stats.bounded_solves
@@ -263,18 +336,19 @@ def test_a_keyframe_without_a_solve_reads_back_one_pose_at_any_stream_length():
         backend = OnlineBackEnd()
         without_solve, trajectory = 0, np.zeros((n, 3))
         for j in feed_keyframes(backend, graph):
-            solves = backend.stats.solves
+            solves = backend.stats.solves + backend.stats.local_solves
             first, poses = backend.estimate_changes()
             trajectory[first : j + 1] = poses
-            if backend.stats.solves == solves:
+            if backend.stats.solves + backend.stats.local_solves == solves:
                 assert first == j and len(poses) == 1
                 without_solve += 1
         np.testing.assert_array_equal(trajectory, backend.estimate())
         return without_solve, backend.stats.solves / n
 
     short, long = stream(500), stream(2000)
-    assert short[0] > 0.8 * 500 and long[0] > 0.85 * 2000  # measured 433, 1817
-    assert long[1] < short[1]  # solves per keyframe: measured 0.134, 0.092
+    # Keyframes without a solve (full or local): measured 426, 1802.
+    assert short[0] > 0.8 * 500 and long[0] > 0.85 * 2000
+    assert long[1] < short[1]  # full solves per keyframe: measured 0.086, 0.045
 
 
 # --- Processes 1 and 2 on arrival (§2.3) -------------------------------------------------------

@@ -92,6 +92,10 @@ class OnlineBackEnd:
             many closures pending may stop once the heading and position least squares are
             each certified within this fraction of their minimum
             (`linslam.online.linear.SOLVE_TOLERANCE`); 0 (default): every solve exact.
+        local_solves: `refine="linear"` without GPS, `defer_tolerance` > 0: when the closures
+            waiting exceed their budget, first solve only the newest keyframes with the
+            older ones held (`linslam.online.window`), kept while the estimate's χ² stays
+            within `1 + defer_tolerance` times the last full solve's; False: a full solve.
     """
 
     def __init__(
@@ -108,6 +112,7 @@ class OnlineBackEnd:
         joint_growth: float = JOINT_GROWTH,
         defer_tolerance: float = DEFER_TOLERANCE,
         solve_tolerance: float = SOLVE_TOLERANCE,
+        local_solves: bool = True,
     ) -> None:
         if refine not in ONLINE_REFINE_CHOICES:
             raise InputError(
@@ -139,7 +144,7 @@ class OnlineBackEnd:
         self._linear = IncrementalLinear(
             self._arrivals, max_extra, lag_tolerance, self.correction_max,
             self.reweight_max_extra, joint_headings, joint_growth, defer_tolerance,
-            solve_tolerance,
+            solve_tolerance, bool(local_solves),
         )  # fmt: skip
         self.stats: OnlineStats = self._linear.stats
         self.gps_fixes: list[GpsFix] = []

@@ -33,6 +33,7 @@ What was measured to choose this, and the defaults: docs/decisions.md ("Online b
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,6 +43,7 @@ from linslam.cost import chi2
 from linslam.online.arrivals import Arrivals
 from linslam.online.growing import GrowingLaplacian
 from linslam.online.pcg import preconditioned_cg
+from linslam.online.window import window_solve
 from linslam.pose_system import PosePattern, PositionPattern
 from linslam.refine import joint_heading_correction, linear_positions, poses_from
 from linslam.rows import Rows
@@ -84,6 +86,10 @@ SOLVE_TOLERANCE = 0.0
 #: cheap as an iteration of conjugate gradients).
 FOLD_MAX = 12
 BOUNDED_MAX_ITERATIONS = 10
+#: A local solve (`IncrementalLinear._solve_local`) is kept when the estimate's χ² excess
+#: over the last exact solve's is at most this share of the `defer_tolerance` budget: the
+#: rest is left for closures to wait in, else the next keyframe would ask for another.
+LOCAL_SHARE = 0.5
 
 
 @dataclass
@@ -116,6 +122,13 @@ class OnlineStats:
     bounded_iterations: int = 0
     bounded_failures: int = 0
     max_solve_bound: float = 0.0
+    #: Local solves kept (the newest keyframes solved with the older ones held,
+    #: `IncrementalLinear._solve_local`), window solves tried (kept or not), the keyframes
+    #: they solved in all, and local solves given up for a full solve.
+    local_solves: int = 0
+    local_windows: int = 0
+    local_keyframes: int = 0
+    local_failures: int = 0
 
 
 class IncrementalLinear:
@@ -138,6 +151,9 @@ class IncrementalLinear:
         solve_tolerance: intermediate solves with many closures pending stop once each
             stage's objective is certified within this fraction of its minimum
             (`SOLVE_TOLERANCE`); 0: every solve exact.
+        local_solves: when waiting closures exceed `defer_tolerance`, first solve only the
+            newest keyframes with the older ones held (`_solve_local`), kept while the
+            estimate's χ² stays within the budget; False: every such estimate a full solve.
     """
 
     def __init__(
@@ -151,8 +167,14 @@ class IncrementalLinear:
         joint_growth: float = JOINT_GROWTH,
         defer_tolerance: float = DEFER_TOLERANCE,
         solve_tolerance: float = SOLVE_TOLERANCE,
+        local_solves: bool = True,
     ) -> None:
         self.joint_headings = joint_headings
+        self.local_solves = local_solves
+        self._chi2_e = Rows()  # per constraint: its χ² at the estimate (when defer > 0)
+        self._since_edges = 0  # constraints at the last solve, full or local
+        self._since_nodes = 0  # keyframes at the last solve, full or local
+        self._full_seconds = 0.0  # wall time of the last full solve
         self.solve_tolerance = solve_tolerance
         self.defer_tolerance = defer_tolerance
         self._solved_chi2 = 0.0  # χ² of the last solve's estimate on the constraints it had
@@ -239,6 +261,7 @@ class IncrementalLinear:
             math.sin(2 * T[2]))
         )  # fmt: skip
         self._turns.append(turns)
+        self._chi2_e.append(0.0)  # an odometry constraint is met exactly by composition
         self._t_c.append(complex(T[0], T[1]))
         cm, sm = math.cos(T[2]), math.sin(T[2])
         self._measured.append((cm * T[0] + sm * T[1], cm * T[1] - sm * T[0], cm, sm))
@@ -273,7 +296,9 @@ class IncrementalLinear:
 
     def add_constraint(self, e: int, i: int, k: int) -> None:
         """Constraint `e` between known keyframes: a low-rank term in both stages."""
-        self._deferred_chi2 += self._edge_chi2(e, i, k)
+        value = self._edge_chi2(e, i, k)
+        self._chi2_e.data[e] = value
+        self._deferred_chi2 += value
         self._add_heading_rows(e)
         self._headings.add_extra(i, k, 1.0 / self._w_theta.data[e])
         term = self._positions.add_extra(i, k, self._position_winv(e, in_factor=False), e)
@@ -336,8 +361,8 @@ class IncrementalLinear:
         if not self._dirty:
             return np.zeros(0, dtype=np.intp)
         m, n = self._arrivals.num_constraints, self._arrivals.num_keyframes
-        since = np.arange(self._solved_edges, m)
-        chain = self._chain_edge.data[self._solved_nodes : n]  # in it by propagation
+        since = np.arange(self._since_edges, m)
+        chain = self._chain_edge.data[self._since_nodes : n]  # in it by propagation
         return since[~np.isin(since, chain)]
 
     def _deferrable(self) -> bool:
@@ -345,6 +370,120 @@ class IncrementalLinear:
         if self.defer_tolerance == 0.0 or self._positions_stale or not self._dirty:
             return False
         return self._deferred_chi2 <= self.defer_tolerance * self._solved_chi2
+
+    def _local_due(self) -> bool:
+        """Whether a local solve may stand in for the full one that is due: closures wait
+        beyond the budget, and the last full solve set a χ² to measure against."""
+        return (
+            self.local_solves and self._dirty and self.defer_tolerance > 0.0
+            and not self._positions_stale and self._solved_chi2 > 0.0
+        )  # fmt: skip
+
+    def _solve_local(self) -> bool:
+        """Solve the newest keyframes and the places their closures return to, every other
+        keyframe held (`linslam.online.window`); True when that estimate is kept.
+
+        The region: the keyframes since the last solve (full or local) and from the newer
+        end of every closure since, twice that many back along the chain, and as many
+        around each older end of the closures that touch it. Both stages (headings, then
+        positions with the current weights, the carried joint correction added) are solved
+        on it. The estimate is kept when its χ² on the whole graph exceeds the last full
+        solve's by at most `LOCAL_SHARE` of the `defer_tolerance` budget (the χ² of every
+        constraint touching the region is recomputed; the others' is unchanged): the same
+        bound as a waiting estimate's, `χ² ≤ (1 + defer_tolerance) χ²_solved`. Else the
+        region is doubled while its predicted cost (the last region's seconds per keyframe)
+        stays under the last full solve's, then the full solve is left to do.
+        """
+        n, m = self._arrivals.num_keyframes, self._arrivals.num_constraints
+        ei, ek = self._ei.view, self._ek.view
+        start = self._since_nodes
+        if m > self._since_edges:
+            start = min(
+                start, int(np.maximum(ei[self._since_edges :], ek[self._since_edges :]).min())
+            )
+        reach = n - start
+        budget = LOCAL_SHARE * self.defer_tolerance * self._solved_chi2
+        spent = 0.0
+        while True:
+            lo = max(1, n - 2 * reach)
+            free = np.zeros(n, dtype=bool)
+            free[lo:] = True
+            # The places the region's closures return to, `reach` keyframes either side.
+            touching = np.flatnonzero(free[ei] != free[ek])
+            old = np.where(free[ei[touching]], ek[touching], ei[touching])
+            old = old[old > 0]
+            if len(old):
+                marks = np.zeros(n + 1, dtype=np.intp)
+                np.add.at(marks, np.maximum(old - reach, 1), 1)
+                np.add.at(marks, np.minimum(old + reach + 1, n), -1)
+                free |= np.cumsum(marks[:n]) > 0
+            nodes = np.flatnonzero(free)
+            tic = time.perf_counter()
+            edges = np.flatnonzero(free[ei] | free[ek])
+            kept = self._window_estimate(nodes, n, edges, budget)
+            seconds = time.perf_counter() - tic
+            spent += seconds
+            self.stats.local_windows += 1
+            self.stats.local_keyframes += len(nodes)
+            if kept:
+                self._since_edges, self._since_nodes = m, n
+                first = int(nodes[0])
+                self._poses_valid = min(self._poses_valid, first)
+                self._changed_from = min(self._changed_from, first)
+                return True
+            # Twice the reach costs about twice as much (4x the window's keyframes at most);
+            # tried while all the tries together stay under half a full solve.
+            reach *= 2
+            if lo == 1 or spent + 2.0 * seconds > 0.5 * self._full_seconds:
+                self.stats.local_failures += 1
+                return False
+
+    def _window_estimate(self, nodes: NDArray, n: int, edges: NDArray, budget: float) -> bool:
+        """Both stages on the keyframes `nodes` (`_solve_local`); written to the estimate and
+        True if its χ² excess over the last full solve stays within `budget`."""
+        ei, ek = self._ei.data[edges], self._ek.data[edges]
+        theta, correction = self._theta.data[:n], self._correction.data[:n]
+        # Headings: the least-squares part (the estimate minus the carried correction).
+        w = self._w_theta.data[edges]
+        d_theta = self._T.data[edges, 2] + TWO_PI * self._turns.data[edges]
+        theta_ls = (theta - correction)[:, None, None]
+        new_ls = window_solve(nodes, ei, ek, w[:, None, None], d_theta[:, None, None],
+                              theta_ls, "online heading (window)")[:, 0, 0]  # fmt: skip
+        ls = theta_ls[:, 0, 0]
+        ls[nodes] = new_ls
+        if np.abs(ls[ek] - ls[ei] - d_theta).max() > math.pi:
+            return False  # an integer to re-unwrap: the full solve does it
+        new_theta = theta.copy()
+        new_theta[nodes] = new_ls + correction[nodes]
+        # Positions given those headings, with the current weights.
+        rotation = np.exp(1j * new_theta[ei])
+        d_xy = rotation * self._t_c.data[edges]
+        xy = self._xy.data[:n]
+        if self._isotropic:
+            target = np.stack([d_xy.real, d_xy.imag], -1)[:, None, :]
+            W = self._lam.data[edges, 0, 0][:, None, None]
+            new_xy = window_solve(
+                nodes, ei, ek, W, target, xy[:, None, :], "online position (window)"
+            )[:, 0, :]
+        else:
+            W = _weight_blocks(self._mu.data[edges], rotation * rotation * self._kappa.data[edges])
+            target = np.stack([d_xy.real, d_xy.imag], -1)[:, :, None]
+            new_xy = window_solve(
+                nodes, ei, ek, W, target, xy[:, :, None], "online position (window)"
+            )[:, :, 0]
+        p = xy.copy()
+        p[nodes] = new_xy
+        chi2_new = self._chi2_of(edges, new_theta[ei], new_theta[ek], p[ek, 0] - p[ei, 0],
+                                 p[ek, 1] - p[ei, 1])  # fmt: skip
+        excess = self._deferred_chi2 - float(self._chi2_e.data[edges].sum()) + float(chi2_new.sum())
+        if excess > budget:
+            return False
+        self._chi2_e.data[edges] = chi2_new
+        self._deferred_chi2 = excess
+        self._theta.data[nodes] = new_theta[nodes]
+        self._xy.data[nodes] = new_xy
+        self._exact = False
+        return True
 
     def _update(self, exact: bool) -> int:
         """Bring `_poses` to the current estimate (a solve only when one is due); returns N."""
@@ -355,8 +494,14 @@ class IncrementalLinear:
             self.stats.propagations += 1
             ratio = self._deferred_chi2 / self._solved_chi2 if self._solved_chi2 > 0 else 0.0
             self.stats.max_defer_bound = max(self.stats.max_defer_bound, ratio)
+        elif not exact and self._local_due() and self._solve_local():
+            self.stats.local_solves += 1
+            ratio = self._deferred_chi2 / self._solved_chi2
+            self.stats.max_defer_bound = max(self.stats.max_defer_bound, ratio)
         elif self._dirty or self._positions_stale or (exact and not self._exact):
+            tic = time.perf_counter()
             self._solve(exact)
+            self._full_seconds = time.perf_counter() - tic
             self._poses_valid = 0
             self._changed_from = 0
             solved = True
@@ -384,28 +529,38 @@ class IncrementalLinear:
         return n
 
     def _total_chi2(self, poses: NDArray) -> float:
-        """g2o χ² of `poses` on every constraint so far (O(M), once per solve): the error
-        `R(θ_i + θ_ik)ᵀ (p_k - p_i) - R_ikᵀ t_ik` and `wrap(θ_k - θ_i - θ_ik)`, with `R_ikᵀ t_ik`
-        and `cos, sin θ_ik` kept per constraint since its arrival."""
+        """g2o χ² of `poses` on every constraint so far (O(M), once per solve), each
+        constraint's kept in `_chi2_e` (local solves update them)."""
         if self.defer_tolerance == 0.0:
             return 0.0  # nothing waits: not needed
-        ei, ek, m = self._ei.view, self._ek.view, self._ei.n
+        m = self._ei.n
         theta = poses[:, 2]
-        c, s = np.cos(theta), np.sin(theta)
-        ax, ay, cm, sm = self._measured.view.T
-        ci, si = c[ei], s[ei]
+        ei, ek = self._ei.view, self._ek.view
+        per_edge = self._chi2_of(
+            slice(0, m), theta[ei], theta[ek], poses[ek, 0] - poses[ei, 0],
+            poses[ek, 1] - poses[ei, 1],
+        )  # fmt: skip
+        self._chi2_e.data[:m] = per_edge
+        return float(per_edge.sum())
+
+    def _chi2_of(self, edges, theta_i, theta_k, dx, dy) -> NDArray:
+        """g2o χ² of the constraints `edges` (a slice or indices) given their ends' headings
+        and position differences: the error `R(θ_i + θ_ik)ᵀ (p_k - p_i) - R_ikᵀ t_ik` and
+        `wrap(θ_k - θ_i - θ_ik)`, with `R_ikᵀ t_ik` and `cos, sin θ_ik` kept per constraint
+        since its arrival."""
+        ax, ay, cm, sm = self._measured.data[edges].T
+        ci, si = np.cos(theta_i), np.sin(theta_i)
         cf, sf = ci * cm - si * sm, si * cm + ci * sm
-        dx, dy = poses[ek, 0] - poses[ei, 0], poses[ek, 1] - poses[ei, 1]
-        err = np.empty((3, m))
+        err = np.empty((3, len(ax)))
         err[0] = cf * dx + sf * dy - ax
         err[1] = cf * dy - sf * dx - ay
-        err[2] = wrap_angle(theta[ek] - theta[ei] - self._T.data[:m, 2])
+        err[2] = wrap_angle(theta_k - theta_i - self._T.data[edges, 2])
         # Σ eᵀ Ω e by elementwise products (no BLAS: multithreaded dot products stall on a
         # shared machine, see linslam.online.growing).
-        info = self._arrivals.info.view.reshape(m, 9)
+        info = self._arrivals.info.data[edges].reshape(-1, 9)
         weighted = info[:, 0:3] * err[0][:, None] + info[:, 3:6] * err[1][:, None]
         weighted += info[:, 6:9] * err[2][:, None]
-        return float((weighted * err.T).sum())
+        return (weighted * err.T).sum(axis=1)
 
     def _solve(self, exact: bool = False) -> None:
         n, m = self._arrivals.num_keyframes, self._arrivals.num_constraints
@@ -494,8 +649,8 @@ class IncrementalLinear:
             xy = self._lagged_positions(n, chain, rotation, d_complex, exact)
         self._exact = (self._isotropic or exact) and not carried and not bounded
         self._xy.data[:n] = xy
-        self._solved_edges = m
-        self._solved_nodes = n
+        self._solved_edges = self._since_edges = m
+        self._solved_nodes = self._since_nodes = n
         self._dirty = False
 
     def _bounded(self, laplacian, w, d, b, x0) -> NDArray | None:
