@@ -5,6 +5,7 @@ import time
 
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 from shared_data import data_file
 from streams import feed_keyframes
 
@@ -240,6 +241,14 @@ def test_local_solves_keep_every_estimate_within_the_budget_of_the_last_full_sol
     assert position < 1e-9 and heading < 1e-9
 
 
+def window_of(free: NDArray, n: int, i: NDArray, k: NDArray, x: NDArray, **given):
+    """`window_solve` on the keyframes `free` of a graph, its constraints `(i, k)` and
+    values `x` (`(n, d, c)`): gathers each constraint's ends as the online stage does."""
+    local = np.full(n, -1)
+    local[free] = np.arange(len(free))
+    return window_solve(len(free), local[i], local[k], x_i=x[i], x_k=x[k], what="test", **given)
+
+
 def test_a_window_solve_is_the_least_squares_solution_with_the_rest_held():
     # On every keyframe but the anchor it is the Laplacian solve of the whole graph; on a
     # window its gradient with respect to the window's keyframes vanishes.
@@ -247,8 +256,8 @@ def test_a_window_solve_is_the_least_squares_solution_with_the_rest_held():
     n, i, k = graph.num_nodes, graph.edge_i, graph.edge_k
     w = graph.information[:, 2, 2]
     x = np.random.default_rng(0).normal(size=(n, 1, 1))
-    everything = window_solve(np.arange(1, n), i, k, w[:, None, None], graph.T_ik[:, 2, None, None],
-                              x, "test")[:, 0, 0]  # fmt: skip
+    target = graph.T_ik[:, 2, None, None]
+    everything = window_of(np.arange(1, n), n, i, k, x, W=w[:, None, None], target=target)
     laplacian = np.zeros((n, n))
     np.add.at(laplacian, (i, i), w)
     np.add.at(laplacian, (k, k), w)
@@ -256,7 +265,7 @@ def test_a_window_solve_is_the_least_squares_solution_with_the_rest_held():
     np.add.at(laplacian, (k, i), -w)
     b = np.bincount(k, w * graph.T_ik[:, 2], n) - np.bincount(i, w * graph.T_ik[:, 2], n)
     exact = np.linalg.solve(laplacian[1:, 1:], b[1:] - laplacian[1:, 0] * x[0, 0, 0])
-    assert np.abs(everything - exact).max() < 1e-9
+    assert np.abs(everything[:, 0, 0] - exact).max() < 1e-9  # measured 1e-13
     # A window of the newest 60 keyframes and keyframes 40..59, 2x2 anisotropic weights.
     free = np.r_[40:60, n - 60 : n]
     touching = np.isin(i, free) | np.isin(k, free)
@@ -266,12 +275,12 @@ def test_a_window_solve_is_the_least_squares_solution_with_the_rest_held():
     W = A @ A.transpose(0, 2, 1) + np.eye(2)
     t = graph.T_ik[touching, :2, None]
     x = rng.normal(size=(n, 2, 1))
-    x[free] = window_solve(free, ei, ek, W, t, x, "test")
+    x[free] = window_of(free, n, ei, ek, x, W=W, target=t)
     r = x[ek] - x[ei] - t
     g = np.zeros((n, 2, 1))
     np.add.at(g, ek, W @ r)
     np.subtract.at(g, ei, W @ r)
-    assert np.abs(g[free]).max() < 1e-9
+    assert np.abs(g[free]).max() < 1e-9  # measured 1e-13
 
 
 def headings_objective(graph: PoseGraph, theta) -> float:

@@ -174,6 +174,7 @@ class IncrementalLinear:
         self._chi2_e = Rows()  # per constraint: its χ² at the estimate (when defer > 0)
         self._since_edges = 0  # constraints at the last solve, full or local
         self._since_nodes = 0  # keyframes at the last solve, full or local
+        self._local_index = np.zeros(0, dtype=np.intp)  # see `_window_index`
         self._full_seconds = 0.0  # wall time of the last full solve
         self.solve_tolerance = solve_tolerance
         self.defer_tolerance = defer_tolerance
@@ -440,50 +441,66 @@ class IncrementalLinear:
 
     def _window_estimate(self, nodes: NDArray, n: int, edges: NDArray, budget: float) -> bool:
         """Both stages on the keyframes `nodes` (`_solve_local`); written to the estimate and
-        True if its χ² excess over the last full solve stays within `budget`."""
+        True if its χ² excess over the last full solve stays within `budget`. Only the
+        constraints touching the window are read (their ends' values gathered)."""
         ei, ek = self._ei.data[edges], self._ek.data[edges]
-        theta, correction = self._theta.data[:n], self._correction.data[:n]
+        local = self._window_index(n)
+        local[nodes] = np.arange(len(nodes))
+        a, b = local[ei], local[ek]
+        local[nodes] = -1  # left all -1 for the next window
+        free_a, free_b = a >= 0, b >= 0
+        theta, correction = self._theta.data, self._correction.data
         # Headings: the least-squares part (the estimate minus the carried correction).
         w = self._w_theta.data[edges]
         d_theta = self._T.data[edges, 2] + TWO_PI * self._turns.data[edges]
-        theta_ls = (theta - correction)[:, None, None]
-        new_ls = window_solve(nodes, ei, ek, w[:, None, None], d_theta[:, None, None],
-                              theta_ls, "online heading (window)")[:, 0, 0]  # fmt: skip
-        ls = theta_ls[:, 0, 0]
-        ls[nodes] = new_ls
-        if np.abs(ls[ek] - ls[ei] - d_theta).max() > math.pi:
+        ls_i, ls_k = theta[ei] - correction[ei], theta[ek] - correction[ek]
+        new_ls = window_solve(
+            len(nodes), a, b, w[:, None, None], d_theta[:, None, None], ls_i[:, None, None],
+            ls_k[:, None, None], "online heading (window)",
+        )[:, 0, 0]  # fmt: skip
+        ls_i = np.where(free_a, new_ls[a], ls_i)
+        ls_k = np.where(free_b, new_ls[b], ls_k)
+        if np.abs(ls_k - ls_i - d_theta).max() > math.pi:
             return False  # an integer to re-unwrap: the full solve does it
-        new_theta = theta.copy()
-        new_theta[nodes] = new_ls + correction[nodes]
+        new_theta = new_ls + correction[nodes]
+        theta_i = np.where(free_a, new_theta[a], theta[ei])
+        theta_k = np.where(free_b, new_theta[b], theta[ek])
         # Positions given those headings, with the current weights.
-        rotation = np.exp(1j * new_theta[ei])
+        rotation = np.exp(1j * theta_i)
         d_xy = rotation * self._t_c.data[edges]
-        xy = self._xy.data[:n]
-        if self._isotropic:
-            target = np.stack([d_xy.real, d_xy.imag], -1)[:, None, :]
+        xy = self._xy.data
+        target = np.stack([d_xy.real, d_xy.imag], -1)
+        if self._isotropic:  # one scalar Laplacian, x and y as two right-hand sides
             W = self._lam.data[edges, 0, 0][:, None, None]
-            new_xy = window_solve(
-                nodes, ei, ek, W, target, xy[:, None, :], "online position (window)"
-            )[:, 0, :]
+            shape = (-1, 1, 2)
         else:
             W = _weight_blocks(self._mu.data[edges], rotation * rotation * self._kappa.data[edges])
-            target = np.stack([d_xy.real, d_xy.imag], -1)[:, :, None]
-            new_xy = window_solve(
-                nodes, ei, ek, W, target, xy[:, :, None], "online position (window)"
-            )[:, :, 0]
-        p = xy.copy()
-        p[nodes] = new_xy
-        chi2_new = self._chi2_of(edges, new_theta[ei], new_theta[ek], p[ek, 0] - p[ei, 0],
-                                 p[ek, 1] - p[ei, 1])  # fmt: skip
+            shape = (-1, 2, 1)
+        new_xy = window_solve(
+            len(nodes), a, b, W, target.reshape(shape), xy[ei].reshape(shape),
+            xy[ek].reshape(shape), "online position (window)",
+        ).reshape(-1, 2)  # fmt: skip
+        p_i = np.where(free_a[:, None], new_xy[a], xy[ei])
+        p_k = np.where(free_b[:, None], new_xy[b], xy[ek])
+        chi2_new = self._chi2_of(
+            edges, theta_i, theta_k, p_k[:, 0] - p_i[:, 0], p_k[:, 1] - p_i[:, 1]
+        )
         excess = self._deferred_chi2 - float(self._chi2_e.data[edges].sum()) + float(chi2_new.sum())
         if excess > budget:
             return False
         self._chi2_e.data[edges] = chi2_new
         self._deferred_chi2 = excess
-        self._theta.data[nodes] = new_theta[nodes]
+        self._theta.data[nodes] = new_theta
         self._xy.data[nodes] = new_xy
         self._exact = False
         return True
+
+    def _window_index(self, n: int) -> NDArray:
+        """A keyframe -> window index map of at least `n` entries, all -1 (kept between
+        windows, so a window costs nothing of the graph's size to index)."""
+        if len(self._local_index) < n:
+            self._local_index = np.full(2 * n, -1, dtype=np.intp)
+        return self._local_index
 
     def _update(self, exact: bool) -> int:
         """Bring `_poses` to the current estimate (a solve only when one is due); returns N."""

@@ -21,33 +21,31 @@ from linslam.sparse import solve_triplets
 
 
 def window_solve(
-    free: NDArray, ei: NDArray, ek: NDArray, W: NDArray, target: NDArray, x: NDArray, what: str
-) -> NDArray:
-    """The minimiser over `x[free]` of `Σ_e (x_k - x_i - t_e)ᵀ W_e (x_k - x_i - t_e)`, every
-    other keyframe held.
+    size: int, a: NDArray, b: NDArray, W: NDArray, target: NDArray, x_i: NDArray, x_k: NDArray,
+    what: str,
+) -> NDArray:  # fmt: skip
+    """The minimiser over the window's keyframes of `Σ_e (x_k - x_i - t_e)ᵀ W_e (x_k - x_i -
+    t_e)`, every other keyframe held.
+
+    Everything is given per constraint touching the window, so nothing of the graph's size
+    is read or written:
 
     Args:
-        free: `(r,)` ascending keyframes solved for (keyframe 0, the anchor, not among them;
-            each must reach a held keyframe through the constraints).
-        ei, ek: `(m,)` ends of the constraints that touch a free keyframe.
+        size: keyframes in the window (each must reach a held keyframe through the
+            constraints, e.g. along the odometry chain).
+        a, b: `(m,)` the window's index of each constraint's ends `i` and `k`, -1 where held.
         W: `(m, d, d)` symmetric positive (semi-)definite weights.
         target: `(m, d, c)` expected differences `t_e` (`c` right-hand sides sharing `W`).
-        x: `(n, d, c)` current values; only held rows are read.
+        x_i, x_k: `(m, d, c)` the ends' current values (read only where held).
         what: names the system in error messages.
 
     Returns:
-        `(r, d, c)` values of the free keyframes.
+        `(size, d, c)` values of the window's keyframes, in window order.
     """
-    n, d, c = x.shape
-    size = len(free)
-    local = np.full(n, -1, dtype=np.intp)
-    local[free] = np.arange(size)
-    a, b = local[ei], local[ek]
+    _, d, c = target.shape
     free_a, free_b = a >= 0, b >= 0
-    # Residuals with the free unknowns at zero: the held ends at their values.
-    held = np.zeros((len(ei), d, c))
-    held[~free_b] += x[ek[~free_b]]
-    held[~free_a] -= x[ei[~free_a]]
+    # Residuals with the window's unknowns at zero: the held ends at their values.
+    held = np.where(free_b[:, None, None], 0.0, x_k) - np.where(free_a[:, None, None], 0.0, x_i)
     g = W @ (held - target)  # the gradient of each term at zero, w.r.t. x_k (minus w.r.t. x_i)
     rhs = np.zeros((size, d, c))
     np.subtract.at(rhs, b[free_b], g[free_b])
@@ -64,4 +62,4 @@ def window_solve(
     values = blocks.reshape(-1)
     lower = rows >= cols
     return solve_triplets(rows[lower], cols[lower], values[lower], d * size,
-                           rhs.reshape(d * size, c), what).reshape(size, d, c)  # fmt: skip
+                          rhs.reshape(d * size, c), what).reshape(size, d, c)  # fmt: skip
