@@ -27,7 +27,12 @@ exceeds `lag_tolerance · f`, the constraints contributing most are brought to t
 weights (at most `correction_max` low-rank corrections on the kept factor, else every
 weight is refreshed) and the positions re-solved. `exact` estimates polish with conjugate
 gradients on the current weights, preconditioned by the grown factor, to round-off.
-What was measured to choose this, and the defaults: docs/decisions.md ("Online back-end").
+Between full solves closures may wait (`DEFER_TOLERANCE`); when they exceed that budget, a
+*local solve* first solves only the newest keyframes and the places their closures return to,
+every other keyframe held (`linslam.online.window`), kept while the estimate's χ² stays
+within the same budget of the last full solve's.
+What was measured to choose this, and the defaults: docs/decisions.md ("Online back-end",
+"Online stream").
 """
 
 from __future__ import annotations
