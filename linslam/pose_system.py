@@ -71,9 +71,13 @@ class BlockLayout:
     triangle of a diagonal block, `lower_entries` order) and per pair (every entry).
     """
 
-    def __init__(self, graph: PoseGraph, anchor: int | None, d: int):
+    def __init__(
+        self, graph: PoseGraph, anchor: int | None, d: int, like: BlockLayout | None = None
+    ):
+        """`like`: a layout of the same graph and anchor (any `d`) whose pairs to reuse."""
         n = graph.num_nodes
         i, k = graph.edge_i, graph.edge_k
+        self.graph, self.anchor = graph, anchor
         self.d = d
         self.lower_entries = _lower_entries(d)
         node_free = np.arange(n) - (0 if anchor is None else (np.arange(n) > anchor))
@@ -84,10 +88,14 @@ class BlockLayout:
         self.free_index = free_index
         self.free = free_index >= 0
         self.num_free = int(self.free.sum())
-        lo, hi = np.minimum(i, k), np.maximum(i, k)
-        pairs, self.edge_pair = np.unique(lo.astype(np.int64) * n + hi, return_inverse=True)
+        if like is not None and like.graph is graph and like.anchor == anchor:
+            pairs, self.edge_pair, self.k_is_hi = like._pairs, like.edge_pair, like.k_is_hi
+        else:
+            lo, hi = np.minimum(i, k), np.maximum(i, k)
+            pairs, self.edge_pair = np.unique(lo.astype(np.int64) * n + hi, return_inverse=True)
+            self.k_is_hi = k == hi
+        self._pairs = pairs
         self.num_pairs = len(pairs)
-        self.k_is_hi = k == hi
         pair_lo, pair_hi = pairs // n, pairs % n
         free_nodes = np.flatnonzero(node_free >= 0)
         free_pairs = np.flatnonzero((node_free[pair_lo] >= 0) & (node_free[pair_hi] >= 0))
@@ -265,14 +273,27 @@ class PositionPattern:
         graph: PoseGraph,
         anchor: int | None = 0,
         order: NDArray[np.int_] | None = None,
+        laplacian: BlockLayout | None = None,
     ):
-        """`order`: the free keyframes' `keyframe_order` for this anchor, if already known."""
+        """`order`: the free keyframes' `keyframe_order` for this anchor, if already known;
+        `laplacian`: the graph's `BlockLayout(graph, anchor, 1)`, if already built."""
         self.num_nodes = graph.num_nodes
         self.edge_i, self.edge_k = graph.edge_i, graph.edge_k
-        self.blocks = BlockLayout(graph, anchor, 2)
+        self._graph, self._anchor, self._order = graph, anchor, order
+        self._blocks: BlockLayout | None = None
         self._factor: SparseCholesky | None = None
         self._values: NDArray[np.float64] | None = None
         self._ordering: NDArray[np.int_] | str = "amd" if order is None else expand_order(order, 2)
+        self._laplacian = laplacian
+        self._laplacian_factor: SparseCholesky | None = None
+        self._laplacian_values: NDArray[np.float64] | None = None
+
+    @property
+    def blocks(self) -> BlockLayout:
+        """The 2x2-block layout, built on first use (isotropic weights never need it)."""
+        if self._blocks is None:
+            self._blocks = BlockLayout(self._graph, self._anchor, 2, self._laplacian)
+        return self._blocks
 
     def solve(
         self,
@@ -283,8 +304,15 @@ class PositionPattern:
         prior_value: NDArray[np.float64] | None = None,
     ) -> NDArray[np.float64]:
         """`(N, 2)` positions; priors `x[dof] ≈ value` with weights (dofs over all 2N)."""
-        n, i, k, blocks = self.num_nodes, self.edge_i, self.edge_k, self.blocks
         w00, w01, w11 = W[:, 0, 0], W[:, 0, 1], W[:, 1, 1]
+        if (
+            prior_dofs is None
+            and self._anchor is not None
+            and not np.any(w01)
+            and np.array_equal(w00, w11)
+        ):
+            return self._solve_isotropic(w00, d)
+        n, i, k, blocks = self.num_nodes, self.edge_i, self.edge_k, self.blocks
         entry = {(0, 0): w00, (1, 0): w01, (0, 1): w01, (1, 1): w11}
         node_values = [
             np.bincount(i, entry[rc], n) + np.bincount(k, entry[rc], n)
@@ -314,3 +342,33 @@ class PositionPattern:
             self._values = values
             xy[blocks.free] = self._factor.solve(g[blocks.free])
         return xy.reshape(n, 2)
+
+    def _solve_isotropic(self, w: NDArray[np.float64], d: NDArray[np.float64]) -> NDArray:
+        """`solve` when every weight is `w I`: the 2N normal matrix is then the weighted graph
+        Laplacian ⊗ I₂, so x and y are two right-hand sides of one N-1 Laplacian (a quarter
+        of the non-zeros, a simplicial factor like the heading system's); the same minimiser
+        to round-off."""
+        n, i, k = self.num_nodes, self.edge_i, self.edge_k
+        xy = np.zeros((n, 2))
+        if n == 1:
+            return xy
+        if self._laplacian is None:
+            self._laplacian = BlockLayout(self._graph, self._anchor, 1, self._blocks)
+        layout = self._laplacian
+        degree = np.bincount(i, w, n) + np.bincount(k, w, n)
+        values = layout.ordered([degree], [layout.sum_by_pair(-w)])
+        if self._laplacian_factor is None:
+            self._laplacian_factor = SparseCholesky(
+                layout.rows, layout.cols, values, layout.num_free, "position (isotropic)",
+                simplicial="auto", ordering="amd" if self._order is None else self._order,
+                ccs_ordered=True,
+            )  # fmt: skip
+        elif not np.array_equal(values, self._laplacian_values):  # same weights: same factor
+            self._laplacian_factor.update_values(values)
+        self._laplacian_values = values
+        wd = w[:, None] * d
+        g = np.column_stack(
+            [np.bincount(k, wd[:, c], n) - np.bincount(i, wd[:, c], n) for c in range(2)]
+        )
+        xy[layout.free] = self._laplacian_factor.solve(g[layout.free])
+        return xy
