@@ -24,11 +24,16 @@ from numpy.typing import NDArray
 from frontends.config import FrontEndConfig, merge_config
 from frontends.offline import LabelThresholds, interpolate_poses
 from frontends.pipeline import FrontEnd
+from frontends.scan_registrar import RegisteredScan
+from frontends.uncertainty import auxiliary_odometry
+from linslam.auxiliary import AuxiliaryGraph
 from linslam.gps import GeodeticOrigin, GpsMeasurements, geodetic_to_enu
 from linslam.graph import PoseGraph
 from linslam.online.gated import GatedBackEnd
 from linslam.outliers.options import OutlierOptions
+from linslam.solver import solve
 from sim.errors import SimError
+from sim.harness.overlap import ScanStream, overlap_available
 from sim.harness.progress import Progress
 from sim.harness.run_data import ExperimentConfig, RunData, RunTimings
 from sim.harness.stages import stage_estimates
@@ -108,11 +113,14 @@ def simulate_and_estimate(
     progress: bool = True,
     threads: int | None = None,
     overrides: dict[str, Any] | None = None,
+    overlap: bool | None = None,
 ) -> RunData:
     """Drive the route with the whole pipeline in the loop and run the baselines; no files.
     `overrides`: front-end settings over those derived from the world (a front-end YAML's
-    mapping, `frontends.config.read_frontend_overrides`)."""
-    from sim.world.simulation import GpsFix, GroundTruth, LidarScan, Simulation, WheelOdometry
+    mapping, `frontends.config.read_frontend_overrides`). `overlap`: the simulator and the
+    odometry in a worker process (`sim.harness.overlap`; same results); None: where the
+    machine has two cores."""
+    from sim.world.simulation import GpsFix, GroundTruth
 
     config.validate()
     threads = 1 if threads is None else int(threads)
@@ -137,28 +145,22 @@ def simulate_and_estimate(
 
     truth_t: list[float] = []
     truth_pose: list[NDArray[np.float64]] = []
-    wheel: NDArray[np.float64] | None = None
     collision = None
-    scan_s = 0.0
     solver_s_at_keyframe: list[float] = []  # the back-end's seconds so far, at each keyframe
     keyframe_times: list[float] = []  # grown with the keyframes: O(1) per keyframe, not O(N)
     start = time.perf_counter()
     cpu_start = time.process_time()
-    with Simulation(world, route=route, seed=config.seed) as sim:
-        duration = sim.duration_s
+    overlap = overlap_available() if overlap is None else bool(overlap)
+    with ScanStream(world, route, config.seed, frontend_config.odometry, overlap=overlap) as stream:
+        duration = stream.duration_s
         bar = Progress(round(duration, 1), "sim s", f"{world.name}/{route}", enabled=progress)
         try:
-            for event in sim.run():
+            for event in stream.events():
                 if isinstance(event, GroundTruth):
                     truth_t.append(event.t_s)
                     truth_pose.append(event.pose)
-                elif isinstance(event, WheelOdometry):
-                    wheel = event.pose
-                elif isinstance(event, LidarScan):
-                    tic = time.perf_counter()
-                    result = frontend.process_scan(
-                        event.t_s, event.ranges_m, event.angles_rad, wheel
-                    )
+                elif isinstance(event, RegisteredScan):
+                    result = frontend.process_registered(event)
                     if result.keyframe is not None:
                         solver_s_at_keyframe.append(backend.timings.solver_s)
                         keyframe_times.append(frontend.keyframes[-1].t_s)
@@ -166,7 +168,6 @@ def simulate_and_estimate(
                         for k, fix in attacher.on_keyframe(keyframe_times):
                             if gps_on:
                                 backend.add_gps(k, fix.lat_deg, fix.lon_deg, fix.sigma_m)
-                    scan_s += time.perf_counter() - tic
                     if len(frontend.scan_times_s) % 10 == 0:
                         bar.set_postfix(
                             keyframes=len(frontend.keyframes), loops=len(frontend.closures)
@@ -179,14 +180,17 @@ def simulate_and_estimate(
                     collision = event
         finally:
             bar.close()
-    simulated_until = time.perf_counter()  # the rest of the loop's time is the back-end's
     if gps_world:
         for k, fix in attacher.on_end(keyframe_times):
             if gps_on:
                 backend.add_gps(k, fix.lat_deg, fix.lon_deg, fix.sigma_m)
     backend.finish()
     online = backend.estimate()
-    loop_timings(timings, frontend, backend, start, cpu_start, simulated_until - start - scan_s)
+    loop_timings(timings, frontend, backend, start, cpu_start, stream.timings.simulation_s)
+    # the worker's CPU time is the loop's too (0 inline, where the loop's own holds it)
+    timings.loop_cpu_s += stream.timings.worker_cpu_s
+    timings.overlapped = overlap
+    timings.waited_s = stream.timings.waited_s
     if collision is not None:
         logger.info(
             "the route stopped at t = %.1f s before hitting %s", collision.t_s, collision.obstacle
@@ -277,11 +281,23 @@ def finish_run(
     stages = stage_estimates(solver_graph, reduced.group, gps if gps_used else None)
     timings.final_solve_s = time.perf_counter() - start
     estimates.update(stages.poses)
+    # the odometry as registrations against a drifting map (an auxiliary pose per keyframe,
+    # `linslam.auxiliary`): the linear stage on that graph
+    auxiliary = auxiliary_odometry(
+        solver_graph,
+        [o.disagreement for o in frontend.odometry_constraints],
+        [o.independent for o in frontend.odometry_constraints],
+    )
+    start = time.perf_counter()
+    solution = solve(auxiliary.graph, refine="linear", gps=gps if gps_used else None)
+    stages.seconds["linslam_auxiliary"] = time.perf_counter() - start
+    estimates["linslam_auxiliary"] = auxiliary.keyframe_poses(solution.poses)
     extra = {} if extra is None else dict(extra)
     extra["backend"] = resolved_backend_options(config.refine, backend_options, gps_used)
     admitted = None
     if gps_used:
         enu_frame.update(stages.poses)
+        enu_frame.add("linslam_auxiliary")
         rejected = stages.gps_rejected["linslam_linear"]
         admitted = gps if rejected is None else gps.subset(~rejected)
         extra["gps_stages"] = {
@@ -298,9 +314,9 @@ def finish_run(
     # closures found with it (GPS fixes attached to it enter with the next one's estimate)
     extra["update_ms"] = {"linslam": 1e3 * np.diff(solver_s_at_keyframe, prepend=0.0)}
     if config.baselines:
-        estimates.update(_run_baselines(solver_graph, timings, extra, admitted))
+        estimates.update(_run_baselines(solver_graph, timings, extra, admitted, auxiliary))
         if admitted is not None:
-            enu_frame.update(("gtsam_lm_gps", "isam2_gps"))
+            enu_frame.update(("gtsam_lm_gps", "isam2_gps", "gtsam_lm_gps_auxiliary"))
     else:
         from sim.harness.baselines import odometry_poses
 
@@ -384,9 +400,11 @@ def _run_baselines(
     timings: RunTimings,
     extra: dict[str, Any],
     gps: GpsMeasurements | None = None,
+    auxiliary: AuxiliaryGraph | None = None,
 ) -> dict[str, NDArray[np.float64]]:
     """Odometry and GTSAM on the final graph; with `gps` (the fixes linslam's gate admitted)
-    also GTSAM LM and iSAM2 with a translation prior per fix."""
+    also GTSAM LM and iSAM2 with a translation prior per fix; with `auxiliary` (the graph
+    with an auxiliary pose per keyframe) GTSAM LM on that graph, with GPS as above."""
     from functools import partial
 
     from sim.harness.baselines import (
@@ -408,12 +426,19 @@ def _run_baselines(
             ("gtsam_lm_gps", partial(gtsam_lm_gps, gps=gps)),
             ("isam2_gps", partial(gtsam_isam2_stream, gps=gps)),
         ]
+    graphs = {}
+    if auxiliary is not None:
+        name = "gtsam_lm_auxiliary" if gps is None else "gtsam_lm_gps_auxiliary"
+        methods.append(
+            (name, gtsam_lm_from_odometry if gps is None else partial(gtsam_lm_gps, gps=gps))
+        )
+        graphs[name] = auxiliary.graph
     out: dict[str, NDArray[np.float64]] = {}
     for name, method in methods:
         start = time.perf_counter()
-        result = method(graph)
+        result = method(graphs.get(name, graph))
         timings.baselines_s[name] = time.perf_counter() - start
-        out[name] = result.poses
+        out[name] = result.poses if name not in graphs else auxiliary.keyframe_poses(result.poses)
         gtsam_error = getattr(result, "gtsam_error", None)
         if gtsam_error is not None:
             extra.setdefault("gtsam_error", {})[name] = gtsam_error
