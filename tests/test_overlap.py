@@ -101,4 +101,3 @@ def test_the_worker_ends_under_a_parent_that_catches_sigterm(laps_world):
             ScanStream(world, "nowhere", 0, FrontEndConfig().odometry, overlap=True)
     finally:
         signal.signal(signal.SIGTERM, previous)
-
