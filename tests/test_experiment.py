@@ -162,11 +162,11 @@ def test_office_loop_closes_loops_and_merges_in_place_turns(office_folder):
 def test_office_linslam_is_as_accurate_as_gtsam_lm_on_the_same_graph(office_folder):
     _, m = office_folder
     ate = m["ate_m"]
-    # measured 1.017x (0.0484 / 0.0476 m, main 2026-12-17; 1.0041x with the fitted odometry
+    # measured 1.017x (0.0485 / 0.0477 m, main 2026-12-18; 1.0041x with the fitted odometry
     # model, whose isotropic steps the linear stage's scalar weights fit better than the
     # registration's per-axis covariances, issue 13: docs/decisions.md)
     assert ate["linslam"] <= 1.03 * ate["gtsam_lm"]
-    # centimetre level on a 95 m loop: measured 0.0484 m (0.0395 with the fitted model: with
+    # centimetre level on a 95 m loop: measured 0.0485 m (0.0395 with the fitted model: with
     # honest odometry the closures' correlated errors pull harder, docs/decisions.md)
     assert ate["linslam"] < 0.06
     # same graph, near the same optimum: the loop closures' covariances are anisotropic (from
