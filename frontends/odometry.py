@@ -257,10 +257,15 @@ class KissOdometry:
         predicted = SE2.from_matrix(kiss.last_pose @ kiss.last_delta)
         confidence, weak = scan_confidence(points, c.normal_baseline_m)
         if len(points) < _MIN_POINTS:
-            # nothing in range (an open field, a blinded sensor): dead-reckon on the prediction
-            logger.warning(
-                "a scan with %d valid beams: odometry follows the prediction", len(points)
-            )
+            # nothing in range (an open field, a blinded sensor): dead-reckon on the prediction;
+            # said once per blind stretch, not per scan (a stretch can last hundreds of scans)
+            if not self._blind:
+                logger.warning(
+                    "scan %d has %d valid beams (fewer than %d): odometry follows the "
+                    "prediction until the lidar sees again",
+                    self.scans, len(points), _MIN_POINTS,
+                )  # fmt: skip
+            self._blind = True
             T_odom_base = predicted if self.scans > 0 else SE2.identity()
             kiss.last_pose = se2_to_matrix4(T_odom_base)
             kiss.last_delta = se2_to_matrix4(previous.inverse() @ T_odom_base)

@@ -197,3 +197,19 @@ def test_a_blind_stretch_claims_the_wheels_heading_error_and_its_return_takes_it
     # and it claims it (NEES measured 0.24)
     assert np.all(np.abs(errors[returns, 2]) > 4.0 * yard_sigma)
     assert np.all(nees_theta[returns] < 1.0)
+
+
+def test_a_blind_stretch_is_warned_once_not_per_scan(caplog):
+    """campus/drift has stretches of ~100 scans with nothing in range: one line each."""
+    from frontends.config import OdometryConfig
+    from frontends.odometry import KissOdometry
+
+    odometry = KissOdometry(OdometryConfig())
+    angles = np.linspace(-np.pi, np.pi, 360, endpoint=False)
+    room = np.column_stack([4.0 * np.cos(angles), 3.0 * np.sin(angles), np.zeros(360)])
+    blind = np.zeros((0, 3))
+    with caplog.at_level("WARNING", logger="frontends.odometry"):
+        for points in [room, blind, blind, blind, room, room, blind, blind]:
+            odometry.register_scan(points)
+    warned = [r for r in caplog.records if "valid beams" in r.getMessage()]
+    assert [r.getMessage().split()[1] for r in warned] == ["1", "6"]  # the stretches' first scans
