@@ -38,7 +38,6 @@ What was measured to choose this, and the defaults: docs/decisions.md ("Online b
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -180,7 +179,6 @@ class IncrementalLinear:
         self._since_edges = 0  # constraints at the last solve, full or local
         self._since_nodes = 0  # keyframes at the last solve, full or local
         self._local_index = np.zeros(0, dtype=np.intp)  # see `_window_index`
-        self._full_seconds = 0.0  # wall time of the last full solve
         self.solve_tolerance = solve_tolerance
         self.defer_tolerance = defer_tolerance
         self._solved_chi2 = 0.0  # χ² of the last solve's estimate on the constraints it had
@@ -397,8 +395,9 @@ class IncrementalLinear:
         solve's by at most `LOCAL_SHARE` of the `defer_tolerance` budget (the χ² of every
         constraint touching the region is recomputed; the others' is unchanged): the same
         bound as a waiting estimate's, `χ² ≤ (1 + defer_tolerance) χ²_solved`. Else the
-        region is doubled while its predicted cost (the last region's seconds per keyframe)
-        stays under the last full solve's, then the full solve is left to do.
+        region is doubled while all the regions' constraints together stay under half the
+        graph's (a count, not a clock: the same stream gives the same estimates on any
+        machine), then the full solve is left to do.
         """
         n, m = self._arrivals.num_keyframes, self._arrivals.num_constraints
         ei, ek = self._ei.view, self._ek.view
@@ -409,7 +408,7 @@ class IncrementalLinear:
             )
         reach = n - start
         budget = LOCAL_SHARE * self.defer_tolerance * self._solved_chi2
-        spent = 0.0
+        spent = 0  # constraints assembled by the tries so far
         while True:
             lo = max(1, n - 2 * reach)
             free = np.zeros(n, dtype=bool)
@@ -424,11 +423,9 @@ class IncrementalLinear:
                 np.add.at(marks, np.minimum(old + reach + 1, n), -1)
                 free |= np.cumsum(marks[:n]) > 0
             nodes = np.flatnonzero(free)
-            tic = time.perf_counter()
             edges = np.flatnonzero(free[ei] | free[ek])
             kept = self._window_estimate(nodes, n, edges, budget)
-            seconds = time.perf_counter() - tic
-            spent += seconds
+            spent += len(edges)
             self.stats.local_windows += 1
             self.stats.local_keyframes += len(nodes)
             if kept:
@@ -438,9 +435,10 @@ class IncrementalLinear:
                 self._changed_from = min(self._changed_from, first)
                 return True
             # Twice the reach costs about twice as much (4x the window's keyframes at most);
-            # tried while all the tries together stay under half a full solve.
+            # tried while all the tries together assemble under half the graph's constraints
+            # (a window's solve costs about its constraints' share of a full one).
             reach *= 2
-            if lo == 1 or spent + 2.0 * seconds > 0.5 * self._full_seconds:
+            if lo == 1 or spent + 2 * len(edges) > 0.5 * m:
                 self.stats.local_failures += 1
                 return False
 
@@ -521,9 +519,7 @@ class IncrementalLinear:
             ratio = self._deferred_chi2 / self._solved_chi2
             self.stats.max_defer_bound = max(self.stats.max_defer_bound, ratio)
         elif self._dirty or self._positions_stale or (exact and not self._exact):
-            tic = time.perf_counter()
             self._solve(exact)
-            self._full_seconds = time.perf_counter() - tic
             self._poses_valid = 0
             self._changed_from = 0
             solved = True
