@@ -368,16 +368,19 @@ def gtsam_lm_gps(
     relative_error_tol: float = LM_RELATIVE_ERROR_TOL,
     absolute_error_tol: float = LM_ABSOLUTE_ERROR_TOL,
     max_iterations: int = LM_MAX_ITERATIONS,
+    initial_poses: NDArray[np.float64] | None = None,
 ) -> BaselineResult:
     """GTSAM LM on the graph plus a translation prior per GPS fix (`_gps_priors`), started
-    from chained odometry moved rigidly onto the fixes; the fixes fix the frame (ENU), so
-    keyframe 0 has no prior. `gtsam_error` is over the between factors only, as elsewhere.
+    from chained odometry (or `initial_poses`) moved rigidly onto the fixes; the fixes fix
+    the frame (ENU), so keyframe 0 has no prior. `gtsam_error` is over the between factors
+    only, as elsewhere.
     """
 
     if len(gps) < 2:
         raise GraphError(f"GTSAM LM with GPS needs fixes at two or more keyframes, not {len(gps)}")
     require_connected(graph)
-    start = aligned_to_fixes(odometry_poses(graph), gps)
+    chained = odometry_poses(graph) if initial_poses is None else initial_poses
+    start = aligned_to_fixes(chained, gps)
     tolerances = (relative_error_tol, absolute_error_tol, max_iterations)
     return _levenberg_marquardt(graph, _gps_priors(gps), start, "gtsam-lm-gps", *tolerances)
 

@@ -410,9 +410,11 @@ def _run_baselines(
     from sim.harness.baselines import (
         gtsam_isam2_stream,
         gtsam_lago,
+        gtsam_levenberg_marquardt,
         gtsam_lm_from_odometry,
         gtsam_lm_gps,
         odometry_baseline,
+        odometry_poses,
     )
 
     methods = [
@@ -429,8 +431,17 @@ def _run_baselines(
     graphs = {}
     if auxiliary is not None:
         name = "gtsam_lm_auxiliary" if gps is None else "gtsam_lm_gps_auxiliary"
+        # from chained odometry as the other LM baselines, each auxiliary pose at its
+        # keyframe's (the auxiliary graph has no keyframe chain: a spanning tree of it
+        # would reach keyframes through closures first)
+        start = auxiliary.initial_poses(odometry_poses(graph))
         methods.append(
-            (name, gtsam_lm_from_odometry if gps is None else partial(gtsam_lm_gps, gps=gps))
+            (
+                name,
+                partial(gtsam_levenberg_marquardt, initial_poses=start, name="gtsam-lm-auxiliary")
+                if gps is None
+                else partial(gtsam_lm_gps, gps=gps, initial_poses=start),
+            )
         )
         graphs[name] = auxiliary.graph
     out: dict[str, NDArray[np.float64]] = {}
