@@ -246,10 +246,14 @@ def constraint_nees(data: RunData) -> dict[str, Any]:
     graph = data.graph  # the odometry chain first, then every closure sent, in order
     nees = edge_chi2(graph, data.truth) / 3.0
     n_odometry = len(data.frontend.odometry_constraints)
-    auxiliary = auxiliary_odometry(
-        graph,
-        [o.disagreement for o in data.frontend.odometry_constraints],
-        [o.independent for o in data.frontend.odometry_constraints],
+    auxiliary = (
+        auxiliary_odometry(
+            graph,
+            [o.disagreement for o in data.frontend.odometry_constraints],
+            [o.independent for o in data.frontend.odometry_constraints],
+        )
+        if n_odometry
+        else None
     )
     odometry = np.arange(graph.num_edges) < n_odometry
     loops = ~odometry
@@ -263,7 +267,7 @@ def constraint_nees(data: RunData) -> dict[str, Any]:
         },
         # the same spans under the auxiliary-pose model (linslam_auxiliary's graph)
         "odometry_spans_auxiliary": {
-            str(k): chain_nees(graph, data.truth, n_odometry, k, auxiliary)
+            str(k): chain_nees(graph, data.truth, n_odometry, k, auxiliary) if auxiliary else None
             for k in CHAIN_NEES_SPANS
         },
     }

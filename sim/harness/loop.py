@@ -283,21 +283,25 @@ def finish_run(
     estimates.update(stages.poses)
     # the odometry as registrations against a drifting map (an auxiliary pose per keyframe,
     # `linslam.auxiliary`): the linear stage on that graph
-    auxiliary = auxiliary_odometry(
-        solver_graph,
-        [o.disagreement for o in frontend.odometry_constraints],
-        [o.independent for o in frontend.odometry_constraints],
-    )
-    start = time.perf_counter()
-    solution = solve(auxiliary.graph, refine="linear", gps=gps if gps_used else None)
-    stages.seconds["linslam_auxiliary"] = time.perf_counter() - start
-    estimates["linslam_auxiliary"] = auxiliary.keyframe_poses(solution.poses)
+    # (a run that stopped at its first keyframe has no odometry to split: no such stage)
+    auxiliary = None
+    if frontend.odometry_constraints:
+        auxiliary = auxiliary_odometry(
+            solver_graph,
+            [o.disagreement for o in frontend.odometry_constraints],
+            [o.independent for o in frontend.odometry_constraints],
+        )
+        start = time.perf_counter()
+        solution = solve(auxiliary.graph, refine="linear", gps=gps if gps_used else None)
+        stages.seconds["linslam_auxiliary"] = time.perf_counter() - start
+        estimates["linslam_auxiliary"] = auxiliary.keyframe_poses(solution.poses)
     extra = {} if extra is None else dict(extra)
     extra["backend"] = resolved_backend_options(config.refine, backend_options, gps_used)
     admitted = None
     if gps_used:
         enu_frame.update(stages.poses)
-        enu_frame.add("linslam_auxiliary")
+        if auxiliary is not None:
+            enu_frame.add("linslam_auxiliary")
         rejected = stages.gps_rejected["linslam_linear"]
         admitted = gps if rejected is None else gps.subset(~rejected)
         extra["gps_stages"] = {
@@ -316,7 +320,9 @@ def finish_run(
     if config.baselines:
         estimates.update(_run_baselines(solver_graph, timings, extra, admitted, auxiliary))
         if admitted is not None:
-            enu_frame.update(("gtsam_lm_gps", "isam2_gps", "gtsam_lm_gps_auxiliary"))
+            enu_frame.update(("gtsam_lm_gps", "isam2_gps"))
+            if auxiliary is not None:
+                enu_frame.add("gtsam_lm_gps_auxiliary")
     else:
         from sim.harness.baselines import odometry_poses
 
