@@ -125,7 +125,7 @@ def _worker(out: Any, world: WorldConfig, route: str, seed: int, odometry: Odome
         out.put(("end", timings))
     except BaseException as error:  # handed to the loop, which raises it
         try:
-            pickle.dumps(error)
+            pickle.loads(pickle.dumps(error))  # the loop must be able to rebuild it
         except Exception:  # an error that cannot travel: its message does
             error = SimError(f"the simulation worker failed: {type(error).__name__}: {error}")
         out.put(("error", error))
