@@ -60,7 +60,7 @@ class OdometryConfig(_Frozen):
     line_max_distance_m: float = Field(0.3, gt=0)  # correspondence gate of the polish
     # the polish's Huber threshold (m); None: 1.345 σ of its own residuals (their MAD), the
     # sensor's noise as each registration measures it (`frontends.point_to_line`)
-    line_huber_m: float | None = Field(0.05, gt=0)
+    line_huber_m: float | None = Field(0.05, gt=0)  # = point_to_line.DEFAULT_HUBER_M (tested)
     # residuals to the nearest map point ("nearest") or to its neighbourhood's centroid
     # ("centroid", which averages the map's range noise over the neighbours)
     line_anchor: Literal["nearest", "centroid"] = "nearest"

@@ -207,6 +207,8 @@ class OdometryStep:
     # the polish fitted worse than the log's typical registration: the step is as uncertain
     # as the wheel increment (`KissOdometry.wheel_sigma`), not as the noise model says
     poor_fit: bool = False
+    # fewer valid beams than registration needs: the step is the prediction (dead reckoning)
+    blind: bool = False
 
 
 class KissOdometry:
@@ -271,7 +273,7 @@ class KissOdometry:
             kiss.last_delta = se2_to_matrix4(previous.inverse() @ T_odom_base)
             self.scans += 1
             empty = np.zeros((0, 3))
-            return OdometryStep(T_odom_base, empty, empty, 0.0, weak)
+            return OdometryStep(T_odom_base, empty, empty, 0.0, weak, blind=True)
         self._blind = False
         timestamps = np.zeros(len(points))
         _, points_query = kiss.register_frame(points, timestamps)

@@ -227,7 +227,7 @@ class FrontEnd:
         if step.poor_fit and sigma is not None:
             self._poor_steps += 1
             self._excess_variance += np.array([sigma[0] ** 2, sigma[0] ** 2, sigma[1] ** 2])
-        if len(step.points_map) == 0:
+        if step.blind:
             if sigma is not None:
                 # a blind scan (nothing in range) dead-reckons its whole increment on the
                 # wheel: the weak-direction inflation covers the along-track translation

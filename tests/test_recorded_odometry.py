@@ -52,3 +52,12 @@ def test_polish_at_its_own_noise_scale_with_an_exact_reference(tmp_path):
     # 0.0742 against 0.0159 / 0.1130): twenty times below the real logs' per-step error
     assert np.percentile(adaptive, 95) < 0.85 * np.percentile(fixed, 95)
     assert np.median(adaptive) < 0.04
+
+
+def test_the_configs_huber_default_is_the_polishs():
+    # `KissOdometry` recognises the default kernel by value (the closures' yardstick):
+    # the two defaults are one number, kept apart only so the config imports no scipy
+    from frontends.config import OdometryConfig
+    from frontends.point_to_line import DEFAULT_HUBER_M
+
+    assert OdometryConfig().line_huber_m == DEFAULT_HUBER_M

@@ -56,11 +56,11 @@ def overlap_available() -> bool:
 
 @dataclass
 class StreamTimings:
-    """Seconds the stream's two parts took (in the worker when overlapped), and the worker's
-    CPU seconds (0 inline: the loop's own CPU time holds it)."""
+    """Seconds the simulator took (in the worker when overlapped; the odometry's travel with
+    each `RegisteredScan`), and the worker's CPU seconds (0 inline: the loop's own CPU time
+    holds it)."""
 
     simulation_s: float = 0.0
-    odometry_s: float = 0.0
     worker_cpu_s: float = 0.0
     waited_s: float = 0.0  # the loop's wall seconds spent waiting for the worker
 
@@ -90,10 +90,7 @@ def _events(
             if isinstance(event, WheelOdometry):
                 wheel = event.pose
             elif isinstance(event, LidarScan):
-                tic = time.perf_counter()
-                scan = registrar.register(event.t_s, event.ranges_m, event.angles_rad, wheel)
-                timings.odometry_s += time.perf_counter() - tic
-                yield scan
+                yield registrar.register(event.t_s, event.ranges_m, event.angles_rad, wheel)
             else:
                 yield event
 
