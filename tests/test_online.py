@@ -233,8 +233,8 @@ def test_local_solves_keep_every_estimate_within_the_budget_of_the_last_full_sol
     # Against the batch linear stage of the graph so far, every 150 keyframes: measured
     # worst 1.114 (1.111 with local solves off).
     assert max(against_batch) < 1.3
-    assert stats.local_solves > 0.5 * stats.solves  # measured 84 local, 73 full
-    # Regions past the budget were given up for a full solve (measured 72 times).
+    assert stats.local_solves > 0.5 * stats.solves  # measured 87 local, 73 full
+    # Regions past the budget were given up for a full solve (measured 71 times).
     assert stats.local_failures > 0 and stats.local_windows > stats.local_solves
     full = stream_graph(graph, local_solves=False).stats
     assert stats.solves < 0.7 * full.solves  # measured 73 against 144
