@@ -81,9 +81,11 @@ def test_spin_in_place_steps_are_coincident_and_their_covariance_is_not_overconf
     _, errors = odometry_errors(frontend.keyframe_odometry_poses, truth)
     covariances = [o.covariance for o in frontend.odometry_constraints]
     nees = [e @ np.linalg.solve(c, e) / 3 for e, c in zip(errors, covariances, strict=True)]
-    assert np.mean(nees) < 3.0  # measured 0.27
+    # measured 0.27: covers the error, and not by more than ~10x (a claim that large would
+    # make the spin's keyframes weightless against the closures)
+    assert 0.09 < np.mean(nees) < 3.0
     heading = [e[2] ** 2 / c[2, 2] for e, c in zip(errors, covariances, strict=True)]
-    assert np.mean(heading) < 1.0  # measured 0.14: the heading σ covers the spin's error
+    assert 0.045 < np.mean(heading) < 1.0  # measured 0.14: the heading σ covers the spin's error
     for o in frontend.odometry_constraints:
         assert math.hypot(o.T_ik.x, o.T_ik.y) < 0.05
 
@@ -191,7 +193,8 @@ def test_a_blind_stretch_claims_the_wheels_heading_error_and_its_return_takes_it
     assert np.median(sigma_theta[step_blind]) > 2.5 * yard_sigma
     nees_theta = (errors[:, 2] / sigma_theta) ** 2
     returns = np.flatnonzero(~step_blind[1:] & step_blind[:-1]) + 1  # first sighted steps
-    assert nees_theta[step_blind].mean() < 1.0  # measured 0.33
+    # measured 0.33: the wheel's σ covers the blind steps' error, and not by more than ~10x
+    assert 0.1 < nees_theta[step_blind].mean() < 1.0
     assert len(returns) >= 1
     # the return's error is the stretch's taken back (measured 23 mrad, 12x the yard's σ),
     # and it claims it (NEES measured 0.24)
