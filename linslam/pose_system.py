@@ -25,6 +25,10 @@ from numpy.typing import NDArray
 from linslam.graph import PoseGraph
 from linslam.sparse import SparseCholesky, amd_order
 
+#: Relative deviation within which two weight vectors count as proportional (~50 ulp: each
+#: weight is an inverted covariance, a few roundings from the information it came from).
+PROPORTIONAL = 1e-14
+
 #: Every entry of a 3x3 block: (row, column) pairs.
 _FULL = tuple((r, c) for r in range(3) for c in range(3))
 
@@ -274,9 +278,13 @@ class PositionPattern:
         anchor: int | None = 0,
         order: NDArray[np.int_] | None = None,
         laplacian: BlockLayout | None = None,
+        factored_laplacian: tuple[NDArray[np.float64], SparseCholesky] | None = None,
     ):
         """`order`: the free keyframes' `keyframe_order` for this anchor, if already known;
-        `laplacian`: the graph's `BlockLayout(graph, anchor, 1)`, if already built."""
+        `laplacian`: the graph's `BlockLayout(graph, anchor, 1)`, if already built;
+        `factored_laplacian`: per-constraint weights and a factor of the Laplacian they
+        weight over `laplacian` (e.g. `unwrapping.HeadingLaplacian`'s), solved on instead of
+        a factorisation of its own when isotropic weights are a constant multiple of them."""
         self.num_nodes = graph.num_nodes
         self.edge_i, self.edge_k = graph.edge_i, graph.edge_k
         self._graph, self._anchor, self._order = graph, anchor, order
@@ -287,6 +295,7 @@ class PositionPattern:
         self._laplacian = laplacian
         self._laplacian_factor: SparseCholesky | None = None
         self._laplacian_values: NDArray[np.float64] | None = None
+        self._factored_laplacian = factored_laplacian
 
     @property
     def blocks(self) -> BlockLayout:
@@ -355,6 +364,14 @@ class PositionPattern:
         if self._laplacian is None:
             self._laplacian = BlockLayout(self._graph, self._anchor, 1, self._blocks)
         layout = self._laplacian
+        wd = w[:, None] * d
+        g = np.column_stack(
+            [np.bincount(k, wd[:, c], n) - np.bincount(i, wd[:, c], n) for c in range(2)]
+        )
+        scale = self._scale_of_factored(w)
+        if scale is not None:  # w = scale · w_ref: the factored Laplacian, scaled
+            xy[layout.free] = self._factored_laplacian[1].solve(g[layout.free]) / scale
+            return xy
         degree = np.bincount(i, w, n) + np.bincount(k, w, n)
         values = layout.ordered([degree], [layout.sum_by_pair(-w)])
         if self._laplacian_factor is None:
@@ -366,9 +383,26 @@ class PositionPattern:
         elif not np.array_equal(values, self._laplacian_values):  # same weights: same factor
             self._laplacian_factor.update_values(values)
         self._laplacian_values = values
-        wd = w[:, None] * d
-        g = np.column_stack(
-            [np.bincount(k, wd[:, c], n) - np.bincount(i, wd[:, c], n) for c in range(2)]
-        )
         xy[layout.free] = self._laplacian_factor.solve(g[layout.free])
         return xy
+
+    def _scale_of_factored(self, w: NDArray[np.float64]) -> float | None:
+        """`c` with `w = c · w_ref` for the factored Laplacian's weights `w_ref`, or None.
+
+        Graphs whose every constraint has the same ratio of translation to heading
+        information (every synthetic family, city10000) have a position Laplacian that is
+        the heading Laplacian times `c`. Proportional is tested to a relative `PROPORTIONAL`:
+        a perturbation that small is below the factorisation's own backward error, so the
+        answer is the one a factorisation of its own gives, to round-off.
+        """
+        if self._factored_laplacian is None:
+            return None
+        w_ref, factor = self._factored_laplacian
+        if factor.size != self._laplacian.num_free or len(w_ref) != len(w) or not len(w):
+            return None
+        scale = float(w[0] / w_ref[0])
+        if not (np.isfinite(scale) and scale > 0.0):
+            return None
+        if np.any(np.abs(w - scale * w_ref) > PROPORTIONAL * w):
+            return None
+        return scale

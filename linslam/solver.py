@@ -254,7 +254,10 @@ def linear_stage(
         candidates[name] = theta
     objective = details["heading_objective"]
 
-    positions = PositionPattern(graph, 0, order, laplacian)
+    # Where translation and heading information are in one ratio on every constraint, the
+    # isotropic position Laplacian is the heading one scaled: solved on the heading factor.
+    shared = None if system.factor is None else (system.weight, system.factor)
+    positions = PositionPattern(graph, 0, order, laplacian, shared)
 
     def positioned(theta: NDArray[np.float64]) -> NDArray[np.float64]:
         xy = linear_positions(graph, theta, 0, anchor_xy, pattern=positions)

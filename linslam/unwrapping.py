@@ -48,7 +48,8 @@ class HeadingLaplacian:
     with `θ_anchor = theta_anchor`; the answer is continuous (not wrapped). `order`: the
     free keyframes' fill-reducing order when already known (`pose_system.keyframe_order`);
     `layout`: the graph's `BlockLayout(graph, anchor, 1)` when already built (the rotation
-    synchronisation and isotropic position systems share that pattern).
+    synchronisation and isotropic position systems share that pattern). `factor` is the
+    factored Laplacian over `layout` with the weights `weight` (None for one keyframe).
     """
 
     def __init__(
@@ -62,7 +63,7 @@ class HeadingLaplacian:
         self.graph = graph
         self.anchor = anchor
         self.weight = w = heading_weights(graph)
-        self._factor: SparseCholesky | None = None
+        self.factor: SparseCholesky | None = None
         if n == 1:
             self.free = np.zeros(1, dtype=bool)
             return
@@ -74,7 +75,7 @@ class HeadingLaplacian:
         degree = np.bincount(i, w, n) + np.bincount(k, w, n)
         values = layout.ordered([degree], [layout.sum_by_pair(-w)])
         # Many solves on one factor: simplicial unless the fill is heavy (CHOLMOD's choice).
-        self._factor = SparseCholesky(
+        self.factor = SparseCholesky(
             layout.rows, layout.cols, values, layout.num_free, "heading", simplicial="auto",
             ordering="amd" if order is None else order, ccs_ordered=True,
         )  # fmt: skip
@@ -84,13 +85,13 @@ class HeadingLaplacian:
         i, k, w = graph.edge_i, graph.edge_k, self.weight
         target = graph.T_ik[:, 2] + TWO_PI * turns
         theta = np.full(n, float(theta_anchor))
-        if self._factor is None:
+        if self.factor is None:
             return theta
         # Normal equations with θ_anchor moved to the right-hand side.
         target = target - np.where(k == self.anchor, theta_anchor, 0.0)
         target = target + np.where(i == self.anchor, theta_anchor, 0.0)
         b = np.bincount(k, w * target, n) - np.bincount(i, w * target, n)
-        theta[self.free] = self._factor.solve(b[self.free])
+        theta[self.free] = self.factor.solve(b[self.free])
         return theta
 
     def objective(self, theta: NDArray[np.float64], turns: NDArray[np.float64]) -> float:
@@ -111,8 +112,9 @@ def rotation_synchronisation(
     Each heading is relaxed to a complex number `z_i` (`e^{iθ_i}` without the unit norm);
     `z_k = e^{iθ_ik} z_i` is then linear, solved in least squares with the heading
     precision as weights and `z_anchor = 1`; `θ_i = arg z_i`. No integer, no chain: every
-    cycle of the graph votes at once. `order` and `layout` as for `HeadingLaplacian`; the
-    factor is simplicial for the same reason as the heading Laplacian's (small supernodes).
+    cycle of the graph votes at once. `order` and `layout` as for `HeadingLaplacian`; as
+    there, CHOLMOD chooses a simplicial factor (small supernodes: every sparse graph below
+    ~10^5 keyframes) or a supernodal one (heavy fill: grid 10^6, 2x faster, decisions.md).
     """
     n = graph.num_nodes
     if n == 1:
@@ -136,7 +138,7 @@ def rotation_synchronisation(
     rhs = np.bincount(into, push.real, n) + 1j * np.bincount(into, push.imag, n)
     factor = SparseCholesky(
         layout.rows, layout.cols, values, layout.num_free, "rotation synchronisation",
-        simplicial=True, ordering="amd" if order is None else order, ccs_ordered=True,
+        simplicial="auto", ordering="amd" if order is None else order, ccs_ordered=True,
     )  # fmt: skip
     z = np.ones(n, dtype=complex)
     z[layout.free] = factor.solve(rhs[layout.free])

@@ -216,3 +216,36 @@ def test_isotropic_positions_solve_the_block_system_on_the_keyframe_laplacian():
     # A prior of weight 0 is the same system, solved on the 2x2 blocks.
     theirs = PositionPattern(graph, 0).solve(W, d, np.array([2]), np.zeros(1), np.zeros(1))
     assert np.abs(ours - theirs).max() < 1e-13 * np.abs(theirs).max()  # measured 2.6e-14
+
+
+def test_positions_in_the_heading_ratio_are_solved_on_the_heading_factor():
+    """Translation information `c` times the heading precision on every constraint makes the
+    isotropic position Laplacian the heading Laplacian times `c`: solved on the heading
+    factor (no factorisation of its own), the answer of a factorisation of its own to
+    round-off; weights out of that ratio on one constraint get their own factor."""
+    from linslam.pose_system import BlockLayout, PositionPattern, keyframe_order
+    from linslam.unwrapping import HeadingLaplacian
+
+    graph = world_graph("grid", 600, seed=3, noise=True).graph
+    order = keyframe_order(graph, 0)
+    layout = BlockLayout(graph, 0, 1)
+    heading = HeadingLaplacian(graph, 0, order, layout)
+    rng = np.random.default_rng(8)
+    d = rng.normal(size=(graph.num_edges, 2))
+    for c in (0.04, 1.0 / 3.0):  # the grid family's ratio, and another
+        w = c * heading.weight
+        W = w[:, None, None] * np.eye(2)
+        with recorded_factorizations() as records:
+            shared = PositionPattern(graph, 0, order, layout, (heading.weight, heading.factor))
+            ours = shared.solve(W, d)
+        assert records == []
+        theirs = PositionPattern(graph, 0, order, layout).solve(W, d)
+        # Measured 1.3e-14 and 3.7e-14 relative.
+        assert np.abs(ours - theirs).max() < 1e-13 * np.abs(theirs).max()
+        w[7] *= 1.0 + 1e-12  # out of the ratio: its own factor, exactly as without sharing
+        W = w[:, None, None] * np.eye(2)
+        with recorded_factorizations() as records:
+            ours = PositionPattern(graph, 0, order, layout, (heading.weight, heading.factor))
+            ours = ours.solve(W, d)
+        assert [r.what for r in records] == ["position (isotropic)"]
+        assert np.array_equal(ours, PositionPattern(graph, 0, order, layout).solve(W, d))
