@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from linslam import SolverError
+from linslam import SolverError, solve
 from linslam.similarity import build_similarity_system, solve_shape
 from linslam.sparse import SparseCholesky, nested_dissection, recorded_factorizations
 from linslam.structure import grow_spanning_tree, merge_coincident
@@ -249,3 +249,8 @@ def test_positions_in_the_heading_ratio_are_solved_on_the_heading_factor():
             ours = ours.solve(W, d)
         assert [r.what for r in records] == ["position (isotropic)"]
         assert np.array_equal(ours, PositionPattern(graph, 0, order, layout).solve(W, d))
+    # The linear stage shares it: on the grid family no position system is factored.
+    with recorded_factorizations() as records:
+        solve(graph, refine="linear")
+    factored = [r.what for r in records]
+    assert "heading" in factored and not any(w.startswith("position") for w in factored)
