@@ -123,6 +123,29 @@ class UncertaintyConfig(_Frozen):
     # (`auxiliary_odometry`, each run's `linslam_auxiliary`) keeps each step's variance and
     # is stiff only over long spans (docs/decisions.md)
     long_run: bool = False
+    # how the online back-end models the odometry: "chain", each step an independent
+    # constraint; "auxiliary", an auxiliary pose per keyframe (`linslam.online.auxiliary`),
+    # each step's covariance split causally into the map's drift and the keyframe's
+    # registration error (`CausalOdometrySplit`); "auto": auxiliary when the run has GPS
+    # (without GPS the causal split makes the office loop worse; README "GPS in the loop")
+    odometry_model: Literal["auto", "chain", "auxiliary"] = "auto"
+
+    @model_validator(mode="after")
+    def _one_long_run_model(self) -> UncertaintyConfig:
+        if self.long_run and self.odometry_model == "auxiliary":
+            raise ValueError(
+                "uncertainty.long_run and odometry_model 'auxiliary' both take the drift out "
+                "of the step covariance (it would be scaled twice): set one of them"
+            )
+        return self
+
+    def resolved_odometry_model(self, gps: bool, refine: str = "linear") -> str:
+        """ "chain" or "auxiliary" for a run with or without GPS. "auto" gives the chain with
+        `long_run` (whose covariances already carry the long run) and for a `refine` other
+        than "linear" (the only stage the online auxiliary model runs)."""
+        if self.odometry_model == "auto":
+            return "auxiliary" if gps and not self.long_run and refine == "linear" else "chain"
+        return self.odometry_model
 
 
 class LoopClosureConfig(_Frozen):

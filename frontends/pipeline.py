@@ -36,7 +36,7 @@ from frontends.place_recognition import PlaceRecognizer
 from frontends.point_to_line import LineMap, line_map
 from frontends.relative_uncertainty import RelativeUncertainty
 from frontends.scan_registrar import RegisteredScan, ScanRegistrar
-from frontends.uncertainty import OdometryNoiseModel, RegistrationNoise
+from frontends.uncertainty import CausalOdometrySplit, OdometryNoiseModel, RegistrationNoise
 from linslam.errors import InputError, LinslamError
 from linslam.graph import EdgeKind, PoseGraph
 from linslam.outliers.options import Verdict
@@ -167,6 +167,7 @@ class FrontEnd:
         self._step_scans = 0  # scans since the last keyframe
         self._keyframe_lines: LineMap | None = None  # the last keyframe's scan, line-fitted
         self._registration_noise = RegistrationNoise(long_run=c.uncertainty.long_run)
+        self._odometry_split = CausalOdometrySplit()
         self._step_covariances: list[NDArray[np.float64]] = []  # [s - 1]: step s-1 -> s
         self._excess_variance = np.zeros(3)  # (x, y, θ) of the poorly fitted scans since
         self._blind_variance = np.zeros(3)  # the wheel's, over the current blind stretch
@@ -310,7 +311,12 @@ class FrontEnd:
         self._poor_steps = 0
         self._excess_variance = np.zeros(3)
         start = time.perf_counter()
-        index = self.backend.add_keyframe(T_prev_new, covariance)
+        if k > 0 and getattr(self.backend, "takes_odometry_split", False):
+            # the auxiliary-pose model's split, from this step and the ones before it only
+            split = self._odometry_split.split(covariance, disagreement, independent)
+            index = self.backend.add_keyframe(T_prev_new, covariance, *split)
+        else:
+            index = self.backend.add_keyframe(T_prev_new, covariance)
         self.timings.backend_s += time.perf_counter() - start
         if index != k:
             raise LinslamError(

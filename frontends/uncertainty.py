@@ -437,3 +437,39 @@ def auxiliary_odometry(
     ratio = np.clip(drift / np.maximum(own, 1e-300), 1e-6, 1.0)
     walk, registration = split_step_covariance(V, ratio)
     return with_auxiliary_poses(graph, walk + extra, registration)
+
+
+class CausalOdometrySplit:
+    """The auxiliary model's split of each new step's covariance, online: `Σ_w` and the new
+    keyframe's `Σ_a` from the disagreements of the steps so far (the current one included,
+    none after it), as `auxiliary_odometry` does in batch over the steps around each one.
+
+    `drift_variance` over the last `window` disagreements, the ratio to the step's own
+    variance clipped to `[1e-6, 1]`, then `split_step_covariance` of that one step: the new
+    keyframe's `Σ_a` is half of what the drift leaves of `V` (its next step's share is not
+    known yet). A step without a disagreement (warming up, no usable fit) is all drift, and
+    the part of `V` independent of the neighbours (`independent`) goes to the drift whole.
+    """
+
+    def __init__(self, window: int = LONG_RUN_WINDOW) -> None:
+        self._d: deque[NDArray[np.float64]] = deque(maxlen=window)
+
+    def split(
+        self,
+        covariance: NDArray[np.float64],
+        disagreement: NDArray[np.float64] | None,
+        independent: NDArray[np.float64] | None = None,
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """`(Σ_w + independent, Σ_a)` of a step with covariance `covariance` (3x3 each)."""
+        extra = np.zeros((3, 3)) if independent is None else np.asarray(independent, float)
+        V = np.asarray(covariance, dtype=np.float64) - extra
+        own = np.diag(V)
+        if disagreement is None:
+            ratio = np.ones(3)
+        else:
+            self._d.append(np.asarray(disagreement, dtype=np.float64))
+            drift = drift_variance(np.asarray(self._d))
+            # a ratio of zero would make the chain rigid: a millionth is rigid enough
+            ratio = np.clip(drift / np.maximum(own, 1e-300), 1e-6, 1.0)
+        walk, registration = split_step_covariance(V[None], ratio)
+        return walk[0] + extra, registration[1]

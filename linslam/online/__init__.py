@@ -8,15 +8,18 @@ growing.py    GrowingLaplacian: a factor grown by pendant chains and low-rank te
 gps.py        the estimate with GPS fixes, incrementally (warm-started PCG)
 pcg.py        preconditioned conjugate gradients (one loop for every stage)
 gated.py      GatedBackEnd: the §5 outlier filter deciding what enters OnlineBackEnd
+auxiliary.py  AuxiliaryOnlineBackEnd: OnlineBackEnd on the auxiliary-pose odometry model
 stream.py     streaming a whole graph keyframe by keyframe, StreamResult
 """
 
+from linslam.online.auxiliary import AuxiliaryOnlineBackEnd
 from linslam.online.backend import ONLINE_REFINE_CHOICES, GpsFix, OnlineBackEnd
 from linslam.online.gated import BackEndTimings, Closure, GatedBackEnd
 from linslam.online.linear import OnlineStats
 from linslam.online.stream import StreamResult, stream_graph, stream_order
 
 __all__ = [
+    "AuxiliaryOnlineBackEnd",
     "ONLINE_REFINE_CHOICES",
     "BackEndTimings",
     "Closure",

@@ -32,6 +32,7 @@ from numpy.typing import NDArray
 
 from linslam.errors import InputError
 from linslam.graph import EdgeKind, PoseGraph, check_spd_3x3
+from linslam.online.auxiliary import ODOMETRY_MODELS, AuxiliaryOnlineBackEnd
 from linslam.online.backend import OnlineBackEnd
 from linslam.outliers.online import OnlineOutlierFilter
 from linslam.outliers.options import OutlierOptions, Verdict
@@ -71,20 +72,34 @@ class GatedBackEnd:
     Args:
         refine: the solver's stage ("linear", "none", "gauss-newton").
         outliers: the filter's settings; None: no gate (every closure enters).
+        odometry_model: "chain" (default): each step an independent constraint;
+            "auxiliary": an auxiliary pose per keyframe (`linslam.online.auxiliary`), the
+            steps' splits given to `add_keyframe`.
         backend_options: further `OnlineBackEnd` arguments (eps, lag_tolerance, GPS origin).
     """
+
+    #: `add_keyframe` takes the step's drift / registration split (front-ends pass it).
+    takes_odometry_split = True
 
     def __init__(
         self,
         refine: str = "linear",
         outliers: OutlierOptions | None = DEFAULT_OUTLIERS,
+        odometry_model: str = "chain",
         **backend_options,
     ) -> None:
+        if odometry_model not in ODOMETRY_MODELS:
+            raise InputError(
+                f"odometry_model must be one of {', '.join(ODOMETRY_MODELS)}, "
+                f"not {odometry_model!r}"
+            )
         self.refine = refine
+        self.odometry_model = odometry_model
         self._backend_options = backend_options
-        self.solver = OnlineBackEnd(refine=refine, **backend_options)
+        self.solver = self._new_solver()
         self.filter = OnlineOutlierFilter(outliers) if outliers is not None else None
         self.odometry: list[tuple[SE2, NDArray[np.float64]]] = []
+        self._splits: list[tuple[NDArray | None, NDArray | None]] = []  # per keyframe
         self._odometry_ids: list[int] = []  # per keyframe > 0: its odometry's constraint id
         self.closures: list[Closure] = []
         self.gps: list[tuple[int, float, float, float]] = []  # keyframe, lat, lon, sigma
@@ -104,13 +119,33 @@ class GatedBackEnd:
 
     # -- arrivals --
 
-    def add_keyframe(self, T_prev_new: SE2, covariance: np.ndarray) -> int:
+    def _new_solver(self) -> OnlineBackEnd | AuxiliaryOnlineBackEnd:
+        if self.odometry_model == "auxiliary":
+            return AuxiliaryOnlineBackEnd(refine=self.refine, **self._backend_options)
+        return OnlineBackEnd(refine=self.refine, **self._backend_options)
+
+    def _solver_keyframe(self, solver, T, covariance, split) -> int:
+        if self.odometry_model == "auxiliary":
+            return solver.add_keyframe(T, covariance, *split)
+        return solver.add_keyframe(T, covariance)
+
+    def add_keyframe(
+        self,
+        T_prev_new: SE2,
+        covariance: np.ndarray,
+        drift_covariance: np.ndarray | None = None,
+        registration_covariance: np.ndarray | None = None,
+    ) -> int:
         """A keyframe with its pose in the previous keyframe's frame (odometry: trusted);
-        returns its index. The first call's pose and covariance are ignored."""
+        returns its index. The first call's pose and covariance are ignored. The split of
+        the step's covariance into the map's drift and the new keyframe's registration
+        error is used by `odometry_model="auxiliary"` only (None: all drift)."""
         if not isinstance(T_prev_new, SE2):
             T_prev_new = SE2.from_array(check_pose(T_prev_new, f"keyframe {self.num_keyframes}"))
+        split = (drift_covariance, registration_covariance)
         start = time.perf_counter()
-        k = self.solver.add_keyframe(T_prev_new, covariance)
+        k = self._solver_keyframe(self.solver, T_prev_new, covariance, split)
+        self._splits.append(split)
         self.timings.solver_s += time.perf_counter() - start
         if k > 0:
             self._odometry_ids.append(self.num_constraints)
@@ -260,13 +295,13 @@ class GatedBackEnd:
         new back-end (the online back-end cannot take a constraint out)."""
         start = time.perf_counter()
         self.rebuilds += 1
-        solver = OnlineBackEnd(refine=self.refine, **self._backend_options)
+        solver = self._new_solver()
         closures_at: dict[int, list[Closure]] = {}
         for closure in self.closures:
             if closure.in_solver:
                 closures_at.setdefault(max(closure.i, closure.k), []).append(closure)
         for k, (T, covariance) in enumerate(self.odometry):
-            solver.add_keyframe(T, covariance)
+            self._solver_keyframe(solver, T, covariance, self._splits[k])
             for closure in closures_at.get(k, []):
                 solver.add_constraint(
                     closure.i, closure.k, closure.T_ik, closure.covariance, closure.kind

@@ -136,8 +136,12 @@ def simulate_and_estimate(
     backend_options: dict[str, Any] = {
         "gps_origin": GeodeticOrigin(origin.lat_deg, origin.lon_deg, origin.alt_m)
     }
+    odometry_model = frontend_config.uncertainty.resolved_odometry_model(gps_on, config.refine)
     backend = GatedBackEnd(
-        config.refine, OutlierOptions() if config.outliers else None, **backend_options
+        config.refine,
+        OutlierOptions() if config.outliers else None,
+        odometry_model=odometry_model,
+        **backend_options,
     )
     frontend = FrontEnd(frontend_config, backend)
     attacher = _GpsAttacher(GPS_MAX_DT_S)
@@ -284,8 +288,11 @@ def finish_run(
     # the odometry as registrations against a drifting map (an auxiliary pose per keyframe,
     # `linslam.auxiliary`): the linear stage on that graph
     # (a run that stopped at its first keyframe has no odometry to split: no such stage)
+    # (with `uncertainty.long_run` the step covariances already carry the long run: a split
+    # would take the drift out a second time, so that run has no auxiliary stage)
     auxiliary = None
-    if frontend.odometry_constraints:
+    long_run = frontend.config.uncertainty.long_run
+    if frontend.odometry_constraints and not long_run:
         auxiliary = auxiliary_odometry(
             solver_graph,
             [o.disagreement for o in frontend.odometry_constraints],
@@ -297,6 +304,9 @@ def finish_run(
         estimates["linslam_auxiliary"] = auxiliary.keyframe_poses(solution.poses)
     extra = {} if extra is None else dict(extra)
     extra["backend"] = resolved_backend_options(config.refine, backend_options, gps_used)
+    extra["backend"]["odometry_model"] = backend.odometry_model
+    if long_run:
+        extra["auxiliary_stage"] = "skipped: uncertainty.long_run already scales the steps"
     admitted = None
     if gps_used:
         enu_frame.update(stages.poses)

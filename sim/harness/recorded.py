@@ -66,7 +66,10 @@ def estimate_log(
     frontend_config, profile = frontend_config_for_log(log, overrides)
     backend_options: dict[str, Any] = {}  # OnlineBackEnd's defaults, as a simulated run's
     backend = GatedBackEnd(
-        config.refine, OutlierOptions() if config.outliers else None, **backend_options
+        config.refine,
+        OutlierOptions() if config.outliers else None,
+        odometry_model=frontend_config.uncertainty.resolved_odometry_model(False, config.refine),
+        **backend_options,
     )
     frontend = FrontEnd(frontend_config, backend)
     wheel = log.wheel_at_scans()
