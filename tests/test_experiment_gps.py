@@ -93,3 +93,14 @@ def test_the_auxiliary_model_keeps_local_accuracy_with_gps(campus_gps, campus_no
     assert enu["linslam_auxiliary"] <= 1.1 * enu["gtsam_lm_gps_auxiliary"]
     # measured 0.0175 m with GPS and without (1.00x)
     assert ate["linslam_auxiliary"] <= 1.1 * campus_no_gps["ate_m"]["linslam_auxiliary"]
+
+
+def test_gps_does_not_cost_the_online_estimate_local_accuracy(campus_gps, campus_no_gps):
+    """With GPS the online back-end runs the auxiliary-pose model (`uncertainty.odometry_model:
+    auto`, `linslam.online.auxiliary`): GPS must not cost `linslam` local accuracy (issue 13's
+    1.1x), and it stays GTSAM LM + GPS's answer (1.2x aligned, 1.1x ENU)."""
+    on, off = campus_gps["ate_m"]["linslam"], campus_no_gps["ate_m"]["linslam"]
+    # measured 0.0179 m with GPS against 0.0187 without (0.96x; `linslam run`, seed 0)
+    assert on <= 1.1 * off
+    assert on <= 1.2 * campus_gps["ate_m"]["gtsam_lm_gps"]  # measured 0.98x
+    assert campus_gps["ate_enu_m"]["linslam"] <= 1.1 * campus_gps["ate_enu_m"]["gtsam_lm_gps"]

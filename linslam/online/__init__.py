@@ -19,8 +19,8 @@ from linslam.online.linear import OnlineStats
 from linslam.online.stream import StreamResult, stream_graph, stream_order
 
 __all__ = [
-    "AuxiliaryOnlineBackEnd",
     "ONLINE_REFINE_CHOICES",
+    "AuxiliaryOnlineBackEnd",
     "BackEndTimings",
     "Closure",
     "GatedBackEnd",
