@@ -127,8 +127,10 @@ class UncertaintyConfig(_Frozen):
     # constraint; "auxiliary", an auxiliary pose per keyframe (`linslam.online.auxiliary`),
     # each step's covariance split causally into the map's drift and the keyframe's
     # registration error (`CausalOdometrySplit`); "auto": auxiliary when the run has GPS
-    # (without GPS the causal split makes the office loop worse; README "GPS in the loop")
-    odometry_model: Literal["auto", "chain", "auxiliary"] = "auto"
+    # (without GPS the causal split makes the office loop worse). The chain is the default:
+    # with GPS the auxiliary model makes the back-end 7x slower on the campus long loop
+    # (its GPS stages refactorise far more often), README "GPS in the loop"
+    odometry_model: Literal["auto", "chain", "auxiliary"] = "chain"
 
     @model_validator(mode="after")
     def _one_long_run_model(self) -> UncertaintyConfig:

@@ -26,6 +26,19 @@ def campus_gps():
 
 
 @pytest.fixture(scope="module")
+def campus_gps_auxiliary():
+    # the online auxiliary-pose model (opt-in: `uncertainty.odometry_model: auto`)
+    data = simulate_and_estimate(
+        ExperimentConfig(CAMPUS, route="short"),
+        progress=False,
+        threads=1,
+        overrides={"uncertainty": {"odometry_model": "auto"}},
+    )
+    assert data.extra["backend"]["odometry_model"] == "auxiliary"
+    return compute_metrics(data)
+
+
+@pytest.fixture(scope="module")
 def campus_no_gps():
     return compute_metrics(
         _run(ExperimentConfig(CAMPUS, route="short", gps=False, baselines=False))
@@ -95,10 +108,12 @@ def test_the_auxiliary_model_keeps_local_accuracy_with_gps(campus_gps, campus_no
     assert ate["linslam_auxiliary"] <= 1.1 * campus_no_gps["ate_m"]["linslam_auxiliary"]
 
 
-def test_gps_does_not_cost_the_online_estimate_local_accuracy(campus_gps, campus_no_gps):
-    """With GPS the online back-end runs the auxiliary-pose model (`uncertainty.odometry_model:
-    auto`, `linslam.online.auxiliary`): GPS must not cost `linslam` local accuracy (issue 13's
-    1.1x), and it stays GTSAM LM + GPS's answer (1.2x aligned, 1.1x ENU)."""
+def test_gps_does_not_cost_the_online_estimate_local_accuracy(campus_gps_auxiliary, campus_no_gps):
+    """With `uncertainty.odometry_model: auto` and GPS the online back-end runs the
+    auxiliary-pose model (`linslam.online.auxiliary`): GPS must not cost `linslam` local
+    accuracy (issue 13's 1.1x), and it stays GTSAM LM + GPS's answer (1.2x aligned, 1.1x
+    ENU)."""
+    campus_gps = campus_gps_auxiliary
     on, off = campus_gps["ate_m"]["linslam"], campus_no_gps["ate_m"]["linslam"]
     # measured 0.0179 m with GPS against 0.0187 without (0.96x; `linslam run`, seed 0)
     assert on <= 1.1 * off

@@ -138,10 +138,16 @@ def test_long_run_and_the_auxiliary_model_are_refused_together():
     with pytest.raises(ValueError, match="scaled twice"):
         UncertaintyConfig(long_run=True, odometry_model="auxiliary")
     # "auto" falls back to the chain, whose covariances already carry the long run
-    assert UncertaintyConfig(long_run=True).resolved_odometry_model(gps=True) == "chain"
-    assert UncertaintyConfig().resolved_odometry_model(gps=True) == "auxiliary"
-    assert UncertaintyConfig().resolved_odometry_model(gps=False) == "chain"
-    assert UncertaintyConfig().resolved_odometry_model(True, "none") == "chain"
+    auto = UncertaintyConfig(odometry_model="auto")
+    assert (
+        UncertaintyConfig(long_run=True, odometry_model="auto").resolved_odometry_model(gps=True)
+        == "chain"
+    )
+    assert auto.resolved_odometry_model(gps=True) == "auxiliary"
+    assert auto.resolved_odometry_model(gps=False) == "chain"
+    assert auto.resolved_odometry_model(True, "none") == "chain"
+    # the default is the chain, GPS or not (the auxiliary model's cost, README)
+    assert UncertaintyConfig().resolved_odometry_model(gps=True) == "chain"
 
 
 def test_auxiliary_model_refuses_other_refine_stages():
