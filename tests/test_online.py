@@ -12,6 +12,7 @@ from streams import feed_keyframes
 from linslam import SE2, GraphError, InputError, PoseGraph, chi2, read_g2o, solve
 from linslam.gps import GpsOptions
 from linslam.online import OnlineBackEnd, OnlineStats, stream_graph
+from linslam.online.incidence import Incidence, union_of_ranges
 from linslam.online.window import window_solve
 from linslam.refine import express_in_frame_of, linear_positions
 from linslam.se2 import between_batch, wrap_angle
@@ -243,6 +244,33 @@ def test_local_solves_keep_every_estimate_within_the_budget_of_the_last_full_sol
     assert position < 1e-9 and heading < 1e-9
 
 
+def test_incidence_finds_the_constraints_touching_keyframes_as_a_mask_over_all_would():
+    # A growing chain with random closures to older keyframes, queried as it grows (the
+    # index rebuilt past its tail share, the newest constraints scanned in between).
+    rng = np.random.default_rng(1)
+    incidence, ei, ek = Incidence(), [], []
+    for n in range(2, 3000):
+        ei.append(n - 2)
+        ek.append(n - 1)
+        if rng.random() < 0.3:
+            ei.append(n - 1)
+            ek.append(int(rng.integers(0, n - 1)))
+        if n % 7 == 0:
+            i, k = np.array(ei), np.array(ek)
+            nodes = np.unique(rng.integers(0, n, size=int(rng.integers(1, 50))))
+            free = np.zeros(n, dtype=bool)
+            free[nodes] = True
+            np.testing.assert_array_equal(
+                incidence.touching(i, k, n, nodes), np.flatnonzero(free[i] | free[k])
+            )
+    first = rng.integers(0, 100, 60)
+    stop = first + rng.integers(-3, 10, 60)  # some empty
+    covered = np.zeros(120, dtype=bool)
+    for a, b in zip(first, stop, strict=True):
+        covered[a:b] = True
+    np.testing.assert_array_equal(union_of_ranges(first, stop), np.flatnonzero(covered))
+
+
 def window_of(free: NDArray, n: int, i: NDArray, k: NDArray, x: NDArray, **given):
     """`window_solve` on the keyframes `free` of a graph, its constraints `(i, k)` and
     values `x` (`(n, d, c)`): gathers each constraint's ends as the online stage does."""
@@ -388,6 +416,23 @@ def test_coincident_sets_and_similarity_rows_match_the_batch_structures():
         return (system.L.conj().T @ (system.L.multiply(system.weight[:, None]))).toarray()
 
     np.testing.assert_allclose(normal(online), normal(batch), rtol=1e-10, atol=1e-10)
+
+
+def test_the_seed_asked_mid_stream_equals_the_seed_asked_only_at_the_end():
+    # Processes 1-2 run over the arrivals when the seed is asked for; asking early (then
+    # going on) and asking only at the end give the same sets and rows, and the same
+    # estimate up to the incremental solve's round-off (measured 1.8e-13).
+    graph = synthetic_graph(120, seed=9, noise=True).graph
+    early, late = OnlineBackEnd(), OnlineBackEnd()
+    for j in feed_keyframes(early, graph):
+        if j % 17 == 0:
+            early.seed_estimate()
+    stream_graph_into(late, graph)
+    np.testing.assert_array_equal(early.reduced_graph().group, late.reduced_graph().group)
+    np.testing.assert_array_equal(
+        early.similarity_system().L.toarray(), late.similarity_system().L.toarray()
+    )
+    np.testing.assert_allclose(early.seed_estimate(), late.seed_estimate(), rtol=0, atol=1e-12)
 
 
 def test_a_keyframe_that_joins_a_set_adds_no_position_unknown():

@@ -2,8 +2,10 @@
 
 `OnlineBackEnd` wires three stages over one record of what arrived (`arrivals.Arrivals`):
 
-- the seed's Processes 1 and 2 on arrival (`seed.SeedSystem`): coincident sets and the
-  rows of `L p = 0`, so that the seed's estimate never needs a rebuild;
+- the seed's Processes 1 and 2 (`seed.SeedSystem`): coincident sets and the rows of
+  `L p = 0`, grown over the arrivals in their order, so that the seed's estimate never
+  needs a rebuild; run when the seed is first asked for (its estimate, sets, rows or GPS
+  variances) over what arrived since, since `refine="linear"` never reads it;
 - the incremental linear estimate (`linear.IncrementalLinear`, `refine="linear"`, the
   default): headings, their joint correction by the translations, then positions, on grown
   factors, equal to the batch's linear stage (tests/test_online.py);
@@ -140,7 +142,15 @@ class OnlineBackEnd:
         self.correction_max = int(correction_max)
         self.reweight_max_extra = int(reweight_max_extra)
         self._arrivals = Arrivals()
-        self._seed = SeedSystem(self._arrivals, eps)
+        self._seed_system = SeedSystem(self._arrivals, eps)
+        # Per constraint, what Processes 1-2 read of it, until they have run over it
+        # (`_seed`): the keyframe it attached (-1: a closure), that keyframe's step, its
+        # covariance. Recording them costs a few appends; the processes, ~0.25 ms.
+        self._seed_done = 0
+        self._seed_keyframe = Rows(dtype=np.intp)
+        self._seed_step = Rows((3,))
+        self._seed_cov = Rows((3, 3))
+        self._seed_error: Exception | None = None
         self._linear = IncrementalLinear(
             self._arrivals, max_extra, lag_tolerance, self.correction_max,
             self.reweight_max_extra, joint_headings, joint_growth, defer_tolerance,
@@ -177,6 +187,27 @@ class OnlineBackEnd:
     def num_sets(self) -> int:
         return self._seed.num_sets
 
+    @property
+    def _seed(self) -> SeedSystem:
+        """The seed's system with Processes 1-2 run over every arrival (in arrival order)."""
+        seed = self._seed_system
+        if self._seed_error is not None:
+            raise self._seed_error
+        m = self._arrivals.num_constraints
+        keyframe, step, cov = self._seed_keyframe.data, self._seed_step.data, self._seed_cov.data
+        try:
+            for e in range(self._seed_done, m):
+                seed.add_variance(cov[e])
+                if keyframe[e] >= 0:
+                    seed.add_keyframe(int(keyframe[e]), e, step[e], cov[e])
+                else:
+                    seed.add_constraint(e)
+                self._seed_done = e + 1
+        except Exception as error:  # the seed's buffers are partly written: keep refusing
+            self._seed_error = error
+            raise
+        return seed
+
     # --- arrivals --------------------------------------------------------------------------
 
     def add_keyframe(self, T_prev_new: SE2, covariance: np.ndarray) -> int:
@@ -188,7 +219,7 @@ class OnlineBackEnd:
         if n == 0:
             self._linear.add_first_keyframe()
             self._arrivals.add_keyframe(-1)
-            self._seed.add_first_keyframe()
+            self._seed_system.add_first_keyframe()
             return 0
         where = f"keyframe {n}"
         T = check_pose(T_prev_new, where)
@@ -202,10 +233,11 @@ class OnlineBackEnd:
         n = self.num_keyframes
         e = self._arrivals.add_constraint(i, k, T_ik, info, EdgeKind.ODOMETRY)
         self._linear.add_weights(e, T_ik, cov, turns=0.0)
-        self._seed.add_variance(cov)
         self._linear.add_keyframe(e, T_prev_new)
         self._arrivals.add_keyframe(e)
-        self._seed.add_keyframe(n, e, T_prev_new, cov)
+        self._seed_keyframe.append(n)
+        self._seed_step.append(T_prev_new)
+        self._seed_cov.append(cov)
 
     def add_constraint(
         self, i: int, k: int, T_ik: SE2, covariance: np.ndarray, kind: EdgeKind = EdgeKind.LOOP
@@ -227,9 +259,10 @@ class OnlineBackEnd:
         turns = self._linear.turns_of(i, k, T)
         e = self._arrivals.add_constraint(i, k, T, info, kind)
         self._linear.add_weights(e, T, cov, turns)
-        self._seed.add_variance(cov)
         self._linear.add_constraint(e, i, k)
-        self._seed.add_constraint(e)
+        self._seed_keyframe.append(-1)
+        self._seed_step.append((0.0, 0.0, 0.0))
+        self._seed_cov.append(cov)
         return e
 
     def add_gps(self, keyframe: int, lat_deg: float, lon_deg: float, sigma_m: float) -> None:
@@ -389,7 +422,7 @@ class OnlineBackEnd:
     @property
     def seed_stats(self):
         """The work of the incremental seed solve (`linslam.online.chain.SolveStats`)."""
-        return self._seed.stats
+        return self._seed_system.stats
 
     def graph(self) -> PoseGraph:
         """The pose graph so far (keyframe ids 0..N-1, constraints in arrival order)."""

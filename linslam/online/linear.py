@@ -46,6 +46,7 @@ from numpy.typing import NDArray
 from linslam.cost import chi2
 from linslam.online.arrivals import Arrivals
 from linslam.online.growing import GrowingLaplacian
+from linslam.online.incidence import Incidence, union_of_ranges
 from linslam.online.pcg import preconditioned_cg
 from linslam.online.window import window_solve
 from linslam.pose_system import PosePattern, PositionPattern
@@ -179,6 +180,7 @@ class IncrementalLinear:
         self._since_edges = 0  # constraints at the last solve, full or local
         self._since_nodes = 0  # keyframes at the last solve, full or local
         self._local_index = np.zeros(0, dtype=np.intp)  # see `_window_index`
+        self._incidence = Incidence()  # the constraints touching a local solve's region
         self.solve_tolerance = solve_tolerance
         self.defer_tolerance = defer_tolerance
         self._solved_chi2 = 0.0  # χ² of the last solve's estimate on the constraints it had
@@ -251,34 +253,34 @@ class IncrementalLinear:
         return float(round((theta[k] - theta[i] - T[2]) / TWO_PI))
 
     def add_weights(self, e: int, T, cov: NDArray, turns: float) -> None:
-        """The weights of constraint `e`, which just arrived, from its covariance."""
-        self._w_theta.append(1.0 / cov[2, 2])
-        a, b, d = cov[0, 0], cov[0, 1], cov[1, 1]
+        """The weights of constraint `e`, which just arrived, from its covariance (scalar
+        arithmetic on Python floats: one constraint's handful of numbers costs less so than
+        as arrays)."""
+        (a, b, _), (_, d, _), (_, _, var_theta) = cov.tolist()
+        tx, ty, tt = T.tolist() if isinstance(T, np.ndarray) else (T[0], T[1], T[2])
+        self._w_theta.append(1.0 / var_theta)
         det = a * d - b * b
-        lam = np.array([[d / det, -b / det], [-b / det, a / det]])
-        self._lam.append(lam)
+        l00, l01, l11 = d / det, -b / det, a / det
+        self._lam.append(((l00, l01), (l01, l11)))
         # R(φ) Λ R(φ)ᵀ = μ I + [[Re z, Im z], [Im z, -Re z]] with z = e^{2iφ}(α + iβ): with
         # φ = θ_i + θ_ik, z = e^{2iθ_i} κ (module docstring, "complex weights").
-        self._mu.append(0.5 * (lam[0, 0] + lam[1, 1]))
+        self._mu.append(0.5 * (l00 + l11))
         self._kappa.append(
-            complex(0.5 * (lam[0, 0] - lam[1, 1]), lam[0, 1]) * complex(math.cos(2 * T[2]),
-            math.sin(2 * T[2]))
-        )  # fmt: skip
+            complex(0.5 * (l00 - l11), l01) * complex(math.cos(2 * tt), math.sin(2 * tt))
+        )
         self._turns.append(turns)
         self._chi2_e.append(0.0)  # an odometry constraint is met exactly by composition
-        self._t_c.append(complex(T[0], T[1]))
-        cm, sm = math.cos(T[2]), math.sin(T[2])
-        self._measured.append((cm * T[0] + sm * T[1], cm * T[1] - sm * T[0], cm, sm))
+        self._t_c.append(complex(tx, ty))
+        cm, sm = math.cos(tt), math.sin(tt)
+        self._measured.append((cm * tx + sm * ty, cm * ty - sm * tx, cm, sm))
         if self._ratio is not None:
-            ratio = lam[0, 0] * cov[2, 2]  # position weight / heading weight
+            ratio = l00 * var_theta  # position weight / heading weight
             if self._ratio == 0.0:
                 self._ratio = ratio
             elif abs(ratio - self._ratio) > 1e-12 * self._ratio:
                 self._ratio = None
                 self._positions_stale = True  # its own factor from now on
-        if self._isotropic and (
-            abs(lam[0, 0] - lam[1, 1]) > 1e-12 * lam[0, 0] or abs(lam[0, 1]) > 1e-12 * lam[0, 0]
-        ):
+        if self._isotropic and (abs(l00 - l11) > 1e-12 * l00 or abs(l01) > 1e-12 * l00):
             self._isotropic = False
             self._positions_stale = True  # switch to 2x2 blocks and PCG
 
@@ -396,8 +398,9 @@ class IncrementalLinear:
         constraint touching the region is recomputed; the others' is unchanged): the same
         bound as a waiting estimate's, `χ² ≤ (1 + defer_tolerance) χ²_solved`. Else the
         region is doubled while all the regions' constraints together stay under half the
-        graph's (a count, not a clock: the same stream gives the same estimates on any
-        machine), then the full solve is left to do.
+        graph's and the last doubling lowered the excess by at least the gap left (counts
+        and χ², not a clock: the same stream gives the same estimates on any machine), then
+        the full solve is left to do.
         """
         n, m = self._arrivals.num_keyframes, self._arrivals.num_constraints
         ei, ek = self._ei.view, self._ek.view
@@ -409,26 +412,24 @@ class IncrementalLinear:
         reach = n - start
         budget = LOCAL_SHARE * self.defer_tolerance * self._solved_chi2
         spent = 0  # constraints assembled by the tries so far
+        previous = math.inf  # the last try's excess (none yet: the first doubling is tried)
         while True:
+            # Everything here is of the region's size (`Incidence`), not the graph's.
             lo = max(1, n - 2 * reach)
-            free = np.zeros(n, dtype=bool)
-            free[lo:] = True
+            touching = self._incidence.touching(ei, ek, n, np.arange(lo, n))
             # The places the region's closures return to, `reach` keyframes either side.
-            touching = np.flatnonzero(free[ei] != free[ek])
-            old = np.where(free[ei[touching]], ek[touching], ei[touching])
-            old = old[old > 0]
-            if len(old):
-                marks = np.zeros(n + 1, dtype=np.intp)
-                np.add.at(marks, np.maximum(old - reach, 1), 1)
-                np.add.at(marks, np.minimum(old + reach + 1, n), -1)
-                free |= np.cumsum(marks[:n]) > 0
-            nodes = np.flatnonzero(free)
-            edges = np.flatnonzero(free[ei] | free[ek])
-            kept = self._window_estimate(nodes, n, edges, budget)
+            old = np.concatenate([ei[touching], ek[touching]])
+            old = old[(old < lo) & (old > 0)]
+            nodes = union_of_ranges(
+                np.concatenate([[lo], np.maximum(old - reach, 1)]),
+                np.concatenate([[n], np.minimum(old + reach + 1, n)]),
+            )
+            edges = self._incidence.touching(ei, ek, n, nodes)
+            excess = self._window_estimate(nodes, n, edges, budget)
             spent += len(edges)
             self.stats.local_windows += 1
             self.stats.local_keyframes += len(nodes)
-            if kept:
+            if excess <= budget:
                 self._since_edges, self._since_nodes = m, n
                 first = int(nodes[0])
                 self._poses_valid = min(self._poses_valid, first)
@@ -436,16 +437,23 @@ class IncrementalLinear:
                 return True
             # Twice the reach costs about twice as much (4x the window's keyframes at most);
             # tried while all the tries together assemble under half the graph's constraints
-            # (a window's solve costs about its constraints' share of a full one).
+            # (a window's solve costs about its constraints' share of a full one), and while
+            # the last doubling lowered the excess by at least the gap left: the next one,
+            # over twice the region, is then expected to close it. A doubling that gains
+            # less meets the floor of the constraints' own noise since the full solve,
+            # which no region removes (measured: docs/decisions.md).
+            gain, gap = previous - excess, excess - budget
+            previous = excess
             reach *= 2
-            if lo == 1 or spent + 2 * len(edges) > 0.5 * m:
+            if lo == 1 or spent + 2 * len(edges) > 0.5 * m or gain < gap:
                 self.stats.local_failures += 1
                 return False
 
-    def _window_estimate(self, nodes: NDArray, n: int, edges: NDArray, budget: float) -> bool:
-        """Both stages on the keyframes `nodes` (`_solve_local`); written to the estimate and
-        True if its χ² excess over the last full solve stays within `budget`. Only the
-        constraints touching the window are read (their ends' values gathered)."""
+    def _window_estimate(self, nodes: NDArray, n: int, edges: NDArray, budget: float) -> float:
+        """Both stages on the keyframes `nodes` (`_solve_local`); returns the estimate's χ²
+        excess over the last full solve (inf: an integer to re-unwrap), and writes the
+        estimate if that stays within `budget`. Only the constraints touching the window
+        are read (their ends' values gathered)."""
         ei, ek = self._ei.data[edges], self._ek.data[edges]
         local = self._window_index(n)
         local[nodes] = np.arange(len(nodes))
@@ -464,7 +472,7 @@ class IncrementalLinear:
         ls_i = np.where(free_a, new_ls[a], ls_i)
         ls_k = np.where(free_b, new_ls[b], ls_k)
         if np.abs(ls_k - ls_i - d_theta).max() > math.pi:
-            return False  # an integer to re-unwrap: the full solve does it
+            return math.inf  # an integer to re-unwrap: the full solve does it
         new_theta = new_ls + correction[nodes]
         theta_i = np.where(free_a, new_theta[a], theta[ei])
         theta_k = np.where(free_b, new_theta[b], theta[ek])
@@ -490,13 +498,13 @@ class IncrementalLinear:
         )
         excess = self._deferred_chi2 - float(self._chi2_e.data[edges].sum()) + float(chi2_new.sum())
         if excess > budget:
-            return False
+            return excess
         self._chi2_e.data[edges] = chi2_new
         self._deferred_chi2 = excess
         self._theta.data[nodes] = new_theta
         self._xy.data[nodes] = new_xy
         self._exact = False
-        return True
+        return excess
 
     def _window_index(self, n: int) -> NDArray:
         """A keyframe -> window index map of at least `n` entries, all -1 (kept between
