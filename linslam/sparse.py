@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import contextvars
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Literal
@@ -338,13 +338,15 @@ def solve_normal(
     return SparseCholesky.from_matrix(normal, what, ordering, block).solve(rhs)
 
 
-def solve_triplets(
-    rows: NDArray, cols: NDArray, values: NDArray, size: int, rhs: NDArray, what: str
-) -> NDArray:
-    """`A⁻¹ rhs` for the lower-triangle triplets of a small real SPD `A` (duplicates summed),
-    factored and solved by one CHOLMOD call and not kept: for systems solved once, where
-    `SparseCholesky`'s setup costs 3x as much (1,000-keyframe windows of the spread world:
-    4.2 ms against 1.5 ms for factor and solve, `linslam.online.window`)."""
+def factor_triplets(
+    rows: NDArray, cols: NDArray, values: NDArray, size: int, what: str
+) -> Callable[[NDArray], NDArray]:
+    """`rhs -> A⁻¹ rhs` for the lower-triangle triplets of a small real SPD `A` (duplicates
+    summed), factored by CHOLMOD and not recorded: for small systems solved for a few
+    right-hand sides known one after the other (the online local solve's headings, then its
+    positions on the same window), where `SparseCholesky`'s setup costs 3x as much
+    (1,000-keyframe windows of the spread world: 4.2 ms against 1.5 ms for factor and
+    solve, `linslam.online.window`)."""
     cvxopt = _cvxopt()
     A = cvxopt.spmatrix(
         cvxopt.matrix(np.asarray(values, dtype=np.float64)),
@@ -352,16 +354,24 @@ def solve_triplets(
         cvxopt.matrix(np.asarray(cols, dtype=np.int64)),
         (size, size),
     )
-    X = cvxopt.matrix(np.ascontiguousarray(rhs, dtype=np.float64))
     try:
-        _cholmod(cvxopt.cholmod.linsolve, A, X, uplo="L")
+        factor = _cholmod(cvxopt.cholmod.symbolic, A, uplo="L")
+        _cholmod(cvxopt.cholmod.numeric, A, factor)
     except ArithmeticError:
         raise SolverError(
             f"the {what} system is not positive definite; is the graph localizable?"
         ) from None
     except MemoryError:
         raise _out_of_memory(what, size, len(rows)) from None
-    x = np.array(X)
-    if not np.isfinite(x).all():
-        raise SolverError(f"the {what} system gave a non-finite solution; the graph is degenerate")
-    return x
+
+    def solve(rhs: NDArray) -> NDArray:
+        X = cvxopt.matrix(np.ascontiguousarray(rhs, dtype=np.float64))
+        _cholmod(cvxopt.cholmod.solve, factor, X)
+        x = np.array(X)
+        if not np.isfinite(x).all():
+            raise SolverError(
+                f"the {what} system gave a non-finite solution; the graph is degenerate"
+            )
+        return x
+
+    return solve

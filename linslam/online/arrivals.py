@@ -48,17 +48,23 @@ class Arrivals:
         return e
 
     def graph(self) -> PoseGraph:
-        """The pose graph so far (keyframe ids 0..N-1, constraints in arrival order)."""
+        """The pose graph so far (keyframe ids 0..N-1, constraints in arrival order).
+
+        Built without `PoseGraph.from_edges`'s validation: every constraint was checked when
+        it arrived (ends, pose, covariance), and at 10^5 constraints the information
+        matrices' check cost ~70 ms per graph, asked for at every joint heading correction.
+        """
         if self._graph is None:
             n = self.num_keyframes
             if n == 0:
                 raise InputError("the online back-end has no keyframes yet")
-            self._graph = PoseGraph.from_edges(
-                np.arange(n),
-                self.ei.view.copy(),
-                self.ek.view.copy(),
-                self.T.view.copy(),
+            self._graph = PoseGraph(
+                node_ids=np.arange(n, dtype=np.int64),
+                edge_i=self.ei.view.copy(),
+                edge_k=self.ek.view.copy(),
+                T_ik=self.T.view.copy(),
                 information=self.info.view.copy(),
                 kind=self.kind.view.copy(),
+                _index=dict(zip(range(n), range(n), strict=True)),
             )
         return self._graph

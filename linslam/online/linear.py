@@ -48,7 +48,7 @@ from linslam.online.arrivals import Arrivals
 from linslam.online.growing import GrowingLaplacian
 from linslam.online.incidence import Incidence, union_of_ranges
 from linslam.online.pcg import preconditioned_cg
-from linslam.online.window import window_solve
+from linslam.online.window import WindowSystem
 from linslam.pose_system import PosePattern, PositionPattern
 from linslam.refine import joint_heading_correction, linear_positions, poses_from
 from linslam.rows import Rows
@@ -465,10 +465,10 @@ class IncrementalLinear:
         w = self._w_theta.data[edges]
         d_theta = self._T.data[edges, 2] + TWO_PI * self._turns.data[edges]
         ls_i, ls_k = theta[ei] - correction[ei], theta[ek] - correction[ek]
-        new_ls = window_solve(
-            len(nodes), a, b, w[:, None, None], d_theta[:, None, None], ls_i[:, None, None],
-            ls_k[:, None, None], "online heading (window)",
-        )[:, 0, 0]  # fmt: skip
+        headings = WindowSystem(len(nodes), a, b, w[:, None, None], "online heading (window)")
+        new_ls = headings.solve(d_theta[:, None, None], ls_i[:, None, None], ls_k[:, None, None])[
+            :, 0, 0
+        ]
         ls_i = np.where(free_a, new_ls[a], ls_i)
         ls_k = np.where(free_b, new_ls[b], ls_k)
         if np.abs(ls_k - ls_i - d_theta).max() > math.pi:
@@ -481,16 +481,21 @@ class IncrementalLinear:
         d_xy = rotation * self._t_c.data[edges]
         xy = self._xy.data
         target = np.stack([d_xy.real, d_xy.imag], -1)
-        if self._isotropic:  # one scalar Laplacian, x and y as two right-hand sides
+        shape = (-1, 1, 2)  # isotropic: one scalar Laplacian, x and y as two right-hand sides
+        if self._isotropic and self._ratio is not None:
+            # Position weights a multiple of the heading weights: the same minimiser, so
+            # the heading factor serves the positions too (as in `_solve`).
+            positions = headings
+        elif self._isotropic:
             W = self._lam.data[edges, 0, 0][:, None, None]
-            shape = (-1, 1, 2)
+            positions = WindowSystem(len(nodes), a, b, W, "online position (window)")
         else:
             W = _weight_blocks(self._mu.data[edges], rotation * rotation * self._kappa.data[edges])
+            positions = WindowSystem(len(nodes), a, b, W, "online position (window)")
             shape = (-1, 2, 1)
-        new_xy = window_solve(
-            len(nodes), a, b, W, target.reshape(shape), xy[ei].reshape(shape),
-            xy[ek].reshape(shape), "online position (window)",
-        ).reshape(-1, 2)  # fmt: skip
+        new_xy = positions.solve(
+            target.reshape(shape), xy[ei].reshape(shape), xy[ek].reshape(shape)
+        ).reshape(-1, 2)
         p_i = np.where(free_a[:, None], new_xy[a], xy[ei])
         p_k = np.where(free_b[:, None], new_xy[b], xy[ek])
         chi2_new = self._chi2_of(
