@@ -230,15 +230,15 @@ def test_local_solves_keep_every_estimate_within_the_budget_of_the_last_full_sol
         if j % 150 == 149:
             against_batch.append(score / solve(so_far, refine="linear").chi2)
     stats = backend.stats
-    assert 1.0 < worst <= 1.1 * (1 + 1e-9)  # measured 1.09994
+    assert 1.0 < worst <= 1.1 * (1 + 1e-9)  # measured 1.0989 (1.09994 before the gain rule)
     # Against the batch linear stage of the graph so far, every 150 keyframes: measured
-    # worst 1.114 (1.111 with local solves off).
+    # worst 1.106 (1.111 with local solves off).
     assert max(against_batch) < 1.3
-    assert stats.local_solves > 0.5 * stats.solves  # measured 87 local, 73 full
+    assert stats.local_solves > 0.5 * stats.solves  # measured 87 local, 72 full
     # Regions past the budget were given up for a full solve (measured 71 times).
     assert stats.local_failures > 0 and stats.local_windows > stats.local_solves
     full = stream_graph(graph, local_solves=False).stats
-    assert stats.solves < 0.7 * full.solves  # measured 73 against 144
+    assert stats.solves < 0.7 * full.solves  # measured 72 against 144
     final = backend.estimate(exact=True)
     position, heading = relative_difference(final, solve(graph, refine="linear").poses)
     assert position < 1e-9 and heading < 1e-9
