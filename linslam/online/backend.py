@@ -145,7 +145,8 @@ class OnlineBackEnd:
         self._seed_system = SeedSystem(self._arrivals, eps)
         # Per constraint, what Processes 1-2 read of it, until they have run over it
         # (`_seed`): the keyframe it attached (-1: a closure), that keyframe's step, its
-        # covariance. Recording them costs a few appends; the processes, ~0.25 ms.
+        # covariance. Recording them costs three appends; the processes, most of what the
+        # arrival work cost before (docs/decisions.md, "the arrival work ... cut").
         self._seed_done = 0
         self._seed_keyframe = Rows(dtype=np.intp)
         self._seed_step = Rows((3,))
