@@ -10,8 +10,9 @@ route with GPS on.
 `--all` runs every route of every world in `worlds/` (or those `--routes` names) once, GPS
 on wherever the world has it, baselines off, and prints one table: simulated seconds, the
 loop's wall and process CPU seconds, the real-time factor by each, each module's share of the
-loop (from the pipeline's own timers; "other" is the rest: mostly the keyframe covariances'
-second registration and line maps, then keyframing and the loop's glue), keyframes, closures
+loop (from the pipeline's own timers; "odometry" includes the keyframe steps' second
+registration, which the registrar makes; "other" is the rest: the keyframe covariances'
+bookkeeping, keyframing and the loop's glue), keyframes, closures
 sent (and how many the solver admitted off the ground truth by 0.3 m / 2°), linslam's aligned
 ATE, and digests of the keyframes, the closures and the online estimate (equal digests:
 bit-identical results). `--json` keeps the rows; `--against` a file
@@ -20,8 +21,11 @@ this command with `--json` from that folder) adds the speed-up by wall and CPU t
 whether keyframes, closures and estimates are identical. On two cores the simulator and
 the odometry run in a worker process ahead of the loop (`sim.harness.overlap`, the same
 results); `--inline` runs them in the loop's process. The CPU seconds are both processes'
-either way; with the worker, the shares of simulation and odometry are of the worker's own
-time and overlap the rest (their sum exceeds 100 %, "other" is then meaningless).
+either way ("worker CPU s": the worker's part; "RTF slower process": simulated seconds over
+the CPU seconds of the busier of the two processes, the real-time factor a quiet 2-core
+machine would reach at best, whatever the load while measuring); with the worker, the shares
+of simulation and odometry are of the worker's own time and overlap the rest (their sum
+exceeds 100 %, "other" is then meaningless).
 
 Without `--all`, the office world's route (720-beam lidar at 10 Hz) is run three ways,
 measured in the same process, each `--repeats` times (the fastest run counts: the machine is
@@ -148,6 +152,7 @@ def _route_row(world_path: Path, route: str, overlap: bool | None = None) -> dic
         "simulated_s": float(data.duration_s),
         "wall_s": float(t.loop_wall_s),
         "cpu_s": float(t.loop_cpu_s),
+        "worker_cpu_s": float(t.worker_cpu_s),
         "load": float(os.getloadavg()[0]),
         "overlapped": bool(t.overlapped),
         "waited_s": float(t.waited_s),
@@ -169,7 +174,8 @@ def _route_row(world_path: Path, route: str, overlap: bool | None = None) -> dic
 
 def _table(rows: list[dict], against: dict[str, dict] | None) -> None:
     header = (
-        "| route | GPS | simulated s | wall s | CPU s | RTF wall | RTF CPU | load | "
+        "| route | GPS | simulated s | wall s | CPU s | worker CPU s | RTF wall | RTF CPU | "
+        "RTF slower process | load | "
         + " | ".join(_MODULES)
         + " | other | keyframes | closures (false admitted) | ATE m |"
     )
@@ -178,10 +184,12 @@ def _table(rows: list[dict], against: dict[str, dict] | None) -> None:
     print(header)
     print("|" + "---|" * (header.count("|") - 1))
     for r in rows:
+        worker = r.get("worker_cpu_s", 0.0)  # 0: inline (or a file from before the column)
         line = (
             f"| {r['route']} | {'on' if r['gps'] else '-'} | {r['simulated_s']:.1f} | "
-            f"{r['wall_s']:.1f} | {r['cpu_s']:.1f} | {r['simulated_s'] / r['wall_s']:.1f} | "
-            f"{r['simulated_s'] / r['cpu_s']:.1f} | {r['load']:.1f} | "
+            f"{r['wall_s']:.1f} | {r['cpu_s']:.1f} | {worker:.1f} | "
+            f"{r['simulated_s'] / r['wall_s']:.1f} | {r['simulated_s'] / r['cpu_s']:.1f} | "
+            f"{r['simulated_s'] / max(worker, r['cpu_s'] - worker):.1f} | {r['load']:.1f} | "
             + " | ".join(f"{r['shares'][m]:.0%}" for m in (*_MODULES, "other"))
             + f" | {r['keyframes']} | {r['closures']} ({r.get('false_admitted', '?')}) | "
             f"{r['ate_m']:.4f} |"

@@ -25,7 +25,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy import ndimage
 
 from linslam.se2 import SE2
 
@@ -35,6 +34,19 @@ _QUANTUM = 255
 #: Cells of zero likelihood around the map: exp(-d²/2) < 1/(2·255) from 3.4 cells on, so the
 #: border reads exactly 0 and a point clipped onto it scores nothing.
 _BORDER_CELLS = 4
+#: The largest squared distance (cells²) whose likelihood byte is not 0:
+#: rint(255 exp(-s/2)) >= 1 iff s <= 2 ln(510) = 12.5.
+_REACH_SQUARED = int(2.0 * math.log(2 * _QUANTUM))
+#: The cell offsets (d², dr, dc) within that reach, farthest first.
+_OFFSETS = sorted(
+    (
+        (dr * dr + dc * dc, dr, dc)
+        for dr in range(-4, 5)
+        for dc in range(-4, 5)
+        if dr * dr + dc * dc <= _REACH_SQUARED
+    ),
+    reverse=True,
+)
 #: Blocks scored at once (bounds the temporary (blocks x points) index arrays to ~10 MB).
 _CHUNK = 4096
 
@@ -45,6 +57,30 @@ class Placement:
 
     T: SE2
     score: float
+
+
+def _likelihood(cells: NDArray[np.int64], shape: tuple[int, int]) -> NDArray[np.uint8]:
+    """The quantised likelihood `rint(255 exp(-d²/2))` of a grid of `shape` (rows, columns),
+    d the distance (cells) from each cell to the nearest of `cells` (x = column, y = row).
+
+    Exactly what a Euclidean distance transform of the whole grid gives, computed only where
+    it is not zero: beyond `_REACH_SQUARED` the byte is 0, so each cell's squared distance is
+    the smallest over the occupied cells within that reach (offsets applied farthest first,
+    so the nearest is written last). An 80 m scan's map covers ~10⁶ cells of which a few
+    thousand are near a point: the transform of all of them was half of building a grid."""
+    rows, columns = shape
+    occupied = np.unique(cells[:, 1] * columns + cells[:, 0])
+    r, c = np.divmod(occupied, columns)
+    squared = np.full(rows * columns, _REACH_SQUARED + 1, dtype=np.uint8)
+    for d2, dr, dc in _OFFSETS:
+        rr, cc = r + dr, c + dc
+        inside = (rr >= 0) & (rr < rows) & (cc >= 0) & (cc < columns)
+        squared[rr[inside] * columns + cc[inside]] = d2
+    near = np.flatnonzero(squared <= _REACH_SQUARED)
+    distance = np.sqrt(squared[near].astype(np.float64))  # as the transform's: √ of an integer
+    likelihood = np.zeros(rows * columns, dtype=np.uint8)
+    likelihood[near] = np.rint(_QUANTUM * np.exp(-0.5 * distance**2)).astype(np.uint8)
+    return likelihood.reshape(rows, columns)
 
 
 class CorrelativeGrid:
@@ -60,11 +96,8 @@ class CorrelativeGrid:
         lo = map_xy.min(axis=0) - border
         hi = map_xy.max(axis=0) + border
         shape = np.ceil((hi - lo) / resolution_m).astype(int) + 1
-        free = np.ones((shape[1], shape[0]), dtype=bool)
         cells = np.floor((map_xy - lo) / resolution_m + 0.5).astype(int)
-        free[cells[:, 1], cells[:, 0]] = False
-        distance = ndimage.distance_transform_edt(free)  # in cells
-        likelihood = np.rint(_QUANTUM * np.exp(-0.5 * distance**2)).astype(np.uint8)
+        likelihood = _likelihood(cells, (int(shape[1]), int(shape[0])))
         self.origin = lo
         self.resolution_m = float(resolution_m)
         self._levels: list[NDArray[np.uint8]] = [likelihood]

@@ -144,7 +144,11 @@ class FrontEnd:
 
     def __post_init__(self) -> None:
         c = self.config
-        self._registrar = ScanRegistrar(c.odometry)
+        # the keyframes and their steps' fits are made with the registration (as in a
+        # `sim.harness.overlap` worker), so both paths compute the same in the same order
+        self._registrar = ScanRegistrar(
+            c.odometry, c.keyframes, step_fits=c.uncertainty.from_registration
+        )
         # the odometry's state after the newest scan (`RegisteredScan`)
         self._wheel_sigma: tuple[float, float] | None = None
         self._typical_fit: tuple[float, float, float] | None = None
@@ -246,7 +250,18 @@ class FrontEnd:
             self._excess_variance += self._blind_variance
             self._blind_variance = np.zeros(3)
 
-        if not self._keyframer.is_keyframe(step.T_odom_base):
+        made = scan.keyframe
+        if made is not None and made.step_fits != c.uncertainty.from_registration:
+            raise LinslamError(
+                "the scan registrar fits keyframe steps "
+                f"{'but' if made.step_fits else 'not, but'} this front-end's "
+                "uncertainty.from_registration is "
+                f"{c.uncertainty.from_registration}: give the registrar the front-end's settings"
+            )
+        is_keyframe = (
+            made.is_keyframe if made is not None else self._keyframer.is_keyframe(step.T_odom_base)
+        )
+        if not is_keyframe:
             return ScanResult(t_s, step.T_odom_base, step.confidence, None)
         k = len(self.keyframes)
         keyframe = Keyframe(
@@ -279,18 +294,24 @@ class FrontEnd:
             covariance = self._noise.covariance(
                 T_prev_new.as_array(), confidence, weak, weak_variance
             )
-            if (
-                c.uncertainty.from_registration
-                and self._keyframe_lines is not None
-                and len(step.points_map) >= 3
-            ):
+            # the step's fit onto the previous keyframe's scan: the registrar's (`fitted`),
+            # or made here from that scan's lines
+            fit, lines = None, self._keyframe_lines
+            if made is not None and made.fitted:
+                fit = made.fit
+            elif made is not None and c.uncertainty.from_registration:
+                previous = self.keyframes[-1].points_map[:, :2]
+                lines = line_map(previous) if len(previous) >= 3 else None
+            fitted = fit is not None or lines is not None
+            if c.uncertainty.from_registration and fitted and len(step.points_map) >= 3:
                 degenerate = confidence < c.odometry.degenerate_confidence
                 measured = self._registration_noise.covariance(
                     step.points_map[:, :2],
-                    self._keyframe_lines,
+                    lines,
                     T_prev_new.as_array(),
                     weak if degenerate else None,
                     weak_variance,
+                    fit=fit,
                 )
                 if measured is not None:
                     covariance = measured
@@ -298,7 +319,7 @@ class FrontEnd:
                     independent = self._registration_noise.last_weak_covariance
         self._keyframe_lines = (
             line_map(step.points_map[:, :2])
-            if c.uncertainty.from_registration and len(step.points_map) >= 3
+            if made is None and c.uncertainty.from_registration and len(step.points_map) >= 3
             else None
         )
         self.keyframes.append(keyframe)

@@ -6,20 +6,42 @@ the rest of the front-end: in another process, ahead of it (`sim.harness.overlap
 `RegisteredScan` carries what the rest reads of the odometry after that scan (its step,
 the wheel gate's σ, the typical fit, the fallbacks so far), so `FrontEnd.process_registered`
 gives the same results whether the registration ran inline or elsewhere.
+
+The keyframe decision reads only the odometry's poses too, and so does the keyframe step's
+second registration (`frontends.uncertainty.step_fit`: the new keyframe's scan point-to-line
+onto the previous one's, the step covariance's measurement); given the front-end's keyframe
+settings the registrar makes both (`KeyframeStep`), in the same order as the front-end would.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
-from frontends.config import OdometryConfig
+from frontends.config import KeyframeConfig, OdometryConfig
+from frontends.keyframes import Keyframer
 from frontends.odometry import KissOdometry, OdometryStep, scan_to_points
+from frontends.point_to_line import LineAlignment, line_map
+from frontends.uncertainty import step_fit
 from linslam.errors import InputError
 from linslam.se2 import SE2
+
+
+@dataclass(frozen=True)
+class KeyframeStep:
+    """The keyframe decision for a scan and, for a keyframe after the first, whether its
+    step's point-to-line fit onto the previous keyframe's scan was made here (`fitted`) and
+    that fit (None where either scan has fewer than 3 points). Not `fitted`: the front-end
+    makes it, the same computation (the registrar's `fit_here` decides where it runs)."""
+
+    is_keyframe: bool
+    step_fits: bool  # the registrar was told the front-end fits keyframe steps
+    fitted: bool = False
+    fit: LineAlignment | None = None
 
 
 @dataclass(frozen=True)
@@ -31,17 +53,32 @@ class RegisteredScan:
     wheel_sigma: tuple[float, float] | None  # `KissOdometry.wheel_sigma()` after this scan
     typical_fit: tuple[float, float, float] | None  # `KissOdometry.typical_fit()` after it
     fallbacks: int  # `KissOdometry.fallbacks` after it
-    odometry_s: float  # wall seconds this registration took
+    odometry_s: float  # wall seconds this registration took (and the keyframe step's fit)
+    keyframe: KeyframeStep | None = None  # None: the registrar was given no keyframe settings
 
 
 class ScanRegistrar:
-    """Turns scans (ranges, angles, the wheel pose) into `RegisteredScan`s, in time order."""
+    """Turns scans (ranges, angles, the wheel pose) into `RegisteredScan`s, in time order;
+    with `keyframes`, each with its `KeyframeStep` (`step_fits`: the steps' fits too, as
+    `UncertaintyConfig.from_registration` asks, at each keyframe where `fit_here()` says so;
+    None: at every one)."""
 
-    def __init__(self, config: OdometryConfig) -> None:
+    def __init__(
+        self,
+        config: OdometryConfig,
+        keyframes: KeyframeConfig | None = None,
+        step_fits: bool = False,
+        fit_here: Callable[[], bool] | None = None,
+    ) -> None:
         self.config = config
         self.odometry = KissOdometry(config)
         self._last_wheel: SE2 | None = None
         self._last_t_s: float | None = None
+        self._keyframer = None if keyframes is None else Keyframer(keyframes)
+        self._step_fits = step_fits
+        self._fit_here = fit_here
+        self._last_keyframe: SE2 | None = None
+        self._last_scan: NDArray[np.float64] | None = None  # the last keyframe's scan (x, y)
 
     def register(
         self,
@@ -69,6 +106,7 @@ class ScanRegistrar:
             self._last_wheel = wheel
         start = time.perf_counter()
         step = self.odometry.register_scan(points, guess)
+        keyframe = None if self._keyframer is None else self._keyframe_step(step)
         seconds = time.perf_counter() - start
         self._last_t_s = t_s
         return RegisteredScan(
@@ -78,4 +116,21 @@ class ScanRegistrar:
             typical_fit=self.odometry.typical_fit(),
             fallbacks=self.odometry.fallbacks,
             odometry_s=seconds,
+            keyframe=keyframe,
         )
+
+    def _keyframe_step(self, step: OdometryStep) -> KeyframeStep:
+        assert self._keyframer is not None
+        if not self._keyframer.is_keyframe(step.T_odom_base):
+            return KeyframeStep(False, self._step_fits)
+        scan = step.points_map[:, :2]
+        previous, self._last_scan = self._last_scan, scan
+        last, self._last_keyframe = self._last_keyframe, step.T_odom_base
+        if not self._step_fits or last is None or previous is None:
+            return KeyframeStep(True, self._step_fits)
+        if self._fit_here is not None and not self._fit_here():
+            return KeyframeStep(True, True)
+        if len(previous) < 3 or len(scan) < 3:
+            return KeyframeStep(True, True, fitted=True)
+        fit = step_fit(scan, line_map(previous), last.inverse() @ step.T_odom_base)
+        return KeyframeStep(True, True, fitted=True, fit=fit)

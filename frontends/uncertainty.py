@@ -31,7 +31,7 @@ from numpy.typing import NDArray
 from scipy.optimize import nnls
 
 from frontends.config import UncertaintyConfig
-from frontends.point_to_line import LineMap, align_point_to_line
+from frontends.point_to_line import LineAlignment, LineMap, align_point_to_line
 from linslam.auxiliary import AuxiliaryGraph, split_step_covariance, with_auxiliary_poses
 from linslam.errors import InputError
 from linslam.graph import EdgeKind, PoseGraph
@@ -97,6 +97,22 @@ LONG_RUN_SPAN = LONG_RUN_WINDOW // 10
 _MIN_CONDITION = 1e-9
 
 
+def step_fit(
+    scan_new_xy: NDArray[np.float64], lines_prev: LineMap, T_prev_new: SE2
+) -> LineAlignment:
+    """The second registration of a keyframe step: the new keyframe's scan point-to-line onto
+    the previous keyframe's, from the odometry's step (`RegistrationNoise`)."""
+    return align_point_to_line(
+        scan_new_xy,
+        lines_prev,
+        T_prev_new,
+        iterations=20,
+        # as the odometry's polish: finer steps change nothing next to mm residuals
+        tolerance_m=1e-4,
+        tolerance_rad=1e-5,
+    )
+
+
 class RegistrationNoise:
     """The covariance of a keyframe step from a second, finer registration of the same scans.
 
@@ -159,27 +175,25 @@ class RegistrationNoise:
     def covariance(
         self,
         scan_new_xy: NDArray[np.float64],
-        lines_prev: LineMap,
+        lines_prev: LineMap | None,
         T_prev_new: NDArray[np.float64],
         weak_direction_new: NDArray[np.float64] | None = None,
         weak_variance: float | None = None,
+        fit: LineAlignment | None = None,
     ) -> NDArray[np.float64] | None:
         """3x3 covariance of the odometry step `T_prev_new` (in the new keyframe's frame,
         as g2o's error is), None while warming up or where the fit is not usable (too few
         matches, rank-deficient). `weak_direction_new`: the unit weak direction (new
-        keyframe's frame) of a degenerate step, None otherwise."""
+        keyframe's frame) of a degenerate step, None otherwise. `fit`: `step_fit` of these
+        arguments where it was already computed (`frontends.scan_registrar`: in the
+        odometry's process), None: computed here."""
         self.last_disagreement = None
         self.last_weak_covariance = np.zeros((3, 3))
         step = SE2.from_array(np.asarray(T_prev_new, dtype=np.float64))
-        fit = align_point_to_line(
-            scan_new_xy,
-            lines_prev,
-            step,
-            iterations=20,
-            # as the odometry's polish: finer steps change nothing next to mm residuals
-            tolerance_m=1e-4,
-            tolerance_rad=1e-5,
-        )
+        if fit is None:
+            if lines_prev is None:
+                raise ValueError("a step covariance needs the previous scan's lines or its fit")
+            fit = step_fit(scan_new_xy, lines_prev, step)
         if not fit.usable:
             return None
         eigenvalues = np.linalg.eigvalsh(fit.information)

@@ -128,3 +128,24 @@ def test_a_degenerate_keyframe_is_rejected_without_registration(monkeypatch):
     verdict = verifier.verify(keyframes, estimate, 1, 3)
     assert verdict.reason == "degenerate" and not verdict.accepted
     assert calls == []
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_likelihood_grid_is_the_transform_of_every_cell(seed):
+    """The correlative grid, computed only near the map's points, equals the definition at
+    every cell: `rint(255 exp(-d²/2))`, d the distance (cells) to the nearest occupied cell,
+    by brute force over all of them (maps of scattered and of snapped points, the latter
+    with cells occupied twice)."""
+    from frontends.correlative import CorrelativeGrid
+
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(-6.0, 6.0, size=(int(rng.integers(1, 60)), 2))
+    if seed % 2:
+        xy = np.round(xy)
+    grid = CorrelativeGrid(xy, 0.25)
+    rows, columns = grid.shape
+    cells = np.floor((xy - grid.origin) / 0.25 + 0.5).astype(int)
+    r, c = np.mgrid[0:rows, 0:columns]
+    squared = np.min((r[..., None] - cells[:, 1]) ** 2 + (c[..., None] - cells[:, 0]) ** 2, axis=-1)
+    expected = np.rint(255 * np.exp(-0.5 * squared.astype(float))).astype(np.uint8)
+    assert np.array_equal(np.rint(grid.values * 255).astype(np.uint8), expected)

@@ -101,3 +101,47 @@ def test_the_worker_ends_under_a_parent_that_catches_sigterm(laps_world):
             ScanStream(world, "nowhere", 0, FrontEndConfig().odometry, overlap=True)
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+def test_keyframe_steps_fitted_by_the_registrar_equal_the_front_ends_own(laps_world, monkeypatch):
+    """The registrar's keyframes and step fits (made in the worker when overlapped, at every
+    keyframe or only at some, the loop making the others) give the front-end exactly what it
+    computes itself from a stream without them: the same keyframes, odometry covariances
+    and closures; a registrar whose settings disagree with the front-end's is refused."""
+    import itertools
+
+    import sim.harness.overlap as overlap
+    from frontends.pipeline import FrontEnd, OdometryOnlyBackEnd
+    from frontends.scan_registrar import RegisteredScan, ScanRegistrar
+    from linslam.errors import LinslamError
+    from sim.world.config import load_world
+
+    world = load_world(laps_world)
+    config = FrontEndConfig()
+
+    def run(**registrar) -> FrontEnd:
+        frontend = FrontEnd(config, OdometryOnlyBackEnd())
+        with ScanStream(world, "laps", 0, config.odometry, overlap=False, **registrar) as s:
+            for event in s.events():
+                if isinstance(event, RegisteredScan):
+                    frontend.process_registered(event)
+        return frontend
+
+    own = run()
+    made = run(keyframes=config.keyframes, step_fits=True)
+    flip = itertools.cycle([True, True, False])  # the worker fits two steps of three
+    monkeypatch.setattr(
+        overlap, "ScanRegistrar", lambda *a: ScanRegistrar(*a[:3], fit_here=lambda: next(flip))
+    )
+    shared = run(keyframes=config.keyframes, step_fits=True)
+    monkeypatch.undo()
+    assert len(made.keyframes) >= 30 and len(made.closures) >= 40  # measured 65, 102
+    a = np.array([o.covariance for o in own.odometry_constraints])
+    for other in (made, shared):
+        assert np.array_equal(own.keyframe_odometry_poses, other.keyframe_odometry_poses)
+        assert np.array_equal(a, np.array([o.covariance for o in other.odometry_constraints]))
+        assert [(c.i, c.k, *c.T_ik.as_array()) for c in own.closures] == [
+            (c.i, c.k, *c.T_ik.as_array()) for c in other.closures
+        ]
+    with pytest.raises(LinslamError, match="from_registration"):
+        run(keyframes=config.keyframes, step_fits=False)

@@ -195,6 +195,7 @@ def compute_metrics(data: RunData) -> dict[str, Any]:
     # (`sim.harness.overlap`): their seconds overlap the others', and the loop waited this long
     metrics["overlapped"] = bool(t.overlapped)
     metrics["timing_s"]["waited_for_worker"] = t.waited_s
+    metrics["timing_s"]["worker_cpu"] = t.worker_cpu_s  # of `in_loop_cpu`
     # simulated seconds per wall second of the loop (simulator + front-end + back-end); the CPU
     # figure is the same over process CPU time, steadier on a shared machine
     metrics["realtime_factor"] = data.duration_s / t.loop_wall_s if t.loop_wall_s > 0 else None

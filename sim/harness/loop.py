@@ -151,7 +151,17 @@ def simulate_and_estimate(
     start = time.perf_counter()
     cpu_start = time.process_time()
     overlap = overlap_available() if overlap is None else bool(overlap)
-    with ScanStream(world, route, config.seed, frontend_config.odometry, overlap=overlap) as stream:
+    with ScanStream(
+        world,
+        route,
+        config.seed,
+        frontend_config.odometry,
+        overlap=overlap,
+        # the keyframes and their steps' second registration read only the odometry: made
+        # in the worker too, off the loop's process
+        keyframes=frontend_config.keyframes,
+        step_fits=frontend_config.uncertainty.from_registration,
+    ) as stream:
         duration = stream.duration_s
         bar = Progress(round(duration, 1), "sim s", f"{world.name}/{route}", enabled=progress)
         try:
@@ -189,6 +199,7 @@ def simulate_and_estimate(
     loop_timings(timings, frontend, backend, start, cpu_start, stream.timings.simulation_s)
     # the worker's CPU time is the loop's too (0 inline, where the loop's own holds it)
     timings.loop_cpu_s += stream.timings.worker_cpu_s
+    timings.worker_cpu_s = stream.timings.worker_cpu_s
     timings.overlapped = overlap
     timings.waited_s = stream.timings.waited_s
     if collision is not None:

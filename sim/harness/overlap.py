@@ -1,12 +1,16 @@
 """The simulator and the lidar odometry as one stream, inline or in a worker process.
 
-Neither the route nor the odometry depends on what the rest of the loop does (keyframes,
-closures, the back-end's estimate): `frontends.scan_registrar` explains why. On a machine
-with two cores a worker process therefore runs the simulation (ray casting) and the
-registration of every scan ahead of the rest of the front-end and the back-end, which take
-them in order from a bounded queue. Both ends compute exactly what the inline loop computes,
-in the same order, so the results are the same bit for bit (tested); only the wall time
-changes. The worker's CPU time is reported, so the loop's CPU time counts both processes.
+Neither the route nor the odometry depends on what the rest of the loop does (closures, the
+back-end's estimate), nor do the keyframe decisions and the keyframe steps' second
+registration (their covariances' measurement): `frontends.scan_registrar` explains why. On a
+machine with two cores a worker process therefore runs the simulation (ray casting), the
+registration of every scan and the keyframe decisions ahead of the rest of the front-end and
+the back-end, which take them in order from a bounded queue; a keyframe step's fit runs in
+the worker while it is well ahead of the loop (its queue half full), else in the loop, so
+that neither process idles while the other has that work to do. Both ends compute exactly
+what the inline loop computes, in the same order, so the results are the same bit for bit
+(tested); only the wall time changes. The worker's CPU time is reported, so the loop's CPU
+time counts both processes.
 
 Events come in the simulator's order: `GroundTruth`, `RegisteredScan` (in place of each
 `LidarScan`; the wheel odometry is consumed by the registration), `GpsFix`, `Collision`.
@@ -21,11 +25,11 @@ import queue
 import signal
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
-from frontends.config import OdometryConfig
+from frontends.config import KeyframeConfig, OdometryConfig
 from frontends.scan_registrar import ScanRegistrar
 from sim.errors import SimError
 from sim.world.config import WorldConfig
@@ -70,13 +74,16 @@ def _events(
     route: str,
     seed: int,
     odometry: OdometryConfig,
+    keyframes: KeyframeConfig | None,
+    step_fits: bool,
     timings: StreamTimings,
     header: list[float],
+    fit_here: Callable[[], bool] | None = None,
 ) -> Iterator[Any]:
     """The stream, computed here: simulator events with each scan registered."""
     from sim.world.simulation import LidarScan, Simulation, WheelOdometry
 
-    registrar = ScanRegistrar(odometry)
+    registrar = ScanRegistrar(odometry, keyframes, step_fits, fit_here)
     wheel = None
     with Simulation(world, route=route, seed=seed) as sim:
         header.append(sim.duration_s)
@@ -95,7 +102,25 @@ def _events(
                 yield event
 
 
-def _worker(out: Any, world: WorldConfig, route: str, seed: int, odometry: OdometryConfig) -> None:
+def _ahead(out: Any) -> bool:
+    """The worker is well ahead of the loop (its queue half full or more): it has time for
+    the keyframe steps' fits, which the loop otherwise makes. Where they run changes nothing
+    but the time (the same computation), so the queue's timing may decide."""
+    try:
+        return out.qsize() >= _QUEUE_SCANS // 2
+    except NotImplementedError:  # macOS has no sem_getvalue: the worker fits every step
+        return True
+
+
+def _worker(
+    out: Any,
+    world: WorldConfig,
+    route: str,
+    seed: int,
+    odometry: OdometryConfig,
+    keyframes: KeyframeConfig | None,
+    step_fits: bool,
+) -> None:
     """The worker process: the stream in messages of one scan and the events before it."""
     from frontends.scan_registrar import RegisteredScan
 
@@ -107,7 +132,9 @@ def _worker(out: Any, world: WorldConfig, route: str, seed: int, odometry: Odome
     header: list[float] = []
     batch: list[Any] = []
     try:
-        stream = _events(world, route, seed, odometry, timings, header)
+        stream = _events(
+            world, route, seed, odometry, keyframes, step_fits, timings, header, lambda: _ahead(out)
+        )
         first = next(stream, None)
         out.put(("start", header[0]))
         if first is not None:
@@ -133,7 +160,8 @@ def _worker(out: Any, world: WorldConfig, route: str, seed: int, odometry: Odome
 class ScanStream:
     """The stream of one simulated run, overlapped in a worker process or inline.
 
-    with ScanStream(world, route, seed, odometry_config, overlap=True) as stream:
+    with ScanStream(world, route, seed, odometry_config, overlap=True,
+                    keyframes=keyframe_config, step_fits=True) as stream:
         for event in stream.events():
             ...
     stream.timings  # complete once the events are consumed
@@ -147,10 +175,12 @@ class ScanStream:
         odometry: OdometryConfig,
         *,
         overlap: bool,
+        keyframes: KeyframeConfig | None = None,
+        step_fits: bool = False,
     ) -> None:
         self.overlap = overlap
         self.timings = StreamTimings()
-        self._args = (world, route, seed, odometry)
+        self._args = (world, route, seed, odometry, keyframes, step_fits)
         self._process: Any = None
         self._queue: Any = None
         self._inline: Iterator[Any] | None = None

@@ -100,6 +100,7 @@ class RunTimings:
     loop_cpu_s: float = 0.0  # with the stream's worker process (`sim.harness.overlap`)
     overlapped: bool = False  # the simulator and the odometry ran in that worker
     waited_s: float = 0.0  # wall seconds the loop waited for the worker
+    worker_cpu_s: float = 0.0  # that worker's CPU seconds (part of `loop_cpu_s`; 0 inline)
     baselines_s: dict[str, float] = field(default_factory=dict)
     evaluation_s: float = 0.0
     outputs_s: float = 0.0
