@@ -252,11 +252,11 @@ class FrontEnd:
 
         made = scan.keyframe
         if made is not None and made.step_fits != c.uncertainty.from_registration:
+            does = "fits" if made.step_fits else "does not fit"
             raise LinslamError(
-                "the scan registrar fits keyframe steps "
-                f"{'but' if made.step_fits else 'not, but'} this front-end's "
-                "uncertainty.from_registration is "
-                f"{c.uncertainty.from_registration}: give the registrar the front-end's settings"
+                f"the scan registrar {does} keyframe steps but this front-end's "
+                f"uncertainty.from_registration is {c.uncertainty.from_registration}: give the "
+                "registrar the front-end's settings (`ScanRegistrar(..., step_fits=...)`)"
             )
         is_keyframe = (
             made.is_keyframe if made is not None else self._keyframer.is_keyframe(step.T_odom_base)
