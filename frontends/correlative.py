@@ -301,3 +301,17 @@ def exhaustive_search(
         float(thetas[rotation[best]]),
     )
     return Placement(T, float(values[best]) / (_QUANTUM * len(scan_xy)))
+
+
+def score_placement(scan_xy: NDArray[np.float64], grid: CorrelativeGrid, T: SE2) -> float:
+    """The score `correlative_search` gives the placement `T` of the scan (its points at
+    the nearest fine cells; beyond the grid: zero)."""
+    scan_xy = np.asarray(scan_xy, dtype=np.float64).reshape(-1, 2)
+    if len(scan_xy) == 0:
+        return 0.0
+    moved = T @ scan_xy
+    cells = np.floor((moved - grid.origin) / grid.resolution_m + 0.5).astype(np.int64)
+    rows, cols = grid.shape
+    inside = (cells[:, 0] >= 0) & (cells[:, 0] < cols) & (cells[:, 1] >= 0) & (cells[:, 1] < rows)
+    values = grid.level(0)[cells[inside, 1], cells[inside, 0]]
+    return float(values.sum(dtype=np.int64)) / (_QUANTUM * len(scan_xy))

@@ -43,10 +43,16 @@ from scipy.spatial import cKDTree
 
 from frontends.closure_noise import covering_covariance, map_smear_covariance
 from frontends.config import LoopClosureConfig
-from frontends.correlative import CorrelativeGrid, correlative_search
+from frontends.correlative import CorrelativeGrid, correlative_search, score_placement
 from frontends.keyframes import Keyframe
 from frontends.odometry import se2_to_matrix4
-from frontends.point_to_line import LineMap, align_point_to_line, inlier_terms, line_map
+from frontends.point_to_line import (
+    LineAlignment,
+    LineMap,
+    align_point_to_line,
+    inlier_terms,
+    line_map,
+)
 from linslam.se2 import SE2, compose_batch, inverse_batch
 
 logger = logging.getLogger(__name__)
@@ -120,7 +126,7 @@ class LoopVerdict:
 
     `T_ik_prior`: the back-end's relative estimate; `T_ik`: the registered one.
     `reason`: "accepted", or the first test that failed ("inliers", "rmse", "prior",
-    "degenerate", "ambiguous").
+    "degenerate", "ambiguous"; on the wide search also "unconverged").
     """
 
     i: int
@@ -264,8 +270,9 @@ class LoopClosureVerifier:
         # the search scores the scan as KISS-ICP registers it (1.5 voxels apart: points
         # closer than a grid cell add nothing to a placement's score), the polish every point
         query = keyframes[k].points_query[:, :2]
+        searched = query if len(query) >= 10 else scan
         peaks = correlative_search(
-            query if len(query) >= 10 else scan,
+            searched,
             local.grid,
             prior,
             window_m,
@@ -273,20 +280,24 @@ class LoopClosureVerifier:
             peaks=3,
             separation_m=c.ambiguity_distance_m,
         )
+        residual, inliers, weakest = typical_fit
         fits = []
         for peak in peaks:
             polished = align_point_to_line(
                 scan, local.lines, peak.T, iterations=10, tolerance_m=5e-4, tolerance_rad=5e-5
             )
             if polished.usable:
-                fits.append((polished.inliers / len(scan), polished))
+                score = score_placement(searched, local.grid, polished.T)
+                fits.append((polished.inliers / len(scan), polished, score))
         if not fits:
             return self._verdict(
                 i, k, estimate, prior, prior, 0.0, math.inf, keyframes[k].confidence
             )
-        fits.sort(key=lambda f: -f[0])
-        ratio, best = fits[0]
-        residual, inliers, weakest = typical_fit
+        # the best is the polished placement the search's own (exact) objective scores best,
+        # not the one with most points within the polish's 0.3 m gate: sliding along a
+        # corridor brings more points within it while they fit worse (docs/decisions.md)
+        fits.sort(key=lambda f: -f[2])
+        ratio, best, _ = fits[0]
         dev = prior.inverse() @ best.T
         # the polish may leave the window by its own correspondence gate at most
         outside = math.hypot(dev.x, dev.y) > window_m + _POLISH_GATE_M or abs(
@@ -299,7 +310,11 @@ class LoopClosureVerifier:
         mahalanobis = float(e @ np.linalg.solve(prior_covariance + self._covariance(raw), e))
         # the tests in order: fit, geometry, uniqueness, and last the prior, so that a
         # "prior" verdict is a match that passed everything else (what the noise scale learns)
-        if best.residual_sigma_m > c.fit_residual_factor * residual:
+        if not best.converged:
+            # still moving after the polish's iterations: not a minimum, so neither its pose
+            # nor its σ_r² H⁻¹ describes one (correspondences sliding along a weak direction)
+            reason = "unconverged"
+        elif best.residual_sigma_m > c.fit_residual_factor * residual:
             reason = "rmse"
         elif ratio < c.fit_inlier_factor * inliers:
             reason = "inliers"
@@ -312,9 +327,9 @@ class LoopClosureVerifier:
             reason = "degenerate"
         elif any(
             other >= ratio - c.ambiguity_margin
-            and math.hypot(p.T.x - best.T.x, p.T.y - best.T.y) >= c.ambiguity_distance_m
+            and self._distinct(best, p)
             and p.residual_sigma_m <= c.fit_residual_factor * residual
-            for other, p in fits[1:]
+            for other, p, _ in fits[1:]
         ):
             reason = "ambiguous"
         elif outside or (calibrated and mahalanobis > _CHI2_3_999):
@@ -338,6 +353,15 @@ class LoopClosureVerifier:
         return dataclasses.replace(
             verdict, covariance=self._covariance(raw), registration_covariance=raw
         )
+
+    def _distinct(self, best: LineAlignment, other: LineAlignment) -> bool:
+        """`other` is a different minimum from `best`: beyond the χ²₃ 99.9 % bound of the
+        covariance `best` would claim as a closure. A fixed distance misjudges both ways:
+        along a corridor's axis a closure claims a few centimetres while its next minimum
+        lies half a metre away, and a weak fit's own spread can exceed that distance."""
+        e = (best.T.inverse() @ other.T).as_array()
+        covariance = self._covariance(best.covariance())
+        return float(e @ np.linalg.solve(covariance, e)) > _CHI2_3_999
 
     def _align(
         self, points: NDArray[np.float64], voxel_map: VoxelHashMap, T: NDArray, voxel: float

@@ -271,7 +271,7 @@ def frontend_metrics(
         "injected": sum(1 for r in rows if r["source"] != "verified"),
         "rejected_by": {
             reason: sum(1 for r in verified if r["verdict"] == reason)
-            for reason in ("inliers", "rmse", "prior", "degenerate", "ambiguous")
+            for reason in ("inliers", "rmse", "prior", "degenerate", "ambiguous", "unconverged")
         },
     }
     if log.truth_poses is not None and truth_kf is not None:

@@ -1,5 +1,6 @@
 """The front-end on recorded logs: derived settings, config merging, the wide loop search."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -9,7 +10,13 @@ from carmen_synthetic import cast, route, write_corrected_log
 
 from frontends.carmen import read_carmen_log
 from frontends.config import FrontEndConfig, merge_config, read_frontend_overrides
-from frontends.correlative import CorrelativeGrid, correlative_search, exhaustive_search
+from frontends.correlative import (
+    CorrelativeGrid,
+    correlative_search,
+    exhaustive_search,
+    score_placement,
+)
+from frontends.loop_closure import LoopClosureVerifier
 from frontends.pipeline import FrontEnd
 from frontends.point_to_line import align_point_to_line, line_map
 from frontends.relative_uncertainty import RelativeUncertainty
@@ -93,6 +100,46 @@ def test_branch_and_bound_scores_the_best_placement_of_the_whole_window():
         # exact: the same score as scoring every placement (ties may sit elsewhere)
         assert found[0].score == pytest.approx(every.score, abs=1e-12)
         assert all(p.score >= 0.8 * found[0].score for p in found)  # the aliases kept
+
+
+def test_a_placement_is_scored_as_the_search_scores_it():
+    map_pose, scan_pose = np.array([0.0, 0.0, 0.3]), np.array([1.2, -0.5, 0.5])
+    grid = CorrelativeGrid(SE2.from_array(map_pose) @ _room_points(map_pose), 0.1)
+    scan = _room_points(scan_pose)
+    prior = SE2.from_array(scan_pose) @ SE2(0.4, -0.3, 0.1)
+    for peak in correlative_search(scan, grid, prior, 1.0, math.radians(10.0), peaks=3):
+        assert score_placement(scan, grid, peak.T) == pytest.approx(peak.score, abs=1e-12)
+    assert score_placement(scan, grid, SE2(500.0, 0.0, 0.0)) == 0.0  # off the grid
+
+
+def _corridor(length_m=30.0, width_m=2.0, spacing_m=0.05):
+    """Two long walls and the doorframes every 3 m that give the axis its weak information."""
+    x = np.arange(0.0, length_m, spacing_m)
+    walls = [np.column_stack([x, np.full_like(x, y)]) for y in (-width_m / 2, width_m / 2)]
+    frames = [
+        np.column_stack([np.full(6, d), -width_m / 2 - np.linspace(0.0, 0.25, 6)])
+        for d in np.arange(1.5, length_m, 3.0)
+    ]
+    return np.concatenate(walls + frames)
+
+
+def test_a_second_minimum_is_told_apart_by_the_closures_own_covariance():
+    # along a corridor a closure claims centimetres; its next minimum half a metre along
+    # the axis (a fixed 0.5 m would call 0.49 m the same) is a different pose by that claim
+    world = _corridor()
+    lines = line_map(world)
+    scan = world[(world[:, 0] > 9.0) & (world[:, 0] < 15.0)] - [12.0, 0.0]
+    scan = scan + np.random.default_rng(5).normal(0.0, 0.01, scan.shape)  # 1 cm range noise
+    truth = SE2(12.0, 0.0, 0.0)
+    best = align_point_to_line(scan, lines, truth)
+    assert best.converged
+    verifier = LoopClosureVerifier(FrontEndConfig().loop_closure, 30.0)
+    sigma_axis = math.sqrt(verifier._covariance(best.covariance())[0, 0])
+    assert sigma_axis < 0.035  # measured 0.012 m: 0.49 m is ~40σ, far beyond χ²₃'s 4.03σ
+    shifted = align_point_to_line(scan, lines, truth @ SE2(0.49, 0.0, 0.0), iterations=0)
+    same = align_point_to_line(scan, lines, truth @ SE2(0.5 * sigma_axis, 0.0, 0.0), iterations=0)
+    assert verifier._distinct(best, dataclasses.replace(best, T=shifted.T))
+    assert not verifier._distinct(best, dataclasses.replace(best, T=same.T))
 
 
 def _chain_poses(steps):
