@@ -4,7 +4,7 @@ they come from, without loop closure or back-end (a minute where the full run ta
     .venv/bin/python -m benchmarks.carmen_odometry [--logs intel aces freiburg-079]
         [--scans N] [--config FRONTEND.yaml] [--reference-floor] [--out DIR]
 
-For each corrected log in `../shared/data/carmen`, `frontends.odometry.odometry_over_log`
+For each corrected log in `../shared/data/carmen`, `frontends.scan_registrar.odometry_over_log`
 (KISS-ICP, the polish and the wheel gate, with the settings `linslam run --log` derives
 from the log) is scored against the log's reference between consecutive scans:
 
@@ -38,8 +38,9 @@ from numpy.typing import NDArray
 
 from frontends.carmen import read_carmen_log
 from frontends.config import read_frontend_overrides
-from frontends.odometry import odometry_over_log, scan_to_points
+from frontends.odometry import scan_to_points
 from frontends.point_to_line import align_point_to_line, line_map
+from frontends.scan_registrar import odometry_over_log
 from frontends.sensor_profile import config_for_log
 from linslam.se2 import SE2, between_batch
 

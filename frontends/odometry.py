@@ -37,7 +37,6 @@ from frontends.point_to_line import (
     inlier_terms,
     line_map,
 )
-from frontends.sensor_log import SensorLog
 from linslam.errors import InputError
 from linslam.se2 import SE2
 
@@ -451,42 +450,3 @@ class KissOdometry:
         xy = np.concatenate(self._line_scans)
         self._line_map = line_map(xy, anchor=c.line_anchor) if len(xy) >= 3 else None
         self._line_grid = None  # built again on the next recovery
-
-
-@dataclass(frozen=True)
-class OdometryTrack:
-    """The odometry alone over a log: a pose per scan and what each registration saw."""
-
-    poses: NDArray[np.float64]  # (S, 3) T_odom_base
-    valid_beams: NDArray[np.intp]  # (S,)
-    confidence: NDArray[np.float64]  # (S,) `scan_confidence`
-    fallbacks: int
-
-
-def odometry_over_log(
-    log: SensorLog, config: OdometryConfig, scans: int | None = None
-) -> OdometryTrack:
-    """`KissOdometry` over the first `scans` scans of `log` (all by default), each seeded
-    with the wheel increment as `FrontEnd.process_scan` seeds it: the front-end's odometry
-    without keyframes, loop closure or back-end, to measure it alone."""
-    odometry = KissOdometry(config)
-    wheel = log.wheel_at_scans() if config.initial_guess == "wheel" else None
-    count = log.scans if scans is None else min(int(scans), log.scans)
-    poses = np.zeros((count, 3))
-    valid = np.zeros(count, dtype=np.intp)
-    confidence = np.zeros(count)
-    last_wheel: SE2 | None = None
-    for s in range(count):
-        points = scan_to_points(
-            log.ranges_m[s], log.angles_rad, config.min_range_m, config.max_range_m
-        )
-        guess = None
-        if wheel is not None:
-            current = SE2.from_array(wheel[s])
-            guess = None if last_wheel is None else last_wheel.inverse() @ current
-            last_wheel = current
-        step = odometry.register_scan(points, guess)
-        poses[s] = step.T_odom_base.as_array()
-        valid[s] = len(points)
-        confidence[s] = step.confidence
-    return OdometryTrack(poses, valid, confidence, odometry.fallbacks)

@@ -27,6 +27,7 @@ from frontends.keyframes import Keyframer
 from frontends.odometry import KissOdometry, OdometryStep, scan_to_points
 from frontends.point_to_line import LineAlignment, line_map
 from frontends.uncertainty import step_fit
+from frontends.sensor_log import SensorLog
 from linslam.errors import InputError
 from linslam.se2 import SE2
 
@@ -54,6 +55,7 @@ class RegisteredScan:
     typical_fit: tuple[float, float, float] | None  # `KissOdometry.typical_fit()` after it
     fallbacks: int  # `KissOdometry.fallbacks` after it
     odometry_s: float  # wall seconds this registration took (and the keyframe step's fit)
+    valid_beams: int  # the scan's returns within the odometry's range limits
     keyframe: KeyframeStep | None = None  # None: the registrar was given no keyframe settings
 
 
@@ -116,6 +118,7 @@ class ScanRegistrar:
             typical_fit=self.odometry.typical_fit(),
             fallbacks=self.odometry.fallbacks,
             odometry_s=seconds,
+            valid_beams=len(points),
             keyframe=keyframe,
         )
 
@@ -134,3 +137,38 @@ class ScanRegistrar:
             return KeyframeStep(True, True, fitted=True)
         fit = step_fit(scan, line_map(previous), last.inverse() @ step.T_odom_base)
         return KeyframeStep(True, True, fitted=True, fit=fit)
+
+
+@dataclass(frozen=True)
+class OdometryTrack:
+    """The odometry alone over a log: a pose per scan and what each registration saw."""
+
+    poses: NDArray[np.float64]  # (S, 3) T_odom_base
+    valid_beams: NDArray[np.intp]  # (S,)
+    confidence: NDArray[np.float64]  # (S,) `scan_confidence`
+    fallbacks: int
+
+
+def odometry_over_log(
+    log: SensorLog, config: OdometryConfig, scans: int | None = None
+) -> OdometryTrack:
+    """The `ScanRegistrar` over the first `scans` scans of `log` (all by default), each
+    seeded with the wheel pose as `FrontEnd.process_scan` is: the front-end's odometry
+    without keyframes, loop closure or back-end, to measure it alone."""
+    registrar = ScanRegistrar(config)
+    wheel = log.wheel_at_scans()
+    count = log.scans if scans is None else min(int(scans), log.scans)
+    poses = np.zeros((count, 3))
+    valid = np.zeros(count, dtype=np.intp)
+    confidence = np.zeros(count)
+    for s in range(count):
+        scan = registrar.register(
+            float(log.scan_times_s[s]),
+            log.ranges_m[s],
+            log.angles_rad,
+            None if wheel is None else wheel[s],
+        )
+        poses[s] = scan.step.T_odom_base.as_array()
+        valid[s] = scan.valid_beams
+        confidence[s] = scan.step.confidence
+    return OdometryTrack(poses, valid, confidence, registrar.odometry.fallbacks)

@@ -10,7 +10,7 @@ from carmen_synthetic import route, write_corrected_log
 from shared_data import DATA_DIR
 
 from frontends.carmen import read_carmen_log
-from frontends.odometry import odometry_over_log
+from frontends.scan_registrar import odometry_over_log
 from frontends.sensor_profile import config_for_log
 from linslam.se2 import between_batch
 
