@@ -26,8 +26,8 @@ from frontends.config import KeyframeConfig, OdometryConfig
 from frontends.keyframes import Keyframer
 from frontends.odometry import KissOdometry, OdometryStep, scan_to_points
 from frontends.point_to_line import LineAlignment, line_map
-from frontends.uncertainty import step_fit
 from frontends.sensor_log import SensorLog
+from frontends.uncertainty import step_fit
 from linslam.errors import InputError
 from linslam.se2 import SE2
 
