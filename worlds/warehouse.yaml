@@ -55,32 +55,15 @@ routes:
       - {type: goto, to: [4, 3]}
   drift:
     description: >-
-      about 7 min: up and down all ten aisles in turn (every one looks like every other,
-      and along an aisle the shelving's 0.1 m gaps are all a scan can match), then back
-      along the south cross aisle to the start and up the first aisle again
+      about 6 min: three clockwise patrols of the hall's perimeter cross aisles (every turn
+      a right turn, so the odometry's turn-tied heading error adds up instead of cancelling
+      as on routes that turn both ways); the second and third patrols revisit the first
     start: [4, 3]
     segments:
-      - {type: goto, to: [10, 3]}
-      - {type: goto, to: [10, 37]}
-      - {type: goto, to: [14, 37]}
-      - {type: goto, to: [14, 3]}
-      - {type: goto, to: [18, 3]}
-      - {type: goto, to: [18, 37]}
-      - {type: goto, to: [22, 37]}
-      - {type: goto, to: [22, 3]}
-      - {type: goto, to: [26, 3]}
-      - {type: goto, to: [26, 37]}
-      - {type: goto, to: [30, 37]}
-      - {type: goto, to: [30, 3]}
-      - {type: goto, to: [34, 3]}
-      - {type: goto, to: [34, 37]}
-      - {type: goto, to: [38, 37]}
-      - {type: goto, to: [38, 3]}
-      - {type: goto, to: [42, 3]}
-      - {type: goto, to: [42, 37]}
-      - {type: goto, to: [46, 37]}
-      - {type: goto, to: [46, 3]}
-      - {type: goto, to: [4, 3]}
-      - {type: goto, to: [4, 37]}
-      - {type: goto, to: [10, 37]}
-      - {type: goto, to: [10, 3]}
+      - type: repeat
+        times: 3
+        segments:
+          - {type: goto, to: [4, 37]}
+          - {type: goto, to: [51, 37]}
+          - {type: goto, to: [51, 3]}
+          - {type: goto, to: [4, 3]}
