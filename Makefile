@@ -40,7 +40,7 @@ format: $(STAMP)
 ## slow measurements (tens of minutes): ratios against baselines measured in the same run
 BENCHMARKS := cli_startup solve_speed stress scale online_stream online_gps outliers distributed \
               sim_speed frontend_speed pipeline_speed ablation_executors carmen carmen_odometry backend_latency \
-              frontend_nees distance_bias
+              frontend_nees distance_bias odometry_startup
 bench: $(STAMP)
 	@for b in $(BENCHMARKS); do echo "== benchmarks.$$b"; $(BIN)/python -m benchmarks.$$b || exit 1; done
 

@@ -222,6 +222,9 @@ class KissOdometry:
         self.recoveries = 0  # poorly fitted registrations found again by correlative search
         # the point-to-line polish: recent scans in the odometry frame, and their line map
         self._line_scans: deque[NDArray[np.float64]] = deque(maxlen=config.line_map_scans)
+        # the start-up's kept scans (map points, 4x4 polished pose): KISS-ICP's map is rebuilt
+        # from them at the polished poses (`startup_polish`), emptied when the start-up ends
+        self._startup_scans: list[tuple[NDArray[np.float64], NDArray[np.float64]]] = []
         self._line_map: LineMap | None = None
         self._line_grid: CorrelativeGrid | None = None  # the line map's, for recoveries
         self._last_line_pose: SE2 | None = None
@@ -290,11 +293,24 @@ class KissOdometry:
         # closer than that along a wall add no information about the pose, only cost)
         points_map = voxel_down_sample(points, 0.5 * c.voxel_size_m)
         fit = None
-        if c.point_to_line and self._line_map is not None:
+        polish = self._polishing()
+        startup = polish and not c.point_to_line
+        if polish and self._line_map is not None:
             polished = self._polish(points_map, T_odom_base)
             inlier_ratio = polished.inliers / len(points_map)
             if polished.usable:
-                T_odom_base = polished.T
+                if startup and self.scans > 0 and confidence < c.degenerate_confidence:
+                    # the polish slides along a corridor as freely as ICP: the motion along
+                    # the weak direction stays the prediction's, as above
+                    correction = T_odom_base.inverse() @ polished.T
+                    along = correction.x * weak[0] + correction.y * weak[1]
+                    T_odom_base = T_odom_base @ SE2(
+                        correction.x - along * weak[0],
+                        correction.y - along * weak[1],
+                        correction.theta,
+                    )
+                else:
+                    T_odom_base = polished.T
             fit = self._fit(points_map, polished)
         fallback = poor = False
         if self.scans > 0 and T_prev_curr_guess is not None:
@@ -329,8 +345,10 @@ class KissOdometry:
         kiss.last_pose = se2_to_matrix4(T_odom_base)
         kiss.last_delta = _planar(se2_to_matrix4(previous.inverse() @ T_odom_base))
         self.scans += 1
-        if c.point_to_line and not fallback:
+        if polish and not fallback:
             self._update_line_map(points_map, T_odom_base)
+        if startup:
+            self._rebuild_startup_map(points_map, T_odom_base)
         return OdometryStep(
             T_odom_base=T_odom_base,
             points_query=points_query,
@@ -341,6 +359,30 @@ class KissOdometry:
             poor_fit=poor,
             inlier_ratio=inlier_ratio,
         )
+
+    def _polishing(self) -> bool:
+        """Whether this scan's registration is polished point-to-line: always with
+        `point_to_line`, else during the start-up (`startup_polish`) while the polish's map
+        is not yet full; KISS-ICP's map then holds as many scans, kept apart by the same
+        spacing, so its surfaces are no longer one scan's sparse points."""
+        c = self.config
+        return c.point_to_line or (c.startup_polish and len(self._line_scans) < c.line_map_scans)
+
+    def _rebuild_startup_map(self, points_map: NDArray[np.float64], T_odom_base: SE2) -> None:
+        """KISS-ICP's map from the start-up's scans at their polished poses: `register_frame`
+        added this scan at its own (biased) pose, and the registration after the start-up
+        would go back onto that map. The scans the polish's map kept stand for the start-up
+        (a robot standing still adds nothing new, and the rebuild stays bounded by
+        `line_map_scans`), plus this one; once the start-up is over they are dropped."""
+        scan = (points_map, se2_to_matrix4(T_odom_base))
+        if self._last_line_pose is T_odom_base:  # the polish's map kept this scan
+            self._startup_scans.append(scan)
+        local_map = self._kiss.local_map
+        local_map.clear()
+        for points, pose in [*self._startup_scans, scan]:
+            local_map.update(points, pose)
+        if not self._polishing():
+            self._startup_scans = []
 
     def _polish(self, points_map: NDArray[np.float64], T_start: SE2):
         c = self.config
