@@ -55,9 +55,11 @@ routes:
       - {type: goto, to: [4, 3]}
   drift:
     description: >-
-      about 6 min: three clockwise patrols of the hall's perimeter cross aisles (every turn
-      a right turn, so the odometry's turn-tied heading error adds up instead of cancelling
-      as on routes that turn both ways); the second and third patrols revisit the first
+      about 6 min: three clockwise patrols of the hall's perimeter cross aisles, every turn a
+      right turn: the shelving is always on the robot's right and the outer wall on its
+      left, so the odometry's heading bias on that one-sided view adds up leg after leg
+      instead of cancelling as on routes that drive each aisle both ways; the second and
+      third patrols revisit the first
     start: [4, 3]
     segments:
       - type: repeat
