@@ -54,11 +54,11 @@ class OdometryConfig(_Frozen):
     # kept every `line_map_spacing_m` or `line_map_turn_deg`): KISS-ICP's point-to-point
     # answer is only as fine as its voxels, coarse against sparse 180-beam scans
     point_to_line: bool = False
-    # polish the start-up too (where `point_to_line` is off): until the polish's map holds
-    # `line_map_scans` scans, KISS-ICP's own map is a few scans whose points along a surface
-    # are as sparse as one scan's, and point-to-point pairs each beam with its own earlier
-    # hit, under-reading the motion (campus/drift: 0.3 m, 17 mrad in the first 1.2 s)
-    startup_polish: bool = False
+    # polish the start-up too (where `point_to_line` is off; `docs/decisions.md`): until the
+    # polish's map holds `line_map_scans` scans, KISS-ICP's own map is a few scans whose
+    # points along a surface are as sparse as one scan's, and point-to-point pairs each beam
+    # with its own earlier hit, under-reading the motion (campus/drift: 0.3 m, 17 mrad)
+    startup_polish: bool = True
     line_map_scans: int = Field(10, ge=1)
     line_map_spacing_m: float = Field(0.5, gt=0)
     line_map_turn_deg: float = Field(15.0, gt=0)
