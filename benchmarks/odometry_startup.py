@@ -8,7 +8,8 @@ wheel as in the loop) over its first scans, with `odometry.startup_polish` off a
 largest position and heading error of its poses against the truth (both relative to their
 first pose). KISS-ICP's point-to-point onto a map of a few scans under-reads the first
 motion; the polish registers point-to-line until its map is full and rebuilds KISS-ICP's
-map at the polished poses. A few seconds per route (40 scans: the first 4 s at 10 Hz, where the transient is).
+map at the polished poses. A few seconds per route (40 scans: the first 4 s at 10 Hz,
+where the transient is).
 """
 
 from __future__ import annotations
