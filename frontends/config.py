@@ -58,7 +58,7 @@ class OdometryConfig(_Frozen):
     # polish's map holds `line_map_scans` scans, KISS-ICP's own map is a few scans whose
     # points along a surface are as sparse as one scan's, and point-to-point pairs each beam
     # with its own earlier hit, under-reading the motion (campus/drift: 0.3 m, 17 mrad)
-    startup_polish: bool = True
+    startup_polish: bool = False
     line_map_scans: int = Field(10, ge=1)
     line_map_spacing_m: float = Field(0.5, gt=0)
     line_map_turn_deg: float = Field(15.0, gt=0)

@@ -61,8 +61,10 @@ def _worst_errors(log, lidar, startup_polish: bool) -> tuple[float, float]:
     return worst_position, worst_heading
 
 
-def test_startup_polish_is_the_default():
-    assert FrontEndConfig().odometry.startup_polish
+def test_startup_polish_is_opt_in():
+    """Off by default: on, the office ablation test's run with 20 % false closures lets one
+    through the outlier module (`docs/decisions.md`)."""
+    assert not FrontEndConfig().odometry.startup_polish
 
 
 def test_kiss_icp_alone_bends_the_first_steps_of_a_sparse_lidar(drift_start):
