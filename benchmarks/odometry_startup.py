@@ -3,8 +3,8 @@
     .venv/bin/python -m benchmarks.odometry_startup [--routes world/route ...] [--seed 0]
         [--scans 40]
 
-For each route, the odometry alone (`frontends.odometry.odometry_over_log`, seeded with the
-wheel as in the loop) over its first scans, with `odometry.startup_polish` off and on: the
+For each route, the odometry alone (`frontends.scan_registrar.odometry_over_log`, seeded
+with the wheel as in the loop) over its first scans, with `odometry.startup_polish` off and on: the
 largest position and heading error of its poses against the truth (both relative to their
 first pose). KISS-ICP's point-to-point onto a map of a few scans under-reads the first
 motion; the polish registers point-to-line until its map is full and rebuilds KISS-ICP's
@@ -22,8 +22,8 @@ from rich.console import Console
 from rich.table import Table
 
 from frontends.config import FrontEndConfig
-from frontends.odometry import odometry_over_log
 from frontends.offline import interpolate_poses, sensor_log_from_events
+from frontends.scan_registrar import odometry_over_log
 from linslam.se2 import SE2
 from sim.world.config import load_world
 from sim.world.simulation import Simulation

@@ -17,8 +17,9 @@ import numpy as np
 import pytest
 
 from frontends.config import FrontEndConfig
-from frontends.odometry import KissOdometry, odometry_over_log, scan_to_points
+from frontends.odometry import KissOdometry, scan_to_points
 from frontends.offline import interpolate_poses, sensor_log_from_events
+from frontends.scan_registrar import odometry_over_log
 from linslam.se2 import SE2
 from sim.world.config import load_world
 from sim.world.simulation import Simulation
