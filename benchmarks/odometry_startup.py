@@ -17,47 +17,13 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from frontends.config import FrontEndConfig
-from frontends.offline import interpolate_poses, sensor_log_from_events
-from frontends.scan_registrar import odometry_over_log
-from linslam.se2 import SE2
+from sim.harness.startup import first_scans, worst_startup_errors
 from sim.world.config import load_world
-from sim.world.simulation import Simulation
 
 WORLDS = Path(__file__).resolve().parents[1] / "worlds"
-
-
-def first_scans(world: str, route: str, seed: int, scans: int):
-    """The log of a route's first `scans` scans and the route's lidar."""
-    with Simulation(load_world(WORLDS / f"{world}.yaml"), route=route, seed=seed) as sim:
-        lidar = sim.world.lidar
-        events, seen = [], 0
-        for event in sim.run():
-            seen += type(event).__name__ == "LidarScan"
-            if seen > scans:
-                break
-            events.append(event)
-    return sensor_log_from_events(events), lidar
-
-
-def worst_errors(log, lidar, startup_polish: bool) -> tuple[float, float]:
-    """Largest position (m) and heading (rad) error of the odometry against the truth."""
-    config = FrontEndConfig().for_sensor(lidar.min_range_m, lidar.max_range_m).odometry
-    config = config.model_copy(update={"startup_polish": startup_polish})
-    track = odometry_over_log(log, config)
-    truth = interpolate_poses(log.truth_times_s, log.truth_poses, log.scan_times_s)
-    T0_true, T0_odom = SE2.from_array(truth[0]), SE2.from_array(track.poses[0])
-    worst = np.zeros(2)
-    for true, odom in zip(truth, track.poses, strict=True):
-        error = (T0_true.inverse() @ SE2.from_array(true)).inverse() @ (
-            T0_odom.inverse() @ SE2.from_array(odom)
-        )
-        worst = np.maximum(worst, [np.hypot(error.x, error.y), abs(error.theta)])
-    return float(worst[0]), float(worst[1])
 
 
 def main() -> None:
@@ -78,10 +44,10 @@ def main() -> None:
     for column in ("route", "KISS-ICP alone: m / mrad", "with the start-up polish: m / mrad"):
         table.add_column(column)
     for world, route in routes:
-        log, lidar = first_scans(world, route, args.seed, args.scans)
+        log, lidar = first_scans(WORLDS / f"{world}.yaml", route, args.seed, args.scans)
         cells = []
         for polish in (False, True):
-            position, heading = worst_errors(log, lidar, polish)
+            position, heading = worst_startup_errors(log, lidar, polish)
             cells.append(f"{position:.3f} / {1e3 * heading:.1f}")
         table.add_row(f"{world}/{route}", *cells)
     Console().print(table)

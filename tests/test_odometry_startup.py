@@ -13,16 +13,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from frontends.config import FrontEndConfig
 from frontends.odometry import KissOdometry, scan_to_points
-from frontends.offline import interpolate_poses, sensor_log_from_events
-from frontends.scan_registrar import odometry_over_log
-from linslam.se2 import SE2
-from sim.world.config import load_world
-from sim.world.simulation import Simulation
+from sim.harness.startup import first_scans, worst_startup_errors
 
 WORLDS = Path(__file__).resolve().parents[1] / "worlds"
 _SCANS = 40  # 4 s: the transient is over by 1.2 s, the polish hands over after ~3 s
@@ -31,35 +26,7 @@ _SCANS = 40  # 4 s: the transient is over by 1.2 s, the polish hands over after 
 @pytest.fixture(scope="module")
 def drift_start():
     """The first scans of campus/drift, seed 0, and the world's lidar."""
-    world = load_world(WORLDS / "campus.yaml")
-    with Simulation(world, route="drift", seed=0) as sim:
-        lidar = sim.world.lidar
-        # the events up to the scan after the last one used (the stream is lazy)
-        events, scans = [], 0
-        for event in sim.run():
-            scans += type(event).__name__ == "LidarScan"
-            if scans > _SCANS:
-                break
-            events.append(event)
-    return sensor_log_from_events(events), lidar
-
-
-def _worst_errors(log, lidar, startup_polish: bool) -> tuple[float, float]:
-    """Largest position (m) and heading (rad) error of the odometry's poses against the
-    truth, both taken relative to their first pose."""
-    config = FrontEndConfig().for_sensor(lidar.min_range_m, lidar.max_range_m).odometry
-    config = config.model_copy(update={"startup_polish": startup_polish})
-    track = odometry_over_log(log, config)
-    truth = interpolate_poses(log.truth_times_s, log.truth_poses, log.scan_times_s)
-    T0_true, T0_odom = SE2.from_array(truth[0]), SE2.from_array(track.poses[0])
-    worst_position = worst_heading = 0.0
-    for true, odom in zip(truth, track.poses, strict=True):
-        error = (T0_true.inverse() @ SE2.from_array(true)).inverse() @ (
-            T0_odom.inverse() @ SE2.from_array(odom)
-        )
-        worst_position = max(worst_position, float(np.hypot(error.x, error.y)))
-        worst_heading = max(worst_heading, abs(error.theta))
-    return worst_position, worst_heading
+    return first_scans(WORLDS / "campus.yaml", "drift", 0, _SCANS)
 
 
 def test_startup_polish_is_opt_in():
@@ -69,14 +36,14 @@ def test_startup_polish_is_opt_in():
 
 
 def test_kiss_icp_alone_bends_the_first_steps_of_a_sparse_lidar(drift_start):
-    position, heading = _worst_errors(*drift_start, startup_polish=False)
+    position, heading = worst_startup_errors(*drift_start, startup_polish=False)
     # measured 0.207 m, 8.9 mrad: the transient the polish removes (shows the test can fail)
     assert position > 0.1
     assert heading > 4e-3
 
 
 def test_the_startup_polish_removes_the_transient(drift_start):
-    position, heading = _worst_errors(*drift_start, startup_polish=True)
+    position, heading = worst_startup_errors(*drift_start, startup_polish=True)
     # measured 0.013 m, 1.2 mrad over the first 40 scans
     assert position < 0.039
     assert heading < 3.6e-3
