@@ -315,6 +315,33 @@ def test_online_revokes_an_admitted_closure_when_true_ones_outvote_it():
     assert revoked == set(alias)
 
 
+def test_online_paths_through_rejected_closures_have_no_vote_in_the_fences():
+    """Three false closures rejected by the χ² fallback (provisional verdicts) must not vote
+    in the IQR fences of a fourth: with them, its 8 alternatives (5 true, 3 false and far
+    apart) put the fences so wide that the fourth, 4 m off, fitted inside them (the
+    warehouse patrols' 24-31 m, 90°-wrong admissions, docs/decisions.md)."""
+    rng = np.random.default_rng(17)
+    flt = OnlineOutlierFilter()
+    poses = _straight_chain(flt, 400, rng)
+
+    def closure(i: int, k: int, shift=(0.0, 0.0, 0.0)) -> np.ndarray:
+        T = _noisy(between_batch(poses[i], poses[k])[None], rng)[0]
+        return compose_batch(T, np.asarray(shift, float))
+
+    true = [flt.add_constraint(a, a + 370, closure(a, a + 370), INFORMATION)
+            for a in (10, 12, 14, 16, 18)]  # fmt: skip
+    assert all(flt.verdict(e) == Verdict.ADMITTED for e in true)
+    false = [flt.add_constraint(a, a + 370, closure(a, a + 370, (dx, 0.0, 0.0)), INFORMATION)
+             for a, dx in ((11, -8.0), (13, 8.0), (15, 16.0))]  # fmt: skip
+    assert all(flt.verdict(e) == Verdict.REJECTED for e in false)
+    wrong = flt.add_constraint(17, 387, closure(17, 387, (4.0, 0.0, 0.0)), INFORMATION)
+    assert flt.verdict(wrong) == Verdict.REJECTED
+    # the 3 paths through rejected closures vote only in the χ² majority: with them in the
+    # fences, it was admitted "inside the IQR fences of 8 alternative paths"
+    assert "disagrees with 8 of 8 alternative paths" in flt.reason(wrong)
+    assert all(flt.verdict(e) == Verdict.ADMITTED for e in true)
+
+
 def test_online_pending_closure_resolved_by_the_extended_search():
     rng = np.random.default_rng(12)
     flt = OnlineOutlierFilter()

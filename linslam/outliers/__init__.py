@@ -63,8 +63,12 @@ Readings (DESIGN.md "Outliers (§5)" and issue 3), each a deliberate choice:
   `min_alternatives_for_iqr` alternatives is final. A PENDING verdict, or one reached by the
   χ² fallback on fewer alternatives, is provisional: it is re-examined each time a new
   constraint arrives whose ends lie within two hops of both of its ends. A final rejection
-  takes a constraint out of every path; provisional verdicts (even rejections) still serve,
-  so that one early false closure cannot veto every true one after it. Every change of
+  takes a constraint out of every path. A provisional rejection still serves in the χ²
+  majority, so that a true closure rejected early can still outvote aliased false ones, but
+  a path through it has no vote in the IQR fences (nor counts toward their minimum): two or
+  three such wild paths among eight pull the quartiles so far apart that a false closure
+  fits inside. PENDING and provisionally admitted constraints serve in both, so that
+  closures of a new revisit can support one another before any is verified. Every change of
   verdict is queued for the solver (`take_changes`): →ADMITTED means add it, ADMITTED→
   means remove it.
 """

@@ -83,6 +83,7 @@ def _support_graph_of(
     sg.cov.set_all(cov)
     sg.cost.set_all(-np.log1p(-prior))
     sg.usable.set_all(~is_chain)
+    sg.rejected.set_all(np.zeros(m, bool))  # batch: pass 2 takes rejections out of `usable`
     sg.is_constraint.set_all(~is_chain)
     for e in np.flatnonzero(~is_chain):
         i, k = int(graph.edge_i[e]), int(graph.edge_k[e])

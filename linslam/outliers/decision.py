@@ -1,8 +1,9 @@
 """The §5 decision rule: a constraint against its alternative paths.
 
-With at least `min_alternatives_for_iqr` alternatives, the IQR fences of each of `x`, `y`
-(in `i`'s frame) and `θ` (relative to the alternatives' median), widened by the noise of
-the constraint and of the median alternative; with fewer, a χ² majority. A verdict by the
+With at least `min_alternatives_for_iqr` alternatives through no constraint rejected for
+now (online's provisional rejections), the IQR fences of those alternatives' `x`, `y` (in
+`i`'s frame) and `θ` (relative to their median), widened by the noise of the constraint and
+of the median alternative; with fewer, a χ² majority of all alternatives. A verdict by the
 fences is final online, one by the χ² fallback provisional (`linslam.outliers.online`).
 """
 
@@ -41,10 +42,13 @@ def decide(sg: SupportGraph, alt: Alternatives, noise_scale: float = 1.0) -> lis
     for w in np.flatnonzero(counts == 0):
         decisions[w] = Decision(Verdict.UNVERIFIABLE, none_reason, 0, False)
 
-    agree_all = np.bincount(owner, alt.chi2 / noise_scale <= opt.chi2_gate, E)
+    # paths through a constraint rejected for now (online) vote only in the χ² majority
+    clean = np.ones(len(owner), bool) if alt.tainted is None else ~alt.tainted
+    clean_counts = np.bincount(owner[clean], minlength=E)
+    agree_all = np.bincount(owner[clean], alt.chi2[clean] / noise_scale <= opt.chi2_gate, E)
     # the IQR test, vectorised over constraints with enough alternatives (padded by NaN)
-    by_iqr = counts >= opt.min_alternatives_for_iqr
-    sel = by_iqr[owner]
+    by_iqr = clean_counts >= opt.min_alternatives_for_iqr
+    sel = by_iqr[owner] & clean
     if np.any(sel):
         o, a_, ca = owner[sel], A[sel], CA[sel]
         rank = np.arange(len(o)) - np.searchsorted(o, o, side="left")
@@ -58,7 +62,7 @@ def decide(sg: SupportGraph, alt: Alternatives, noise_scale: float = 1.0) -> lis
         pad[slot, rank, 0:2] = a_[:, :2]
         pad[slot, rank, 2] = wrap_angle(a_[:, 2] - ref[slot])
         pad[slot, rank, 3:6] = _frame_i_variances(a_[:, 2], ca)
-        n_rows = counts[rows]
+        n_rows = clean_counts[rows]
         ref = ref + _padded_quantile(np.sort(pad[:, :, 2:3], axis=1), n_rows, 0.5)[:, 0]
         pad[slot, rank, 2] = wrap_angle(a_[:, 2] - ref[slot])
         pad = np.sort(pad, axis=1)  # per column; NaN padding sorts last
@@ -74,7 +78,7 @@ def decide(sg: SupportGraph, alt: Alternatives, noise_scale: float = 1.0) -> lis
         excess = np.maximum(low - tested, tested - high) / np.maximum(spread, 1e-12)
         worst = np.argmax(excess, axis=1)
         for r, w in enumerate(rows):
-            n, c = int(counts[w]), int(worst[r])
+            n, c = int(clean_counts[w]), int(worst[r])
             if excess[r, c] > 0:
                 name, unit = ("x", "y", "θ")[c], ("m", "m", "rad")[c]
                 what = "relative to their median" if c == 2 else "in i's frame"

@@ -36,9 +36,8 @@ class OnlineOutlierFilter:
     on arrival with what has arrived so far: without an alternative path it is PENDING.
     Verdicts are revised by the rule in the module docstring: PENDING and χ²-fallback
     verdicts are provisional and are re-examined when a constraint arrives within two hops
-    of both their ends; IQR verdicts are final. Provisional verdicts (even rejections) still
-    serve in paths, so that one early false closure cannot veto every true one that follows;
-    a final rejection does not.
+    of both their ends; IQR verdicts are final. A final rejection serves in no path; a
+    provisional one only in the χ² majority, not in the IQR fences.
 
     Edges are numbered in arrival order, odometry included (the numbering a `PoseGraph`
     replayed in that order would have). `take_changes` returns the revisions since its last
@@ -226,8 +225,12 @@ class OnlineOutlierFilter:
                 self._provisional.discard(e)
             else:
                 self._provisional.add(e)
-            # a final rejection takes it out of every path; provisional ones still serve
+            # a final rejection takes it out of every path; a provisional one still serves
+            # in the χ² majority (a true closure rejected early can still outvote aliased
+            # false ones), but a path through it has no vote in the IQR fences, whose
+            # quartiles two or three such wild paths among eight would pull apart
             sg.usable.view[e] = not (d.by_iqr and verdict == Verdict.REJECTED)
+            sg.rejected.view[e] = verdict == Verdict.REJECTED
             if verdict != old:
                 i_id, k_id = self._edge_ids[e]
                 self._changes.append(VerdictChange(e, i_id, k_id, old, verdict, reason))

@@ -53,6 +53,8 @@ class Alternatives:
     T: NDArray[np.float64]  # (n, 3) composed transforms
     cov: NDArray[np.float64]  # (n, 3, 3) their covariances
     chi2: NDArray[np.float64]  # (n,) raw χ² of the constraint against each path
+    # (n,) the path runs through a constraint rejected for now: no vote in the fences
+    tainted: NDArray[np.bool_] | None = None
 
 
 class SupportGraph:
@@ -74,6 +76,7 @@ class SupportGraph:
         self.cov = Rows((3, 3))
         self.cost = Rows()  # -log(1 - p): path costs add
         self.usable = Rows(dtype=np.bool_)
+        self.rejected = Rows(dtype=np.bool_)  # online: its current verdict is a rejection
         self.is_constraint = Rows(dtype=np.bool_)
         self.adj: list[list[tuple[int, int, int]]] = []
         self._csr: tuple[NDArray, ...] | None = None
@@ -107,6 +110,7 @@ class SupportGraph:
         self.cov.append(cov)
         self.cost.append(cost)
         self.usable.append(constraint)
+        self.rejected.append(False)
         self.is_constraint.append(constraint)
         if constraint:
             self.adj[i].append((k, e, 0))
@@ -374,7 +378,10 @@ class SupportGraph:
         z, Cz = self.T.view[edges], self.cov.view[edges]
         err = between_batch(A, z[owner])
         d2 = np.einsum("ni,nij,nj->n", err, np.linalg.inv(CA + Cz[owner]), err)
-        return Alternatives(edges, owner, np.bincount(owner, minlength=len(edges)), A, CA, d2)
+        con = paths[:, :, 0] == CON
+        tainted = np.any(con & self.rejected.view[np.where(con, paths[:, :, 1], 0)], axis=1)
+        counts = np.bincount(owner, minlength=len(edges))
+        return Alternatives(edges, owner, counts, A, CA, d2, tainted)
 
     def extended_alternatives(
         self, edges: ArrayLike, allowed: NDArray[np.bool_], noise_scale: float
