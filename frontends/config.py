@@ -133,8 +133,9 @@ class UncertaintyConfig(_Frozen):
     # each step's covariance split causally into the map's drift and the keyframe's
     # registration error (`CausalOdometrySplit`); "auto": auxiliary when the run has GPS
     # (without GPS the causal split makes the office loop worse). The chain is the default:
-    # with GPS the auxiliary model makes the back-end 7x slower on the campus long loop
-    # (its GPS stages refactorise far more often), README "GPS in the loop"
+    # with GPS the auxiliary model's back-end took 299 s on the campus long loop (42.9 s with
+    # the chain in an earlier run: its GPS stages refactorise far more often), README "GPS
+    # in the loop"
     odometry_model: Literal["auto", "chain", "auxiliary"] = "chain"
 
     @model_validator(mode="after")
